@@ -1,0 +1,132 @@
+"""Scripted experts: a stand-in for the human demonstrator and the human intervener.
+
+The task's ``expert_plan`` says where the TCP should go next and what the tool should do, from the current state
+only, so the expert can take over from any state an intervener meets. This module turns a plan into an action and
+adds the imperfections of a human operator: jitter, hesitations (pauses) and small detours.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .conventions import ACTION_DIM
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """How imperfect the scripted demonstrator is.
+
+    Args:
+        noise: standard deviation of the Gaussian jitter added to the translation and rotation actions, as a
+            fraction of the action range.
+        pause_prob: per-step probability of starting a hesitation (the arm holds still, the tool keeps its
+            command).
+        pause_steps: (min, max) length of a hesitation in steps.
+        detour_prob: per-step probability of starting a detour, in which the target is displaced.
+        detour_size: largest displacement of a detour target per axis, in metres.
+        detour_steps: (min, max) length of a detour in steps.
+        gain: proportional gain from position error to action.
+    """
+
+    noise: float = 0.0
+    pause_prob: float = 0.0
+    pause_steps: tuple[int, int] = (2, 5)
+    detour_prob: float = 0.0
+    detour_size: float = 0.02
+    detour_steps: tuple[int, int] = (2, 4)
+    gain: float = 1.0
+
+    def __post_init__(self):
+        if not 0 <= self.noise <= 1:
+            raise ValueError(f"ExpertConfig.noise must be in [0, 1], got {self.noise}")
+        for name in ("pause_prob", "detour_prob"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"ExpertConfig.{name} must be a probability, got {getattr(self, name)}")
+        for name in ("pause_steps", "detour_steps"):
+            low, high = getattr(self, name)
+            if not 1 <= low <= high:
+                raise ValueError(f"ExpertConfig.{name} must be (min, max) with 1 <= min <= max, got {(low, high)}")
+        if self.detour_size < 0 or self.gain <= 0:
+            raise ValueError("ExpertConfig.detour_size must be >= 0 and gain > 0")
+
+
+EXPERT = ExpertConfig()
+NON_EXPERT = ExpertConfig(noise=0.15, pause_prob=0.05, detour_prob=0.03)
+EXPERT_LEVELS = {"expert": EXPERT, "non_expert": NON_EXPERT}
+
+
+class ScriptedExpert:
+    """Acts in a ``LabEnv`` from privileged state, with configurable human-like imperfections.
+
+    Args:
+        env: the environment (a ``LabEnv`` or a Gymnasium wrapper around one).
+        config: an ``ExpertConfig`` or a level name, ``"expert"`` or ``"non_expert"`` (the default demonstrator).
+        seed: seed of the imperfection noise.
+
+    Examples:
+        >>> import gymnasium as gym, kf_lab
+        >>> env = gym.make("kf_lab/PetriDishDelidding-v0", obs_mode="state")
+        >>> expert = kf_lab.ScriptedExpert(env, "expert", seed=0)
+        >>> obs, info = env.reset(seed=0)
+        >>> for _ in range(env.spec.max_episode_steps):
+        ...     obs, reward, terminated, truncated, info = env.step(expert.act())
+        ...     if terminated or truncated:
+        ...         break
+        >>> bool(info["is_success"])
+        True
+    """
+
+    def __init__(self, env, config: ExpertConfig | str = "non_expert", seed: int | None = None):
+        if isinstance(config, str):
+            if config not in EXPERT_LEVELS:
+                raise ValueError(f"unknown expert level {config!r}; expected one of {sorted(EXPERT_LEVELS)}")
+            config = EXPERT_LEVELS[config]
+        self.env = env.unwrapped
+        self.config = config
+        self.reset(seed)
+
+    def reset(self, seed: int | None = None) -> None:
+        self.rng = np.random.default_rng(seed)
+        self._pause_left = 0
+        self._detour_left = 0
+        self._detour = np.zeros(3)
+
+    def act(self) -> np.ndarray:
+        """The next action, a float32 vector in [-1, 1]."""
+        task, robot, cfg = self.env.task, self.env.robot, self.config
+        plan = task.expert_plan()
+        action = np.zeros(ACTION_DIM)
+        action[6] = plan.tool
+
+        if self._pause_left == 0 and self.rng.random() < cfg.pause_prob:
+            self._pause_left = int(self.rng.integers(cfg.pause_steps[0], cfg.pause_steps[1] + 1))
+        if self._pause_left > 0:
+            self._pause_left -= 1
+            # A hesitating human keeps the tool where it is rather than executing the plan's tool change.
+            action[6] = self._hold_tool_action()
+            return action.astype(np.float32)
+
+        if self._detour_left == 0 and self.rng.random() < cfg.detour_prob:
+            self._detour_left = int(self.rng.integers(cfg.detour_steps[0], cfg.detour_steps[1] + 1))
+            self._detour = self.rng.uniform(-cfg.detour_size, cfg.detour_size, size=3)
+            self._detour[2] = abs(self._detour[2])  # detours go up or sideways, never into the bench
+        target = plan.target
+        if self._detour_left > 0:
+            self._detour_left -= 1
+            target = target + self._detour
+
+        error = (target - robot.tcp_pos) / robot.scale.translation
+        norm = np.linalg.norm(error * cfg.gain)
+        limit = plan.speed
+        action[:3] = error * cfg.gain * (min(1.0, limit / norm) if norm > 0 else 0.0)
+        action[3:6] = -robot.proprioception()[3:6] / robot.scale.rotation  # keep the tool pointing down
+        action[:6] += self.rng.normal(0.0, cfg.noise, size=6) * (cfg.noise > 0)
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+    def _hold_tool_action(self) -> float:
+        robot = self.env.robot
+        if robot.is_gripper:
+            return 2.0 * robot.tool_command - 1.0
+        return 0.0
