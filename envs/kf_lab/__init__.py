@@ -18,7 +18,7 @@ import gymnasium as gym
 
 from .conventions import ActionScale, Workspace
 from .env import LabEnv
-from .experts import EXPERT, EXPERT_LEVELS, NON_EXPERT, ExpertConfig, ScriptedExpert
+from .experts import EXPERT, EXPERT_LEVELS, NON_EXPERT, Episode, ExpertConfig, ScriptedExpert, run_expert_episode
 from .tasks import TASK_NAMES, TASKS, Difficulty, LabTask, make_task
 
 ENV_IDS = {
@@ -34,4 +34,5 @@ for _name, _task in TASKS.items():
                      max_episode_steps=_task.max_episode_steps)
 
 __all__ = ["ENV_IDS", "TASKS", "TASK_NAMES", "ActionScale", "Workspace", "LabEnv", "LabTask", "Difficulty",
-           "make_task", "ScriptedExpert", "ExpertConfig", "EXPERT", "NON_EXPERT", "EXPERT_LEVELS"]
+           "make_task", "ScriptedExpert", "ExpertConfig", "EXPERT", "NON_EXPERT", "EXPERT_LEVELS", "Episode",
+           "run_expert_episode"]

@@ -21,15 +21,16 @@ Action: a float vector of length 7 in ``[-1, 1]``
 Observation: a dict
     ``"image"``        front (side) RGB camera, ``uint8`` of shape ``(H, W, 3)``, default 256 x 256;
     ``"wrist_image"``  wrist RGB camera, ``uint8`` of shape ``(h, w, 3)``, default 128 x 128;
-    ``"state"``        proprioception, ``float32`` of length 7: end-effector position (x, y, z) in metres,
+    ``"proprio"``      proprioception, ``float32`` of length 7: end-effector position (x, y, z) in metres,
                        orientation (roll, pitch, yaw) in radians relative to the home orientation (tool pointing
                        down), and the tool state in ``[0, 1]`` (gripper: 0 open, 1 closed; pipette: plunger
                        position, 0 released, 1 pressed).
     In the state-only mode (``obs_mode="state"``) the two images are absent and ``"object_state"`` (privileged
     object poses and task variables, task-specific length) is added instead; no real robot gives it.
 
-Key names follow TorchRL's VLA wrapper convention (``image``, ``wrist_image``, ``state``), so a TorchRL pipeline
-can nest them under ``"observation"`` without renaming.
+The image keys follow TorchRL's VLA wrapper convention (``image``, ``wrist_image``). Proprioception is called
+``proprio`` rather than the VLA's ``state`` because TorchRL's ``GymEnv`` renames a top-level ``state`` key to
+``observation``; a pipeline that wants the VLA layout maps ``proprio`` to ``("observation", "state")``.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ STATE_DIM = 7
 
 IMAGE_KEY = "image"
 WRIST_IMAGE_KEY = "wrist_image"
-STATE_KEY = "state"
+STATE_KEY = "proprio"
 OBJECT_STATE_KEY = "object_state"
 
 OBS_MODES = ("pixels", "state")

@@ -44,7 +44,7 @@ class LabEnv(gym.Env):
         >>> import gymnasium as gym, kf_lab
         >>> env = gym.make("kf_lab/PetriDishDelidding-v0", obs_mode="state")
         >>> obs, info = env.reset(seed=0)
-        >>> obs["state"].shape, info["stage_name"]
+        >>> obs["proprio"].shape, info["stage_name"]
         ((7,), 'Reach')
         >>> env.close()
     """

@@ -7,6 +7,7 @@ adds the imperfections of a human operator: jitter, hesitations (pauses) and sma
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -130,3 +131,37 @@ class ScriptedExpert:
         if robot.is_gripper:
             return 2.0 * robot.tool_command - 1.0
         return 0.0
+
+
+@dataclass
+class Episode:
+    """What ``run_expert_episode`` returns: the outcome, the final ``info`` and, if recorded, the frames."""
+
+    success: bool
+    length: int
+    info: dict
+    frames: list = dataclasses.field(default_factory=list)
+
+
+def run_expert_episode(env, expert: ScriptedExpert, seed: int, record: bool = False) -> Episode:
+    """Runs one episode of ``expert`` in ``env`` from ``reset(seed=seed)``.
+
+    Args:
+        env: a ``LabEnv`` (possibly wrapped; a time limit wrapper ends the episode, otherwise the task's
+            ``max_episode_steps`` does).
+        expert: the expert, reseeded with ``seed``.
+        seed: seed of the env's randomisation and of the expert's imperfections.
+        record: keep ``(front, wrist)`` camera frames of every step (rendered whatever the observation mode).
+    """
+    base = env.unwrapped
+    expert.reset(seed)
+    _, info = env.reset(seed=seed)
+    frames = [(base.render_camera("front"), base.render_camera("wrist"))] if record else []
+    length = 0
+    for length in range(1, base.task.max_episode_steps + 1):
+        _, _, terminated, truncated, info = env.step(expert.act())
+        if record:
+            frames.append((base.render_camera("front"), base.render_camera("wrist")))
+        if terminated or truncated:
+            break
+    return Episode(bool(info["is_success"]), length, info, frames)

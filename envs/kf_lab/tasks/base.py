@@ -136,14 +136,17 @@ class LabTask(abc.ABC):
             self.stage += 1
 
     def info(self) -> dict:
-        """The ground truth of the current step, as the env puts it in ``info``."""
+        """The ground truth of the current step, as the env puts it in ``info``.
+
+        Numbers are numpy scalars so that TorchRL's ``default_info_dict_reader`` can copy them into a tensordict.
+        """
         done = self.stage >= len(self.stages)
         info = {
-            "stage": self.stage,
+            "stage": np.int64(self.stage),
             "stage_name": "done" if done else self.stages[self.stage],
-            "is_success": self.is_success(),
+            "is_success": np.bool_(self.is_success()),
         }
-        info.update({f"failure_{mode}": flagged for mode, flagged in self.failures.items()})
+        info.update({f"failure_{mode}": np.bool_(flagged) for mode, flagged in self.failures.items()})
         return info
 
     @classmethod

@@ -183,6 +183,6 @@ class PetriDishDelidding(LabTask):
             return Plan(np.array([*self.target[:2], carry_z]), 1.0)
         # Aim slightly below the resting height so the lid is pressed onto the bench before letting go.
         down = np.array([*self.target[:2], TABLE_REST_Z - 0.003])
-        if lid[2] > TABLE_REST_Z + 0.003:
+        if lid[2] > TABLE_REST_Z + 0.005:
             return Plan(down, 1.0, speed=0.5)
         return Plan(down, -1.0)
