@@ -79,16 +79,18 @@ class SimRobot:
     def apply(self, action: np.ndarray) -> None:
         """Turns a validated, clipped action into the mocap target and tool control (see ``conventions``)."""
         self.previous_tool_state = self.tool_state
-        self.target_pos = np.clip(self.target_pos + action[:3] * self.scale.translation, self.low, self.high)
+        self.target_pos = np.minimum(np.maximum(self.target_pos + action[:3] * self.scale.translation, self.low),
+                                     self.high)
         rpy = self.target_rpy + action[3:6] * self.scale.rotation
         tilt = self.workspace.max_tilt
-        rpy[:2] = np.clip(rpy[:2], -tilt, tilt)
+        rpy[0] = min(max(rpy[0], -tilt), tilt)
+        rpy[1] = min(max(rpy[1], -tilt), tilt)
         rpy[2] = (rpy[2] + np.pi) % (2 * np.pi) - np.pi
         self.target_rpy = rpy
         if self.is_gripper:
-            self.tool_command = (action[6] + 1.0) / 2.0
+            self.tool_command = (float(action[6]) + 1.0) / 2.0
         else:
-            self.tool_command = float(np.clip(self.tool_command + action[6] * self.scale.plunger, 0.0, 1.0))
+            self.tool_command = min(max(self.tool_command + float(action[6]) * self.scale.plunger, 0.0), 1.0)
         self.data.mocap_pos[0] = self.target_pos
         self.data.mocap_quat[0] = rpy_to_quat(self.target_rpy)
         self._write_tool_control()
@@ -117,10 +119,9 @@ class SimRobot:
     @property
     def tool_state(self) -> float:
         """Gripper: closure in [0, 1] measured from the fingers. Pipette: plunger position in [0, 1]."""
-        if self.is_gripper:
-            half_opening = self.data.qpos[self._tool_qpos[0]]
-            return float(np.clip(1.0 - half_opening / GRIPPER_MAX_HALF_OPENING, 0.0, 1.0))
-        return float(np.clip(self.data.qpos[self._tool_qpos[0]] / PLUNGER_STROKE, 0.0, 1.0))
+        position = float(self.data.qpos[self._tool_qpos[0]])
+        state = 1.0 - position / GRIPPER_MAX_HALF_OPENING if self.is_gripper else position / PLUNGER_STROKE
+        return min(max(state, 0.0), 1.0)  # plain floats: np.clip on a scalar costs microseconds per call
 
     def proprioception(self) -> np.ndarray:
         """End-effector position, roll-pitch-yaw and tool state, as ``conventions`` defines them."""

@@ -51,10 +51,14 @@ def in_contact(model, data, geoms_a: np.ndarray, geoms_b: np.ndarray) -> bool:
     """Whether any geom of ``geoms_a`` touches any geom of ``geoms_b`` in the current contact list."""
     if data.ncon == 0:
         return False
+    # Boolean look-up tables: ``np.isin`` costs more than a whole physics step on these small arrays.
+    in_a = np.zeros(model.ngeom, dtype=bool)
+    in_a[geoms_a] = True
+    in_b = np.zeros(model.ngeom, dtype=bool)
+    in_b[geoms_b] = True
     g1 = data.contact.geom1[: data.ncon]
     g2 = data.contact.geom2[: data.ncon]
-    hit = (np.isin(g1, geoms_a) & np.isin(g2, geoms_b)) | (np.isin(g1, geoms_b) & np.isin(g2, geoms_a))
-    return bool(hit.any())
+    return bool(np.any((in_a[g1] & in_b[g2]) | (in_b[g1] & in_a[g2])))
 
 
 class Attachment:
