@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from .base import Difficulty, LabTask, Plan
 from .petri_dish import PetriDishDelidding, PetriDishDifficulty
+from .tip_attachment import TipAttachment, TipAttachmentDifficulty
 
 TASKS: dict[str, type[LabTask]] = {
     task.name: task
-    for task in (PetriDishDelidding,)
+    for task in (PetriDishDelidding, TipAttachment)
 }
 TASK_NAMES = tuple(TASKS)
 
@@ -20,4 +21,5 @@ def make_task(name: str, difficulty: Difficulty | None = None) -> LabTask:
 
 
 __all__ = ["TASKS", "TASK_NAMES", "Difficulty", "LabTask", "Plan", "make_task", "PetriDishDelidding",
-           "PetriDishDifficulty"]
+           "PetriDishDifficulty",
+           "TipAttachment", "TipAttachmentDifficulty"]

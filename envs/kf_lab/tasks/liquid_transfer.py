@@ -22,9 +22,9 @@ from .base import Difficulty, LabTask, Plan
 
 TUBE_CENTRE = np.array([-0.06, 0.045, 0.0])
 DISH_CENTRE = np.array([0.06, 0.045, 0.0])  # 12 cm from the tube
-TUBE_BOTTOM_Z, TUBE_FLOOR_Z, TUBE_RIM_Z = 0.004, 0.008, 0.048  # the tube stands on its holder's base plate
-TUBE_WALL = 0.003  # thickness of the collision proxies; thick so that a pushed tip cannot tunnel through them
-TUBE_VOLUME = 1500.0  # microlitres in the tube at reset (an 11 mm column in a 6.5 mm tube)
+TUBE_BOTTOM_Z, TUBE_FLOOR_Z, TUBE_RIM_Z = 0.004, 0.008, 0.04  # the tube stands on its holder's base plate
+TUBE_WALL = 0.006  # thickness of the collision proxies: thick, so that a pushed tip does not tunnel through them
+TUBE_VOLUME = 3000.0  # microlitres in the tube at reset (a 19.5 mm column in a 7 mm tube)
 PLUNGER_CAPACITY = 100.0  # microlitres drawn by releasing a full plunger stroke
 TIP_RADIUS = 0.0018  # radius of the "tip" geom in scene.py
 DISH_FLOOR_Z = 0.004  # top of the dish's agar layer
@@ -53,7 +53,7 @@ class LiquidTransferDifficulty(Difficulty):
     """
 
     object_range: float = 0.03
-    opening_radius: float = 0.0065
+    opening_radius: float = 0.007
     immersion_depth: float = 0.003
     target_volume: float = 80.0
     lift_clearance: float = 0.01
@@ -88,7 +88,7 @@ class LiquidTransfer(LabTask):
     stages = ("Insert", "Aspirate", "Lift", "Spray")
     core_stages = ("Aspirate",)
     failure_modes = ("misaligned_opening", "tube_wall_hit", "early_dispense")
-    max_episode_steps = 150
+    max_episode_steps = 120
     instruction = "Aspirate liquid from the tube and dispense it into the petri dish."
     difficulty_class = LiquidTransferDifficulty
 
@@ -98,16 +98,15 @@ class LiquidTransfer(LabTask):
         dx, dy, _ = DISH_CENTRE
         radius, rim_height = d.opening_radius, TUBE_RIM_Z - TUBE_FLOOR_Z
         glass_half = (TUBE_RIM_Z - TUBE_BOTTOM_Z) / 2
-        collar = ring("tube_collar", (0, 0, 0.026), radius + 0.001, 0.003, 0.005, "0.35 0.4 0.5 1", VISUAL, 12)
+        collar = ring("tube_collar", (0, 0, 0.012), radius + 0.001, 0.003, 0.004, "0.35 0.4 0.5 1", VISUAL, 12)
         rim = ring("tube_rim", (0, 0, TUBE_RIM_Z - 0.002), radius, 0.0012, 0.002, "0.95 0.95 1 1", VISUAL, 12)
         wall = ring("tube_wall", (0, 0, TUBE_FLOOR_Z), radius, TUBE_WALL, rim_height, "0 0 0 0", FIXTURE, 8)
         dish_wall = ring("dish_wall", (0, 0, 0.002), d.dish_radius, 0.002, 0.01, "0.75 0.85 0.9 0.6", VISUAL, 16)
         return f"""
     <body name="tube" pos="{tx} {ty} 0">
       <geom name="tube_holder" type="box" pos="0 0 {TUBE_BOTTOM_Z / 2}" size="0.018 0.018 {TUBE_BOTTOM_Z / 2}" rgba="0.35 0.4 0.5 1" {VISUAL}/>
-      <geom name="tube_post_left" type="box" pos="-0.0145 0 0.016" size="0.0025 0.0025 0.012" rgba="0.35 0.4 0.5 1" {VISUAL}/>
-      <geom name="tube_post_right" type="box" pos="0.0145 0 0.016" size="0.0025 0.0025 0.012" rgba="0.35 0.4 0.5 1" {VISUAL}/>
-      <geom name="tube_collar_bar" type="box" pos="0 0 0.0285" size="0.017 0.0025 0.0025" rgba="0.35 0.4 0.5 1" {VISUAL}/>
+      <geom name="tube_post_left" type="box" pos="{-radius - 0.0055} 0 0.01" size="0.0025 0.0025 0.006" rgba="0.35 0.4 0.5 1" {VISUAL}/>
+      <geom name="tube_post_right" type="box" pos="{radius + 0.0055} 0 0.01" size="0.0025 0.0025 0.006" rgba="0.35 0.4 0.5 1" {VISUAL}/>
 {collar}
       <geom name="tube_glass" type="cylinder" pos="0 0 {TUBE_BOTTOM_Z + glass_half}" size="{radius + 0.001} {glass_half}" rgba="0.85 0.92 1 0.3" {VISUAL}/>
 {rim}
@@ -251,37 +250,49 @@ class LiquidTransfer(LabTask):
 
     def _aspirate_plan(self, tip, plunger: float, potential: float) -> Plan:
         d = self.difficulty
-        axis, first_stop = self.tube_pos[:2], d.target_volume / PLUNGER_CAPACITY
+        first_stop = d.target_volume / PLUNGER_CAPACITY
         press_to_first_stop = min(max((first_stop - plunger) / self.robot.scale.plunger, 0.0), 1.0)
         # Pressing an empty tip only pushes air out, so the plunger is set on the way to the tube.
         tool = press_to_first_stop if self.tip_volume == 0 else 0.0
-        immersed = np.array([*axis, max(self.surface_z() - d.immersion_depth - 0.003, TUBE_FLOOR_Z + 0.002)])
         if self._inside_tube(tip):
             if self._submerged(tip):
                 if potential >= 0.95 * d.target_volume:
                     tool = -1.0
                 else:  # a short draw: return it to the tube and start again from the first stop
                     tool = press_to_first_stop
-            return Plan(immersed, tool, speed=0.4)
-        lateral = self._tube_lateral(tip)
-        approach_z = TUBE_RIM_Z + d.lift_clearance + 0.015
+            immersed_z = max(self.surface_z() - d.immersion_depth - 0.003, TUBE_FLOOR_Z + 0.002)
+            return Plan(self._along_axis(tip, immersed_z), tool, speed=0.7)
+        axis, lateral = self.tube_pos[:2], self._tube_lateral(tip)
         # Enter the opening when well centred; once below the approach height keep going with a wider tolerance.
         centred = 0.0035 if tip[2] < TUBE_RIM_Z + 0.008 else 0.002
         if lateral <= centred:
-            return Plan(np.array([*axis, TUBE_RIM_Z - 0.005]), tool, speed=0.5)
+            return Plan(self._along_axis(tip, TUBE_RIM_Z - 0.01), tool, speed=0.7)
         if lateral > 0.02:
-            if tip[2] < approach_z - 0.01:
-                return Plan(np.array([*tip[:2], approach_z]), tool)  # rise before moving sideways
-            return Plan(np.array([*axis, approach_z]), tool)
+            if tip[2] < self.carry_z - 0.01:
+                return Plan(np.array([*tip[:2], self.carry_z]), tool)  # rise before moving sideways
+            return Plan(np.array([*axis, self.carry_z]), tool)
         if tip[2] < TUBE_RIM_Z + 0.004:
             return Plan(np.array([*tip[:2], TUBE_RIM_Z + 0.01]), tool, speed=0.5)  # beside the tube: clear the rim
         return Plan(np.array([*axis, max(tip[2], TUBE_RIM_Z + 0.008)]), tool, speed=0.5)
 
+    @property
+    def carry_z(self) -> float:
+        """Height of the tip end while travelling between the tube and the dish."""
+        return TUBE_RIM_Z + self.difficulty.lift_clearance + 0.015
+
+    def _along_axis(self, tip, goal_z: float, step: float = 0.006) -> np.ndarray:
+        """A target on the tube axis at most ``step`` above or below the tip end.
+
+        Keeping the vertical part of each move short leaves the speed limit to the lateral correction, so the tip
+        stays centred in the opening instead of drifting with the jitter while it travels along the tube.
+        """
+        dz = min(max(goal_z - tip[2], -step), step)
+        return np.array([*self.tube_pos[:2], tip[2] + dz])
+
     def _dispense_plan(self, tip) -> Plan:
-        d = self.difficulty
-        carry_z = TUBE_RIM_Z + d.lift_clearance + 0.015
+        d, carry_z = self.difficulty, self.carry_z
         if self._inside_tube(tip):
-            return Plan(np.array([*self.tube_pos[:2], carry_z]), 0.0, speed=0.6)  # straight up the axis
+            return Plan(self._along_axis(tip, carry_z), 0.0, speed=0.7)  # straight up the axis
         dish_lateral = math.hypot(tip[0] - self.dish_pos[0], tip[1] - self.dish_pos[1])
         high = tip[2] >= carry_z - 0.008
         if dish_lateral > (0.4 if high else 0.7) * d.dish_radius:

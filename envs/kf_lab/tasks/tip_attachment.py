@@ -8,8 +8,9 @@ the rack, ``lateral`` its horizontal distance from the target tip's opening):
    (the nozzle sits on the rim). A blocked press seats nothing until the nozzle is raised ``RETRACT_CLEARANCE``
    above the tip's top, after which a new, re-aligned entry is judged afresh.
 2. Firm seat. An engaged press that reaches ``depth >= seat_depth`` welds the tip to the nozzle (``sim.Attachment``).
-3. Partial seat. An engaged press that starts rising (``RISE_MARGIN`` above its deepest point) after reaching at
-   least ``min_grip_depth`` but not ``seat_depth`` welds the tip loosely: it comes up with the nozzle, and once it
+3. Partial seat. An engaged press that starts rising (the commanded TCP more than ``RISE_MARGIN`` above its deepest
+   point, judged before the physics step so the nozzle is still in the tip) after reaching at least
+   ``min_grip_depth`` but not ``seat_depth`` welds the tip loosely: it comes up with the nozzle, and once it
    is ``slip_height`` above its rest it slips off (the weld is switched off, the tip falls back) and ``tip_slip`` is
    flagged. The tip can then be pressed again.
 4. Crushing. ``depth > max_depth`` over the target hole flags ``insertion_error`` (the tip and rack are crushed):
@@ -116,7 +117,7 @@ class TipAttachment(LabTask):
     def objects_xml(self) -> str:
         x, y, _ = BOX_CENTRE
         hx, hy = BOX_HALF
-        tip_rgba = "0.95 0.93 0.8 0.9"
+        tip_rgba = "1 0.82 0.2 0.95"  # yellow 200 uL tips, to stand out against the dark rack plate
         racked = []
         for i, offset in enumerate(_hole_offsets()):
             if np.allclose(offset, TARGET_OFFSET):
@@ -132,7 +133,7 @@ class TipAttachment(LabTask):
         return f"""
     <body name="tip_box" pos="{x} {y} 0">
       <geom name="tip_box" type="box" pos="0 0 {BOX_TOP / 2}" size="{hx} {hy} {BOX_TOP / 2}" rgba="0.15 0.3 0.65 1" {FIXTURE}/>
-      <geom name="rack_plate" type="box" pos="0 0 {BOX_TOP - 0.001}" size="{hx + 0.002} {hy + 0.002} 0.0012" rgba="0.85 0.86 0.88 1" {VISUAL}/>
+      <geom name="rack_plate" type="box" pos="0 0 {BOX_TOP - 0.001}" size="{hx + 0.002} {hy + 0.002} 0.0012" rgba="0.18 0.2 0.26 1" {VISUAL}/>
       {racked_xml}
     </body>
     <body name="tip" pos="{x + TARGET_OFFSET[0]} {y + TARGET_OFFSET[1]} {REST_TOP}">
@@ -178,6 +179,7 @@ class TipAttachment(LabTask):
                     and tilt(self.data, self.tip) < 0.2)
 
     def tip_bottom_z(self) -> float:
+        """Height of the tip's lower end."""
         return float(self.data.xpos[self.tip][2] - TIP_LENGTH * np.cos(tilt(self.data, self.tip)))
 
     @property
@@ -186,7 +188,7 @@ class TipAttachment(LabTask):
 
     # --- dynamics ---------------------------------------------------------------------------------------------
     def before_physics(self) -> None:
-        # Judged on the command, while the nozzle is still in the tip: a partial press that turns upwards grips.
+        # Rule 3, judged on the command while the nozzle is still in the tip: a partial press turning upwards grips.
         if self.press == "engaged" and self.deepest >= self.difficulty.min_grip_depth:
             commanded_depth = self.hole[2] - self.robot.target_pos[2]
             if commanded_depth < self.deepest - RISE_MARGIN:
@@ -194,35 +196,38 @@ class TipAttachment(LabTask):
                 self.loose, self.press = True, None
 
     def after_physics(self) -> None:
-        difficulty, depth, lateral = self.difficulty, self.depth(), self.lateral_error()
+        difficulty, depth = self.difficulty, self.depth()
         over_hole = np.linalg.norm(self.robot.tcp_pos[:2] - self.hole[:2]) <= CONTACT_RADIUS
         if depth > difficulty.max_depth and over_hole:
             self.flag("insertion_error")
             self.seat.detach()
             self.loose, self.press = False, None
         if self.failures["insertion_error"]:
-            return
+            return  # a crushed tip is never seated
         if self.seat.active:
             if self.loose and self.data.xpos[self.tip][2] - self.hole[2] >= difficulty.slip_height:
                 self.seat.detach()
                 self.loose = False
                 self.flag("tip_slip")
             return
-        if self.press is None:
-            if depth > 0 and lateral <= CONTACT_RADIUS and self.tip_in_rack():
-                if lateral <= difficulty.align_tolerance:
-                    self.press, self.deepest = "engaged", depth
-                else:
-                    self.press = "blocked"
-                    self.flag("misalignment")
-        elif self.press == "blocked":
+        self._update_press(depth, self.lateral_error())
+
+    def _update_press(self, depth: float, lateral: float) -> None:
+        """Entry, blocking and firm seating of an unattached tip (rules 1 and 2 of the module docstring)."""
+        if self.press == "blocked":
             if depth < -RETRACT_CLEARANCE:
                 self.press = None
             return
-        if self.press != "engaged":
-            return
+        if self.press is None:
+            if not (depth > 0 and lateral <= CONTACT_RADIUS and self.tip_in_rack()):
+                return
+            if lateral > self.difficulty.align_tolerance:
+                self.press = "blocked"
+                self.flag("misalignment")
+                return
+            self.press, self.deepest = "engaged", depth
         self.deepest = max(self.deepest, depth)
-        if depth >= difficulty.seat_depth:
+        if depth >= self.difficulty.seat_depth:
             self.seat.attach()
             self.press = None
         elif depth <= 0 or lateral > CONTACT_RADIUS:
@@ -246,6 +251,7 @@ class TipAttachment(LabTask):
         return self.stage >= len(self.stages) and self._lifted() and not self.failures["insertion_error"]
 
     def object_state(self) -> np.ndarray:
+        """Tip opening position (3), box centre (3), insertion depth, attached, loosely attached, press blocked."""
         return np.concatenate([self.data.xpos[self.tip], self.model.body_pos[self.box], [
             self.depth(), float(self.seat.active), float(self.loose), float(self.press == "blocked")]]
         ).astype(np.float32)
