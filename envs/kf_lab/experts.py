@@ -122,7 +122,9 @@ class ScriptedExpert:
         norm = np.linalg.norm(error * cfg.gain)
         limit = plan.speed
         action[:3] = error * cfg.gain * (min(1.0, limit / norm) if norm > 0 else 0.0)
-        action[3:6] = -robot.proprioception()[3:6] / robot.scale.rotation  # keep the tool pointing down
+        # Bring the commanded orientation back to tool-down. Feeding back the measured angle instead would
+        # oscillate: the measurement lags the mocap target by the weld's response time.
+        action[3:6] = -robot.target_rpy / robot.scale.rotation
         action[:6] += self.rng.normal(0.0, cfg.noise, size=6) * (cfg.noise > 0)
         return np.clip(action, -1.0, 1.0).astype(np.float32)
 

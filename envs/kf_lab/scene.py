@@ -3,9 +3,9 @@
 Everything is built from primitive geometry: MuJoCo's CPU (llvmpipe) renderer is 5-10x slower on meshes, and
 robot-model packages download their assets at run time, which this project may not do.
 
-Frames: the table top is the plane z = 0. The end effector (body ``ee``) is a free body welded to the mocap body
-``ee_target``, so a commanded pose is tracked by the physics and the wrapper needs no per-substep Python. The
-``ee`` frame's origin is the tool centre point (TCP): between the fingertips for the gripper, at the nozzle end for
+Frames: the table top is the plane z = 0. The end effector (body ``ee``, gravity-compensated as a real arm's
+controller would be) is a free body welded to the mocap body ``ee_target``, so a commanded pose is tracked by the
+physics and the wrapper needs no per-substep Python. The ``ee`` frame's origin is the tool centre point (TCP): between the fingertips for the gripper, at the nozzle end for
 the bare pipette and at the tip end for a pipette that carries a tip.
 
 Collision geometry is kept simpler than what the cameras see (a petri dish collides as one cylinder, its wall and
@@ -37,11 +37,11 @@ PLUNGER_STROKE = 0.02
 _GRIPPER = f"""
       <geom name="palm" type="box" pos="0 0 0.075" size="0.065 0.014 0.012" rgba="0.25 0.25 0.28 1" {TOOL} mass="0.3"/>
       <geom name="wrist" type="cylinder" pos="0 0 0.11" size="0.02 0.025" rgba="0.6 0.6 0.65 1" {VISUAL} mass="0.1"/>
-      <body name="finger_left" pos="0 0 0">
+      <body name="finger_left" pos="0 0 0" gravcomp="1">
         <joint name="finger_left" type="slide" axis="1 0 0" range="0 {GRIPPER_MAX_HALF_OPENING}" damping="5"/>
         <geom name="finger_left" type="box" pos="0.004 0 0.032" size="0.004 0.011 0.032" rgba="0.85 0.45 0.1 1" {TOOL} mass="0.02"/>
       </body>
-      <body name="finger_right" pos="0 0 0">
+      <body name="finger_right" pos="0 0 0" gravcomp="1">
         <joint name="finger_right" type="slide" axis="-1 0 0" range="0 {GRIPPER_MAX_HALF_OPENING}" damping="5"/>
         <geom name="finger_right" type="box" pos="-0.004 0 0.032" size="0.004 0.011 0.032" rgba="0.85 0.45 0.1 1" {TOOL} mass="0.02"/>
       </body>"""
@@ -64,7 +64,7 @@ def _pipette(with_tip: bool) -> str:
       {tip}
       <geom name="nozzle" type="cylinder" pos="0 0 {lift + 0.015}" size="0.0025 0.015" rgba="0.75 0.75 0.8 1" {TOOL} mass="0.01"/>
       <geom name="barrel" type="cylinder" pos="0 0 {lift + 0.075}" size="0.011 0.045" rgba="0.2 0.45 0.8 1" {TOOL} mass="0.2"/>
-      <body name="plunger" pos="0 0 {lift + 0.13}">
+      <body name="plunger" pos="0 0 {lift + 0.13}" gravcomp="1">
         <joint name="plunger" type="slide" axis="0 0 -1" range="0 {PLUNGER_STROKE}" damping="2"/>
         <geom name="plunger" type="cylinder" size="0.006 0.012" rgba="0.9 0.2 0.2 1" {VISUAL} mass="0.01"/>
       </body>"""
@@ -136,7 +136,7 @@ def scene_xml(tool: str, objects: str, equalities: str = "", home=(0.0, -0.05, 0
     <geom name="table" type="plane" size="0.45 0.35 0.01" material="bench" {WORLD}/>
     <camera name="front" pos="0.03 -0.42 0.3" xyaxes="1 0 0 0 0.506 0.862" fovy="45"/>
     <body name="ee_target" mocap="true" pos="{hx} {hy} {hz}"/>
-    <body name="ee" pos="{hx} {hy} {hz}">
+    <body name="ee" pos="{hx} {hy} {hz}" gravcomp="1">
       <freejoint name="ee"/>
       <site name="tcp" size="0.002" rgba="1 0 0 0"/>
       <camera name="wrist" pos="0 -0.09 0.1" xyaxes="1 0 0 0 0.8 0.6" fovy="75"/>

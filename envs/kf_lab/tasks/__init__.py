@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from .base import Difficulty, LabTask, Plan
+from .liquid_transfer import LiquidTransfer, LiquidTransferDifficulty
 from .petri_dish import PetriDishDelidding, PetriDishDifficulty
 from .tip_attachment import TipAttachment, TipAttachmentDifficulty
 
 TASKS: dict[str, type[LabTask]] = {
     task.name: task
-    for task in (PetriDishDelidding, TipAttachment)
+    for task in (PetriDishDelidding, LiquidTransfer, TipAttachment)
 }
 TASK_NAMES = tuple(TASKS)
 
@@ -22,4 +23,4 @@ def make_task(name: str, difficulty: Difficulty | None = None) -> LabTask:
 
 __all__ = ["TASKS", "TASK_NAMES", "Difficulty", "LabTask", "Plan", "make_task", "PetriDishDelidding",
            "PetriDishDifficulty",
-           "TipAttachment", "TipAttachmentDifficulty"]
+           "TipAttachment", "TipAttachmentDifficulty", "LiquidTransfer", "LiquidTransferDifficulty"]

@@ -13,7 +13,6 @@ from .base import Difficulty, LabTask, Plan
 RACK_CENTRE = np.array([-0.075, 0.045, 0.0])  # nominal rack position; the tube's hole is at the rack's centre
 CENTRIFUGE_CENTRE = np.array([0.06, 0.06, 0.0])  # the centrifuge is fixed: only the rack and tube are randomised
 SLOT_OFFSET = np.array([0.0, -0.018, 0.0])  # the open slot is on the rotor's front side, facing the camera
-SLOT = CENTRIFUGE_CENTRE + SLOT_OFFSET
 TUBE_RADIUS, TUBE_HALF_LENGTH = 0.007, 0.04
 TUBE_CLOSURE = 1.0 - TUBE_RADIUS / GRIPPER_MAX_HALF_OPENING  # gripper closure at which the fingers touch the tube
 RACK_FLOOR_Z, RACK_TOP_Z = 0.006, 0.045  # top of the rack's base plate (the tube stands on it) and of its top plate
@@ -21,11 +20,12 @@ RACK_HOLE_CLEARANCE = 0.004  # radial play of the tube in the rack's hole
 TUBE_REST_Z = RACK_FLOOR_Z + TUBE_HALF_LENGTH  # tube centre height while it stands in the rack
 HOUSING_RADIUS, DECK_Z, RIM_TOP_Z = 0.055, 0.05, 0.058  # the slot opens in the deck; a rim rises around the deck
 SLOT_FLOOR_Z = 0.008
+SLOT = CENTRIFUGE_CENTRE + SLOT_OFFSET + [0.0, 0.0, DECK_Z]  # centre of the slot's mouth
 GRASP_BAND = (0.0, TUBE_HALF_LENGTH - 0.01)  # TCP height above the tube centre (along its axis) that grasps it
 GRASP_HEIGHT = 0.018  # where in that band the expert grasps
 CARRY_Z = RIM_TOP_Z + 0.02  # tube-bottom height at which the expert carries the tube over the rack and the rim
 FALLEN_TILT = 0.35  # a tube leaning more than this cannot be picked by the top-down gripper
-SLIP_TILT = 0.15  # a carried tube twisted this far in the fingers (jammed against something) slips out
+SLIP_TILT = 0.15  # a carried tube twisted this far in the fingers by the slot's walls slips out
 
 
 def _square_hole(name: str, centre, half_width: float, thickness: float, z_low: float, z_high: float, rgba: str,
@@ -68,7 +68,7 @@ class CentrifugeTubeDifficulty(Difficulty):
     object_range: float = 0.03
     grasp_tolerance: float = 0.006
     align_tolerance: float = 0.004
-    slot_clearance: float = 0.004
+    slot_clearance: float = 0.002
     min_insert_depth: float = 0.03
     max_base_push: float = 0.01
 
@@ -214,17 +214,13 @@ class CentrifugeTubeLoading(LabTask):
             elif np.linalg.norm(self.data.xpos[self.tube] - robot.tcp_pos) < 0.05:
                 self.flag("missed_tube")
         elif self.grasp.active and not closing:
-            self._let_go()
+            self._release()
+            if self.lifted and not self._bottom_in_slot_mouth(self._tube_bottom()):
+                self.flag("early_drop")
 
     def _release(self) -> None:
         self.grasp.detach()
         self.robot.set_tool_limit(None)
-
-    def _let_go(self) -> None:
-        """Releases the tube, flagging an early drop unless it goes into the slot (or back into the rack)."""
-        self._release()
-        if self.lifted and not self._bottom_in_slot_mouth(self._tube_bottom()):
-            self.flag("early_drop")
 
     def after_physics(self) -> None:
         rack = self.data.xpos[self.rack]
@@ -232,10 +228,11 @@ class CentrifugeTubeLoading(LabTask):
         if self.grasp.active and self._carrying_into_centrifuge():
             self.flag("rim_collision")
             self._release()  # the impact knocks the tube out of the fingers
-        elif self.grasp.active and tilt(self.data, self.tube) > self.grasp_tilt + SLIP_TILT:
-            # Jammed (e.g. pulled sideways while in the slot or the rack): the weld would twist it unboundedly, a
-            # real tube slips out of the fingers.
-            self._let_go()
+        elif (self.grasp.active and tilt(self.data, self.tube) > self.grasp_tilt + SLIP_TILT
+              and self._bottom_in_slot_mouth(self._tube_bottom())):
+            # Jammed in the slot (pulled sideways while inside): the weld would twist the tube ever further, a real
+            # tube slips out of the fingers. (In the rack the twist only lasts until the tube is lifted clear.)
+            self._release()
 
     def _carrying_into_centrifuge(self) -> bool:
         """Whether the carried tube hits the rim or lands on the slot's top, or the fingers hit the centrifuge."""

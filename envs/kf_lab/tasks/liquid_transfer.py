@@ -24,7 +24,7 @@ TUBE_CENTRE = np.array([-0.06, 0.045, 0.0])
 DISH_CENTRE = np.array([0.06, 0.045, 0.0])  # 12 cm from the tube
 TUBE_BOTTOM_Z, TUBE_FLOOR_Z, TUBE_RIM_Z = 0.004, 0.008, 0.04  # the tube stands on its holder's base plate
 TUBE_WALL = 0.006  # thickness of the collision proxies: thick, so that a pushed tip does not tunnel through them
-TUBE_VOLUME = 3000.0  # microlitres in the tube at reset (a 19.5 mm column in a 7 mm tube)
+TUBE_VOLUME = 3000.0  # microlitres in the tube at reset: a 19.5 mm column at the default opening radius
 PLUNGER_CAPACITY = 100.0  # microlitres drawn by releasing a full plunger stroke
 TIP_RADIUS = 0.0018  # radius of the "tip" geom in scene.py
 DISH_FLOOR_Z = 0.004  # top of the dish's agar layer
@@ -62,8 +62,8 @@ class LiquidTransferDifficulty(Difficulty):
 
     def __post_init__(self):
         super().__post_init__()
-        if not TIP_RADIUS < self.opening_radius < 0.015:
-            raise ValueError(f"opening_radius must be in ({TIP_RADIUS}, 0.015), got {self.opening_radius}")
+        if self.opening_radius <= TIP_RADIUS:
+            raise ValueError(f"opening_radius must exceed the tip radius {TIP_RADIUS}, got {self.opening_radius}")
         if not 0 < self.target_volume <= PLUNGER_CAPACITY:
             raise ValueError(f"target_volume must be in (0, {PLUNGER_CAPACITY}], got {self.target_volume}")
         if self.dish_radius < 0.01:
@@ -102,23 +102,28 @@ class LiquidTransfer(LabTask):
         rim = ring("tube_rim", (0, 0, TUBE_RIM_Z - 0.002), radius, 0.0012, 0.002, "0.95 0.95 1 1", VISUAL, 12)
         wall = ring("tube_wall", (0, 0, TUBE_FLOOR_Z), radius, TUBE_WALL, rim_height, "0 0 0 0", FIXTURE, 8)
         dish_wall = ring("dish_wall", (0, 0, 0.002), d.dish_radius, 0.002, 0.01, "0.75 0.85 0.9 0.6", VISUAL, 16)
+        grey, liquid = 'rgba="0.35 0.4 0.5 1"', " ".join(map(str, LIQUID_RGBA[:3]))
+        post_x = radius + 0.0055
+        floor_half = (TUBE_FLOOR_Z - TUBE_BOTTOM_Z) / 2
+        agar_half = (DISH_FLOOR_Z - 0.002) / 2
         return f"""
     <body name="tube" pos="{tx} {ty} 0">
-      <geom name="tube_holder" type="box" pos="0 0 {TUBE_BOTTOM_Z / 2}" size="0.018 0.018 {TUBE_BOTTOM_Z / 2}" rgba="0.35 0.4 0.5 1" {VISUAL}/>
-      <geom name="tube_post_left" type="box" pos="{-radius - 0.0055} 0 0.01" size="0.0025 0.0025 0.006" rgba="0.35 0.4 0.5 1" {VISUAL}/>
-      <geom name="tube_post_right" type="box" pos="{radius + 0.0055} 0 0.01" size="0.0025 0.0025 0.006" rgba="0.35 0.4 0.5 1" {VISUAL}/>
+      <geom name="tube_holder" type="box" pos="0 0 {TUBE_BOTTOM_Z / 2}" size="0.018 0.018 {TUBE_BOTTOM_Z / 2}" {grey} {VISUAL}/>
+      <geom name="tube_post_left" type="box" pos="{-post_x} 0 0.01" size="0.0025 0.0025 0.006" {grey} {VISUAL}/>
+      <geom name="tube_post_right" type="box" pos="{post_x} 0 0.01" size="0.0025 0.0025 0.006" {grey} {VISUAL}/>
 {collar}
-      <geom name="tube_glass" type="cylinder" pos="0 0 {TUBE_BOTTOM_Z + glass_half}" size="{radius + 0.001} {glass_half}" rgba="0.85 0.92 1 0.3" {VISUAL}/>
+      <geom name="tube_glass" type="cylinder" pos="0 0 {TUBE_BOTTOM_Z + glass_half}" size="{radius + 0.001} {glass_half}"
+            rgba="0.85 0.92 1 0.3" {VISUAL}/>
 {rim}
-      <geom name="tube_liquid" type="cylinder" pos="0 0 {TUBE_FLOOR_Z}" size="{radius - 0.0003} 0.001" rgba="{' '.join(map(str, LIQUID_RGBA))}" {VISUAL}/>
+      <geom name="tube_liquid" type="cylinder" pos="0 0 {TUBE_FLOOR_Z}" size="{radius - 0.0003} 0.001" rgba="{liquid} 1" {VISUAL}/>
 {wall}
-      <geom name="tube_floor" type="cylinder" pos="0 0 {(TUBE_BOTTOM_Z + TUBE_FLOOR_Z) / 2}" size="{radius} {(TUBE_FLOOR_Z - TUBE_BOTTOM_Z) / 2}" rgba="0 0 0 0" {FIXTURE}/>
+      <geom name="tube_floor" type="cylinder" pos="0 0 {TUBE_BOTTOM_Z + floor_half}" size="{radius} {floor_half}" rgba="0 0 0 0" {FIXTURE}/>
     </body>
     <body name="dish" pos="{dx} {dy} 0">
       <geom name="dish_base" type="cylinder" pos="0 0 0.001" size="{d.dish_radius + 0.002} 0.001" rgba="0.75 0.85 0.9 0.8" {FIXTURE}/>
-      <geom name="dish_agar" type="cylinder" pos="0 0 {(0.002 + DISH_FLOOR_Z) / 2}" size="{d.dish_radius} {(DISH_FLOOR_Z - 0.002) / 2}" rgba="0.95 0.92 0.78 1" {VISUAL}/>
+      <geom name="dish_agar" type="cylinder" pos="0 0 {0.002 + agar_half}" size="{d.dish_radius} {agar_half}" rgba="0.95 0.92 0.78 1" {VISUAL}/>
 {dish_wall}
-      <geom name="dish_puddle" type="cylinder" pos="0 0 {DISH_FLOOR_Z + 0.0003}" size="0.001 0.0003" rgba="{' '.join(map(str, LIQUID_RGBA[:3]))} 0" {VISUAL}/>
+      <geom name="dish_puddle" type="cylinder" pos="0 0 {DISH_FLOOR_Z + 0.0003}" size="0.001 0.0003" rgba="{liquid} 0" {VISUAL}/>
     </body>"""
 
     def bind(self, model, data, robot) -> None:
@@ -164,6 +169,12 @@ class LiquidTransfer(LabTask):
                 and 0.0 <= height <= self.difficulty.dispense_height)
 
     def _move_liquid(self, tip) -> None:
+        """Turns the plunger's travel since the last processed position into moved liquid.
+
+        Travel is accumulated against ``plunger_ref`` and processed once it exceeds ``PLUNGER_DEADBAND``: a slow
+        release still draws liquid, while the plunger's small wobble as the arm accelerates never counts as a
+        spill.
+        """
         plunger = self.robot.tool_state
         stroke = plunger - self.plunger_ref
         if abs(stroke) < PLUNGER_DEADBAND:
@@ -233,6 +244,8 @@ class LiquidTransfer(LabTask):
         return self.stage >= len(self.stages) and self._enough(self.dish_volume) and self.spilled_volume == 0
 
     def object_state(self) -> np.ndarray:
+        """Tube position (3), dish position (3), then the volumes in the tube (as a fraction of its volume at
+        reset), the tip, the dish and spilled (as fractions of the target volume)."""
         target = self.difficulty.target_volume
         volumes = [self.tube_volume / TUBE_VOLUME, self.tip_volume / target, self.dish_volume / target,
                    self.spilled_volume / target]
