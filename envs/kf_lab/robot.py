@@ -6,6 +6,8 @@ This is the robot-interface half of an environment; the task half (scene, stages
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -14,18 +16,22 @@ from .scene import GRIPPER_MAX_HALF_OPENING, PLUNGER_STROKE, SUBSTEPS
 from .sim import body_id, set_free_body_pose
 
 
-def quat_to_rpy(quat: np.ndarray) -> np.ndarray:
+# Scalar ``math`` rather than numpy: on 4-vectors numpy's per-call overhead costs more than the arithmetic, and these
+# run every step.
+def quat_to_rpy(quat) -> np.ndarray:
     """(w, x, y, z) quaternion to roll, pitch, yaw (extrinsic x-y-z)."""
-    w, x, y, z = quat
-    roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    w, x, y, z = (float(v) for v in quat)
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(min(max(2 * (w * y - z * x), -1.0), 1.0))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     return np.array([roll, pitch, yaw])
 
 
-def rpy_to_quat(rpy: np.ndarray) -> np.ndarray:
-    roll, pitch, yaw = np.asarray(rpy) / 2
-    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+def rpy_to_quat(rpy) -> np.ndarray:
+    """Roll, pitch, yaw (extrinsic x-y-z) to a (w, x, y, z) quaternion."""
+    roll, pitch, yaw = (float(v) / 2 for v in rpy)
+    cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
     return np.array([
         cr * cp * cy + sr * sp * sy,
         sr * cp * cy - cr * sp * sy,

@@ -56,7 +56,8 @@ class CentrifugeTubeDifficulty(Difficulty):
         object_range: side of the square in which the rack (and the tube in it) is drawn (3 cm); the centrifuge
             does not move.
         grasp_tolerance: largest horizontal distance of the TCP from the tube's axis at which closing the gripper
-            grasps the tube (the TCP must also be on the tube's upper half, ``GRASP_BAND``).
+            grasps the tube (the TCP must also be on the tube's upper half, ``GRASP_BAND``, and the tube must not
+            lean more than ``FALLEN_TILT``).
         align_tolerance: largest horizontal distance of the carried tube's bottom from the slot axis that counts as
             aligned above the slot.
         slot_clearance: radial play between the tube and the slot's walls; a tube misaligned by more than this
@@ -68,7 +69,7 @@ class CentrifugeTubeDifficulty(Difficulty):
     object_range: float = 0.03
     grasp_tolerance: float = 0.006
     align_tolerance: float = 0.004
-    slot_clearance: float = 0.002
+    slot_clearance: float = 0.0025
     min_insert_depth: float = 0.03
     max_base_push: float = 0.01
 
@@ -79,6 +80,9 @@ class CentrifugeTubeLoading(LabTask):
     Failure modes: ``missed_tube`` (the gripper closes near the tube without holding it), ``early_drop`` (the
     lifted tube is let go of anywhere but inside the slot), ``rim_collision`` (the carried tube, or the fingers
     carrying it, hit the centrifuge's rim or land on the slot's top; the impact knocks the tube out of the grasp).
+
+    The rack (with the tube) is randomised in ``object_range``; the centrifuge is fixed. A tube that is jammed
+    against the slot's walls while held (pulled sideways inside the slot) slips out of the fingers into the slot.
     """
 
     name = "centrifuge_tube_loading"

@@ -1,0 +1,107 @@
+"""Collects scripted-expert demonstrations of a lab task into the on-disk demo format (``kf_torchrl.data``).
+
+The demonstrator is the scripted expert at its non-expert level by default: imperfect, like a human's demos.
+Each demo keeps both camera images, proprioception, actions, rewards, boundaries and the ground-truth stage labels.
+Only successful episodes are kept unless ``--keep-failures``; seeds are tried in order until ``demos`` are stored.
+
+Run: ``.venv/bin/python recipes/collect_demos.py --task petri_dish_delidding --demos 20``
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import kf_lab
+import tyro
+from tqdm import tqdm
+
+from kf_torchrl.data import DemoWriter, make_episode
+
+
+@dataclass
+class Config:
+    """Demonstration collection."""
+
+    task: str = "petri_dish_delidding"
+    """lab task to demonstrate"""
+    demos: int = 20
+    """demonstrations to store"""
+    level: str = "non_expert"
+    """demonstrator level: expert or non_expert"""
+    image_size: int = 256
+    """front camera side in pixels"""
+    wrist_image_size: int = 128
+    """wrist camera side in pixels"""
+    seed: int = 0
+    """first seed tried; later demos use the following seeds"""
+    keep_failures: bool = False
+    """also store episodes that did not succeed"""
+    max_attempts: int = 0
+    """give up after this many episodes (0: three times the number of demos)"""
+    output: Path | None = None
+    """demo set directory (default outputs/demos/<task>)"""
+    overwrite: bool = False
+    """replace an existing demo set at the output path once the new one is complete"""
+
+    def __post_init__(self):
+        if self.task not in kf_lab.TASK_NAMES:
+            raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
+        if self.level not in kf_lab.EXPERT_LEVELS:
+            raise ValueError(f"unknown level {self.level!r}; expected one of {sorted(kf_lab.EXPERT_LEVELS)}")
+        if self.demos < 1:
+            raise ValueError(f"demos must be >= 1, got {self.demos}")
+        self.max_attempts = self.max_attempts or 3 * self.demos
+        self.output = self.output or Path("outputs/demos") / self.task
+
+
+def record_episode(env, expert, seed: int):
+    """One episode as (observations, actions, rewards, stages, terminated, success)."""
+    expert.reset(seed)
+    obs, info = env.reset(seed=seed)
+    observations, actions, rewards, stages = [obs], [], [], [int(info["stage"])]
+    terminated = truncated = False
+    while not (terminated or truncated):
+        action = expert.act()
+        obs, reward, terminated, truncated, info = env.step(action)
+        observations.append(obs)
+        actions.append(action)
+        rewards.append(reward)
+        stages.append(int(info["stage"]))
+    return observations, actions, rewards, stages, terminated, bool(info["is_success"])
+
+
+def main(cfg: Config) -> Path:
+    env = gym.make(kf_lab.ENV_IDS[cfg.task], image_size=cfg.image_size, wrist_image_size=cfg.wrist_image_size)
+    expert = kf_lab.ScriptedExpert(env, cfg.level)
+    task = env.unwrapped.task
+    metadata = {
+        "task": cfg.task, "env_id": kf_lab.ENV_IDS[cfg.task], "instruction": task.instruction,
+        "stages": list(task.stages), "core_stages": list(task.core_stages),
+        "failure_modes": list(task.failure_modes), "control_hz": kf_lab.conventions.CONTROL_HZ,
+        "image_size": cfg.image_size, "wrist_image_size": cfg.wrist_image_size, "demonstrator": cfg.level,
+    }
+    seeds, successes = [], []
+    with DemoWriter(cfg.output, metadata, overwrite=cfg.overwrite) as writer, \
+            tqdm(total=cfg.demos, desc=f"demos of {cfg.task}") as progress:
+        for seed in range(cfg.seed, cfg.seed + cfg.max_attempts):
+            observations, actions, rewards, stages, terminated, success = record_episode(env, expert, seed)
+            if success or cfg.keep_failures:
+                writer.add_episode(make_episode(observations, actions, rewards, terminated, stages))
+                seeds.append(seed)
+                successes.append(success)
+                progress.update()
+            if len(seeds) == cfg.demos:
+                break
+        else:
+            raise RuntimeError(f"only {len(seeds)} of {cfg.demos} demos succeeded in {cfg.max_attempts} attempts; "
+                               f"nothing was written")
+        writer.metadata.update(seeds=seeds, successes=successes)
+    env.close()
+    print(f"{len(seeds)} demos of {cfg.task} in {cfg.output} ({sum(successes)} successful)")
+    return cfg.output
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))
