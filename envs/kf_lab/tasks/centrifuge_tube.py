@@ -26,6 +26,7 @@ GRASP_HEIGHT = 0.018  # where in that band the expert grasps
 CARRY_Z = RIM_TOP_Z + 0.02  # tube-bottom height at which the expert carries the tube over the rack and the rim
 FALLEN_TILT = 0.35  # a tube leaning more than this cannot be picked by the top-down gripper
 SLIP_TILT = 0.15  # a carried tube twisted this far in the fingers by the slot's walls slips out
+ENTRY_CHAMFER = 0.001  # how much further than the slot's clearance off its axis a tube may enter, guided by the edge
 
 
 def _square_hole(name: str, centre, half_width: float, thickness: float, z_low: float, z_high: float, rgba: str,
@@ -122,16 +123,18 @@ class CentrifugeTubeLoading(LabTask):
         )
         cx, cy, _ = CENTRIFUGE_CENTRE
         rx, ry, _ = RACK_CENTRE
+        post_half = (RACK_TOP_Z - 0.01 - RACK_FLOOR_Z) / 2  # end posts between the base and the top plate
+        spare_z = TUBE_REST_Z + TUBE_HALF_LENGTH - 0.004
         return f"""
     <body name="rack" pos="{rx} {ry} 0">
       <freejoint name="rack"/>
       <geom name="rack_base" type="box" pos="0 0 {RACK_FLOOR_Z / 2}" size="0.02 0.045 {RACK_FLOOR_Z / 2}" rgba="{rack_plate}" {FIXTURE} mass="0.25"/>
       <geom name="rack_top" type="box" pos="0 0 {RACK_TOP_Z - 0.005}" size="0.02 0.045 0.005" rgba="{rack_plate}" {VISUAL} mass="0"/>
-      <geom name="rack_post_front" type="box" pos="0 -0.042 {(RACK_FLOOR_Z + RACK_TOP_Z - 0.01) / 2}" size="0.02 0.003 {(RACK_TOP_Z - 0.01 - RACK_FLOOR_Z) / 2}" rgba="{rack_plate}" {VISUAL} mass="0"/>
-      <geom name="rack_post_back" type="box" pos="0 0.042 {(RACK_FLOOR_Z + RACK_TOP_Z - 0.01) / 2}" size="0.02 0.003 {(RACK_TOP_Z - 0.01 - RACK_FLOOR_Z) / 2}" rgba="{rack_plate}" {VISUAL} mass="0"/>
+      <geom name="rack_post_front" type="box" pos="0 -0.042 {RACK_FLOOR_Z + post_half}" size="0.02 0.003 {post_half}" rgba="{rack_plate}" {VISUAL} mass="0"/>
+      <geom name="rack_post_back" type="box" pos="0 0.042 {RACK_FLOOR_Z + post_half}" size="0.02 0.003 {post_half}" rgba="{rack_plate}" {VISUAL} mass="0"/>
 {holes}
       <geom name="rack_spare_tube" type="cylinder" pos="0 0.028 {TUBE_REST_Z}" size="{TUBE_RADIUS} {TUBE_HALF_LENGTH}" rgba="0.85 0.88 0.92 1" {VISUAL} mass="0"/>
-      <geom name="rack_spare_cap" type="cylinder" pos="0 0.028 {TUBE_REST_Z + TUBE_HALF_LENGTH - 0.004}" size="0.0078 0.0045" rgba="0.2 0.65 0.3 1" {VISUAL} mass="0"/>
+      <geom name="rack_spare_cap" type="cylinder" pos="0 0.028 {spare_z}" size="0.0078 0.0045" rgba="0.2 0.65 0.3 1" {VISUAL} mass="0"/>
 {rack_hole}
     </body>
     <body name="tube" pos="{rx} {ry} {TUBE_REST_Z}">
@@ -183,6 +186,7 @@ class CentrifugeTubeLoading(LabTask):
         self.slot = SLOT.copy()
         self.lifted = False
         self.grasp_tilt = 0.0
+        self.previous_bottom = rack + [0, 0, RACK_FLOOR_Z]
 
     # --- geometry ---------------------------------------------------------------------------------------------
     def _tube_axis(self) -> np.ndarray:
@@ -237,6 +241,7 @@ class CentrifugeTubeLoading(LabTask):
             # Jammed in the slot (pulled sideways while inside): the weld would twist the tube ever further, a real
             # tube slips out of the fingers. (In the rack the twist only lasts until the tube is lifted clear.)
             self._release()
+        self.previous_bottom = self._tube_bottom()
 
     def _carrying_into_centrifuge(self) -> bool:
         """Whether the carried tube hits the rim or lands on the slot's top, or the fingers hit the centrifuge."""
@@ -244,14 +249,35 @@ class CentrifugeTubeLoading(LabTask):
         if in_contact(model, data, self.tool_geoms, self.centrifuge_geoms) or in_contact(
                 model, data, self.tube_geoms, self.rim_geoms):
             return True
-        # Landing on the slot's top: the tube's bottom is not yet in the slot (it may sink a few millimetres into
-        # the soft contact) and the contact normal is vertical-ish. A sideways normal, or a bottom already inside,
-        # is the tube brushing the slot's walls, which a real slot's chamfer guides.
-        if data.ncon == 0 or self._tube_bottom()[2] < DECK_Z - 0.005:
+        if data.ncon == 0:
             return False
         g1, g2 = data.contact.geom1[:data.ncon], data.contact.geom2[:data.ncon]
         deck = (self._is_tube[g1] & self._is_deck[g2]) | (self._is_deck[g1] & self._is_tube[g2])
-        return bool(np.any(deck & (np.abs(data.contact.frame[:data.ncon, 2]) > 0.5)))
+        if not deck.any():
+            return False
+        # Resting on the slot's top: a vertical contact normal while the bottom is at the top (the soft contact
+        # lets it sink a few millimetres). A sideways normal is the tube brushing the slot's edge or walls.
+        bottom = self._tube_bottom()
+        if bottom[2] > DECK_Z - 0.005 and np.any(np.abs(data.contact.frame[:data.ncon, 2][deck]) > 0.5):
+            return True
+        # Entering the slot off its axis: in one fast step the soft contacts would let the slot's edge push the
+        # tube aside (twisting it in the fingers) instead of stopping it, so judge the entry by where the fingers
+        # took the bottom through the slot's top.
+        previous = self.previous_bottom
+        if not previous[2] >= DECK_Z > bottom[2]:
+            return False
+        held = self._held_bottom()
+        drop = previous[2] - held[2]
+        crossing = previous + min((previous[2] - DECK_Z) / drop if drop > 0 else 1.0, 1.0) * (held - previous)
+        return self._off_slot(crossing) > self.difficulty.slot_clearance + ENTRY_CHAMFER
+
+    def _held_bottom(self) -> np.ndarray:
+        """Where the fingers hold the tube's bottom: its position if the (compliant) grasp weld did not yield."""
+        data, ee = self.data, self.robot.ee
+        relative_pos, (w, x, y, z) = self.model.eq_data[self.grasp.eq, 3:6], self.model.eq_data[self.grasp.eq, 6:10]
+        ee_rotation = data.xmat[ee].reshape(3, 3)
+        held_axis = ee_rotation @ [2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)]
+        return data.xpos[ee] + ee_rotation @ relative_pos - TUBE_HALF_LENGTH * held_axis
 
     def rack_push(self) -> float:
         return float(np.linalg.norm(self.data.xpos[self.rack][:2] - self.rack_start[:2]))

@@ -1,0 +1,147 @@
+"""KeyframeProgressReward in TorchRL pipelines: specs, partial resets, collectors, offline relabelling, the math."""
+
+import kf_lab
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
+from torchrl.envs import Compose, GymEnv, SerialEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward, LatentEncoding, geometric_bonuses
+
+H, SIDE = 4, 16
+DIM = 4 * 4 * 3
+
+
+def pooled(image):
+    """A stand-in encoder: 4 x 4 average pooling of the image, as a flat float latent."""
+    x = image.float().movedim(-1, -3) / 255
+    flat = x.reshape(-1, *x.shape[-3:])
+    return torch.nn.functional.adaptive_avg_pool2d(flat, 4).reshape(*x.shape[:-3], DIM)
+
+
+def encoding():
+    module = TensorDictModule(lambda front, wrist: (pooled(front), pooled(wrist)), ["image", "wrist_image"],
+                              ["image_latent", "wrist_image_latent"])
+    return LatentEncoding(module, latent_dims=(DIM, DIM))
+
+
+def random_targets(seed=0):
+    generator = torch.Generator().manual_seed(seed)
+    return TensorDict({key: torch.rand(H, DIM, generator=generator) for key in ("image_latent", "wrist_image_latent")})
+
+
+def reward(threshold=0.95, **kwargs):
+    return KeyframeProgressReward(FixedTargets(random_targets()), horizon=H, threshold=threshold, **kwargs)
+
+
+def base_env():
+    return GymEnv(kf_lab.ENV_IDS["petri_dish_delidding"], image_size=SIDE, wrist_image_size=SIDE)
+
+
+def lab_env(**kwargs):
+    return TransformedEnv(base_env(), Compose(encoding(), reward(**kwargs)))
+
+
+def test_check_env_specs_on_a_transformed_lab_env():
+    env = lab_env()
+    check_env_specs(env, seed=0)
+    td = env.rollout(5)
+    assert td["keyframe_targets", "image_latent"].shape == (5, H, DIM)
+    assert td["next", "keyframe_stage"].dtype == torch.long
+    # cosine similarity of non-negative latents is positive: with theta = -0.9 every step advances a stage
+    fast = lab_env(threshold=-0.9).rollout(6, break_when_any_done=False)
+    assert fast["next", "keyframe_stage"].squeeze(-1).tolist() == [1, 2, 3, 4, 4, 4]
+    assert fast["next", "keyframe_success"][-1].item()
+
+
+@pytest.mark.parametrize("where", ["outside", "inside"])
+def test_partial_reset_keeps_the_other_envs_state(where):
+    if where == "outside":
+        env = TransformedEnv(SerialEnv(2, base_env), Compose(encoding(), reward(threshold=-0.9)))
+    else:
+        env = SerialEnv(2, lambda: lab_env(threshold=-0.9))
+    td = env.reset()
+    for _ in range(2):
+        td = env.step(td.set("action", env.action_spec.rand()))
+        td = td["next"].clone().set("action", env.action_spec.rand())
+    assert td["keyframe_stage"].squeeze(-1).tolist() == [2, 2]
+    before = td["keyframe_targets"].clone()
+    td["_reset"] = torch.tensor([[True], [False]])
+    td = env.reset(td)
+    assert td["keyframe_stage"].squeeze(-1).tolist() == [0, 2]
+    torch.testing.assert_close(td["keyframe_targets"][1], before[1])
+
+
+def test_online_and_offline_relabelling_agree_exactly():
+    env = lab_env(threshold=0.8)
+    online = env.rollout(30, break_when_any_done=False)
+    assert online["next", "keyframe_stage"].max() > 0, "the test needs some progress to be meaningful"
+    stored = online.clone()
+    for key in ("reward", "keyframe_stage", "keyframe_similarity", "keyframe_success"):
+        stored["next", key] = torch.zeros_like(stored["next", key])
+    # a replay buffer whose sampling transform is the env's reward transform relabels what it returns
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(100), transform=env.transform[-1].clone(),
+                                    sampler=SamplerWithoutReplacement(), batch_size=30)
+    buffer.extend(stored)
+    sample = buffer.sample()
+    relabelled = sample[torch.argsort(sample["index"])]
+    for key in ("reward", "keyframe_stage", "keyframe_similarity", "keyframe_success"):
+        torch.testing.assert_close(relabelled["next", key], online["next", key], rtol=0, atol=0)
+
+
+def test_inside_a_collector():
+    env = lab_env(threshold=-0.9)
+    collector = Collector(env, None, frames_per_batch=8, total_frames=16)
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2 and batches[0]["next", "keyframe_stage"].shape == (8, 1)
+
+
+def test_reward_sums_to_budget_minus_penalties_when_every_target_is_hit():
+    targets = random_targets()
+    transform = KeyframeProgressReward(FixedTargets(targets), horizon=H, threshold=0.999)
+    # a trajectory that waits two steps, then reaches each target in turn, then stays at the goal
+    def frame(h):
+        return {key: targets[key][h] if h >= 0 else torch.full((DIM,), 0.5) - targets[key][0] for key in targets.keys()}
+
+    frames = [frame(-1)] * 2 + [frame(h) for h in range(H)] + [frame(H - 1)] * 2
+    state = transform._reset(TensorDict(), TensorDict(frames[0]))
+    total, steps = 0.0, 0
+    for latents in frames[1:]:
+        step = TensorDict({**latents, "reward": torch.zeros(1)})
+        state = transform._step(state, step)
+        total += state["reward"].item()
+        steps += 1
+    assert state["keyframe_success"].item()
+    assert total == pytest.approx(10.0 - 0.05 * steps, abs=1e-5)
+
+
+def test_geometric_bonuses_and_bad_inputs():
+    bonuses = geometric_bonuses(8, 10.0, 1.3)
+    torch.testing.assert_close(bonuses[1:] / bonuses[:-1], torch.full((7,), 1.3))
+    with pytest.raises(ValueError, match="theta"):
+        reward(threshold=1.5)
+    with pytest.raises(ValueError, match="theta"):
+        reward(threshold=-1.0)
+    with pytest.raises(ValueError, match="horizon"):
+        geometric_bonuses(0)
+    with pytest.raises(ValueError, match="budget"):
+        geometric_bonuses(8, total=0.0)
+    with pytest.raises(ValueError, match="ratio"):
+        geometric_bonuses(8, ratio=-1.0)
+    with pytest.raises(ValueError, match="one view weight"):
+        reward(view_weights=(1.0,))
+    wrong = KeyframeProgressReward(FixedTargets(random_targets()), horizon=H + 1)
+    with pytest.raises(ValueError, match="expected"):
+        TransformedEnv(base_env(), Compose(encoding(), wrong)).reset()
+    front_only = LatentEncoding(TensorDictModule(pooled, ["image"], ["image_latent"]), latent_dims=(DIM,))
+    with pytest.raises(KeyError, match="wrist_image_latent"):
+        TransformedEnv(base_env(), Compose(front_only, reward())).reset()
+    with pytest.raises(ValueError, match="no preset"):
+        KeyframeProgressReward.from_preset("juggling", FixedTargets(random_targets()))
+    preset = KeyframeProgressReward.from_preset("tip_attachment", FixedTargets(random_targets()), horizon=H)
+    assert preset.threshold == 0.8 and preset.view_weights.tolist() == pytest.approx([0.3, 0.7])
