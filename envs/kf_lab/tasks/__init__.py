@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from .base import Difficulty, LabTask, Plan
+from .centrifuge_tube import CentrifugeTubeDifficulty, CentrifugeTubeLoading
 from .liquid_transfer import LiquidTransfer, LiquidTransferDifficulty
 from .petri_dish import PetriDishDelidding, PetriDishDifficulty
 from .tip_attachment import TipAttachment, TipAttachmentDifficulty
 
 TASKS: dict[str, type[LabTask]] = {
     task.name: task
-    for task in (PetriDishDelidding, LiquidTransfer, TipAttachment)
+    for task in (PetriDishDelidding, CentrifugeTubeLoading, LiquidTransfer, TipAttachment)
 }
 TASK_NAMES = tuple(TASKS)
 
@@ -23,4 +24,5 @@ def make_task(name: str, difficulty: Difficulty | None = None) -> LabTask:
 
 __all__ = ["TASKS", "TASK_NAMES", "Difficulty", "LabTask", "Plan", "make_task", "PetriDishDelidding",
            "PetriDishDifficulty",
-           "TipAttachment", "TipAttachmentDifficulty", "LiquidTransfer", "LiquidTransferDifficulty"]
+           "TipAttachment", "TipAttachmentDifficulty", "LiquidTransfer", "LiquidTransferDifficulty",
+           "CentrifugeTubeLoading", "CentrifugeTubeDifficulty"]

@@ -301,7 +301,8 @@ class CentrifugeTubeLoading(LabTask):
         return self._tube_in_slot()  # Insert
 
     def is_success(self) -> bool:
-        return (self.stage >= len(self.stages) and self._tube_in_slot()
+        # Strict: a tube that was knocked loose on the rim and happened to fall into the slot does not count.
+        return (self.stage >= len(self.stages) and self._tube_in_slot() and not self.failures["rim_collision"]
                 and self.rack_push() <= self.difficulty.max_base_push)
 
     def object_state(self) -> np.ndarray:
