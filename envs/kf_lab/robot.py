@@ -131,5 +131,8 @@ class SimRobot:
 
     def proprioception(self) -> np.ndarray:
         """End-effector position, roll-pitch-yaw and tool state, as ``conventions`` defines them."""
-        rpy = quat_to_rpy(self.data.xquat[self.ee])
-        return np.concatenate([self.data.xpos[self.ee], rpy, [self.tool_state]]).astype(np.float32)
+        state = np.empty(7, dtype=np.float32)
+        state[:3] = self.data.xpos[self.ee]
+        state[3:6] = quat_to_rpy(self.data.xquat[self.ee])
+        state[6] = self.tool_state
+        return state

@@ -145,6 +145,7 @@ class LiquidTransfer(LabTask):
         self.model.body_pos[self.tube] = self.tube_pos
         self.model.body_pos[self.dish] = self.dish_pos
         self.tube_volume, self.tip_volume, self.dish_volume, self.spilled_volume = TUBE_VOLUME, 0.0, 0.0, 0.0
+        self._shown_volumes = None
         self.plunger_ref = self.robot.tool_state
         self.previous_tip_z = float(self.robot.target_pos[2])
         self._show_liquid()
@@ -200,6 +201,10 @@ class LiquidTransfer(LabTask):
 
     def _show_liquid(self) -> None:
         """Makes the cameras see the volumes: tube column height, tip colour, dish puddle radius."""
+        volumes = (self.tube_volume, self.tip_volume, self.dish_volume)
+        if volumes == self._shown_volumes:
+            return  # nothing moved: most steps, and this runs every step
+        self._shown_volumes = volumes
         model = self.model
         height = max(self.tube_volume * 1e-9 / self.column_area, 1e-5)
         model.geom_size[self.column_geom, 1] = height / 2
