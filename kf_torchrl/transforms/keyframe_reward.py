@@ -18,6 +18,7 @@ from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, expand_as_right
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
@@ -51,31 +52,38 @@ def geometric_bonuses(horizon: int, total: float = 10.0, ratio: float = 1.3) -> 
     return (total * powers / powers.sum()).float()
 
 
-class FixedTargets:
+class FixedTargets(TensorDictModuleBase):
     """A target source that gives every episode the same targets, e.g. the keyframes of one demonstration.
 
     Args:
         targets: a TensorDict (or dict) of one ``[H, D_v]`` tensor per latent key.
+        targets_key: where the targets are written.
     """
 
-    def __init__(self, targets: TensorDictBase | dict):
+    def __init__(self, targets: TensorDictBase | dict, targets_key: NestedKey = "keyframe_targets"):
+        super().__init__()
         self.targets = TensorDict(dict(targets.items()) if isinstance(targets, TensorDictBase) else targets, [])
+        self.targets_key = targets_key
+        self.in_keys, self.out_keys = [], [(targets_key, key) for key in self.targets.keys()]
 
-    def __call__(self, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self.targets.expand(tensordict_reset.batch_size).clone()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(self.targets_key, self.targets.expand(tensordict.batch_size).clone())
+        return tensordict
 
 
 TargetSource = Callable[[TensorDictBase], TensorDictBase]
-"""Anything that maps the reset tensordict (with the initial latents) to targets ``[*batch, H, D_v]`` per view."""
+"""The target-source protocol: called with (a shallow copy of) the reset tensordict, which holds the initial
+latents, it returns a tensordict holding one ``[*batch, H, D_v]`` entry per latent key under the transform's
+``targets_key``. ``kf_torchrl.modules.GeneratorTargets`` (the default, the diffusion generator) and
+``FixedTargets`` are such TensorDict modules; any callable with that behaviour works."""
 
 
 class KeyframeProgressReward(Transform):
     """Stage-wise keyframe progress reward, as a TorchRL transform.
 
     Args:
-        target_source: called at every reset with the reset tensordict (batch shape of the env); returns a
-            TensorDict with one ``[*batch, H, D_v]`` entry per latent key. A generator module, ``FixedTargets``
-            or any callable.
+        target_source: called at every reset (see ``TargetSource``): the generator (``GeneratorTargets``),
+            ``FixedTargets`` (e.g. a demo's keyframes) or any callable that writes ``targets_key``.
         horizon: H, the number of stage targets.
         latent_keys: the per-view latents written by an encoding transform earlier in the pipeline, e.g.
             ``("image_latent", "wrist_image_latent")`` (front first).
@@ -182,7 +190,7 @@ class KeyframeProgressReward(Transform):
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         batch = tensordict_reset.batch_size
-        targets = self.target_source(tensordict_reset)
+        targets = self.target_source(tensordict_reset.copy()).get(self.targets_key, None)
         self._check_targets(targets, tensordict_reset)
         stage = torch.zeros(*batch, 1, dtype=torch.long)
         similarity = self.similarity(tensordict_reset, targets, stage)
@@ -210,7 +218,7 @@ class KeyframeProgressReward(Transform):
                                f"transform before it")
             latent = tensordict_reset.get(key)
             expected = (*batch, self.horizon, latent.shape[-1])
-            target = targets.get(key, None)
+            target = None if targets is None else targets.get(key, None)
             if target is None or tuple(target.shape) != expected:
                 got = None if target is None else tuple(target.shape)
                 raise ValueError(f"the target source gave targets of shape {got} for {key!r}; expected {expected} "

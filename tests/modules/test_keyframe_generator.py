@@ -1,0 +1,70 @@
+import pytest
+import torch
+from tensordict import TensorDict
+
+from kf_torchrl.modules import (
+    GeneratorConfig, GeneratorTargets, KeyframeGenerator, TaskEmbedding, load_generator, save_generator,
+    train_generator,
+)
+
+H, DIMS = 3, (4, 2)
+
+
+def synthetic(n=64, seed=0):
+    """Target sequences that depend on the initial latents and on the task: a conditional problem."""
+    generator = torch.Generator().manual_seed(seed)
+    initial = torch.rand(n, sum(DIMS), generator=generator)
+    task = torch.randint(0, 2, (n,), generator=generator)
+    steps = torch.arange(1, H + 1, dtype=torch.float32)[None, :, None] / H
+    targets = initial[:, None] * (1 - steps) + steps * (2 * task[:, None, None] - 1)
+    return initial, targets, [("left", "right")[i] for i in task.tolist()]
+
+
+def make(seed=0):
+    torch.manual_seed(seed)
+    config = GeneratorConfig(horizon=H, latent_dims=DIMS, width=32, layers=1, heads=2, sampling_steps=8)
+    return KeyframeGenerator(config, TaskEmbedding(["left", "right"], dim=8))
+
+
+def test_trains_and_samples_the_conditional_structure():
+    initial, targets, instructions = synthetic()
+    generator = make()
+    history = train_generator(initial, targets, instructions, generator, steps=600, batch_size=32, lr=3e-3,
+                              log_every=100, progress=False)
+    assert history.rows[-1]["loss"] < 0.5 * history.rows[0]["loss"]
+    test_initial, test_targets, test_instructions = synthetic(32, seed=1)
+    samples = generator.sample(test_initial, test_instructions, generator=torch.Generator().manual_seed(0))
+    error = (samples - test_targets).pow(2).mean()
+    mean_baseline = (targets.mean(0, keepdim=True) - test_targets).pow(2).mean()
+    assert error < 0.3 * mean_baseline, (error, mean_baseline)
+
+
+def test_target_source_module_writes_per_view_targets_for_any_batch(tmp_path):
+    generator = make()
+    initial, targets, instructions = synthetic(8)
+    generator.fit_normalisation(initial, targets)
+    path = save_generator(generator, tmp_path / "generator.pt")
+    loaded = load_generator(path)
+    source = GeneratorTargets(loaded, instruction="left", seed=0)
+    reset = TensorDict({"image_latent": torch.rand(2, 5, 4), "wrist_image_latent": torch.rand(2, 5, 2)}, [2, 5])
+    out = source(reset)
+    assert out["keyframe_targets", "image_latent"].shape == (2, 5, H, 4)
+    assert out["keyframe_targets", "wrist_image_latent"].shape == (2, 5, H, 2)
+    again = GeneratorTargets(load_generator(path), instruction="left", seed=0)(reset.exclude("keyframe_targets"))
+    torch.testing.assert_close(again["keyframe_targets"], out["keyframe_targets"])
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="multiple of heads"):
+        GeneratorConfig(width=30, heads=4)
+    generator = make()
+    with pytest.raises(ValueError, match="unknown instructions"):
+        generator.sample(torch.zeros(1, 6), ["juggle"])
+    with pytest.raises(ValueError, match="initial latents"):
+        generator.sample(torch.zeros(1, 5), ["left"])
+    with pytest.raises(ValueError, match="targets must be"):
+        generator.loss(torch.zeros(2, 6), torch.zeros(2, H + 1, 6), ["left"] * 2)
+    with pytest.raises(ValueError, match="must match"):
+        train_generator(torch.zeros(2, 6), torch.zeros(3, H, 6), ["left"] * 2, generator, steps=1)
+    with pytest.raises(ValueError, match="latent keys"):
+        GeneratorTargets(generator, "left", latent_keys=("image_latent",))
