@@ -93,6 +93,10 @@ class KeyframeProgressReward(Transform):
         total_bonus: sum of all stage bonuses.
         ratio: q, the ratio of consecutive stage bonuses.
         terminate_on_success: also set ``terminated`` and ``done`` once all stages are completed.
+        centre: optional reference latent per latent key (e.g. the mean demo frame); cosines are then taken
+            between ``z - centre`` and ``target - centre``. Latents whose static background dominates (as the VQ
+            encoder's L2-normalised cells do) all have cosines near 1 to each other, which no threshold in the
+            paper's range can separate; centring restores the contrast.
         reward_key: where the reward is written (it replaces the env's reward).
         targets_key, stage_key, similarity_key, success_key: where the episode state is kept.
 
@@ -114,7 +118,7 @@ class KeyframeProgressReward(Transform):
                  latent_keys: Sequence[NestedKey] = ("image_latent", "wrist_image_latent"),
                  view_weights: Sequence[float] = (0.5, 0.5), threshold: float = 0.7, step_penalty: float = -0.05,
                  total_bonus: float = 10.0, ratio: float = 1.3, terminate_on_success: bool = False,
-                 reward_key: NestedKey = "reward", targets_key: NestedKey = "keyframe_targets",
+                 centre: TensorDictBase | dict | None = None, reward_key: NestedKey = "reward", targets_key: NestedKey = "keyframe_targets",
                  stage_key: NestedKey = "keyframe_stage", similarity_key: NestedKey = "keyframe_similarity",
                  success_key: NestedKey = "keyframe_success"):
         latent_keys = list(latent_keys)
@@ -137,6 +141,11 @@ class KeyframeProgressReward(Transform):
         self.similarity_key, self.success_key = similarity_key, success_key
         self.register_buffer("view_weights", torch.tensor(view_weights, dtype=torch.float32))
         self.register_buffer("bonuses", geometric_bonuses(horizon, total_bonus, ratio))
+        if centre is not None:
+            missing = [key for key in latent_keys if key not in centre.keys()]
+            if missing:
+                raise ValueError(f"centre has no entry for the latent keys {missing}")
+        self.centre = None if centre is None else {key: torch.as_tensor(centre[key]).float() for key in latent_keys}
 
     @classmethod
     def from_preset(cls, task: str, target_source: TargetSource, **kwargs) -> KeyframeProgressReward:
@@ -153,8 +162,10 @@ class KeyframeProgressReward(Transform):
         for weight, key in zip(self.view_weights, self.in_keys):
             target = targets.get(key)  # [*batch, H, D]
             current = target.gather(-2, index.unsqueeze(-1).expand(*index.shape, target.shape[-1])).squeeze(-2)
-            total = total + weight * torch.nn.functional.cosine_similarity(latents.get(key).float(), current.float(),
-                                                                           dim=-1)
+            latent, current = latents.get(key).float(), current.float()
+            if self.centre is not None:
+                latent, current = latent - self.centre[key], current - self.centre[key]
+            total = total + weight * torch.nn.functional.cosine_similarity(latent, current, dim=-1)
         return total.unsqueeze(-1)
 
     def _progress(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:

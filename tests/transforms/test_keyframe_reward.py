@@ -145,3 +145,18 @@ def test_geometric_bonuses_and_bad_inputs():
         KeyframeProgressReward.from_preset("juggling", FixedTargets(random_targets()))
     preset = KeyframeProgressReward.from_preset("tip_attachment", FixedTargets(random_targets()), horizon=H)
     assert preset.threshold == 0.8 and preset.view_weights.tolist() == pytest.approx([0.3, 0.7])
+
+
+def test_centring_changes_what_counts_as_similar():
+    targets = TensorDict({"z": torch.tensor([[1.0, 1.0, 0.0]])})
+    latent = TensorDict({"z": torch.tensor([1.0, 0.9, 0.1])})
+    plain = KeyframeProgressReward(FixedTargets(targets), horizon=1, latent_keys=("z",), view_weights=(1.0,))
+    centred = KeyframeProgressReward(FixedTargets(targets), horizon=1, latent_keys=("z",), view_weights=(1.0,),
+                                     centre={"z": torch.tensor([0.9, 0.9, 0.0])})
+    stage = torch.zeros(1, dtype=torch.long)
+    assert plain.similarity(latent, targets, stage).item() > 0.95
+    # relative to the shared offset, latent and target point 60 degrees apart: (0.1, 0, 0.1) vs (0.1, 0.1, 0)
+    assert centred.similarity(latent, targets, stage).item() == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="centre has no entry"):
+        KeyframeProgressReward(FixedTargets(targets), horizon=1, latent_keys=("z",), view_weights=(1.0,),
+                               centre={"other": torch.zeros(3)})

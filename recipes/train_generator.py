@@ -1,0 +1,154 @@
+"""Trains the diffusion keyframe generator on a task's demos and evaluates it on held-out initial states.
+
+Each training demo gives one example: its initial frame's latents, the instruction, and the latents of its H-frame
+stage-target sequence (``--targets keyframes``: the anchor-centric keyframe sequence, "w/ KE"; ``uniform``: evenly
+spaced frames, "w/o KE"). Held-out demos (new seeds, so new object positions inside the randomisation range) give
+the real sequence to compare with what the generator predicts from their first frame, against two baselines: the
+sequence of the training demo whose first frame is nearest, and the mean training sequence. Similarity is the
+fused multi-view cosine of the reward (task preset view weights), on latents centred on the mean demo frame.
+
+Run: ``.venv/bin/python recipes/train_generator.py --task petri_dish_delidding``
+(demos and encoder default to those made by ``keyframe_table.py`` for seed 0).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import collect_demos
+import kf_lab
+import numpy as np
+import torch
+import tyro
+from torchrl.record.loggers import CSVLogger
+
+from kf_torchrl.data import load_demos
+from kf_torchrl.encoders import LatentEncoder, load_checkpoint
+from kf_torchrl.keyframes import KeyframeConfig, extract_keyframes, uniform_sequence
+from kf_torchrl.modules import GeneratorConfig, KeyframeGenerator, TaskEmbedding, save_generator, train_generator
+from kf_torchrl.transforms import TASK_PRESETS
+
+VIEWS = ("image_latent", "wrist_image_latent")
+
+
+@dataclass
+class Config:
+    """Keyframe generator training and held-out evaluation."""
+
+    task: str = "petri_dish_delidding"
+    """lab task"""
+    demos_path: Path | None = None
+    """training demos (default outputs/keyframes/<task>/seed0/demos)"""
+    encoder_path: Path | None = None
+    """frozen encoder checkpoint (default outputs/keyframes/<task>/seed0/encoder/encoder.pt)"""
+    targets: str = "keyframes"
+    """what the generator learns to predict: keyframes (w/ KE) or uniform (w/o KE)"""
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    """keyframe extraction knobs"""
+    steps: int = 2000
+    """generator training steps"""
+    batch_size: int = 64
+    """sequences per step (drawn with replacement)"""
+    lr: float = 1e-3
+    """AdamW learning rate (cosine-decayed)"""
+    width: int = 256
+    """transformer width"""
+    layers: int = 3
+    """transformer layers"""
+    holdout_demos: int = 10
+    """held-out demos for the evaluation (collected with seeds from 50000)"""
+    seed: int = 0
+    """training seed"""
+    output_dir: Path | None = None
+    """where the checkpoint, logs and table go (default outputs/generator/<task>/<targets>)"""
+    threads: int = 1
+    """torch CPU threads"""
+
+    def __post_init__(self):
+        if self.task not in kf_lab.TASK_NAMES:
+            raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
+        if self.targets not in ("keyframes", "uniform"):
+            raise ValueError(f"targets must be 'keyframes' or 'uniform', got {self.targets!r}")
+        if self.holdout_demos < 1:
+            raise ValueError("holdout_demos must be >= 1")
+        run = Path("outputs/keyframes") / self.task / "seed0"
+        self.demos_path = self.demos_path or run / "demos"
+        self.encoder_path = self.encoder_path or run / "encoder" / "encoder.pt"
+        self.output_dir = self.output_dir or Path("outputs/generator") / self.task / self.targets
+
+
+def demo_examples(demos, encoder: LatentEncoder, cfg: Config) -> tuple[torch.Tensor, torch.Tensor]:
+    """Initial latents ``[N, D]`` and target-sequence latents ``[N, H, D]`` (views concatenated) of every demo."""
+    initial, targets = [], []
+    for episode in demos:
+        latents = encoder(episode.select("image", "wrist_image").to_tensordict())
+        length = latents.batch_size[0]
+        if cfg.targets == "keyframes":
+            frames = extract_keyframes(latents[VIEWS[0]], latents[VIEWS[1]], cfg.keyframes)["sequence"]
+        else:
+            frames = uniform_sequence(length, cfg.keyframes.horizon)
+        both = torch.cat([latents[view] for view in VIEWS], dim=-1)
+        initial.append(both[0])
+        targets.append(both[frames])
+    return torch.stack(initial), torch.stack(targets)
+
+
+def fused_cosine(a: torch.Tensor, b: torch.Tensor, centre: torch.Tensor, dims, weights) -> torch.Tensor:
+    """``sum_v w_v cos(a_v - c_v, b_v - c_v)`` over the last dim, views split by ``dims``."""
+    total = 0.0
+    for weight, x, y, c in zip(weights, a.split(dims, -1), b.split(dims, -1), centre.split(dims, -1)):
+        total = total + weight * torch.nn.functional.cosine_similarity(x - c, y - c, dim=-1)
+    return total
+
+
+def main(cfg: Config) -> dict:
+    torch.set_num_threads(cfg.threads)
+    demos = load_demos(cfg.demos_path, min_length=cfg.keyframes.horizon + 1)
+    encoder = LatentEncoder(load_checkpoint(cfg.encoder_path))
+    instruction = demos.metadata["instruction"]
+    initial, targets = demo_examples(demos, encoder, cfg)
+    dims = [encoder.latent_dim] * len(VIEWS)
+
+    generator = KeyframeGenerator(GeneratorConfig(horizon=cfg.keyframes.horizon, latent_dims=tuple(dims),
+                                                  width=cfg.width, layers=cfg.layers),
+                                  TaskEmbedding([instruction]))
+    logger = CSVLogger(exp_name=f"{cfg.task}__generator__{cfg.targets}__{cfg.seed}", log_dir=str(cfg.output_dir))
+    history = train_generator(initial, targets, [instruction] * len(initial), generator, steps=cfg.steps,
+                              batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed,
+                              logger_callback=lambda step, row: logger.log_scalar("train/loss", row["loss"], step))
+    centre = torch.cat([initial, targets.flatten(0, 1)]).mean(0)
+    checkpoint = save_generator(generator, cfg.output_dir / "generator.pt", extra={
+        "task": cfg.task, "targets": cfg.targets, "demos": str(cfg.demos_path), "encoder": str(cfg.encoder_path),
+        "instruction": instruction, "latent_centre": centre.tolist(), "train_seconds": history.seconds})
+
+    holdout_path = cfg.output_dir.parent / "holdout_demos"
+    if not (holdout_path / "manifest.json").exists():
+        collect_demos.main(collect_demos.Config(
+            task=cfg.task, demos=cfg.holdout_demos, seed=50_000, output=holdout_path,
+            image_size=demos.metadata["image_size"], wrist_image_size=demos.metadata["wrist_image_size"]))
+    held_initial, held_targets = demo_examples(load_demos(holdout_path), encoder, cfg)
+    generated = generator.sample(held_initial, [instruction] * len(held_initial),
+                                 generator=torch.Generator().manual_seed(cfg.seed))
+    nearest = targets[torch.cdist(held_initial, initial).argmin(1)]
+    mean = targets.mean(0, keepdim=True).expand_as(held_targets)
+    weights = TASK_PRESETS[cfg.task]["view_weights"]
+    table = {name: fused_cosine(prediction, held_targets, centre, dims, weights).mean(0).tolist()
+             for name, prediction in (("generator", generated), ("nearest demo", nearest), ("mean sequence", mean))}
+
+    header = "| predictor | " + " | ".join(f"stage {h + 1}" for h in range(cfg.keyframes.horizon)) + " | mean |"
+    lines = [header, "|" + "---|" * (cfg.keyframes.horizon + 2)]
+    lines += [f"| {name} | " + " | ".join(f"{v:.3f}" for v in values) + f" | {np.mean(values):.3f} |"
+              for name, values in table.items()]
+    text = "\n".join(lines)
+    (cfg.output_dir / "evaluation.md").write_text(text + "\n")
+    (cfg.output_dir / "evaluation.json").write_text(json.dumps(table, indent=2))
+    print(f"\n{cfg.task}, {cfg.targets} targets: trained {cfg.steps} steps in {history.seconds:.0f} s on "
+          f"{len(initial)} demos; fused centred cosine to the real sequence of {len(held_initial)} held-out demos:"
+          f"\n{text}\n\ncheckpoint {checkpoint}")
+    return {"table": table, "checkpoint": str(checkpoint)}
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))
