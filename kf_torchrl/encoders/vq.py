@@ -415,13 +415,13 @@ class _FrozenViews(nn.Module):
         return super().train(False)
 
     def forward(self, *views: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        latents = []
+        # All views go through the network as one batch: at batch 1 a second call costs nearly as much as the
+        # first, and this runs at every env step.
         with torch.no_grad():
-            for images in views:
-                leading = images.shape[:-3]
-                flat = images.reshape(-1, *images.shape[-3:])
-                latents.append(self.autoencoder.encode(flat).reshape(*leading, -1))
-        return tuple(latents)
+            leading = [images.shape[:-3] for images in views]
+            inputs = [self.autoencoder.preprocess(images.reshape(-1, *images.shape[-3:])) for images in views]
+            latents = self.autoencoder.encode(torch.cat(inputs)).split([x.shape[0] for x in inputs])
+        return tuple(latent.reshape(*shape, -1) for latent, shape in zip(latents, leading))
 
 
 class LatentEncoder(TensorDictModule):

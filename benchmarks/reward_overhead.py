@@ -1,0 +1,113 @@
+"""Per-step cost of encoding + keyframe reward, as a fraction of a rendered env step, and offline relabelling speed.
+
+Both envs are the same rendered lab task stepped with the same random actions in the same run: the plain TorchRL
+``GymEnv`` and the same env with ``LatentEncoding`` (the VQ encoder, both views) and ``KeyframeProgressReward``.
+Targets are fixed, so the per-step figure leaves out the reset-time generator call, which is timed on its own.
+Relabelling throughput is ``KeyframeProgressReward.forward`` on a batch of stored transitions.
+
+Run: ``.venv/bin/python benchmarks/reward_overhead.py [--encoder-path outputs/.../encoder.pt] [--threads 1]``
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import kf_lab
+import torch
+import tyro
+from tensordict import TensorDict
+from torchrl.envs import Compose, GymEnv, TransformedEnv
+
+from kf_torchrl.encoders import LatentEncoder, VQAutoencoder, load_checkpoint
+from kf_torchrl.modules import GeneratorConfig, GeneratorTargets, KeyframeGenerator, TaskEmbedding
+from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward, LatentEncoding
+
+KEYS = ("image_latent", "wrist_image_latent")
+
+
+@dataclass
+class Config:
+    """Keyframe reward overhead benchmark."""
+
+    task: str = "petri_dish_delidding"
+    """lab task"""
+    encoder_path: Path | None = None
+    """trained encoder checkpoint; an untrained one of the default architecture costs the same"""
+    image_size: int = 256
+    """front camera side"""
+    wrist_image_size: int = 128
+    """wrist camera side"""
+    steps: int = 200
+    """env steps per measurement"""
+    repeats: int = 3
+    """measurements; the best is reported"""
+    relabel_batch: int = 10_000
+    """transitions per relabelling call"""
+    threads: int = 1
+    """torch CPU threads"""
+
+
+def seconds_per_step(env, actions: torch.Tensor, repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        env.set_seed(0)
+        td = env.reset()
+        start = time.perf_counter()
+        for action in actions:
+            td = env.step(td.set("action", action))
+            td = env.step_mdp(td) if not td["next", "done"].any() else env.reset()
+        best = min(best, (time.perf_counter() - start) / len(actions))
+    return best
+
+
+def main(cfg: Config) -> None:
+    torch.set_num_threads(cfg.threads)
+    autoencoder = load_checkpoint(cfg.encoder_path) if cfg.encoder_path else VQAutoencoder()
+    encoder = LatentEncoder(autoencoder)
+    dim = encoder.latent_dim
+    targets = TensorDict({key: torch.randn(8, dim) for key in KEYS})
+    reward = KeyframeProgressReward.from_preset(cfg.task, FixedTargets(targets))
+    make = lambda: GymEnv(kf_lab.ENV_IDS[cfg.task], image_size=cfg.image_size,  # noqa: E731
+                          wrist_image_size=cfg.wrist_image_size)
+    plain = make()
+    keyframe = TransformedEnv(make(), Compose(LatentEncoding(encoder, latent_dims=(dim, dim)), reward))
+    actions = torch.rand(cfg.steps, 7) * 2 - 1
+    base = seconds_per_step(plain, actions, cfg.repeats)
+    full = seconds_per_step(keyframe, actions, cfg.repeats)
+
+    generator = KeyframeGenerator(GeneratorConfig(latent_dims=(dim, dim)), TaskEmbedding(["task"]))
+    source = GeneratorTargets(generator, "task", seed=0)
+    reset = TensorDict({key: torch.randn(1, dim) for key in KEYS}, [1])
+    start = time.perf_counter()
+    for _ in range(10):
+        source(reset.copy())
+    sample = (time.perf_counter() - start) / 10
+
+    n = cfg.relabel_batch
+    batch = TensorDict({
+        "keyframe_targets": TensorDict({key: torch.randn(n, 8, dim) for key in KEYS}, [n]),
+        "keyframe_stage": torch.randint(0, 8, (n, 1)),
+        "next": TensorDict({**{key: torch.randn(n, dim) for key in KEYS}, "reward": torch.zeros(n, 1),
+                            "done": torch.zeros(n, 1, dtype=torch.bool),
+                            "terminated": torch.zeros(n, 1, dtype=torch.bool)}, [n]),
+    }, [n])
+    start = time.perf_counter()
+    reward.clone()(batch)
+    relabel = n / (time.perf_counter() - start)
+
+    print(f"{cfg.task}, front {cfg.image_size}px + wrist {cfg.wrist_image_size}px, latent D = {dim} per view, "
+          f"torch threads {torch.get_num_threads()}")
+    print("| measure | value |\n|---|---|")
+    print(f"| rendered env step (plain GymEnv) | {base * 1e3:.2f} ms |")
+    print(f"| with LatentEncoding + KeyframeProgressReward | {full * 1e3:.2f} ms |")
+    print(f"| overhead of encoding + reward | {full / base - 1:+.1%} of a rendered step |")
+    print(f"| generator sampling at reset (8 Euler steps) | {sample * 1e3:.1f} ms |")
+    print(f"| offline relabelling | {relabel:,.0f} transitions/s |")
+    plain.close()
+    keyframe.close()
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))
