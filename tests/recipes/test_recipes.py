@@ -52,3 +52,31 @@ def test_calibrate_difficulty(tmp_path):
     assert results["tip_attachment"]["expert@0"] == 1.0
     assert 0.0 <= results["tip_attachment"]["BC (2 demos)"] <= 1.0
     assert (tmp_path / "calibration.md").read_text().startswith("| task |")
+
+
+@pytest.mark.slow
+def test_keyframe_pipeline_end_to_end(tmp_path, monkeypatch):
+    """Demos -> encoder -> keyframe table -> generator -> reward validation, at toy sizes."""
+    monkeypatch.syspath_prepend(str(RECIPES))  # the recipes import each other as scripts do
+    table = recipe("keyframe_table")
+    results = table.main(table.Config(tasks=("petri_dish_delidding",), seeds=(0,), demos=3, image_size=48,
+                                      wrist_image_size=32, encoder_steps=30, output_dir=tmp_path / "keyframes"))
+    methods = results["petri_dish_delidding"]
+    assert set(methods) == {"w/ KE", "w/o KE"} and 0 <= methods["w/ KE"]["core_recall@2"] <= 1
+    assert (tmp_path / "keyframes" / "petri_dish_delidding.png").stat().st_size > 0
+    run = tmp_path / "keyframes" / "petri_dish_delidding" / "seed0"
+
+    generator = recipe("train_generator")
+    evaluation = generator.main(generator.Config(
+        demos_path=run / "demos", encoder_path=run / "encoder" / "encoder.pt", steps=20, width=32, layers=1,
+        holdout_demos=2, output_dir=tmp_path / "generator" / "petri_dish_delidding" / "keyframes"))
+    assert set(evaluation["table"]) == {"generator", "nearest demo", "mean sequence"}
+    assert all(len(values) == 8 for values in evaluation["table"].values())
+
+    validate = recipe("validate_reward")
+    validation = validate.main(validate.Config(encoder_path=run / "encoder" / "encoder.pt",
+                                               generators=("keyframes",), generator_root=tmp_path / "generator",
+                                               episodes=1, output_dir=tmp_path / "reward"))
+    row = validation["keyframes"]
+    assert row["episodes"]["successful"] == 1 and row["return_successful"] <= 10.0
+    assert (tmp_path / "reward" / "validation.md").read_text().startswith("| targets |")
