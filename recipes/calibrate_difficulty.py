@@ -26,6 +26,8 @@ import tyro
 from torch import nn
 from tqdm import tqdm
 
+from kf_torchrl.record import markdown_table
+
 
 @dataclass
 class Config:
@@ -135,9 +137,7 @@ def main(cfg: Config) -> dict:
         env.close()
 
     columns = list(next(iter(results.values())))
-    lines = ["| task | " + " | ".join(columns) + " |", "|" + "---|" * (len(columns) + 1)]
-    lines += [f"| {task} | " + " | ".join(f"{row[c]:.2f}" for c in columns) + " |" for task, row in results.items()]
-    table = "\n".join(lines)
+    table = markdown_table(["task", *columns], [[task, *(row[c] for c in columns)] for task, row in results.items()])
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
     (cfg.output_dir / "calibration.md").write_text(table + "\n")
     (cfg.output_dir / "calibration.json").write_text(json.dumps(results, indent=2))

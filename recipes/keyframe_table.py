@@ -32,7 +32,7 @@ from kf_torchrl.keyframes import (
     KeyframeConfig, boundary_f1, core_milestone_recall, extract_keyframes, milestone_times, stepwise_coverage,
     uniform_sequence,
 )
-from kf_torchrl.record import picture_strip
+from kf_torchrl.record import markdown_table, picture_strip
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (after choosing the headless backend)
@@ -159,14 +159,11 @@ def main(cfg: Config) -> dict:
         draw(task, example, cfg.output_dir / f"{task}.png")
     metrics = list(next(iter(results.values()))["w/ KE"])
     shown = [m for m in metrics if m.endswith(("@2", f"@{RELATIVE_TOLERANCE:g}T"))]
-    lines = ["| task | method | " + " | ".join(shown) + " |", "|" + "---|" * (len(shown) + 2)]
-    for task, methods in results.items():
-        for method, values in methods.items():
-            lines.append(f"| {task} | {method} | " + " | ".join(f"{values[m]:.3f}" for m in shown) + " |")
-    for method in ("w/ KE", "w/o KE"):
-        means = [np.mean([results[t][method][m] for t in results]) for m in shown]
-        lines.append(f"| mean | {method} | " + " | ".join(f"{v:.3f}" for v in means) + " |")
-    table = "\n".join(lines)
+    rows = [[task, method, *(values[m] for m in shown)] for task, methods in results.items()
+            for method, values in methods.items()]
+    rows += [["mean", method, *(float(np.mean([results[t][method][m] for t in results])) for m in shown)]
+             for method in ("w/ KE", "w/o KE")]
+    table = markdown_table(["task", "method", *shown], rows)
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
     (cfg.output_dir / "table.md").write_text(table + "\n")
     (cfg.output_dir / "table.json").write_text(json.dumps(results, indent=2))

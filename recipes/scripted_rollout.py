@@ -14,7 +14,7 @@ import kf_lab
 import tyro
 from tqdm import tqdm
 
-from kf_torchrl.record import save_picture_strip, save_video
+from kf_torchrl.record import markdown_table, save_picture_strip, save_video
 
 
 @dataclass
@@ -75,13 +75,10 @@ def main(cfg: Config) -> dict:
         strip, video = record(task, cfg)
         results[task]["strip"], results[task]["video"] = str(strip), str(video)
 
-    header = "| task | " + " | ".join(f"{level} success (mean length)" for level in cfg.levels) + " |"
-    lines = [header, "|" + "---|" * (len(cfg.levels) + 1)]
-    for task in cfg.tasks:
-        cells = [f"{results[task][level]['success_rate']:.2f} ({results[task][level]['mean_length']:.0f})"
-                 for level in cfg.levels]
-        lines.append(f"| {task} | " + " | ".join(cells) + " |")
-    table = "\n".join(lines)
+    table = markdown_table(
+        ["task", *(f"{level} success (mean length)" for level in cfg.levels)],
+        [[task, *(f"{results[task][level]['success_rate']:.2f} ({results[task][level]['mean_length']:.0f})"
+                  for level in cfg.levels)] for task in cfg.tasks])
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
     (cfg.output_dir / "success_rates.md").write_text(table + "\n")
     (cfg.output_dir / "results.json").write_text(json.dumps(results, indent=2))

@@ -4,7 +4,7 @@ Saves ``encoder.pt`` (config + weights, loadable with ``kf_torchrl.encoders.load
 inputs above their reconstructions for both views, the training losses and codebook usage as CSV
 (``torchrl.record.loggers.CSVLogger``), and a ``summary.json``.
 
-Run: ``.venv/bin/python recipes/train_encoder.py --task petri_dish_delidding [--steps 2000] [--quantizer fsq]``
+Run: ``.venv/bin/python recipes/train_encoder.py --task petri_dish_delidding [--steps 2000] [--model.quantizer fsq]``
 """
 
 from __future__ import annotations
@@ -35,22 +35,8 @@ class Config:
     """demo set directory (default outputs/demos/<task>)"""
     output_dir: Path | None = None
     """where encoder.pt, the pictures and the logs go (default outputs/encoder/<task>)"""
-    image_size: int = 64
-    """side in pixels both views are resized to inside the model"""
-    hidden_channels: tuple[int, ...] = (32, 64, 64)
-    """channels of the stride-2 convolutions (one halving each)"""
-    latent_channels: int = 8
-    """codebook vector dimension (vq)"""
-    quantizer: str = "vq"
-    """vq (EMA codebook, straight-through, dead-code restarts) or fsq (finite scalar quantisation)"""
-    codebook_size: int = 256
-    """codes in the codebook (vq)"""
-    fsq_levels: tuple[int, ...] = (8, 5, 5, 5)
-    """levels per latent channel (fsq)"""
-    commitment_weight: float = 0.25
-    """weight of the commitment loss (vq)"""
-    restart_window: int = 25
-    """steps per usage window; codes unused in a window are restarted (0 disables)"""
+    model: VQConfig = field(default_factory=VQConfig)
+    """architecture and quantiser (resolution, channels, vq or fsq, codebook size, dead-code restarts)"""
     steps: int = 2000
     """optimiser steps"""
     batch_size: int = 64
@@ -75,14 +61,6 @@ class Config:
             raise ValueError(f"threads must be >= 0, got {self.threads}")
         self.demos_path = self.demos_path or Path("outputs/demos") / self.task
         self.output_dir = self.output_dir or Path("outputs/encoder") / self.task
-        # Building the VQConfig here reports a bad architecture value before any data is read.
-        self.model_config = self.vq_config()
-
-    def vq_config(self) -> VQConfig:
-        return VQConfig(image_size=self.image_size, hidden_channels=self.hidden_channels,
-                        latent_channels=self.latent_channels, quantizer=self.quantizer,
-                        codebook_size=self.codebook_size, fsq_levels=self.fsq_levels,
-                        commitment_weight=self.commitment_weight, restart_window=self.restart_window)
 
 
 def gather_frames(demos) -> dict[str, torch.Tensor]:
@@ -130,7 +108,7 @@ def main(cfg: Config) -> dict:
     print(f"{len(demos)} demos from {cfg.demos_path}: " + ", ".join(
         f"{len(v)} {k} frames {tuple(v.shape[1:3])}" for k, v in frames.items()))
 
-    run_name = f"{cfg.task}__{cfg.quantizer}__{cfg.seed}__{int(time.time())}"
+    run_name = f"{cfg.task}__{cfg.model.quantizer}__{cfg.seed}__{int(time.time())}"
     logger = CSVLogger(exp_name=run_name, log_dir=str(cfg.output_dir / "logs"))
 
     def log(step: int, row: dict) -> None:
@@ -138,7 +116,7 @@ def main(cfg: Config) -> dict:
             if name != "step":
                 logger.log_scalar(f"train/{name}", float(value), step=step)
 
-    model, history = train_vq(list(frames.values()), cfg.model_config, steps=cfg.steps, batch_size=cfg.batch_size,
+    model, history = train_vq(list(frames.values()), cfg.model, steps=cfg.steps, batch_size=cfg.batch_size,
                               lr=cfg.lr, seed=cfg.seed, log_every=cfg.log_every, logger_callback=log)
     metrics = evaluate(model, frames)
     for view in frames:
@@ -156,7 +134,7 @@ def main(cfg: Config) -> dict:
     (cfg.output_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
 
     print(f"\ntrained {cfg.steps} steps in {history.seconds:.0f} s; codebook of {model.config.num_codes} "
-          f"({cfg.quantizer}), latent D = {model.latent_dim} per view")
+          f"({cfg.model.quantizer}), latent D = {model.latent_dim} per view")
     print("| view | recon MSE ([-1,1] units) | codebook usage | perplexity |\n|---|---|---|---|")
     for view in frames:
         m = metrics[view]

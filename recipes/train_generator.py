@@ -28,6 +28,7 @@ from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.keyframes import KeyframeConfig, extract_keyframes, uniform_sequence
 from kf_torchrl.modules import GeneratorConfig, KeyframeGenerator, TaskEmbedding, save_generator, train_generator
+from kf_torchrl.record import markdown_table
 from kf_torchrl.transforms import TASK_PRESETS
 
 VIEWS = ("image_latent", "wrist_image_latent")
@@ -137,11 +138,8 @@ def main(cfg: Config) -> dict:
     table = {name: fused_cosine(prediction, held_targets, centre, dims, weights).mean(0).tolist()
              for name, prediction in (("generator", generated), ("nearest demo", nearest), ("mean sequence", mean))}
 
-    header = "| predictor | " + " | ".join(f"stage {h + 1}" for h in range(cfg.keyframes.horizon)) + " | mean |"
-    lines = [header, "|" + "---|" * (cfg.keyframes.horizon + 2)]
-    lines += [f"| {name} | " + " | ".join(f"{v:.3f}" for v in values) + f" | {np.mean(values):.3f} |"
-              for name, values in table.items()]
-    text = "\n".join(lines)
+    text = markdown_table(["predictor", *(f"stage {h + 1}" for h in range(cfg.keyframes.horizon)), "mean"],
+                          [[name, *values, float(np.mean(values))] for name, values in table.items()])
     (cfg.output_dir / "evaluation.md").write_text(text + "\n")
     (cfg.output_dir / "evaluation.json").write_text(json.dumps(table, indent=2))
     print(f"\n{cfg.task}, {cfg.targets} targets: trained {cfg.steps} steps in {history.seconds:.0f} s on "

@@ -31,6 +31,7 @@ from tqdm import tqdm
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.modules import GeneratorTargets, load_generator
+from kf_torchrl.record import markdown_table
 from kf_torchrl.transforms import KeyframeProgressReward, LatentEncoding
 
 # How the expert is taken off course: (stage being worked on when it starts, steps into that stage, what changes).
@@ -151,12 +152,11 @@ def main(cfg: Config) -> dict:
             "episodes": {kind: len(v) for kind, v in (("successful", good), ("failing", bad))},
         }
     failure = FAILURES[cfg.task][0]
-    lines = ["| targets | Spearman (progress vs truth) | return, successful | ceiling (10 - 0.05 T) | stages reached "
-             f"| return, {failure} | stages reached, {failure} |", "|---|---|---|---|---|---|---|"]
-    for name, r in results.items():
-        lines.append(f"| {name} | {r['spearman']:.3f} | {r['return_successful']:.2f} | {r['ceiling']:.2f} | "
-                     f"{r['stages_successful']:.1f} | {r['return_failing']:.2f} | {r['stages_failing']:.1f} |")
-    table = "\n".join(lines)
+    table = markdown_table(
+        ["targets", "Spearman (progress vs truth)", "return, successful", "ceiling (10 - 0.05 T)", "stages reached",
+         f"return, {failure}", f"stages reached, {failure}"],
+        [[name, r["spearman"], r["return_successful"], r["ceiling"], r["stages_successful"], r["return_failing"],
+          r["stages_failing"]] for name, r in results.items()])
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
     (cfg.output_dir / "validation.md").write_text(table + "\n")
     (cfg.output_dir / "validation.json").write_text(json.dumps(results, indent=2))

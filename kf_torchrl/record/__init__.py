@@ -1,5 +1,6 @@
-"""Pictures and videos of episodes."""
+"""Pictures and videos of episodes, and the tables recipes write."""
 
 from .media import picture_strip, save_picture_strip, save_video
+from .tables import markdown_table
 
-__all__ = ["picture_strip", "save_picture_strip", "save_video"]
+__all__ = ["markdown_table", "picture_strip", "save_picture_strip", "save_video"]
