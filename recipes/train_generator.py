@@ -22,12 +22,16 @@ import kf_lab
 import numpy as np
 import torch
 import tyro
+from tensordict import TensorDict
 from torchrl.record.loggers import CSVLogger
 
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.keyframes import KeyframeConfig, extract_keyframes, uniform_sequence
-from kf_torchrl.modules import GeneratorConfig, KeyframeGenerator, TaskEmbedding, save_generator, train_generator
+from kf_torchrl.modules import (
+    GeneratorConfig, GeneratorTargets, KeyframeGenerator, TaskEmbedding, load_generator, save_generator,
+    train_generator,
+)
 from kf_torchrl.record import markdown_table
 from kf_torchrl.transforms import TASK_PRESETS
 
@@ -66,6 +70,8 @@ class Config:
     """where the checkpoint, logs and table go (default outputs/generator/<task>/<targets>)"""
     threads: int = 1
     """torch CPU threads"""
+    retrain: bool = False
+    """train again even if the output directory already holds a generator (otherwise it is only re-evaluated)"""
 
     def __post_init__(self):
         if self.task not in kf_lab.TASK_NAMES:
@@ -112,17 +118,24 @@ def main(cfg: Config) -> dict:
     initial, targets = demo_examples(demos, encoder, cfg)
     dims = [encoder.latent_dim] * len(VIEWS)
 
-    generator = KeyframeGenerator(GeneratorConfig(horizon=cfg.keyframes.horizon, latent_dims=tuple(dims),
-                                                  width=cfg.width, layers=cfg.layers),
-                                  TaskEmbedding([instruction]))
-    logger = CSVLogger(exp_name=f"{cfg.task}__generator__{cfg.targets}__{cfg.seed}", log_dir=str(cfg.output_dir))
-    history = train_generator(initial, targets, [instruction] * len(initial), generator, steps=cfg.steps,
-                              batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed,
-                              logger_callback=lambda step, row: logger.log_scalar("train/loss", row["loss"], step))
+    checkpoint = cfg.output_dir / "generator.pt"
     centre = torch.cat([initial, targets.flatten(0, 1)]).mean(0)
-    checkpoint = save_generator(generator, cfg.output_dir / "generator.pt", extra={
-        "task": cfg.task, "targets": cfg.targets, "demos": str(cfg.demos_path), "encoder": str(cfg.encoder_path),
-        "instruction": instruction, "latent_centre": centre.tolist(), "train_seconds": history.seconds})
+    if checkpoint.exists() and not cfg.retrain:
+        generator, seconds = load_generator(checkpoint), None
+        print(f"re-evaluating the generator already trained at {checkpoint} (--retrain to train it again)")
+    else:
+        generator = KeyframeGenerator(GeneratorConfig(horizon=cfg.keyframes.horizon, latent_dims=tuple(dims),
+                                                      width=cfg.width, layers=cfg.layers),
+                                      TaskEmbedding([instruction]))
+        logger = CSVLogger(exp_name=f"{cfg.task}__generator__{cfg.targets}__{cfg.seed}", log_dir=str(cfg.output_dir))
+        history = train_generator(
+            initial, targets, [instruction] * len(initial), generator, steps=cfg.steps, batch_size=cfg.batch_size,
+            lr=cfg.lr, seed=cfg.seed, logger_callback=lambda step, row: logger.log_scalar("train/loss", row["loss"],
+                                                                                          step))
+        seconds = history.seconds
+        save_generator(generator, checkpoint, extra={
+            "task": cfg.task, "targets": cfg.targets, "demos": str(cfg.demos_path), "encoder": str(cfg.encoder_path),
+            "instruction": instruction, "latent_centre": centre.tolist(), "train_seconds": seconds})
 
     holdout_path = cfg.output_dir.parent / "holdout_demos"
     if not (holdout_path / "manifest.json").exists():
@@ -130,8 +143,10 @@ def main(cfg: Config) -> dict:
             task=cfg.task, demos=cfg.holdout_demos, seed=50_000, output=holdout_path,
             image_size=demos.metadata["image_size"], wrist_image_size=demos.metadata["wrist_image_size"]))
     held_initial, held_targets = demo_examples(load_demos(holdout_path), encoder, cfg)
-    generated = generator.sample(held_initial, [instruction] * len(held_initial),
-                                 generator=torch.Generator().manual_seed(cfg.seed))
+    # The same call the reward makes at every reset, averaged samples included.
+    generated = GeneratorTargets(generator, instruction, seed=cfg.seed)(
+        TensorDict(dict(zip(VIEWS, held_initial.split(dims, -1))), [len(held_initial)]))["keyframe_targets"]
+    generated = torch.cat([generated[view] for view in VIEWS], dim=-1)
     nearest = targets[torch.cdist(held_initial, initial).argmin(1)]
     mean = targets.mean(0, keepdim=True).expand_as(held_targets)
     weights = TASK_PRESETS[cfg.task]["view_weights"]
@@ -142,8 +157,9 @@ def main(cfg: Config) -> dict:
                           [[name, *values, float(np.mean(values))] for name, values in table.items()])
     (cfg.output_dir / "evaluation.md").write_text(text + "\n")
     (cfg.output_dir / "evaluation.json").write_text(json.dumps(table, indent=2))
-    print(f"\n{cfg.task}, {cfg.targets} targets: trained {cfg.steps} steps in {history.seconds:.0f} s on "
-          f"{len(initial)} demos; fused centred cosine to the real sequence of {len(held_initial)} held-out demos:"
+    trained = f"trained {cfg.steps} steps in {seconds:.0f} s" if seconds is not None else "re-evaluated"
+    print(f"\n{cfg.task}, {cfg.targets} targets, {trained}, {len(initial)} training demos; fused centred cosine to "
+          f"the real sequence of {len(held_initial)} held-out demos:"
           f"\n{text}\n\ncheckpoint {checkpoint}")
     return {"table": table, "checkpoint": str(checkpoint)}
 
