@@ -9,7 +9,7 @@ Run: ``.venv/bin/python recipes/collect_demos.py --task petri_dish_delidding --d
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
