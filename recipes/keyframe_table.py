@@ -14,6 +14,7 @@ Run: ``.venv/bin/python recipes/keyframe_table.py [--seeds 0 1] [--tasks ...] [-
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,7 +59,9 @@ class Config:
     encoder_steps: int = 600
     """VQ training steps per encoder"""
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
-    """keyframe extraction knobs (K, H, lambda, smoothing, separation, fill)"""
+    """keyframe extraction knobs (K, H, lambda, smoothing, separation, fill, score)"""
+    compare_scores: bool = True
+    """also report keyframes chosen by the other transition score (raw / normalised)"""
     output_dir: Path = field(default_factory=lambda: Path("outputs/keyframes"))
     """where demos, encoders, the table and the figures go"""
     threads: int = 1
@@ -100,7 +103,11 @@ def score(selected: torch.Tensor, stage: torch.Tensor, core: list[int]) -> dict[
 
 def evaluate_task(task: str, cfg: Config) -> tuple[dict, dict]:
     """Mean metrics over demos and seeds for w/ KE and w/o KE, and one demo's curves for the figure."""
-    rows = {"w/ KE": [], "w/o KE": []}
+    variants = {"w/ KE": cfg.keyframes}
+    if cfg.compare_scores:
+        other = "normalised" if cfg.keyframes.score == "raw" else "raw"
+        variants[f"w/ KE, {other} score"] = dataclasses.replace(cfg.keyframes, score=other)
+    rows = {name: [] for name in [*variants, "w/o KE"]}
     example = None
     for seed in cfg.seeds:
         demos_path, encoder_path = prepare(task, seed, cfg)
@@ -109,9 +116,11 @@ def evaluate_task(task: str, cfg: Config) -> tuple[dict, dict]:
         core = [demos.metadata["stages"].index(name) for name in demos.metadata["core_stages"]]
         for episode in demos:
             latents = encoder(episode.select("image", "wrist_image").to_tensordict())
-            extracted = extract_keyframes(latents["image_latent"], latents["wrist_image_latent"], cfg.keyframes)
             stage = episode["stage"].clone()
-            rows["w/ KE"].append(score(extracted["sequence"], stage, core))
+            for name, variant in variants.items():
+                found = extract_keyframes(latents["image_latent"], latents["wrist_image_latent"], variant)
+                rows[name].append(score(found["sequence"], stage, core))
+                extracted = found if name == "w/ KE" else extracted
             rows["w/o KE"].append(score(uniform_sequence(stage.numel(), cfg.keyframes.horizon), stage, core))
             if example is None:
                 example = {"extracted": extracted, "stage": stage, "episode": episode, "core": core,
@@ -158,11 +167,11 @@ def main(cfg: Config) -> dict:
         results[task], example = evaluate_task(task, cfg)
         draw(task, example, cfg.output_dir / f"{task}.png")
     metrics = list(next(iter(results.values()))["w/ KE"])
-    shown = [m for m in metrics if m.endswith(("@2", f"@{RELATIVE_TOLERANCE:g}T"))]
+    shown = [m for m in metrics if m.endswith(("@2", "@5", f"@{RELATIVE_TOLERANCE:g}T"))]
     rows = [[task, method, *(values[m] for m in shown)] for task, methods in results.items()
             for method, values in methods.items()]
     rows += [["mean", method, *(float(np.mean([results[t][method][m] for t in results])) for m in shown)]
-             for method in ("w/ KE", "w/o KE")]
+             for method in next(iter(results.values()))]
     table = markdown_table(["task", "method", *shown], rows)
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
     (cfg.output_dir / "table.md").write_text(table + "\n")

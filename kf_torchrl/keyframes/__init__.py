@@ -2,12 +2,13 @@
 
 from .extraction import (
     KeyframeConfig, anchor_centric_sequence, composite_feature, extract_keyframes, extract_keyframes_batch,
-    find_peaks, gaussian_smooth, latent_kinematics, select_keyframes, uniform_sequence,
+    find_peaks, gaussian_smooth, latent_kinematics, select_keyframes, transition_score, uniform_sequence,
 )
 from .metrics import boundary_f1, core_milestone_recall, milestone_times, stepwise_coverage
 
 __all__ = [
     "KeyframeConfig", "anchor_centric_sequence", "composite_feature", "extract_keyframes", "extract_keyframes_batch",
-    "find_peaks", "gaussian_smooth", "latent_kinematics", "select_keyframes", "uniform_sequence", "boundary_f1",
+    "find_peaks", "gaussian_smooth", "latent_kinematics", "select_keyframes", "transition_score",
+    "uniform_sequence", "boundary_f1",
     "core_milestone_recall", "milestone_times", "stepwise_coverage",
 ]

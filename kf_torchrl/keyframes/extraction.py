@@ -19,6 +19,9 @@ import torch
 from tensordict import TensorDict
 
 
+SCORES = ("raw", "normalised")
+
+
 @dataclass(frozen=True)
 class KeyframeConfig:
     """Knobs of keyframe extraction; defaults are the paper's.
@@ -32,6 +35,11 @@ class KeyframeConfig:
             picked twice (its velocity and acceleration peaks are usually a frame or two apart).
         fill: how the non-keyframe slots are chosen from the pool of other frames: ``"even"`` (evenly spaced over
             the pool, deterministic) or ``"random"`` (uniformly at random, given a generator).
+        score: the transition score: ``"raw"``, the paper's ``max(v, |a|)``, or ``"normalised"``,
+            ``max(v / max v, |a| / max |a|)`` over the trajectory. Velocity and acceleration are in different
+            units (per frame, per frame squared) and ``|a|`` is usually several times smaller, so the raw score
+            ranks almost only by velocity, i.e. mid-motion frames; normalising lets the starts and stops of
+            motion, where milestones tend to fall, compete.
     """
 
     num_keyframes: int = 6
@@ -40,6 +48,7 @@ class KeyframeConfig:
     smoothing_sigma: float = 1.5
     min_separation: int = 3
     fill: str = "even"
+    score: str = "raw"
 
     def __post_init__(self):
         if self.num_keyframes < 1:
@@ -55,6 +64,8 @@ class KeyframeConfig:
             raise ValueError(f"min_separation must be >= 1, got {self.min_separation}")
         if self.fill not in ("even", "random"):
             raise ValueError(f"fill must be 'even' or 'random', got {self.fill!r}")
+        if self.score not in SCORES:
+            raise ValueError(f"score must be one of {SCORES}, got {self.score!r}")
 
 
 def composite_feature(front: torch.Tensor, wrist: torch.Tensor, view_weight: float = 1.5) -> torch.Tensor:
@@ -96,12 +107,23 @@ def find_peaks(signal: torch.Tensor) -> torch.Tensor:
     return torch.nonzero(left & right & (signal[1:-1] > 0)).flatten() + 1
 
 
+def transition_score(velocity: torch.Tensor, acceleration: torch.Tensor, score: str = "raw") -> torch.Tensor:
+    """``max(v, |a|)``, or with ``score="normalised"`` each scaled by its maximum over the trajectory first."""
+    if score not in SCORES:
+        raise ValueError(f"score must be one of {SCORES}, got {score!r}")
+    magnitude = acceleration.abs()
+    if score == "normalised":
+        velocity = velocity / velocity.max().clamp(min=1e-12)
+        magnitude = magnitude / magnitude.max().clamp(min=1e-12)
+    return torch.maximum(velocity, magnitude)
+
+
 def select_keyframes(velocity: torch.Tensor, acceleration: torch.Tensor, num_keyframes: int,
-                     min_separation: int) -> torch.Tensor:
+                     min_separation: int, score: str = "raw") -> torch.Tensor:
     """Turning-point mining then fixed-budget selection: the ``num_keyframes`` best-scoring peaks, sorted.
 
     Candidates are the peaks of ``v`` and of ``|a|``; they are taken greedily by the transition score
-    ``max(v, |a|)``, skipping any within ``min_separation`` frames of one already taken. If fewer candidates
+    (``transition_score``), skipping any within ``min_separation`` frames of one already taken. If fewer candidates
     survive than the budget (a very short or very still demo), the best-scoring remaining frames fill the budget
     under the same separation rule, and then any frames at all, so the result always has ``num_keyframes``
     distinct indices when the trajectory is long enough.
@@ -109,12 +131,12 @@ def select_keyframes(velocity: torch.Tensor, acceleration: torch.Tensor, num_key
     length = velocity.shape[0]
     if length < num_keyframes:
         raise ValueError(f"a trajectory of {length} frames cannot give {num_keyframes} keyframes")
-    score = torch.maximum(velocity, acceleration.abs())
+    ranking = transition_score(velocity, acceleration, score)
     candidates = torch.unique(torch.cat([find_peaks(velocity), find_peaks(acceleration.abs())]))
     others = torch.tensor([t for t in range(length) if t not in set(candidates.tolist())], dtype=torch.long)
     chosen: list[int] = []
     for pool, separation in ((candidates, min_separation), (others, min_separation), (torch.arange(length), 1)):
-        for index in pool[torch.argsort(score[pool], descending=True, stable=True)].tolist():
+        for index in pool[torch.argsort(ranking[pool], descending=True, stable=True)].tolist():
             if len(chosen) == num_keyframes:
                 break
             if all(abs(index - taken) >= separation for taken in chosen):
@@ -192,10 +214,10 @@ def extract_keyframes(front: torch.Tensor, wrist: torch.Tensor, config: Keyframe
     """
     feature = gaussian_smooth(composite_feature(front, wrist, config.view_weight), config.smoothing_sigma)
     velocity, acceleration = latent_kinematics(feature)
-    keyframes = select_keyframes(velocity, acceleration, config.num_keyframes, config.min_separation)
+    keyframes = select_keyframes(velocity, acceleration, config.num_keyframes, config.min_separation, config.score)
     sequence = anchor_centric_sequence(keyframes, feature.shape[0], config.horizon, config.fill, generator)
     return TensorDict({"keyframes": keyframes, "sequence": sequence, "velocity": velocity,
-                       "acceleration": acceleration, "score": torch.maximum(velocity, acceleration.abs())})
+                       "acceleration": acceleration, "score": transition_score(velocity, acceleration, config.score)})
 
 
 def extract_keyframes_batch(fronts: list[torch.Tensor], wrists: list[torch.Tensor],

@@ -85,3 +85,12 @@ def test_bad_inputs():
         extract_keyframes(torch.randn(5, 4), torch.randn(5, 4))
     with pytest.raises(ValueError, match="cannot give"):
         uniform_sequence(8, 8)
+
+
+def test_normalised_score_lets_acceleration_peaks_compete():
+    velocity = torch.tensor([0, 4.0, 3.5, 3.8, 0, 0, 0, 0, 0])
+    acceleration = torch.tensor([0, 0, 0, 0, 0, 0, 0.5, 0, 0])  # a small but sharp change at frame 6
+    assert select_keyframes(velocity, acceleration, 2, 2, score="raw").tolist() == [1, 3]
+    assert select_keyframes(velocity, acceleration, 2, 2, score="normalised").tolist() == [1, 6]
+    with pytest.raises(ValueError, match="score"):
+        KeyframeConfig(score="median")

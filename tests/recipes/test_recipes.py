@@ -62,7 +62,7 @@ def test_keyframe_pipeline_end_to_end(tmp_path, monkeypatch):
     results = table.main(table.Config(tasks=("petri_dish_delidding",), seeds=(0,), demos=3, image_size=48,
                                       wrist_image_size=32, encoder_steps=30, output_dir=tmp_path / "keyframes"))
     methods = results["petri_dish_delidding"]
-    assert set(methods) == {"w/ KE", "w/o KE"} and 0 <= methods["w/ KE"]["core_recall@2"] <= 1
+    assert set(methods) == {"w/ KE", "w/ KE, normalised score", "w/o KE"} and 0 <= methods["w/ KE"]["core_recall@2"] <= 1
     assert (tmp_path / "keyframes" / "petri_dish_delidding.png").stat().st_size > 0
     run = tmp_path / "keyframes" / "petri_dish_delidding" / "seed0"
 
