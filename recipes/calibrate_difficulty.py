@@ -14,7 +14,6 @@ Run: ``.venv/bin/python recipes/calibrate_difficulty.py [--demos 20] [--eval-epi
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,7 +25,7 @@ import tyro
 from torch import nn
 from tqdm import tqdm
 
-from kf_torchrl.record import markdown_table
+from kf_torchrl.record import markdown_table, save_results
 
 
 @dataclass
@@ -138,9 +137,7 @@ def main(cfg: Config) -> dict:
 
     columns = list(next(iter(results.values())))
     table = markdown_table(["task", *columns], [[task, *(row[c] for c in columns)] for task, row in results.items()])
-    cfg.output_dir.mkdir(parents=True, exist_ok=True)
-    (cfg.output_dir / "calibration.md").write_text(table + "\n")
-    (cfg.output_dir / "calibration.json").write_text(json.dumps(results, indent=2))
+    save_results(cfg.output_dir, "calibration", table, results)
     print(f"\nSuccess rates (expert: {cfg.expert_episodes} episodes per noise level; BC: {cfg.eval_episodes} "
           f"held-out episodes):\n{table}")
     return results

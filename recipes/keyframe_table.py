@@ -15,7 +15,6 @@ Run: ``.venv/bin/python recipes/keyframe_table.py [--seeds 0 1] [--tasks ...] [-
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,7 +32,7 @@ from kf_torchrl.keyframes import (
     KeyframeConfig, boundary_f1, core_milestone_recall, extract_keyframes, milestone_times, stepwise_coverage,
     uniform_sequence,
 )
-from kf_torchrl.record import markdown_table, picture_strip
+from kf_torchrl.record import markdown_table, picture_strip, save_results
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (after choosing the headless backend)
@@ -117,13 +116,13 @@ def evaluate_task(task: str, cfg: Config) -> tuple[dict, dict]:
         for episode in demos:
             latents = encoder(episode.select("image", "wrist_image").to_tensordict())
             stage = episode["stage"].clone()
-            for name, variant in variants.items():
-                found = extract_keyframes(latents["image_latent"], latents["wrist_image_latent"], variant)
-                rows[name].append(score(found["sequence"], stage, core))
-                extracted = found if name == "w/ KE" else extracted
+            found = {name: extract_keyframes(latents["image_latent"], latents["wrist_image_latent"], variant)
+                     for name, variant in variants.items()}
+            for name, extracted in found.items():
+                rows[name].append(score(extracted["sequence"], stage, core))
             rows["w/o KE"].append(score(uniform_sequence(stage.numel(), cfg.keyframes.horizon), stage, core))
             if example is None:
-                example = {"extracted": extracted, "stage": stage, "episode": episode, "core": core,
+                example = {"extracted": found["w/ KE"], "stage": stage, "episode": episode, "core": core,
                            "stages": demos.metadata["stages"]}
     means = {method: {metric: float(np.mean([r[metric] for r in method_rows])) for metric in method_rows[0]}
              for method, method_rows in rows.items()}
@@ -173,9 +172,7 @@ def main(cfg: Config) -> dict:
     rows += [["mean", method, *(float(np.mean([results[t][method][m] for t in results])) for m in shown)]
              for method in next(iter(results.values()))]
     table = markdown_table(["task", "method", *shown], rows)
-    cfg.output_dir.mkdir(parents=True, exist_ok=True)
-    (cfg.output_dir / "table.md").write_text(table + "\n")
-    (cfg.output_dir / "table.json").write_text(json.dumps(results, indent=2))
+    save_results(cfg.output_dir, "table", table, results)
     print(f"\nKeyframes vs uniform sampling, mean over {cfg.demos} demos x seeds {list(cfg.seeds)} "
           f"(all tolerances in table.json):\n{table}\n\nfigures in {cfg.output_dir}/<task>.png")
     return results

@@ -5,7 +5,6 @@ Run: ``.venv/bin/python recipes/scripted_rollout.py [--episodes 20] [--tasks pet
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,7 +13,7 @@ import kf_lab
 import tyro
 from tqdm import tqdm
 
-from kf_torchrl.record import markdown_table, save_picture_strip, save_video
+from kf_torchrl.record import markdown_table, save_picture_strip, save_results, save_video
 
 
 @dataclass
@@ -79,9 +78,7 @@ def main(cfg: Config) -> dict:
         ["task", *(f"{level} success (mean length)" for level in cfg.levels)],
         [[task, *(f"{results[task][level]['success_rate']:.2f} ({results[task][level]['mean_length']:.0f})"
                   for level in cfg.levels)] for task in cfg.tasks])
-    cfg.output_dir.mkdir(parents=True, exist_ok=True)
-    (cfg.output_dir / "success_rates.md").write_text(table + "\n")
-    (cfg.output_dir / "results.json").write_text(json.dumps(results, indent=2))
+    save_results(cfg.output_dir, "success_rates", table, results)
     print(f"\nScripted-expert success over {cfg.episodes} seeds (state-only):\n{table}")
     print(f"\nPicture strips and videos in {cfg.output_dir}/")
     return results

@@ -13,7 +13,6 @@ Run: ``.venv/bin/python recipes/train_generator.py --task petri_dish_delidding``
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,7 +31,7 @@ from kf_torchrl.modules import (
     GeneratorConfig, GeneratorTargets, KeyframeGenerator, TaskEmbedding, load_generator, save_generator,
     train_generator,
 )
-from kf_torchrl.record import markdown_table
+from kf_torchrl.record import markdown_table, save_results
 from kf_torchrl.transforms import TASK_PRESETS
 
 VIEWS = ("image_latent", "wrist_image_latent")
@@ -155,8 +154,7 @@ def main(cfg: Config) -> dict:
 
     text = markdown_table(["predictor", *(f"stage {h + 1}" for h in range(cfg.keyframes.horizon)), "mean"],
                           [[name, *values, float(np.mean(values))] for name, values in table.items()])
-    (cfg.output_dir / "evaluation.md").write_text(text + "\n")
-    (cfg.output_dir / "evaluation.json").write_text(json.dumps(table, indent=2))
+    save_results(cfg.output_dir, "evaluation", text, table)
     trained = f"trained {cfg.steps} steps in {seconds:.0f} s" if seconds is not None else "re-evaluated"
     print(f"\n{cfg.task}, {cfg.targets} targets, {trained}, {len(initial)} training demos; fused centred cosine to "
           f"the real sequence of {len(held_initial)} held-out demos:"

@@ -14,7 +14,6 @@ Run: ``.venv/bin/python recipes/validate_reward.py --task petri_dish_delidding``
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,7 +30,7 @@ from tqdm import tqdm
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.modules import GeneratorTargets, load_generator
-from kf_torchrl.record import markdown_table
+from kf_torchrl.record import markdown_table, save_results
 from kf_torchrl.transforms import KeyframeProgressReward, LatentEncoding
 
 # How the expert is taken off course: (stage being worked on when it starts, steps into that stage, what changes).
@@ -157,9 +156,7 @@ def main(cfg: Config) -> dict:
          f"return, {failure}", f"stages reached, {failure}"],
         [[name, r["spearman"], r["return_successful"], r["ceiling"], r["stages_successful"], r["return_failing"],
           r["stages_failing"]] for name, r in results.items()])
-    cfg.output_dir.mkdir(parents=True, exist_ok=True)
-    (cfg.output_dir / "validation.md").write_text(table + "\n")
-    (cfg.output_dir / "validation.json").write_text(json.dumps(results, indent=2))
+    save_results(cfg.output_dir, "validation", table, results)
     print(f"\n{cfg.task}: keyframe reward on held-out rollouts (theta "
           f"{reward.threshold}, {cfg.episodes} of each kind):\n{table}")
     return results

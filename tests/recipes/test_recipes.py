@@ -28,7 +28,7 @@ def test_scripted_rollout(tmp_path):
     assert results["petri_dish_delidding"]["expert"]["success_rate"] == 1.0
     assert (tmp_path / "petri_dish_delidding_strip.png").stat().st_size > 0
     assert (tmp_path / "petri_dish_delidding.gif").stat().st_size > 0
-    assert json.loads((tmp_path / "results.json").read_text()) == results
+    assert json.loads((tmp_path / "success_rates.json").read_text()) == results
 
 
 @pytest.mark.slow
