@@ -1,5 +1,7 @@
 """KeyframeProgressReward in TorchRL pipelines: specs, partial resets, collectors, offline relabelling, the math."""
 
+import functools
+
 import kf_lab
 import pytest
 import torch
@@ -7,7 +9,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
-from torchrl.envs import Compose, GymEnv, SerialEnv, TransformedEnv
+from torchrl.envs import Compose, GymEnv, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward, LatentEncoding, geometric_bonuses
@@ -58,12 +60,15 @@ def test_check_env_specs_on_a_transformed_lab_env():
     assert fast["next", "keyframe_success"][-1].item()
 
 
-@pytest.mark.parametrize("where", ["outside", "inside"])
+@pytest.mark.parametrize("where", ["outside", "inside", "parallel"])
 def test_partial_reset_keeps_the_other_envs_state(where):
     if where == "outside":
         env = TransformedEnv(SerialEnv(2, base_env), Compose(encoding(), reward(threshold=-0.9)))
-    else:
-        env = SerialEnv(2, lambda: lab_env(threshold=-0.9))
+    elif where == "inside":
+        env = SerialEnv(2, functools.partial(lab_env, threshold=-0.9))
+    else:  # worker processes: the episode state must travel as declared state
+        env = ParallelEnv(2, functools.partial(lab_env, threshold=-0.9))
+        check_env_specs(env, seed=0)
     td = env.reset()
     for _ in range(2):
         td = env.step(td.set("action", env.action_spec.rand()))
@@ -74,6 +79,7 @@ def test_partial_reset_keeps_the_other_envs_state(where):
     td = env.reset(td)
     assert td["keyframe_stage"].squeeze(-1).tolist() == [0, 2]
     torch.testing.assert_close(td["keyframe_targets"][1], before[1])
+    env.close()
 
 
 def test_online_and_offline_relabelling_agree_exactly():
