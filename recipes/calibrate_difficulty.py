@@ -75,15 +75,9 @@ def collect_demos(env, count: int, seed: int) -> tuple[torch.Tensor, torch.Tenso
     expert = kf_lab.ScriptedExpert(env, "non_expert")
     observations, actions = [], []
     for i in range(count):
-        expert.reset(seed + i)
-        obs, _ = env.reset(seed=seed + i)
-        for _ in range(env.unwrapped.task.max_episode_steps):
-            action = expert.act()
-            observations.append(flat_observation(obs))
-            actions.append(action)
-            obs, _, terminated, truncated, _ = env.step(action)
-            if terminated or truncated:
-                break
+        episode = kf_lab.run_expert_episode(env, expert, seed + i)
+        observations += [flat_observation(obs) for obs in episode.observations[:-1]]
+        actions += episode.actions
     return torch.as_tensor(np.stack(observations)), torch.as_tensor(np.stack(actions))
 
 

@@ -56,22 +56,6 @@ class Config:
         self.output = self.output or Path("outputs/demos") / self.task
 
 
-def record_episode(env, expert, seed: int):
-    """One episode as (observations, actions, rewards, stages, terminated, success)."""
-    expert.reset(seed)
-    obs, info = env.reset(seed=seed)
-    observations, actions, rewards, stages = [obs], [], [], [int(info["stage"])]
-    terminated = truncated = False
-    while not (terminated or truncated):
-        action = expert.act()
-        obs, reward, terminated, truncated, info = env.step(action)
-        observations.append(obs)
-        actions.append(action)
-        rewards.append(reward)
-        stages.append(int(info["stage"]))
-    return observations, actions, rewards, stages, terminated, bool(info["is_success"])
-
-
 def main(cfg: Config) -> Path:
     env = gym.make(kf_lab.ENV_IDS[cfg.task], image_size=cfg.image_size, wrist_image_size=cfg.wrist_image_size)
     expert = kf_lab.ScriptedExpert(env, cfg.level)
@@ -86,11 +70,12 @@ def main(cfg: Config) -> Path:
     with DemoWriter(cfg.output, metadata, overwrite=cfg.overwrite) as writer, \
             tqdm(total=cfg.demos, desc=f"demos of {cfg.task}") as progress:
         for seed in range(cfg.seed, cfg.seed + cfg.max_attempts):
-            observations, actions, rewards, stages, terminated, success = record_episode(env, expert, seed)
-            if success or cfg.keep_failures:
-                writer.add_episode(make_episode(observations, actions, rewards, terminated, stages))
+            episode = kf_lab.run_expert_episode(env, expert, seed)
+            if episode.success or cfg.keep_failures:
+                writer.add_episode(make_episode(episode.observations, episode.actions, episode.rewards,
+                                                episode.terminated, episode.stages))
                 seeds.append(seed)
-                successes.append(success)
+                successes.append(episode.success)
                 progress.update()
             if len(seeds) == cfg.demos:
                 break

@@ -137,11 +137,21 @@ class ScriptedExpert:
 
 @dataclass
 class Episode:
-    """What ``run_expert_episode`` returns: the outcome, the final ``info`` and, if recorded, the frames."""
+    """What ``run_expert_episode`` returns.
+
+    ``observations`` holds the ``length + 1`` observations (the final one included), ``actions``, ``rewards`` and
+    ``stages`` (ground-truth stage after each reset or step) one per step and observation respectively, and
+    ``frames`` the ``(front, wrist)`` camera frames when recorded.
+    """
 
     success: bool
     length: int
     info: dict
+    terminated: bool
+    observations: list
+    actions: list
+    rewards: list
+    stages: list
     frames: list = dataclasses.field(default_factory=list)
 
 
@@ -157,13 +167,20 @@ def run_expert_episode(env, expert: ScriptedExpert, seed: int, record: bool = Fa
     """
     base = env.unwrapped
     expert.reset(seed)
-    _, info = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed)
+    observations, actions, rewards, stages = [obs], [], [], [int(info["stage"])]
     frames = [(base.render_camera("front"), base.render_camera("wrist"))] if record else []
-    length = 0
-    for length in range(1, base.task.max_episode_steps + 1):
-        _, _, terminated, truncated, info = env.step(expert.act())
+    terminated = False
+    for _ in range(base.task.max_episode_steps):
+        action = expert.act()
+        obs, reward, terminated, truncated, info = env.step(action)
+        observations.append(obs)
+        actions.append(action)
+        rewards.append(reward)
+        stages.append(int(info["stage"]))
         if record:
             frames.append((base.render_camera("front"), base.render_camera("wrist")))
         if terminated or truncated:
             break
-    return Episode(bool(info["is_success"]), length, info, frames)
+    return Episode(bool(info["is_success"]), len(actions), info, bool(terminated), observations, actions, rewards,
+                   stages, frames)
