@@ -32,7 +32,7 @@ from kf_torchrl.modules import (
     train_generator,
 )
 from kf_torchrl.record import markdown_table, save_results
-from kf_torchrl.transforms import TASK_PRESETS
+from kf_torchrl.transforms import TASK_PRESETS, fused_similarity
 
 VIEWS = ("image_latent", "wrist_image_latent")
 
@@ -101,14 +101,6 @@ def demo_examples(demos, encoder: LatentEncoder, cfg: Config) -> tuple[torch.Ten
     return torch.stack(initial), torch.stack(targets)
 
 
-def fused_cosine(a: torch.Tensor, b: torch.Tensor, centre: torch.Tensor, dims, weights) -> torch.Tensor:
-    """``sum_v w_v cos(a_v - c_v, b_v - c_v)`` over the last dim, views split by ``dims``."""
-    total = 0.0
-    for weight, x, y, c in zip(weights, a.split(dims, -1), b.split(dims, -1), centre.split(dims, -1)):
-        total = total + weight * torch.nn.functional.cosine_similarity(x - c, y - c, dim=-1)
-    return total
-
-
 def main(cfg: Config) -> dict:
     torch.set_num_threads(cfg.threads)
     demos = load_demos(cfg.demos_path, min_length=cfg.keyframes.horizon + 1)
@@ -134,7 +126,8 @@ def main(cfg: Config) -> dict:
         seconds = history.seconds
         save_generator(generator, checkpoint, extra={
             "task": cfg.task, "targets": cfg.targets, "demos": str(cfg.demos_path), "encoder": str(cfg.encoder_path),
-            "instruction": instruction, "latent_centre": centre.tolist(), "train_seconds": seconds})
+            "instruction": instruction, "train_seconds": seconds,
+            "latent_centre": {view: c.tolist() for view, c in zip(VIEWS, centre.split(dims))}})
 
     holdout_path = cfg.output_dir.parent / "holdout_demos"
     if not (holdout_path / "manifest.json").exists():
@@ -149,7 +142,11 @@ def main(cfg: Config) -> dict:
     nearest = targets[torch.cdist(held_initial, initial).argmin(1)]
     mean = targets.mean(0, keepdim=True).expand_as(held_targets)
     weights = TASK_PRESETS[cfg.task]["view_weights"]
-    table = {name: fused_cosine(prediction, held_targets, centre, dims, weights).mean(0).tolist()
+    def by_view(x):
+        return dict(zip(VIEWS, x.split(dims, -1)))
+
+    table = {name: fused_similarity(by_view(prediction), by_view(held_targets), VIEWS, weights,
+                                    by_view(centre)).mean(0).tolist()
              for name, prediction in (("generator", generated), ("nearest demo", nearest), ("mean sequence", mean))}
 
     text = markdown_table(["predictor", *(f"stage {h + 1}" for h in range(cfg.keyframes.horizon)), "mean"],

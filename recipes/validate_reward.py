@@ -124,16 +124,13 @@ def main(cfg: Config) -> dict:
     results = {}
     for name in cfg.generators:
         path = cfg.generator_root / cfg.task / name / "generator.pt"
-        generator = load_generator(path)
-        extra = torch.load(path, map_location="cpu", weights_only=False)["extra"]
+        generator, extra = load_generator(path, return_extra=True)
         demos = load_demos(extra["demos"], verify="size")
         sizes = (demos.metadata["image_size"], demos.metadata["wrist_image_size"])
-        dims = [encoder.latent_dim] * 2
-        centre = dict(zip(("image_latent", "wrist_image_latent"), torch.tensor(extra["latent_centre"]).split(dims)))
         overrides = {} if cfg.threshold is None else {"threshold": cfg.threshold}
         reward = KeyframeProgressReward.from_preset(
             cfg.task, GeneratorTargets(generator, extra["instruction"], seed=cfg.seed), horizon=generator.config.horizon,
-            centre=centre, **overrides)
+            centre=extra["latent_centre"], **overrides)
         env = make_env(cfg.task, encoder, reward, sizes)
         runs = {kind: [rollout(env, cfg.seed + i, kind == "failing", cfg.task)
                        for i in tqdm(range(cfg.episodes), desc=f"{name} {kind}")]

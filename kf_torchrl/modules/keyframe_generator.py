@@ -323,8 +323,8 @@ def save_generator(generator: KeyframeGenerator, path: str | Path, extra: dict |
     return path
 
 
-def load_generator(path: str | Path) -> KeyframeGenerator:
-    """Rebuilds a generator saved by ``save_generator`` (in eval mode)."""
+def load_generator(path: str | Path, return_extra: bool = False):
+    """Rebuilds a generator saved by ``save_generator`` (in eval mode); with ``return_extra``, also its metadata."""
     checkpoint = torch.load(path, map_location="cpu", weights_only=False)
     config = checkpoint["config"]
     config = GeneratorConfig(**{**config, "latent_dims": tuple(config["latent_dims"])})
@@ -336,4 +336,5 @@ def load_generator(path: str | Path) -> KeyframeGenerator:
     missing = [key for key in missing if not key.startswith("instruction_encoder._model.")]
     if missing or unexpected:
         raise ValueError(f"{path}: checkpoint does not fit the generator (missing {missing}, unexpected {unexpected})")
-    return generator.eval()
+    generator.eval()
+    return (generator, checkpoint["extra"]) if return_extra else generator

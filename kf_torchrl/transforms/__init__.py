@@ -1,8 +1,10 @@
 """TorchRL transforms: latent encoding, the keyframe progress reward and the sparse baseline reward."""
 
 from .encoding import LatentEncoding
-from .keyframe_reward import TASK_PRESETS, FixedTargets, KeyframeProgressReward, TargetSource, geometric_bonuses
+from .keyframe_reward import (
+    TASK_PRESETS, FixedTargets, KeyframeProgressReward, TargetSource, fused_similarity, geometric_bonuses,
+)
 from .sparse_reward import SparseSuccessReward
 
 __all__ = ["LatentEncoding", "KeyframeProgressReward", "FixedTargets", "TargetSource", "TASK_PRESETS",
-           "geometric_bonuses", "SparseSuccessReward"]
+           "fused_similarity", "geometric_bonuses", "SparseSuccessReward"]

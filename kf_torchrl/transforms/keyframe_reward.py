@@ -52,6 +52,25 @@ def geometric_bonuses(horizon: int, total: float = 10.0, ratio: float = 1.3) -> 
     return (total * powers / powers.sum()).float()
 
 
+def fused_similarity(latents, targets, keys: Sequence[NestedKey], weights, centre=None) -> torch.Tensor:
+    """``sum_v w_v cos(z^v - c^v, t^v - c^v)`` over the last dim, for matching ``latents`` and ``targets`` per key.
+
+    The similarity of the reward; recipes use it to score predicted targets the same way.
+
+    Examples:
+        >>> z = {"a": torch.tensor([1.0, 0.0]), "b": torch.tensor([0.0, 1.0])}
+        >>> fused_similarity(z, z, ("a", "b"), (0.3, 0.7)).item()
+        1.0
+    """
+    total = 0.0
+    for weight, key in zip(weights, keys):
+        latent, target = latents[key].float(), targets[key].float()
+        if centre is not None:
+            latent, target = latent - centre[key], target - centre[key]
+        total = total + float(weight) * torch.nn.functional.cosine_similarity(latent, target, dim=-1)
+    return total
+
+
 class FixedTargets(TensorDictModuleBase):
     """A target source that gives every episode the same targets, e.g. the keyframes of one demonstration.
 
@@ -158,15 +177,12 @@ class KeyframeProgressReward(Transform):
     def similarity(self, latents: TensorDictBase, targets: TensorDictBase, stage: torch.Tensor) -> torch.Tensor:
         """``S(M) = sum_v w_v cos(z^v, target_M^v)`` for each batch element; ``stage`` is ``[*batch, 1]``."""
         index = stage.clamp(max=self.horizon - 1)
-        total = 0.0
-        for weight, key in zip(self.view_weights, self.in_keys):
+        current = {}
+        for key in self.in_keys:
             target = targets.get(key)  # [*batch, H, D]
-            current = target.gather(-2, index.unsqueeze(-1).expand(*index.shape, target.shape[-1])).squeeze(-2)
-            latent, current = latents.get(key).float(), current.float()
-            if self.centre is not None:
-                latent, current = latent - self.centre[key], current - self.centre[key]
-            total = total + weight * torch.nn.functional.cosine_similarity(latent, current, dim=-1)
-        return total.unsqueeze(-1)
+            current[key] = target.gather(-2, index.unsqueeze(-1).expand(*index.shape, target.shape[-1])).squeeze(-2)
+        latents = {key: latents.get(key) for key in self.in_keys}
+        return fused_similarity(latents, current, self.in_keys, self.view_weights, self.centre).unsqueeze(-1)
 
     def _progress(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         """Computes step t -> t+1 from the state at t (``tensordict``) and the latents at t+1."""
