@@ -19,7 +19,7 @@ from collections.abc import Callable, Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from tensordict.utils import NestedKey, expand_as_right
+from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
@@ -216,26 +216,32 @@ class KeyframeProgressReward(Transform):
         return tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        keys = (self.targets_key, self.stage_key, self.similarity_key, self.success_key)
+        reset = tensordict.get("_reset", None) if tensordict is not None else None
+        if reset is None or self.stage_key not in tensordict.keys():
+            tensordict_reset.update(self._new_episodes(tensordict_reset))
+            return tensordict_reset
+        # Partial reset of a batched env: only the envs being reset get new targets (the target source, e.g. the
+        # generator, runs for them alone); the others keep their episode state.
+        starting = reset.reshape(*tensordict_reset.batch_size, -1).any(-1)
+        state = tensordict.select(*keys).clone()
+        if starting.any():
+            state[starting] = self._new_episodes(tensordict_reset[starting])
+        tensordict_reset.update(state)
+        return tensordict_reset
+
+    def _new_episodes(self, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        """Fresh episode state (targets from the source, stage 0) for every element of ``tensordict_reset``."""
         batch = tensordict_reset.batch_size
         targets = self.target_source(tensordict_reset.copy()).get(self.targets_key, None)
         self._check_targets(targets, tensordict_reset)
         stage = torch.zeros(*batch, 1, dtype=torch.long)
-        similarity = self.similarity(tensordict_reset, targets, stage)
-        success = torch.zeros(*batch, 1, dtype=torch.bool)
-        reset = tensordict.get("_reset", None) if tensordict is not None else None
-        if reset is not None and self.stage_key in tensordict.keys():
-            # Partial reset of a batched env: the envs not being reset keep their episode state.
-            keep = ~reset.reshape(*batch, -1).any(-1)
-            old_targets = tensordict.get(self.targets_key)
-            targets = targets.apply(lambda new, old: torch.where(expand_as_right(keep, new), old, new), old_targets)
-            stage = torch.where(keep.unsqueeze(-1), tensordict.get(self.stage_key), stage)
-            similarity = torch.where(keep.unsqueeze(-1), tensordict.get(self.similarity_key), similarity)
-            success = torch.where(keep.unsqueeze(-1), tensordict.get(self.success_key), success)
-        tensordict_reset.set(self.targets_key, targets)
-        tensordict_reset.set(self.stage_key, stage)
-        tensordict_reset.set(self.similarity_key, similarity)
-        tensordict_reset.set(self.success_key, success)
-        return tensordict_reset
+        return TensorDict({
+            self.targets_key: targets,
+            self.stage_key: stage,
+            self.similarity_key: self.similarity(tensordict_reset, targets, stage),
+            self.success_key: torch.zeros(*batch, 1, dtype=torch.bool),
+        }, batch)
 
     def _check_targets(self, targets: TensorDictBase, tensordict_reset: TensorDictBase) -> None:
         batch = tuple(tensordict_reset.batch_size)

@@ -166,3 +166,20 @@ def test_centring_changes_what_counts_as_similar():
     with pytest.raises(ValueError, match="centre has no entry"):
         KeyframeProgressReward(FixedTargets(targets), horizon=1, latent_keys=("z",), view_weights=(1.0,),
                                centre={"other": torch.zeros(3)})
+
+
+def test_partial_reset_asks_the_target_source_only_for_the_envs_being_reset():
+    sizes = []
+    fixed = FixedTargets(random_targets())
+
+    def source(tensordict):
+        sizes.append(tensordict.batch_size[0])
+        return fixed(tensordict)
+
+    env = TransformedEnv(SerialEnv(3, base_env), Compose(encoding(), KeyframeProgressReward(source, horizon=H)))
+    td = env.reset()
+    td = env.step(td.set("action", env.action_spec.rand()))["next"].clone()
+    td["_reset"] = torch.tensor([[False], [True], [False]])
+    env.reset(td)
+    assert sizes == [3, 1]
+    env.close()
