@@ -1,5 +1,8 @@
-"""Data: demonstrations on disk."""
+"""Data: demonstrations on disk, demo episodes as transitions, and the demo/online replay mix."""
 
 from .demos import DemoFormatError, DemoSet, DemoWriter, load_demos, make_episode
+from .replay import DemoOnlineReplay, ExtendCounts
+from .transitions import episode_transitions, relabel_rewards
 
-__all__ = ["DemoFormatError", "DemoSet", "DemoWriter", "load_demos", "make_episode"]
+__all__ = ["DemoFormatError", "DemoOnlineReplay", "DemoSet", "DemoWriter", "ExtendCounts", "episode_transitions",
+           "load_demos", "make_episode", "relabel_rewards"]

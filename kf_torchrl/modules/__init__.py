@@ -1,9 +1,13 @@
-"""TensorDict modules: the diffusion keyframe generator."""
+"""TensorDict modules: the diffusion keyframe generator, the observation backbone, the consistency actor, the critic."""
 
+from .backbone import LatentBackbone, backbone_features
+from .consistency_actor import ConsistencyActor, EDMConfig
+from .critic import EnsembleCritic, EnsembleLinear
 from .keyframe_generator import (
     GeneratorConfig, GeneratorHistory, GeneratorTargets, KeyframeGenerator, SentenceEmbedding, TaskEmbedding,
     load_generator, save_generator, train_generator,
 )
 
-__all__ = ["GeneratorConfig", "GeneratorHistory", "GeneratorTargets", "KeyframeGenerator", "SentenceEmbedding",
-           "TaskEmbedding", "load_generator", "save_generator", "train_generator"]
+__all__ = ["ConsistencyActor", "EDMConfig", "EnsembleCritic", "EnsembleLinear", "GeneratorConfig",
+           "GeneratorHistory", "GeneratorTargets", "KeyframeGenerator", "LatentBackbone", "SentenceEmbedding",
+           "TaskEmbedding", "backbone_features", "load_generator", "save_generator", "train_generator"]

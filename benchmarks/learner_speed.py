@@ -1,0 +1,127 @@
+"""Learner speed: actor + critic updates per second at batch 256, ConRFTLoss next to TorchRL's SACLoss.
+
+Both learners use the default networks of the online recipe (``LatentBackbone`` over two 512-d latents,
+proprioception and a 64-d task vector; 256-256 heads; two critics) on the same random batches, one optimiser step
+for the actor and one for the critic per update, and soft target updates. SAC's actor is the same backbone and
+head with a TanhNormal output; its critic is one member of the same width, which ``SACLoss`` turns into an ensemble
+of two with ``torch.vmap``. Goal: ConRFT at least 200 updates/s, and no slower than SAC.
+
+Run: ``.venv/bin/python benchmarks/learner_speed.py [--updates 300] [--threads 2]``
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+import tyro
+from tensordict import TensorDict
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.modules import ProbabilisticActor, TanhNormal
+from torchrl.objectives import SACLoss, SoftUpdate
+
+from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
+from kf_torchrl.objectives import ConRFTLoss
+
+LATENT, PROPRIO, TASK, ACTION, HIDDEN = 512, 7, 64, 7, (128, 128)
+
+
+@dataclass
+class Config:
+    updates: int = 300
+    """timed updates per learner (after 20 warm-up updates)"""
+    batch_size: int = 256
+    threads: int = 2
+    """torch CPU threads"""
+    repeats: int = 3
+    """timings per learner; the best is reported"""
+
+
+def backbone() -> LatentBackbone:
+    return LatentBackbone(latent_dims=(LATENT, LATENT), proprio_dim=PROPRIO, task_vector=torch.randn(TASK))
+
+
+def random_batch(size: int) -> TensorDict:
+    def observation():
+        return {"image_latent": torch.randn(size, LATENT), "wrist_image_latent": torch.randn(size, LATENT),
+                "proprio": torch.randn(size, PROPRIO)}
+    return TensorDict({**observation(), "action": torch.rand(size, ACTION) * 2 - 1, "next": {
+        **observation(), "reward": torch.randn(size, 1), "done": torch.zeros(size, 1, dtype=torch.bool),
+        "terminated": torch.zeros(size, 1, dtype=torch.bool)}}, [size])
+
+
+def conrft_learner():
+    loss = ConRFTLoss(ConsistencyActor(backbone(), ACTION, hidden=HIDDEN),
+                      EnsembleCritic(backbone(), ACTION, num_critics=2, hidden=HIDDEN))
+    return loss, ("loss_actor", "loss_qvalue")
+
+
+def sac_learner():
+    class Head(nn.Module):  # the same backbone and widths as ConsistencyActor's head, with a Gaussian output
+        def __init__(self, out: int, with_action: bool):
+            super().__init__()
+            self.backbone, self.with_action = backbone(), with_action
+            widths = (self.backbone.feature_dim + (ACTION if with_action else 0), *HIDDEN)
+            layers = []
+            for width_in, width_out in zip(widths[:-1], widths[1:]):
+                layers += [nn.Linear(width_in, width_out), nn.LayerNorm(width_out) if with_action else nn.Identity(),
+                           nn.ReLU()]
+            self.mlp = nn.Sequential(*layers, nn.Linear(widths[-1], out))
+
+        def forward(self, front, wrist, proprio, action=None):
+            td = TensorDict({"image_latent": front, "wrist_image_latent": wrist, "proprio": proprio},
+                            front.shape[:-1])
+            features = self.backbone.features(td)
+            return self.mlp(torch.cat([features, action], -1) if self.with_action else features)
+
+    keys = ["image_latent", "wrist_image_latent", "proprio"]
+    policy = TensorDictSequential(
+        TensorDictModule(Head(2 * ACTION, False), keys, ["params"]),
+        TensorDictModule(NormalParamExtractor(), ["params"], ["loc", "scale"]))
+    actor = ProbabilisticActor(policy, in_keys=["loc", "scale"], distribution_class=TanhNormal,
+                               distribution_kwargs={"low": -1.0, "high": 1.0})
+    critic = TensorDictModule(Head(1, True), [*keys, "action"], ["state_action_value"])
+    loss = SACLoss(actor, critic, num_qvalue_nets=2, target_entropy=-float(ACTION))
+    loss.make_value_estimator(gamma=0.97)
+    return loss, ("loss_actor", "loss_qvalue", "loss_alpha")
+
+
+def updates_per_second(make, cfg: Config) -> float:
+    loss, terms = make()
+    updater = SoftUpdate(loss, tau=0.005)
+    optimiser = torch.optim.Adam(loss.parameters(), lr=3e-4)
+    batches = [random_batch(cfg.batch_size) for _ in range(8)]
+
+    def update(i):
+        out = loss(batches[i % len(batches)])
+        optimiser.zero_grad(set_to_none=True)
+        sum(out[t] for t in terms).backward()
+        optimiser.step()
+        updater.step()
+
+    for i in range(20):
+        update(i)
+    best = 0.0
+    for _ in range(cfg.repeats):
+        start = time.perf_counter()
+        for i in range(cfg.updates):
+            update(i)
+        best = max(best, cfg.updates / (time.perf_counter() - start))
+    return best
+
+
+def main(cfg: Config) -> dict:
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(0)
+    results = {"ConRFTLoss": updates_per_second(conrft_learner, cfg), "SACLoss": updates_per_second(sac_learner, cfg)}
+    print(f"batch {cfg.batch_size}, {cfg.threads} threads, best of {cfg.repeats} x {cfg.updates} updates")
+    for name, rate in results.items():
+        print(f"  {name:11s} {rate:7.1f} updates/s")
+    print(f"  ratio ConRFT / SAC: {results['ConRFTLoss'] / results['SACLoss']:.2f}")
+    return results
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))

@@ -1,0 +1,201 @@
+"""``ConRFTLoss``: the HIL-ConRFT actor-critic objective for a consistency-policy actor (paper, section III-C)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import dispatch
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule, ValueEstimators
+from torchrl.objectives.utils import dispatch_value_estimator
+
+from kf_torchrl.modules import ConsistencyActor, EnsembleCritic
+
+BC_LOSSES = ("reconstruction", "consistency")
+
+
+class ConRFTLoss(LossModule):
+    """Critic: Bellman regression; actor: ``bc_weight * L_BC - q_weight * mean_ensemble Q(s, pi(s))``.
+
+    - **Critic.** Every ensemble member regresses ``r + gamma (1 - terminated) min_{2 target critics} Q'(s', a')``
+      with ``a' = pi(s')`` sampled in one step from the current actor (no exploration noise). With more than two
+      members the two are drawn at random per update (as REDQ and HIL-SERL do). Targets are soft-updated copies:
+      use ``torchrl.objectives.SoftUpdate(loss, tau=...)``.
+    - **Actor, BC term.** ``"reconstruction"``, the released ConRFT code's loss:
+      ``(1/s^2 + 1/sigma_data^2) ||f(a + s z, s) - a||^2`` at a random level ``s``; it regresses to the mean of the
+      demonstrated actions. ``"consistency"``, true consistency training (Song et al. 2023, with the improved
+      ``1 / (s_{n+1} - s_n)`` weighting): ``||f(a + s_{n+1} z, s_{n+1}) - f^-(a + s_n z, s_n)||^2`` against the
+      target (EMA) actor, which keeps the modes of multi-modal demos. The BC term is taken over every row, or,
+      with ``bc_mask_key``, over the rows where that flag is set (e.g. the replay's ``from_demo``).
+    - **Actor, Q term.** ``L_Q = -mean over the ensemble of Q(s, pi(s))`` with the critic's parameters detached.
+      ``normalize_q`` divides it by the batch's mean ``|Q|`` (detached), as TD3+BC does, so the balance of the two
+      terms does not drift as returns grow: without it the Q term swamps imitation and fine-tuning from a BC start
+      collapses.
+
+    Keys are configurable with ``set_keys`` (``action``, ``state_action_value``, ``reward``, ``done``,
+    ``terminated``, ``priority``). ``forward`` returns ``loss_actor``, ``loss_qvalue`` and detached diagnostics;
+    optimise ``loss_actor + loss_qvalue`` (the Q term cannot move the critic).
+
+    Args:
+        actor_network: the ``ConsistencyActor``.
+        qvalue_network: the ``EnsembleCritic`` (its own backbone).
+        bc_weight, q_weight: lambda_BC and lambda_Q (the paper's 0.5 and 1.0).
+        bc_loss: ``"reconstruction"`` or ``"consistency"``.
+        normalize_q: scale the Q term by ``1 / mean |Q|``.
+        bc_mask_key: optional bool key restricting the BC term to some rows.
+        gamma: discount (the paper's tasks use 0.97-0.98).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
+        >>> def backbone():
+        ...     return LatentBackbone(("z",), (8,), None, projection_dim=4)
+        >>> loss = ConRFTLoss(ConsistencyActor(backbone(), 2, hidden=(16,)), EnsembleCritic(backbone(), 2, hidden=(16,)))
+        >>> batch = TensorDict({"z": torch.randn(6, 8), "action": torch.rand(6, 2) * 2 - 1, "next": {
+        ...     "z": torch.randn(6, 8), "reward": torch.randn(6, 1), "done": torch.zeros(6, 1, dtype=torch.bool),
+        ...     "terminated": torch.zeros(6, 1, dtype=torch.bool)}}, [6])
+        >>> out = loss(batch)
+        >>> (out["loss_actor"] + out["loss_qvalue"]).backward()
+        >>> sorted(k for k in out.keys() if k.startswith("loss_"))
+        ['loss_actor', 'loss_qvalue']
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable keys (``set_keys``).
+
+        Attributes:
+            action: the action taken (demo, intervention or policy). Defaults to ``"action"``.
+            state_action_value: what the critic writes. Defaults to ``"state_action_value"``.
+            reward, done, terminated: read under ``"next"``.
+            priority: where per-row TD errors are written. Defaults to ``"td_error"``.
+        """
+
+        action: NestedKey = "action"
+        state_action_value: NestedKey = "state_action_value"
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+        priority: NestedKey = "td_error"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    actor_network: ConsistencyActor
+    qvalue_network: EnsembleCritic
+    actor_network_params: TensorDictParams
+    qvalue_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+    target_qvalue_network_params: TensorDictParams
+    default_value_estimator = ValueEstimators.TD0
+    SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0,)
+    out_keys = ["loss_actor", "loss_qvalue", "bc_loss", "q_policy", "q_scale", "pred_value", "target_value"]
+
+    def __init__(self, actor_network: ConsistencyActor, qvalue_network: EnsembleCritic, *, bc_weight: float = 0.5,
+                 q_weight: float = 1.0, bc_loss: str = "reconstruction", normalize_q: bool = True,
+                 bc_mask_key: NestedKey | None = None, gamma: float = 0.97):
+        if bc_loss not in BC_LOSSES:
+            raise ValueError(f"bc_loss must be one of {BC_LOSSES}, got {bc_loss!r}")
+        if bc_weight < 0 or q_weight < 0 or bc_weight + q_weight == 0:
+            raise ValueError(f"bc_weight and q_weight must be >= 0 and not both 0, got {bc_weight}, {q_weight}")
+        if not 0 <= gamma <= 1:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+        if not isinstance(actor_network, ConsistencyActor) or not isinstance(qvalue_network, EnsembleCritic):
+            raise TypeError("ConRFTLoss needs a ConsistencyActor and an EnsembleCritic")
+        super().__init__()
+        self.bc_weight, self.q_weight, self.bc_loss = float(bc_weight), float(q_weight), bc_loss
+        self.normalize_q, self.bc_mask_key, self.gamma = normalize_q, bc_mask_key, gamma
+        self.num_critics, self.edm = qvalue_network.num_critics, actor_network.edm
+        self.convert_to_functional(actor_network, "actor_network", create_target_params=True)
+        self.convert_to_functional(qvalue_network, "qvalue_network", create_target_params=True)
+        self.register_buffer("sigmas", self.edm.sigmas())
+        self._in_keys = None
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if self._value_estimator is not None:
+            self._value_estimator.set_keys(value=self.tensor_keys.state_action_value, reward=self.tensor_keys.reward,
+                                           done=self.tensor_keys.done, terminated=self.tensor_keys.terminated)
+        self._in_keys = None
+
+    def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
+        # The next-state value is computed here (min over target critics) and read from the tensordict: the
+        # estimator needs no value network, as in TorchRL's TD3+BC loss.
+        hyperparams.setdefault("gamma", self.gamma)
+        dispatch_value_estimator(
+            self, value_type or self.default_value_estimator, supported=self.SUPPORTED_VALUE_ESTIMATORS,
+            tensor_keys={"value": self.tensor_keys.state_action_value, "reward": self.tensor_keys.reward,
+                         "done": self.tensor_keys.done, "terminated": self.tensor_keys.terminated},
+            value_network=None, **hyperparams)
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            observation = [*self.actor_network.in_keys, *self.qvalue_network.backbone.in_keys]
+            keys = {self.tensor_keys.action, *observation, *(("next", k) for k in observation),
+                    *(("next", k) for k in (self.tensor_keys.reward, self.tensor_keys.done,
+                                            self.tensor_keys.terminated))}
+            self._in_keys = sorted(keys, key=str)
+        return self._in_keys
+
+    def _bc_term(self, features: torch.Tensor, target_features: torch.Tensor | None, action: torch.Tensor):
+        """Per-row BC loss ``[B]``."""
+        actor, noise = self.actor_network, torch.randn_like(action)
+        if self.bc_loss == "reconstruction":
+            sigma = self.sigmas[torch.randint(len(self.sigmas), (len(action), 1))]
+            prediction = actor.denoise(features, action + sigma * noise, sigma)
+            weight = 1 / sigma ** 2 + 1 / self.edm.sigma_data ** 2
+            return (weight * (prediction - action) ** 2).mean(-1)
+        level = torch.randint(len(self.sigmas) - 1, (len(action), 1))
+        low, high = self.sigmas[level], self.sigmas[level + 1]
+        prediction = actor.denoise(features, action + high * noise, high)
+        with torch.no_grad(), self.target_actor_network_params.to_module(actor):
+            target = actor.denoise(target_features, action + low * noise, low)
+        return ((prediction - target) ** 2).mean(-1) / (high - low).squeeze(-1)
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys, actor, critic = self.tensor_keys, self.actor_network, self.qvalue_network
+        action, next_td = tensordict.get(keys.action), tensordict.get("next")
+        batch = tensordict.batch_size
+
+        # Critic: Bellman target from the current actor and the min over two target critics.
+        with torch.no_grad():
+            with self.actor_network_params.to_module(actor):
+                next_action = actor.sample(actor.features(next_td), torch.randn_like(action))
+            with self.target_qvalue_network_params.to_module(critic):
+                next_values = critic.values(critic.features(next_td), next_action)
+            pair = torch.randperm(self.num_critics)[:2]
+            target_td = TensorDict({"next": next_td.select(keys.reward, keys.done, keys.terminated).set(
+                keys.state_action_value, next_values[..., pair].min(-1, keepdim=True).values)}, batch)
+            target_value = self.value_estimator.value_estimate(target_td).squeeze(-1)
+        with self.qvalue_network_params.to_module(critic):
+            critic_features = critic.features(tensordict)
+            values = critic.values(critic_features, action)
+        loss_qvalue = ((values - target_value.unsqueeze(-1)) ** 2).sum(-1).mean()
+
+        # Actor: BC term and Q term through the detached critic.
+        with self.actor_network_params.to_module(actor):
+            features = actor.features(tensordict)
+            target_features = None
+            if self.bc_loss == "consistency":
+                with torch.no_grad(), self.target_actor_network_params.to_module(actor):
+                    target_features = actor.features(tensordict)
+            bc = self._bc_term(features, target_features, action)
+            policy_action = actor.sample(features, torch.randn_like(action))
+        with self.qvalue_network_params.detach().to_module(critic):
+            q_policy = critic.values(critic_features.detach(), policy_action).mean(-1)
+        if self.bc_mask_key is not None:
+            mask = tensordict.get(self.bc_mask_key).reshape(bc.shape).float()
+            loss_bc = (bc * mask).sum() / mask.sum().clamp_min(1)
+        else:
+            loss_bc = bc.mean()
+        q_scale = 1 / q_policy.abs().mean().detach().clamp_min(1e-3) if self.normalize_q else torch.ones(())
+        loss_actor = self.bc_weight * loss_bc - self.q_weight * q_scale * q_policy.mean()
+
+        tensordict.set(keys.priority, (values.detach() - target_value.unsqueeze(-1)).abs().max(-1).values)
+        return TensorDict({
+            "loss_actor": loss_actor, "loss_qvalue": loss_qvalue, "bc_loss": loss_bc.detach(),
+            "q_policy": q_policy.mean().detach(), "q_scale": q_scale, "pred_value": values.mean().detach(),
+            "target_value": target_value.mean().detach()}, [])

@@ -1,0 +1,358 @@
+"""HIL-ConRFT online training on a lab task: the paper's Algorithm 1, end to end.
+
+Loads the demos, the frozen encoder and the keyframe generator; builds the lab env with ``LatentEncoding`` and the
+reward (``KeyframeProgressReward`` with generated targets, or ``SparseSuccessReward``); fills the demo buffer with
+the demos (rewards relabelled by the same transform); optionally pre-trains on demos alone (BC term and a critic
+warm-up); then collects with a TorchRL ``Collector`` through an ``InterventionPolicy`` (the scripted expert takes
+over when the policy stalls or heads for a failure), routes interventions to the demo buffer, and updates actor and
+critic on 50/50 demo/online batches. Evaluates in deterministic mode on held-out seeds, logs success rate,
+intervention rate and episode length against env steps and wall-clock time (CSV, plus wandb offline), checkpoints
+(networks, optimiser, both buffers, counters) and resumes with ``--resume``.
+
+Run: ``.venv/bin/python recipes/train_online.py --task petri_dish_delidding [--reward sparse] [--frames 24000]``
+(demos, encoder and generator default to those made by ``pipeline.py``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import kf_lab
+import matplotlib
+import numpy as np
+import torch
+import tyro
+from tensordict import TensorDict
+from torchrl.checkpoint import Checkpoint, GlobalRNGState
+from torchrl.collectors import Collector
+from torchrl.data import Unbounded
+from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv
+from torchrl.envs.gym_like import default_info_dict_reader
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import SoftUpdate
+from torchrl.record.loggers import CSVLogger, WandbLogger
+from tqdm import tqdm
+
+from kf_torchrl.data import DemoOnlineReplay, episode_transitions, load_demos, relabel_rewards
+from kf_torchrl.encoders import LatentEncoder, load_checkpoint
+from kf_torchrl.hil import InterventionConfig, InterventionPolicy, ScriptedIntervener
+from kf_torchrl.modules import (
+    ConsistencyActor, EDMConfig, EnsembleCritic, GeneratorTargets, LatentBackbone, load_generator,
+)
+from kf_torchrl.objectives import BC_LOSSES, ConRFTLoss
+from kf_torchrl.record import markdown_table, save_results
+from kf_torchrl.transforms import KeyframeProgressReward, LatentEncoding, SparseSuccessReward
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+VIEWS = ("image_latent", "wrist_image_latent")
+OBSERVATION = (*VIEWS, "proprio")
+STORED = (*OBSERVATION, "action", "intervened",
+          *(("next", key) for key in (*OBSERVATION, "reward", "done", "terminated", "truncated")))
+
+
+@dataclass
+class Config:
+    """HIL-ConRFT online training."""
+
+    task: str = "petri_dish_delidding"
+    """lab task"""
+    run_dir: Path | None = None
+    """where pipeline.py put the demos, encoder and generator (default outputs/pipeline/<task>)"""
+    reward: str = "keyframe"
+    """keyframe (KeyframeProgressReward with generated targets) or sparse (-0.05 per step, +10 on success)"""
+    bc_loss: str = "reconstruction"
+    """ConRFT BC term: reconstruction (the released code's) or consistency (true consistency training)"""
+    frames: int = 12_000
+    """online env steps"""
+    frames_per_batch: int = 100
+    """env steps per collector batch"""
+    updates_per_frame: float = 1.0
+    """learner updates per collected env step (update-to-data ratio)"""
+    offline_updates: int = 1000
+    """updates on demos alone before online training (BC term only, critic warm-up)"""
+    batch_size: int = 256
+    demo_fraction: float = 0.5
+    """share of each batch drawn from the demo buffer (demos + interventions)"""
+    lr: float = 3e-4
+    gamma: float = 0.97
+    tau: float = 0.005
+    """soft target update rate"""
+    bc_weight: float = 0.5
+    q_weight: float = 1.0
+    bc_on_demos_only: bool = True
+    """apply the BC term to demo-buffer rows only (else to every row, as the released code does)"""
+    exploration_sigma: float = 0.1
+    """std of the exploration noise added to the policy's action while collecting"""
+    hidden: tuple[int, ...] = (256, 256)
+    """actor head and critic widths"""
+    pool: int = 2
+    """latent cells pooled on a side before the backbone projection"""
+    interventions: bool = True
+    """let the scripted expert take over (HIL); off (intervention probability 0): plain RL from demos"""
+    intervention: InterventionConfig = field(default_factory=InterventionConfig)
+    """scripted intervener rules (stall, tool disagreement, workspace), takeover length, per-episode budget"""
+    eval_every: int = 3000
+    """env steps between evaluations"""
+    eval_episodes: int = 10
+    final_eval_episodes: int = 50
+    checkpoint_every: int = 3000
+    """env steps between checkpoints"""
+    resume: bool = False
+    """continue from the run's last checkpoint"""
+    seed: int = 0
+    output_dir: Path | None = None
+    """default outputs/online/<task>/<reward>_seed<seed>"""
+    wandb: bool = True
+    """also log to wandb (offline mode; sync later with `wandb sync`)"""
+    threads: int = 2
+    """torch CPU threads"""
+
+    def __post_init__(self):
+        if self.task not in kf_lab.TASK_NAMES:
+            raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
+        if self.reward not in ("keyframe", "sparse"):
+            raise ValueError(f"reward must be 'keyframe' or 'sparse', got {self.reward!r}")
+        if self.bc_loss not in BC_LOSSES:
+            raise ValueError(f"bc_loss must be one of {BC_LOSSES}, got {self.bc_loss!r}")
+        if min(self.frames, self.frames_per_batch, self.batch_size, self.eval_every, self.eval_episodes,
+               self.final_eval_episodes, self.checkpoint_every, self.threads) < 1:
+            raise ValueError("frames, frames_per_batch, batch_size, eval/checkpoint periods, episode counts and "
+                             "threads must be >= 1")
+        if self.updates_per_frame < 0 or self.offline_updates < 0:
+            raise ValueError("updates_per_frame and offline_updates must be >= 0")
+        self.run_dir = self.run_dir or Path("outputs/pipeline") / self.task
+        self.output_dir = self.output_dir or Path("outputs/online") / self.task / f"{self.reward}_seed{self.seed}"
+
+
+def make_reward(cfg: Config, generator, extra: dict, seed: int):
+    if cfg.reward == "sparse":
+        return SparseSuccessReward(success_key="is_success")
+    return KeyframeProgressReward.from_preset(cfg.task, GeneratorTargets(generator, extra["instruction"], seed=seed),
+                                              horizon=generator.config.horizon, centre=extra["latent_centre"])
+
+
+def make_env(cfg: Config, encoder: LatentEncoder, reward, sizes: tuple[int, int]) -> TransformedEnv:
+    """The lab env with ground truth for the intervener and the evaluation, latents, and the reward."""
+    env = GymEnv(kf_lab.ENV_IDS[cfg.task], image_size=sizes[0], wrist_image_size=sizes[1])
+    env.set_info_dict_reader(default_info_dict_reader(["stage", "is_success"], spec={
+        "stage": Unbounded(shape=(), dtype=torch.int64), "is_success": Unbounded(shape=(1,), dtype=torch.bool)}))
+    return TransformedEnv(env, Compose(InitTracker(), LatentEncoding(encoder, latent_dims=(encoder.latent_dim,) * 2),
+                                       reward))
+
+
+def make_networks(cfg: Config, encoder: LatentEncoder, task_vector: torch.Tensor):
+    grid = (encoder.autoencoder.config.code_dim, encoder.autoencoder.config.grid_size)
+
+    def backbone():
+        return LatentBackbone(VIEWS, (encoder.latent_dim,) * 2, "proprio", kf_lab.conventions.STATE_DIM,
+                              grid=grid, pool=cfg.pool, task_vector=task_vector)
+
+    action_dim = kf_lab.conventions.ACTION_DIM
+    actor = ConsistencyActor(backbone(), action_dim, hidden=cfg.hidden, edm=EDMConfig(),
+                             exploration_sigma=cfg.exploration_sigma)
+    critic = EnsembleCritic(backbone(), action_dim, num_critics=2, hidden=cfg.hidden)
+    return actor, critic
+
+
+def demo_buffer_rows(demos, encoder: LatentEncoder, reward, cfg: Config) -> TensorDict:
+    """Every demo transition with latents, and the reward the online env would give it."""
+    rows = []
+    for episode in tqdm(demos, desc="demo transitions"):
+        episode = episode.to_tensordict()
+        episode.update(encoder(episode.select("image", "wrist_image")).select(*VIEWS))
+        transitions = episode_transitions(episode, OBSERVATION)
+        if cfg.reward == "sparse":  # demos are successful episodes: success is where they terminate
+            transitions["next", "is_success"] = transitions["next", "terminated"].clone()
+        rows.append(relabel_rewards(transitions, reward, OBSERVATION).select(*STORED))
+    return torch.cat(rows)
+
+
+def evaluate(env: TransformedEnv, actor: ConsistencyActor, episodes: int, seed: int) -> dict:
+    """Deterministic-mode rollouts on held-out seeds, no interventions."""
+    successes, lengths = [], []
+    max_steps = env.base_env._env.spec.max_episode_steps
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        for episode in range(episodes):
+            env.set_seed(seed + episode)
+            data = env.rollout(max_steps, actor, break_when_any_done=True)
+            successes.append(bool(data["next", "is_success"].any()))
+            lengths.append(data.batch_size[0])
+    return {"success_rate": float(np.mean(successes)), "episode_length": float(np.mean(lengths))}
+
+
+class Loggers:
+    """CSV (always) and wandb (offline) through TorchRL's loggers; every row is also kept for the figure."""
+
+    def __init__(self, cfg: Config, name: str):
+        self.loggers = [CSVLogger(exp_name=name, log_dir=str(cfg.output_dir))]
+        if cfg.wandb:
+            self.loggers.append(WandbLogger(exp_name=name, offline=True, save_dir=str(cfg.output_dir),
+                                            project="kf_torchrl", config=json.loads(json.dumps(asdict(cfg),
+                                                                                               default=str))))
+        self.history: list[dict] = []
+
+    def log(self, row: dict, step: int) -> None:
+        self.history.append({"frames": step, **row})
+        for logger in self.loggers:
+            for key, value in row.items():
+                logger.log_scalar(key, value, step=step)
+
+
+def plot_curves(history: list[dict], path: Path, title: str) -> None:
+    """Success rate (evaluation), intervention rate and episode length (training) against env steps."""
+    panels = [("eval/success_rate", "success rate (eval)"), ("train/intervention_rate", "intervention rate"),
+              ("train/episode_length", "episode length")]
+    figure, axes = plt.subplots(1, 3, figsize=(12, 3.2))
+    for axis, (key, label) in zip(axes, panels):
+        points = [(row["frames"], row[key]) for row in history if key in row]
+        if points:
+            axis.plot(*zip(*points), marker="o" if key.startswith("eval") else None)
+        axis.set_xlabel("env steps")
+        axis.set_title(label)
+        axis.grid(alpha=0.3)
+    figure.suptitle(title)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def main(cfg: Config) -> dict:
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    cfg.output_dir.mkdir(parents=True, exist_ok=True)
+    encoder = LatentEncoder(load_checkpoint(cfg.run_dir / "encoder" / "encoder.pt"))
+    generator, extra = load_generator(cfg.run_dir / "generator" / "generator.pt", return_extra=True)
+    demos = load_demos(cfg.run_dir / "demos")
+    sizes = (demos.metadata["image_size"], demos.metadata["wrist_image_size"])
+    with torch.no_grad():
+        task_vector = generator.instruction_encoder([extra["instruction"]])[0]
+
+    # -- networks, loss, optimiser, replay
+    actor, critic = make_networks(cfg, encoder, task_vector)
+    loss = ConRFTLoss(actor, critic, bc_weight=cfg.bc_weight, q_weight=cfg.q_weight, bc_loss=cfg.bc_loss,
+                      bc_mask_key="from_demo" if cfg.bc_on_demos_only else None, gamma=cfg.gamma)
+    updater = SoftUpdate(loss, tau=cfg.tau)
+    optimiser = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
+    reward = make_reward(cfg, generator, extra, seed=cfg.seed)
+    demo_rows = demo_buffer_rows(demos, encoder, reward, cfg)
+    replay = DemoOnlineReplay(demo_capacity=len(demo_rows) + cfg.frames, online_capacity=cfg.frames,
+                              demo_fraction=cfg.demo_fraction, batch_size=cfg.batch_size)
+    progress = {"frames": 0, "updates": 0, "episodes": 0, "takeovers": 0, "seconds": 0.0, "offline_done": False}
+    checkpoint = Checkpoint(loss=loss, optimiser=optimiser, replay=replay, rng=GlobalRNGState())
+    checkpoint_path = cfg.output_dir / "checkpoint"
+    if cfg.resume and checkpoint_path.exists():
+        checkpoint.load(checkpoint_path)
+        progress.update(json.loads((cfg.output_dir / "progress.json").read_text()))
+        print(f"resumed from {checkpoint_path} at {progress['frames']} env steps, {progress['updates']} updates")
+    else:
+        replay.add_demos(demo_rows)
+
+    def save():
+        checkpoint.save(checkpoint_path)
+        (cfg.output_dir / "progress.json").write_text(json.dumps(progress))
+
+    def update() -> TensorDict:
+        out = loss(replay.sample())
+        optimiser.zero_grad(set_to_none=True)
+        (out["loss_actor"] + out["loss_qvalue"]).backward()
+        optimiser.step()
+        updater.step()
+        progress["updates"] += 1
+        return out
+
+    name = f"{cfg.task}__{cfg.reward}__{cfg.bc_loss}__{cfg.seed}"
+    loggers = Loggers(cfg, name)
+    eval_env = make_env(cfg, encoder, make_reward(cfg, generator, extra, seed=cfg.seed + 1), sizes)
+    eval_seed = 200_000 + 1000 * cfg.seed  # held out: demos use seeds from 0, the generator's evaluation 50000
+    started = time.perf_counter() - progress["seconds"]
+
+    # -- optional offline stage: imitation and a critic warm-up on demos only
+    if not progress["offline_done"] and cfg.offline_updates:
+        q_weight, loss.q_weight = loss.q_weight, 0.0
+        for _ in tqdm(range(cfg.offline_updates), desc="offline (demos)"):
+            out = update()
+        loss.q_weight = q_weight
+        result = evaluate(eval_env, actor, cfg.eval_episodes, eval_seed)
+        loggers.log({"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"],
+                     "train/bc_loss": out["bc_loss"].item(), "time/seconds": time.perf_counter() - started}, 0)
+        print(f"after {cfg.offline_updates} offline updates: eval success {result['success_rate']:.2f}")
+        progress["offline_done"] = True
+
+    # -- online stage
+    env = make_env(cfg, encoder, reward, sizes)
+    rules = cfg.intervention if cfg.interventions else replace(cfg.intervention, intervention_probability=0.0)
+    intervener = ScriptedIntervener(kf_lab.ScriptedExpert(env.base_env._env, "expert").act, rules, seed=cfg.seed)
+    policy = InterventionPolicy(actor, intervener, low=actor.low, high=actor.high)
+    env.set_seed(10_000 + 1000 * cfg.seed + progress["frames"])
+    remaining = cfg.frames - progress["frames"]
+    collector = Collector(env, policy, frames_per_batch=cfg.frames_per_batch,
+                          total_frames=max(remaining, cfg.frames_per_batch))
+    next_eval = (progress["frames"] // cfg.eval_every + 1) * cfg.eval_every
+    next_checkpoint = (progress["frames"] // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+    bar = tqdm(total=cfg.frames, initial=progress["frames"], desc=f"online ({cfg.reward} reward)")
+    episode_takeovers = 0
+    for batch in collector if remaining > 0 else []:
+        batch = batch.reshape(-1)
+        replay.extend(batch.select(*STORED))
+        progress["frames"] += batch.numel()
+        bar.update(batch.numel())
+        done = batch["next", "done"].squeeze(-1)
+        row = {"train/intervention_rate": batch["intervened"].float().mean().item(),
+               "time/seconds": time.perf_counter() - started}
+        if done.any():
+            ends = done.nonzero().squeeze(-1)
+            starts = torch.cat([torch.tensor([-1]), ends[:-1]]) + 1
+            row["train/episode_length"] = float(np.mean([(e - s + 1).item() for s, e in zip(starts, ends)]))
+            row["train/success"] = batch["next", "is_success"][done].float().mean().item()
+            progress["episodes"] += int(done.sum())
+        episode_takeovers = intervener.takeovers
+        row["train/takeovers_this_episode"] = episode_takeovers
+        for _ in range(int(round(cfg.updates_per_frame * batch.numel()))):
+            out = update()
+        row.update({"train/loss_qvalue": out["loss_qvalue"].item(), "train/bc_loss": out["bc_loss"].item(),
+                    "train/q_policy": out["q_policy"].item(), "train/updates": progress["updates"]})
+        if progress["frames"] >= next_eval:
+            result = evaluate(eval_env, actor, cfg.eval_episodes, eval_seed)
+            row.update({"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"]})
+            bar.set_postfix(success=result["success_rate"], interventions=row["train/intervention_rate"])
+            next_eval += cfg.eval_every
+        loggers.log(row, progress["frames"])
+        progress["seconds"] = time.perf_counter() - started
+        if progress["frames"] >= next_checkpoint:
+            save()
+            next_checkpoint += cfg.checkpoint_every
+        if progress["frames"] >= cfg.frames:
+            break
+    collector.shutdown()
+    bar.close()
+    save()
+
+    # -- final evaluation, table, figure
+    result = evaluate(eval_env, actor, cfg.final_eval_episodes, eval_seed + 500)
+    minutes = (time.perf_counter() - started) / 60
+    loggers.log({"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"]},
+                progress["frames"])
+    eval_env.close()
+    env.close()
+    summary = {"task": cfg.task, "reward": cfg.reward, "bc_loss": cfg.bc_loss, "seed": cfg.seed,
+               "frames": progress["frames"], "updates": progress["updates"], "minutes": minutes,
+               "final_success_rate": result["success_rate"], "final_episode_length": result["episode_length"],
+               "final_eval_episodes": cfg.final_eval_episodes, "intervention_reasons": dict(intervener.reasons)}
+    table = markdown_table(["task", "reward", "env steps", "minutes", f"success ({cfg.final_eval_episodes} eval)",
+                            "episode length"],
+                           [[cfg.task, cfg.reward, progress["frames"], minutes, result["success_rate"],
+                             result["episode_length"]]])
+    save_results(cfg.output_dir, "summary", table, summary)
+    (cfg.output_dir / "history.json").write_text(json.dumps(loggers.history))
+    plot_curves(loggers.history, cfg.output_dir / "curves.png", f"{cfg.task}, {cfg.reward} reward")
+    print(f"\n{table}\n\nfigure {cfg.output_dir / 'curves.png'}; logs and checkpoint in {cfg.output_dir}")
+    return summary
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))
