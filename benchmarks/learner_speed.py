@@ -1,8 +1,9 @@
 """Learner speed: actor + critic updates per second at batch 256, ConRFTLoss next to TorchRL's SACLoss.
 
-Both learners use the default networks of the online recipe (``LatentBackbone`` over two 512-d latents,
-proprioception and a 64-d task vector; 256-256 heads; two critics) on the same random batches, one optimiser step
-for the actor and one for the critic per update, and soft target updates. SAC's actor is the same backbone and
+Both learners use the default networks of the online recipe (``LatentBackbone`` over the two views' VQ latents,
+8 x 8 x 8 grids pooled 2 x 2 to 128-d as the recipe stores them, proprioception and a 64-d task vector; 256-256
+heads; two critics) on the same random batches, one fused Adam step over actor and critic per update, and soft
+target updates. SAC's actor is the same backbone and
 head with a TanhNormal output; its critic is one member of the same width, which ``SACLoss`` turns into an ensemble
 of two with ``torch.vmap``. Goal: ConRFT at least 200 updates/s, and no slower than SAC.
 
@@ -25,7 +26,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
 from kf_torchrl.objectives import ConRFTLoss
 
-LATENT, PROPRIO, TASK, ACTION, HIDDEN = 512, 7, 64, 7, (128, 128)
+PROPRIO, TASK, ACTION = 7, 64, 7
 
 
 @dataclass
@@ -37,33 +38,41 @@ class Config:
     """torch CPU threads"""
     repeats: int = 3
     """timings per learner; the best is reported"""
+    hidden: tuple[int, ...] = (256, 256)
+    """actor head and critic widths (the online recipe's default)"""
+    pool: int = 2
+    """VQ grid cells pooled on a side (the online recipe's default): latents of 8 * (8 / pool)^2 dims"""
+
+    @property
+    def latent_dim(self) -> int:
+        return 8 * (8 // self.pool) ** 2
 
 
-def backbone() -> LatentBackbone:
-    return LatentBackbone(latent_dims=(LATENT, LATENT), proprio_dim=PROPRIO, task_vector=torch.randn(TASK))
+def backbone(cfg: Config) -> LatentBackbone:
+    return LatentBackbone(latent_dims=(cfg.latent_dim,) * 2, proprio_dim=PROPRIO, task_vector=torch.randn(TASK))
 
 
-def random_batch(size: int) -> TensorDict:
+def random_batch(size: int, latent: int) -> TensorDict:
     def observation():
-        return {"image_latent": torch.randn(size, LATENT), "wrist_image_latent": torch.randn(size, LATENT),
+        return {"image_latent": torch.randn(size, latent), "wrist_image_latent": torch.randn(size, latent),
                 "proprio": torch.randn(size, PROPRIO)}
     return TensorDict({**observation(), "action": torch.rand(size, ACTION) * 2 - 1, "next": {
         **observation(), "reward": torch.randn(size, 1), "done": torch.zeros(size, 1, dtype=torch.bool),
         "terminated": torch.zeros(size, 1, dtype=torch.bool)}}, [size])
 
 
-def conrft_learner():
-    loss = ConRFTLoss(ConsistencyActor(backbone(), ACTION, hidden=HIDDEN),
-                      EnsembleCritic(backbone(), ACTION, num_critics=2, hidden=HIDDEN))
+def conrft_learner(cfg: Config):
+    loss = ConRFTLoss(ConsistencyActor(backbone(cfg), ACTION, hidden=cfg.hidden),
+                      EnsembleCritic(backbone(cfg), ACTION, num_critics=2, hidden=cfg.hidden))
     return loss, ("loss_actor", "loss_qvalue")
 
 
-def sac_learner():
+def sac_learner(cfg: Config):
     class Head(nn.Module):  # the same backbone and widths as ConsistencyActor's head, with a Gaussian output
         def __init__(self, out: int, with_action: bool):
             super().__init__()
-            self.backbone, self.with_action = backbone(), with_action
-            widths = (self.backbone.feature_dim + (ACTION if with_action else 0), *HIDDEN)
+            self.backbone, self.with_action = backbone(cfg), with_action
+            widths = (self.backbone.feature_dim + (ACTION if with_action else 0), *cfg.hidden)
             layers = []
             for width_in, width_out in zip(widths[:-1], widths[1:]):
                 layers += [nn.Linear(width_in, width_out), nn.LayerNorm(width_out) if with_action else nn.Identity(),
@@ -89,10 +98,10 @@ def sac_learner():
 
 
 def updates_per_second(make, cfg: Config) -> float:
-    loss, terms = make()
+    loss, terms = make(cfg)
     updater = SoftUpdate(loss, tau=0.005)
-    optimiser = torch.optim.Adam(loss.parameters(), lr=3e-4)
-    batches = [random_batch(cfg.batch_size) for _ in range(8)]
+    optimiser = torch.optim.Adam(loss.parameters(), lr=3e-4, fused=True)  # fused: one kernel for all parameters
+    batches = [random_batch(cfg.batch_size, cfg.latent_dim) for _ in range(8)]
 
     def update(i):
         out = loss(batches[i % len(batches)])
@@ -116,7 +125,8 @@ def main(cfg: Config) -> dict:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(0)
     results = {"ConRFTLoss": updates_per_second(conrft_learner, cfg), "SACLoss": updates_per_second(sac_learner, cfg)}
-    print(f"batch {cfg.batch_size}, {cfg.threads} threads, best of {cfg.repeats} x {cfg.updates} updates")
+    print(f"batch {cfg.batch_size}, hidden {cfg.hidden}, pool {cfg.pool}, {cfg.threads} threads, best of "
+          f"{cfg.repeats} x {cfg.updates} updates")
     for name, rate in results.items():
         print(f"  {name:11s} {rate:7.1f} updates/s")
     print(f"  ratio ConRFT / SAC: {results['ConRFTLoss'] / results['SACLoss']:.2f}")

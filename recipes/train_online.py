@@ -26,10 +26,11 @@ import numpy as np
 import torch
 import tyro
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 from torchrl.checkpoint import Checkpoint, GlobalRNGState
 from torchrl.collectors import Collector
 from torchrl.data import Unbounded
-from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv
+from torchrl.envs import Compose, GymEnv, InitTracker, StepCounter, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
@@ -40,7 +41,7 @@ from kf_torchrl.data import DemoOnlineReplay, episode_transitions, load_demos, r
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.hil import InterventionConfig, InterventionPolicy, ScriptedIntervener
 from kf_torchrl.modules import (
-    ConsistencyActor, EDMConfig, EnsembleCritic, GeneratorTargets, LatentBackbone, load_generator,
+    ConsistencyActor, EDMConfig, EnsembleCritic, GeneratorTargets, GridPooling, LatentBackbone, load_generator,
 )
 from kf_torchrl.objectives import BC_LOSSES, ConRFTLoss
 from kf_torchrl.record import markdown_table, save_results
@@ -49,8 +50,9 @@ from kf_torchrl.transforms import KeyframeProgressReward, LatentEncoding, Sparse
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-VIEWS = ("image_latent", "wrist_image_latent")
-OBSERVATION = (*VIEWS, "proprio")
+VIEWS = ("image_latent", "wrist_image_latent")  # what the keyframe reward reads
+POOLED = ("image_latent_pooled", "wrist_image_latent_pooled")  # what the actor and critic read, and the replay keeps
+OBSERVATION = (*POOLED, "proprio")
 STORED = (*OBSERVATION, "action", "intervened",
           *(("next", key) for key in (*OBSERVATION, "reward", "done", "terminated", "truncated")))
 
@@ -67,15 +69,18 @@ class Config:
     """keyframe (KeyframeProgressReward with generated targets) or sparse (-0.05 per step, +10 on success)"""
     bc_loss: str = "reconstruction"
     """ConRFT BC term: reconstruction (the released code's) or consistency (true consistency training)"""
-    frames: int = 12_000
-    """online env steps"""
+    frames: int = 6_000
+    """online env steps (the paper's budget is 24k-36k: 40-60 minutes at 10 Hz)"""
     frames_per_batch: int = 100
     """env steps per collector batch"""
     updates_per_frame: float = 1.0
     """learner updates per collected env step (update-to-data ratio)"""
-    offline_updates: int = 1000
-    """updates on demos alone before online training (BC term only, critic warm-up)"""
+    offline_updates: int = 3000
+    """updates on demos alone before online training (BC term only, critic warm-up); 1000 left the policy at 0
+    success on petri dish de-lidding, 3000 reached 0.75 (8 episodes)"""
     batch_size: int = 256
+    online_capacity: int = 50_000
+    """online replay capacity (FIFO beyond it); the demo buffer holds the demos plus as many interventions"""
     demo_fraction: float = 0.5
     """share of each batch drawn from the demo buffer (demos + interventions)"""
     lr: float = 3e-4
@@ -91,12 +96,12 @@ class Config:
     hidden: tuple[int, ...] = (256, 256)
     """actor head and critic widths"""
     pool: int = 2
-    """latent cells pooled on a side before the backbone projection"""
+    """VQ grid cells average-pooled on a side for the actor and critic inputs (2: 512-d latents become 128-d)"""
     interventions: bool = True
     """let the scripted expert take over (HIL); off (intervention probability 0): plain RL from demos"""
     intervention: InterventionConfig = field(default_factory=InterventionConfig)
     """scripted intervener rules (stall, tool disagreement, workspace), takeover length, per-episode budget"""
-    eval_every: int = 3000
+    eval_every: int = 2000
     """env steps between evaluations"""
     eval_episodes: int = 10
     final_eval_episodes: int = 50
@@ -120,7 +125,7 @@ class Config:
         if self.bc_loss not in BC_LOSSES:
             raise ValueError(f"bc_loss must be one of {BC_LOSSES}, got {self.bc_loss!r}")
         if min(self.frames, self.frames_per_batch, self.batch_size, self.eval_every, self.eval_episodes,
-               self.final_eval_episodes, self.checkpoint_every, self.threads) < 1:
+               self.final_eval_episodes, self.checkpoint_every, self.threads, self.online_capacity) < 1:
             raise ValueError("frames, frames_per_batch, batch_size, eval/checkpoint periods, episode counts and "
                              "threads must be >= 1")
         if self.updates_per_frame < 0 or self.offline_updates < 0:
@@ -136,21 +141,27 @@ def make_reward(cfg: Config, generator, extra: dict, seed: int):
                                               horizon=generator.config.horizon, centre=extra["latent_centre"])
 
 
+def make_pooling(cfg: Config, encoder: LatentEncoder) -> TensorDictModule:
+    config = encoder.autoencoder.config
+    return TensorDictModule(GridPooling(config.code_dim, config.grid_size, cfg.pool), list(VIEWS), list(POOLED))
+
+
 def make_env(cfg: Config, encoder: LatentEncoder, reward, sizes: tuple[int, int]) -> TransformedEnv:
-    """The lab env with ground truth for the intervener and the evaluation, latents, and the reward."""
+    """The lab env with ground truth for the intervener and the evaluation, latents, pooled latents, the reward."""
     env = GymEnv(kf_lab.ENV_IDS[cfg.task], image_size=sizes[0], wrist_image_size=sizes[1])
     env.set_info_dict_reader(default_info_dict_reader(["stage", "is_success"], spec={
         "stage": Unbounded(shape=(), dtype=torch.int64), "is_success": Unbounded(shape=(1,), dtype=torch.bool)}))
-    return TransformedEnv(env, Compose(InitTracker(), LatentEncoding(encoder, latent_dims=(encoder.latent_dim,) * 2),
-                                       reward))
+    pooling = make_pooling(cfg, encoder)
+    return TransformedEnv(env, Compose(
+        InitTracker(), StepCounter(), LatentEncoding(encoder, latent_dims=(encoder.latent_dim,) * 2),
+        LatentEncoding(pooling, latent_dims=(pooling.module.out_dim,) * 2), reward))
 
 
 def make_networks(cfg: Config, encoder: LatentEncoder, task_vector: torch.Tensor):
-    grid = (encoder.autoencoder.config.code_dim, encoder.autoencoder.config.grid_size)
+    dim = make_pooling(cfg, encoder).module.out_dim
 
     def backbone():
-        return LatentBackbone(VIEWS, (encoder.latent_dim,) * 2, "proprio", kf_lab.conventions.STATE_DIM,
-                              grid=grid, pool=cfg.pool, task_vector=task_vector)
+        return LatentBackbone(POOLED, (dim, dim), "proprio", kf_lab.conventions.STATE_DIM, task_vector=task_vector)
 
     action_dim = kf_lab.conventions.ACTION_DIM
     actor = ConsistencyActor(backbone(), action_dim, hidden=cfg.hidden, edm=EDMConfig(),
@@ -161,14 +172,14 @@ def make_networks(cfg: Config, encoder: LatentEncoder, task_vector: torch.Tensor
 
 def demo_buffer_rows(demos, encoder: LatentEncoder, reward, cfg: Config) -> TensorDict:
     """Every demo transition with latents, and the reward the online env would give it."""
-    rows = []
+    rows, pooling = [], make_pooling(cfg, encoder)
     for episode in tqdm(demos, desc="demo transitions"):
         episode = episode.to_tensordict()
-        episode.update(encoder(episode.select("image", "wrist_image")).select(*VIEWS))
-        transitions = episode_transitions(episode, OBSERVATION)
+        episode.update(pooling(encoder(episode.select("image", "wrist_image"))).select(*VIEWS, *POOLED))
+        transitions = episode_transitions(episode, (*OBSERVATION, *VIEWS))
         if cfg.reward == "sparse":  # demos are successful episodes: success is where they terminate
             transitions["next", "is_success"] = transitions["next", "terminated"].clone()
-        rows.append(relabel_rewards(transitions, reward, OBSERVATION).select(*STORED))
+        rows.append(relabel_rewards(transitions, reward, VIEWS).select(*STORED))
     return torch.cat(rows)
 
 
@@ -237,10 +248,11 @@ def main(cfg: Config) -> dict:
     loss = ConRFTLoss(actor, critic, bc_weight=cfg.bc_weight, q_weight=cfg.q_weight, bc_loss=cfg.bc_loss,
                       bc_mask_key="from_demo" if cfg.bc_on_demos_only else None, gamma=cfg.gamma)
     updater = SoftUpdate(loss, tau=cfg.tau)
-    optimiser = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
+    optimiser = torch.optim.Adam(loss.parameters(), lr=cfg.lr, fused=True)
     reward = make_reward(cfg, generator, extra, seed=cfg.seed)
     demo_rows = demo_buffer_rows(demos, encoder, reward, cfg)
-    replay = DemoOnlineReplay(demo_capacity=len(demo_rows) + cfg.frames, online_capacity=cfg.frames,
+    # Capacities fixed by the config, not by --frames, so a run resumed with a larger budget loads its buffers.
+    replay = DemoOnlineReplay(demo_capacity=len(demo_rows) + cfg.online_capacity, online_capacity=cfg.online_capacity,
                               demo_fraction=cfg.demo_fraction, batch_size=cfg.batch_size)
     progress = {"frames": 0, "updates": 0, "episodes": 0, "takeovers": 0, "seconds": 0.0, "offline_done": False}
     checkpoint = Checkpoint(loss=loss, optimiser=optimiser, replay=replay, rng=GlobalRNGState())
@@ -295,7 +307,7 @@ def main(cfg: Config) -> dict:
     next_eval = (progress["frames"] // cfg.eval_every + 1) * cfg.eval_every
     next_checkpoint = (progress["frames"] // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     bar = tqdm(total=cfg.frames, initial=progress["frames"], desc=f"online ({cfg.reward} reward)")
-    episode_takeovers = 0
+    takeovers_before = progress["takeovers"]  # the intervener counts from zero in each invocation
     for batch in collector if remaining > 0 else []:
         batch = batch.reshape(-1)
         replay.extend(batch.select(*STORED))
@@ -305,13 +317,11 @@ def main(cfg: Config) -> dict:
         row = {"train/intervention_rate": batch["intervened"].float().mean().item(),
                "time/seconds": time.perf_counter() - started}
         if done.any():
-            ends = done.nonzero().squeeze(-1)
-            starts = torch.cat([torch.tensor([-1]), ends[:-1]]) + 1
-            row["train/episode_length"] = float(np.mean([(e - s + 1).item() for s, e in zip(starts, ends)]))
+            row["train/episode_length"] = batch["next", "step_count"][done].float().mean().item()
             row["train/success"] = batch["next", "is_success"][done].float().mean().item()
             progress["episodes"] += int(done.sum())
-        episode_takeovers = intervener.takeovers
-        row["train/takeovers_this_episode"] = episode_takeovers
+        progress["takeovers"] = takeovers_before + sum(intervener.reasons.values())
+        row["train/takeovers"] = progress["takeovers"]
         for _ in range(int(round(cfg.updates_per_frame * batch.numel()))):
             out = update()
         row.update({"train/loss_qvalue": out["loss_qvalue"].item(), "train/bc_loss": out["bc_loss"].item(),

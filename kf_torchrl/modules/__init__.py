@@ -1,6 +1,6 @@
 """TensorDict modules: the diffusion keyframe generator, the observation backbone, the consistency actor, the critic."""
 
-from .backbone import LatentBackbone, backbone_features
+from .backbone import GridPooling, LatentBackbone, backbone_features
 from .consistency_actor import ConsistencyActor, EDMConfig
 from .critic import EnsembleCritic, EnsembleLinear
 from .keyframe_generator import (
@@ -9,5 +9,5 @@ from .keyframe_generator import (
 )
 
 __all__ = ["ConsistencyActor", "EDMConfig", "EnsembleCritic", "EnsembleLinear", "GeneratorConfig",
-           "GeneratorHistory", "GeneratorTargets", "KeyframeGenerator", "LatentBackbone", "SentenceEmbedding",
+           "GeneratorHistory", "GeneratorTargets", "GridPooling", "KeyframeGenerator", "LatentBackbone", "SentenceEmbedding",
            "TaskEmbedding", "backbone_features", "load_generator", "save_generator", "train_generator"]

@@ -22,9 +22,8 @@ class LatentBackbone(TensorDictModuleBase):
     """Frozen-encoder latents of each view, projected small, with proprioception and a task vector.
 
     Each view's latent goes through its own ``Linear -> LayerNorm -> tanh`` bottleneck (as SERL/DrQ do after a
-    frozen image encoder). With ``grid`` and ``pool`` the latent, a flattened ``[C, g, g]`` code grid, is first
-    average-pooled over ``pool x pool`` cells: the VQ latents are 512-d per view, and the projection of those is
-    most of the learner's arithmetic, so a compact input is what keeps updates fast.
+    frozen image encoder). Feed it compact latents (``GridPooling`` of the VQ grid, through ``LatentEncoding``):
+    the projection of 512-d latents is most of the learner's arithmetic.
 
     Args:
         latent_keys: per-view latent keys written by ``LatentEncoding``.
@@ -32,9 +31,6 @@ class LatentBackbone(TensorDictModuleBase):
         proprio_key: the proprioception key (``None``: none).
         proprio_dim: its size.
         projection_dim: output size of each view's bottleneck.
-        grid: ``(channels, side)`` of the latent's code grid (``VQConfig.code_dim, VQConfig.grid_size``); needed
-            for ``pool > 1``.
-        pool: cells averaged on a side before the projection (1: none).
         task_vector: a fixed instruction embedding (e.g. ``TaskEmbedding`` or ``SentenceEmbedding`` of the task's
             instruction), appended to every feature vector; ``None`` for none.
         features_key: where the features are written.
@@ -48,25 +44,18 @@ class LatentBackbone(TensorDictModuleBase):
         ...                 [3])
         >>> backbone(td)["observation_features"].shape, backbone.feature_dim
         (torch.Size([3, 27]), 27)
-        >>> LatentBackbone(("front",), (16,), None, projection_dim=8, grid=(4, 2), pool=2).projections[0][0]
-        Linear(in_features=4, out_features=8, bias=True)
+
     """
 
     def __init__(self, latent_keys: Sequence[NestedKey] = ("image_latent", "wrist_image_latent"),
                  latent_dims: Sequence[int] = (512, 512), proprio_key: NestedKey | None = "proprio",
-                 proprio_dim: int = 7, projection_dim: int = 64, grid: tuple[int, int] | None = None, pool: int = 1,
-                 task_vector: torch.Tensor | None = None, features_key: NestedKey = "observation_features"):
+                 proprio_dim: int = 7, projection_dim: int = 64, task_vector: torch.Tensor | None = None,
+                 features_key: NestedKey = "observation_features"):
         super().__init__()
         if len(latent_keys) != len(latent_dims):
             raise ValueError(f"one size per latent key: got {len(latent_dims)} sizes for {list(latent_keys)}")
         if projection_dim < 1 or any(d < 1 for d in latent_dims) or (proprio_key is not None and proprio_dim < 1):
             raise ValueError("latent_dims, proprio_dim and projection_dim must be >= 1")
-        if pool > 1:
-            if grid is None or grid[1] % pool or any(dim != grid[0] * grid[1] ** 2 for dim in latent_dims):
-                raise ValueError(f"pool={pool} needs a grid (channels, side) with side divisible by pool and "
-                                 f"channels * side^2 equal to every latent dim; got grid={grid}, dims={latent_dims}")
-            latent_dims = [grid[0] * (grid[1] // pool) ** 2] * len(latent_dims)
-        self.grid, self.pool = grid, pool
         self.latent_keys = list(latent_keys)
         self.proprio_key = proprio_key
         self.in_keys = self.latent_keys + ([proprio_key] if proprio_key is not None else [])
@@ -81,23 +70,42 @@ class LatentBackbone(TensorDictModuleBase):
 
     def features(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The feature vector ``[*batch, feature_dim]`` of an observation, without writing it."""
-        parts = [project(self._pooled(tensordict.get(key)))
-                 for key, project in zip(self.latent_keys, self.projections)]
+        parts = [project(tensordict.get(key)) for key, project in zip(self.latent_keys, self.projections)]
         if self.proprio_key is not None:
             parts.append(tensordict.get(self.proprio_key).float())
         if self.task_vector.numel():
             parts.append(self.task_vector.expand(*parts[0].shape[:-1], -1))
         return torch.cat(parts, dim=-1)
 
-    def _pooled(self, latent: torch.Tensor) -> torch.Tensor:
-        if self.pool == 1:
-            return latent
-        channels, side = self.grid
-        cells = latent.reshape(-1, channels, side, side)
-        return nn.functional.avg_pool2d(cells, self.pool).reshape(*latent.shape[:-1], -1)
-
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict.set(self.out_keys[0], self.features(tensordict))
+
+
+class GridPooling(nn.Module):
+    """Average-pools flattened ``[C, g, g]`` code-grid latents over ``pool x pool`` cells, keeping the layout.
+
+    Run once per env step (wrapped in ``LatentEncoding``) so the replay stores the compact latents and the learner
+    never pools: 2 x 2 pooling takes the VQ encoder's 512-d latents to 128-d.
+
+    Examples:
+        >>> import torch
+        >>> pooling = GridPooling(channels=8, side=8, pool=2)
+        >>> pooling(torch.randn(3, 512)).shape, pooling.out_dim
+        (torch.Size([3, 128]), 128)
+    """
+
+    def __init__(self, channels: int, side: int, pool: int = 2):
+        super().__init__()
+        if min(channels, side, pool) < 1 or side % pool:
+            raise ValueError(f"need channels, side, pool >= 1 and side divisible by pool; got {channels}, {side}, "
+                             f"{pool}")
+        self.channels, self.side, self.pool = channels, side, pool
+        self.out_dim = channels * (side // pool) ** 2
+
+    def forward(self, *latents: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:
+        pooled = tuple(nn.functional.avg_pool2d(z.reshape(-1, self.channels, self.side, self.side), self.pool)
+                       .reshape(*z.shape[:-1], self.out_dim) for z in latents)
+        return pooled[0] if len(pooled) == 1 else pooled
 
 
 def backbone_features(backbone: TensorDictModuleBase, tensordict: TensorDictBase) -> torch.Tensor:

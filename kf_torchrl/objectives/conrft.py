@@ -160,10 +160,20 @@ class ConRFTLoss(LossModule):
         action, next_td = tensordict.get(keys.action), tensordict.get("next")
         batch = tensordict.batch_size
 
-        # Critic: Bellman target from the current actor and the min over two target critics.
-        with torch.no_grad():
-            with self.actor_network_params.to_module(actor):
+        # One swap of the actor's parameters for everything the actor does (swaps cost as much as a small layer).
+        with self.actor_network_params.to_module(actor):
+            with torch.no_grad():
                 next_action = actor.sample(actor.features(next_td), torch.randn_like(action))
+            features = actor.features(tensordict)
+            target_features = None
+            if self.bc_loss == "consistency":
+                with torch.no_grad(), self.target_actor_network_params.to_module(actor):
+                    target_features = actor.features(tensordict)
+            bc = self._bc_term(features, target_features, action)
+            policy_action = actor.sample(features, torch.randn_like(action))
+
+        # Critic: Bellman target from the current actor's next action and the min over two target critics.
+        with torch.no_grad():
             with self.target_qvalue_network_params.to_module(critic):
                 next_values = critic.values(critic.features(next_td), next_action)
             pair = torch.randperm(self.num_critics)[:2]
@@ -175,15 +185,7 @@ class ConRFTLoss(LossModule):
             values = critic.values(critic_features, action)
         loss_qvalue = ((values - target_value.unsqueeze(-1)) ** 2).sum(-1).mean()
 
-        # Actor: BC term and Q term through the detached critic.
-        with self.actor_network_params.to_module(actor):
-            features = actor.features(tensordict)
-            target_features = None
-            if self.bc_loss == "consistency":
-                with torch.no_grad(), self.target_actor_network_params.to_module(actor):
-                    target_features = actor.features(tensordict)
-            bc = self._bc_term(features, target_features, action)
-            policy_action = actor.sample(features, torch.randn_like(action))
+        # Actor's Q term through the critic with detached parameters: it cannot move the critic.
         with self.qvalue_network_params.detach().to_module(critic):
             q_policy = critic.values(critic_features.detach(), policy_action).mean(-1)
         if self.bc_mask_key is not None:

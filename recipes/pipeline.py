@@ -1,0 +1,81 @@
+"""The whole method on one lab task: demos -> VQ encoder -> keyframes -> generator -> HIL-ConRFT -> evaluation.
+
+Each stage is one of the other recipes, called with this run's paths, and is skipped when its output is already on
+disk (so an interrupted run picks up where it stopped; ``train_online`` resumes from its checkpoint):
+
+1. ``collect_demos``: non-expert scripted demos (imperfect, like a human's);
+2. ``train_encoder``: the VQ encoder on their front and wrist frames;
+3. ``train_generator``: anchor-centric keyframe sequences of every demo, the flow-matching generator trained on
+   them and evaluated on held-out demos;
+4. ``train_online``: the keyframe reward with generated targets, the consistency actor trained online with the
+   scripted intervener, evaluated in deterministic mode; prints the success rate and where the figures are.
+
+Run (the README's main command): ``.venv/bin/python recipes/pipeline.py`` (petri dish de-lidding, about 25 minutes
+on a 2-core CPU); ``--task``, ``--demos``, ``--encoder-steps``, ``--generator-steps``, ``--online.frames`` size it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import collect_demos
+import kf_lab
+import train_encoder
+import train_generator
+import train_online
+import tyro
+
+
+@dataclass
+class Config:
+    """The whole pipeline on one task."""
+
+    task: str = "petri_dish_delidding"
+    """lab task"""
+    demos: int = 20
+    """non-expert demos"""
+    image_size: int = 256
+    wrist_image_size: int = 128
+    encoder_steps: int = 600
+    generator_steps: int = 1000
+    holdout_demos: int = 5
+    """held-out demos for the generator's evaluation"""
+    online: train_online.Config = field(default_factory=lambda: train_online.Config(final_eval_episodes=50))
+    """online training (its task and paths are set from this run)"""
+    output_dir: Path | None = None
+    """default outputs/pipeline/<task>"""
+
+    def __post_init__(self):
+        if self.task not in kf_lab.TASK_NAMES:
+            raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
+        if min(self.demos, self.encoder_steps, self.generator_steps, self.holdout_demos) < 1:
+            raise ValueError("demos, encoder_steps, generator_steps and holdout_demos must be >= 1")
+        self.output_dir = self.output_dir or Path("outputs/pipeline") / self.task
+
+
+def main(cfg: Config) -> dict:
+    run = cfg.output_dir
+    demos, encoder, generator = run / "demos", run / "encoder" / "encoder.pt", run / "generator" / "generator.pt"
+    if not (demos / "manifest.json").exists():
+        collect_demos.main(collect_demos.Config(task=cfg.task, demos=cfg.demos, output=demos,
+                                                image_size=cfg.image_size, wrist_image_size=cfg.wrist_image_size))
+    if not encoder.exists():
+        train_encoder.main(train_encoder.Config(task=cfg.task, demos_path=demos, output_dir=encoder.parent,
+                                                steps=cfg.encoder_steps))
+    if not generator.exists():
+        train_generator.main(train_generator.Config(task=cfg.task, demos_path=demos, encoder_path=encoder,
+                                                    steps=cfg.generator_steps, holdout_demos=cfg.holdout_demos,
+                                                    output_dir=generator.parent))
+    online = dataclasses.replace(cfg.online, task=cfg.task, run_dir=run, output_dir=run / "online", resume=True)
+    summary = train_online.main(online)
+    print(f"\n{cfg.task}: success rate {summary['final_success_rate']:.2f} over {summary['final_eval_episodes']} "
+          f"held-out episodes after {summary['frames']} online env steps ({summary['minutes']:.1f} min online).\n"
+          f"Pictures: {encoder.parent / 'reconstructions.png'} (encoder), {online.output_dir / 'curves.png'} "
+          f"(learning curves); tables in {generator.parent / 'evaluation.md'} and {online.output_dir / 'summary.md'}")
+    return summary
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))

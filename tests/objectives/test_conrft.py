@@ -1,0 +1,345 @@
+"""ConRFTLoss: the Bellman target (min over two target critics), where the actor's and the critic's gradients go,
+Q normalisation, the BC mask, configurable keys, target updates, and what each BC loss does to bimodal demos."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import SoftUpdate
+
+from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
+from kf_torchrl.objectives import ConRFTLoss
+
+# target parameters are read without an updater in most tests here; TorchRL warns about that every time
+pytestmark = pytest.mark.filterwarnings("ignore:No target network updater")
+
+LATENT, ACTION, BATCH = 8, 2, 8
+# The critic's body for hidden=(16,) is [EnsembleLinear, LayerNorm, ReLU, EnsembleLinear]: its output layer's
+# parameters are these leaves of the (target_)qvalue_network_params TensorDictParams (see `.keys(True, True)`).
+OUTPUT_WEIGHT, OUTPUT_BIAS = ("body", "3", "weight"), ("body", "3", "bias")
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """These networks are tiny: on a busy CPU a second intra-op thread makes every call ~20x slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def backbone():
+    return LatentBackbone(("z",), (LATENT,), None, projection_dim=4)
+
+
+def make_loss(num_critics=2, seed=0, **kwargs):
+    torch.manual_seed(seed)
+    actor = ConsistencyActor(backbone(), ACTION, hidden=(16,))
+    critic = EnsembleCritic(backbone(), ACTION, num_critics=num_critics, hidden=(16,))
+    return ConRFTLoss(actor, critic, **kwargs)
+
+
+def make_batch(batch=BATCH, seed=0, terminated=(), truncated=()):
+    generator = torch.Generator().manual_seed(seed)
+    term = torch.zeros(batch, 1, dtype=torch.bool)
+    term[list(terminated)] = True
+    done = term.clone()
+    done[list(truncated)] = True
+    return TensorDict({
+        "z": torch.randn(batch, LATENT, generator=generator),
+        "action": torch.rand(batch, ACTION, generator=generator) * 2 - 1,
+        "next": {"z": torch.randn(batch, LATENT, generator=generator),
+                 "reward": torch.randn(batch, 1, generator=generator), "done": done, "terminated": term}}, [batch])
+
+
+def set_constant_output(params, values):
+    """Makes every member ``e`` of the critic these parameters belong to output ``values[e]`` for any input."""
+    assert OUTPUT_WEIGHT in params.keys(True, True)
+    with torch.no_grad():
+        params.get(OUTPUT_WEIGHT).zero_()
+        params.get(OUTPUT_BIAS).copy_(torch.tensor(values, dtype=torch.float32).reshape(-1, 1, 1))
+
+
+def trainable(params):
+    return [p for p in params.values(True, True) if isinstance(p, nn.Parameter)]
+
+
+def grad_norm(params):
+    return sum(p.grad.abs().sum().item() for p in trainable(params) if p.grad is not None)
+
+
+def no_grads(params):
+    return all(p.grad is None or not p.grad.any() for p in trainable(params))
+
+
+# ---------------------------------------------------------------------------------------------- Bellman target
+
+
+def test_target_is_the_min_over_two_target_critics():
+    gamma = 0.9
+    loss = make_loss(num_critics=2, gamma=gamma)
+    set_constant_output(loss.target_qvalue_network_params, [1.0, 3.0])
+    set_constant_output(loss.qvalue_network_params, [50.0, 60.0])  # the online critic must not enter the target
+    batch = make_batch(terminated=(1, 5), truncated=(2,))  # row 2 is truncated, not terminated: it bootstraps
+    out = loss(batch)
+    reward, terminated = batch["next", "reward"].squeeze(-1), batch["next", "terminated"].squeeze(-1).float()
+    target = reward + gamma * (1 - terminated) * 1.0
+    torch.testing.assert_close(out["target_value"], target.mean(), rtol=1e-6, atol=1e-6)
+    # terminated rows do not bootstrap, so their target is the reward alone; so is the per-row TD error
+    torch.testing.assert_close(batch["td_error"], 60.0 - target)
+    torch.testing.assert_close(out["loss_qvalue"], ((50.0 - target) ** 2 + (60.0 - target) ** 2).mean())
+    torch.testing.assert_close(out["pred_value"], torch.tensor(55.0))
+
+
+def test_with_three_critics_the_target_is_the_min_of_a_random_pair():
+    loss = make_loss(num_critics=3, gamma=1.0)
+    set_constant_output(loss.target_qvalue_network_params, [1.0, 2.0, 3.0])
+    batch = make_batch()
+    batch["next", "reward"].zero_()
+    torch.manual_seed(0)
+    targets = [round(loss(batch.clone())["target_value"].item(), 5) for _ in range(30)]
+    # pairs {0,1} and {0,2} give 1, pair {1,2} gives 2; the max member (3) is never the target
+    assert set(targets) == {1.0, 2.0}
+    assert 2 <= targets.count(2.0) <= 20  # the pair {1,2} is drawn about a third of the time
+
+
+# ---------------------------------------------------------------------------------------------- gradients
+
+
+@pytest.mark.parametrize("bc_loss", ["reconstruction", "consistency"])
+@pytest.mark.parametrize("term", ["q", "bc"])
+def test_actor_gradients_flow_through_each_term_and_never_into_the_critic(bc_loss, term):
+    weights = {"bc_weight": 0.0, "q_weight": 1.0} if term == "q" else {"bc_weight": 1.0, "q_weight": 0.0}
+    loss = make_loss(bc_loss=bc_loss, **weights)
+    out = loss(make_batch())
+    out["loss_actor"].backward()
+    assert grad_norm(loss.actor_network_params) > 0
+    head = loss.actor_network_params.get(("head", "0", "weight"))
+    assert head.grad.abs().sum() > 0
+    assert no_grads(loss.qvalue_network_params)
+
+
+@pytest.mark.parametrize("bc_loss", ["reconstruction", "consistency"])
+def test_critic_loss_gives_no_gradient_to_the_actor(bc_loss):
+    loss = make_loss(bc_loss=bc_loss)
+    loss(make_batch())["loss_qvalue"].backward()
+    assert grad_norm(loss.qvalue_network_params) > 0
+    assert no_grads(loss.actor_network_params)
+
+
+def test_q_term_moves_the_actor_uphill_on_a_fixed_critic():
+    loss = make_loss(bc_weight=0.0, q_weight=1.0)
+    optimiser = torch.optim.Adam(trainable(loss.actor_network_params), lr=1e-2)
+    batch = make_batch(batch=32)
+    torch.manual_seed(1)
+    history = []
+    for _ in range(30):
+        out = loss(batch.clone())
+        optimiser.zero_grad()
+        out["loss_actor"].backward()
+        optimiser.step()
+        history.append(out["q_policy"].item())
+    assert sum(history[-5:]) / 5 > sum(history[:5]) / 5
+
+
+# ---------------------------------------------------------------------------------------------- Q normalisation
+
+
+def test_q_scale_is_the_inverse_mean_absolute_q():
+    loss = make_loss(q_weight=1.0)
+    set_constant_output(loss.qvalue_network_params, [-2.0, -6.0])  # Q(s, pi(s)) = -4 for every row
+    out = loss(make_batch())
+    assert out["q_scale"].item() == pytest.approx(0.25)
+    assert not out["q_scale"].requires_grad
+    # with the network's own weights and all-positive values, mean |Q| is the reported mean Q
+    loss = make_loss(q_weight=1.0)
+    with torch.no_grad():
+        loss.qvalue_network_params.get(OUTPUT_BIAS).fill_(10.0)
+    out = loss(make_batch())
+    assert 5 < out["q_policy"].item() < 15
+    assert out["q_scale"].item() == pytest.approx(1 / out["q_policy"].item(), rel=1e-5)
+
+
+def test_without_normalize_q_the_scale_is_one():
+    loss = make_loss(normalize_q=False)
+    set_constant_output(loss.qvalue_network_params, [-2.0, -6.0])
+    assert loss(make_batch())["q_scale"].item() == 1.0
+
+
+def test_q_term_is_scaled_by_q_scale_in_the_actor_loss():
+    for normalize_q, expected in ((True, -1.0), (False, -4.0)):
+        loss = make_loss(bc_weight=0.0, q_weight=1.0, normalize_q=normalize_q)
+        set_constant_output(loss.qvalue_network_params, [4.0, 4.0])
+        assert loss(make_batch())["loss_actor"].item() == pytest.approx(expected)
+
+
+# ---------------------------------------------------------------------------------------------- BC mask
+
+
+@pytest.mark.parametrize("bc_loss", ["reconstruction", "consistency"])
+def test_bc_term_only_sees_the_masked_rows(bc_loss):
+    loss = make_loss(bc_loss=bc_loss, bc_mask_key="from_demo")
+    batch = make_batch()
+    demo = torch.zeros(BATCH, 1, dtype=torch.bool)
+    demo[[1, 4]] = True
+    batch["from_demo"] = demo
+
+    def bc_loss_of(td):
+        torch.manual_seed(7)
+        return loss(td)["bc_loss"].item()
+
+    reference = bc_loss_of(batch.clone())
+    other_rows = batch.clone()
+    other_rows["action"][~demo.squeeze(-1)] = torch.rand(BATCH - 2, ACTION) * 2 - 1
+    assert bc_loss_of(other_rows) == reference
+    demo_rows = batch.clone()
+    demo_rows["action"][demo.squeeze(-1)] = torch.rand(2, ACTION) * 2 - 1
+    assert bc_loss_of(demo_rows) != reference
+    none = batch.clone().set("from_demo", torch.zeros(BATCH, 1, dtype=torch.bool))
+    assert bc_loss_of(none) == 0.0
+
+
+# ---------------------------------------------------------------------------------------------- keys, targets
+
+
+def test_set_keys_renames_the_action():
+    loss = make_loss()
+    batch = make_batch()
+    torch.manual_seed(3)
+    reference = loss(batch.clone())
+    loss.set_keys(action="act", priority="priority")
+    assert "act" in loss.in_keys and "action" not in loss.in_keys
+    renamed = batch.clone().rename_key_("action", "act")
+    torch.manual_seed(3)
+    out = loss(renamed)
+    for key in ("loss_actor", "loss_qvalue", "bc_loss", "target_value"):
+        torch.testing.assert_close(out[key], reference[key])
+    assert renamed["priority"].shape == (BATCH,)
+    with pytest.raises((KeyError, TypeError)):  # tensordict's get returns None for a missing key
+        loss(batch.clone())  # the old key is no longer read
+
+
+def test_soft_update_moves_the_targets_toward_the_online_parameters():
+    loss = make_loss(bc_loss="consistency")
+    updater = SoftUpdate(loss, tau=0.5)
+    optimiser = torch.optim.Adam(loss.parameters(), lr=0.05)
+    names = ("actor_network_params", "qvalue_network_params")
+    before = {name: getattr(loss, "target_" + name).detach().clone() for name in names}
+    out = loss(make_batch())
+    optimiser.zero_grad()
+    (out["loss_actor"] + out["loss_qvalue"]).backward()
+    optimiser.step()
+    for name in names:  # the optimiser step moves only the online parameters
+        assert (getattr(loss, "target_" + name) == before[name]).all()
+        assert not (getattr(loss, name).detach() == before[name]).all()
+    updater.step()
+    for name in names:
+        online, target = getattr(loss, name).detach(), getattr(loss, "target_" + name)
+        for key, value in before[name].items(True, True):
+            torch.testing.assert_close(target.get(key), value + 0.5 * (online.get(key) - value))
+
+
+def test_the_loss_leaves_the_online_actor_in_place():
+    # after an update the target actor differs from the online one; the consistency loss evaluates both, and
+    # the actor module must hold the online parameters afterwards
+    loss = make_loss(bc_loss="consistency")
+    updater = SoftUpdate(loss, tau=0.5)
+    optimiser = torch.optim.Adam(loss.parameters(), lr=0.05)
+    out = loss(make_batch())
+    (out["loss_actor"] + out["loss_qvalue"]).backward()
+    optimiser.step()
+    updater.step()
+    actor, td = loss.actor_network, make_batch(seed=1).select("z")
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        before = actor(td.clone())["action"]
+        loss(make_batch())
+        after = actor(td.clone())["action"]
+        with loss.target_actor_network_params.to_module(actor):
+            with_target = actor(td.clone())["action"]
+    assert torch.equal(before, after)
+    assert not torch.allclose(after, with_target)
+
+
+@pytest.mark.parametrize("bc_loss", ["reconstruction", "consistency"])
+def test_the_loss_runs_on_the_device_of_its_modules(bc_loss):
+    # the meta device stands in for a GPU here: a tensor made on the CPU inside the loss or the actor fails
+    loss = make_loss(bc_loss=bc_loss).to("meta")
+    out = loss(make_batch().to("meta"))
+    assert out["loss_actor"].device.type == "meta" and out["loss_qvalue"].device.type == "meta"
+
+
+# ---------------------------------------------------------------------------------------------- bimodal demos
+
+
+def train_on_bimodal_demos(bc_loss, steps=400, seed=0):
+    """BC only on a constant observation whose demo actions are +0.8 or -0.8; returns 200 one-step samples."""
+    torch.manual_seed(seed)
+    one_dim = lambda: LatentBackbone(("obs",), (1,), None, projection_dim=8)
+    actor = ConsistencyActor(one_dim(), 1, hidden=(64, 64), exploration_sigma=0.0)
+    loss = ConRFTLoss(actor, EnsembleCritic(one_dim(), 1, hidden=(8,)), bc_weight=1.0, q_weight=0.0,
+                      bc_loss=bc_loss)
+    updater = SoftUpdate(loss, tau=0.05)  # the EMA target of consistency training (mu = 0.95)
+    optimiser = torch.optim.Adam(trainable(loss.actor_network_params), lr=1e-3)
+    batch = 128
+    demos = torch.full((batch, 1), 0.8)
+    demos[batch // 2:] = -0.8
+    td = TensorDict({"obs": torch.ones(batch, 1), "action": demos, "next": {
+        "obs": torch.ones(batch, 1), "reward": torch.zeros(batch, 1),
+        "done": torch.zeros(batch, 1, dtype=torch.bool), "terminated": torch.zeros(batch, 1, dtype=torch.bool)}},
+        [batch])
+    for _ in range(steps):
+        out = loss(td)
+        optimiser.zero_grad()
+        out["loss_actor"].backward()
+        optimiser.step()
+        updater.step()
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        return actor(TensorDict({"obs": torch.ones(200, 1)}, [200]))["action"].squeeze(-1)
+
+
+@pytest.mark.slow
+def test_bimodal_demos_reconstruction_collapses_consistency_spreads_over_both_modes():
+    reconstruction = train_on_bimodal_demos("reconstruction")
+    consistency = train_on_bimodal_demos("consistency")
+    for name, samples in (("reconstruction", reconstruction), ("consistency", consistency)):
+        print(f"{name}: |a| > 0.4 in {(samples.abs() > 0.4).float().mean():.3f}, a > 0.4 in "
+              f"{(samples > 0.4).float().mean():.3f}, a < -0.4 in {(samples < -0.4).float().mean():.3f}, "
+              f"std {samples.std():.3f}")
+    # the reconstruction loss regresses to the mean of the demos (0): nearly every sample is near 0
+    assert (reconstruction.abs() > 0.4).float().mean() < 0.05
+    assert (reconstruction.abs() < 0.2).float().mean() > 0.9
+    # the consistency loss puts a good share of the samples out toward both modes (at this small budget the
+    # distribution is broad rather than two sharp peaks: about 40 % of |a| > 0.4 after 400 steps, 60 % after 1000)
+    assert (consistency.abs() > 0.4).float().mean() > 0.25
+    assert (consistency > 0.4).float().mean() > 0.1 and (consistency < -0.4).float().mean() > 0.1
+    assert consistency.std() > 3 * reconstruction.std()
+
+
+# ---------------------------------------------------------------------------------------------- bad arguments
+
+
+@pytest.mark.parametrize("kwargs", [
+    {"bc_loss": "l2"},
+    {"bc_weight": -0.1},
+    {"q_weight": -1.0},
+    {"bc_weight": 0.0, "q_weight": 0.0},
+    {"gamma": 1.5},
+    {"gamma": -0.1},
+])
+def test_rejects_bad_hyperparameters(kwargs):
+    with pytest.raises(ValueError):
+        make_loss(**kwargs)
+
+
+def test_rejects_wrong_network_types():
+    actor = ConsistencyActor(backbone(), ACTION, hidden=(16,))
+    critic = EnsembleCritic(backbone(), ACTION, hidden=(16,))
+    plain = TensorDictModule(nn.Linear(LATENT, ACTION), ["z"], ["action"])
+    with pytest.raises(TypeError):
+        ConRFTLoss(critic, actor)
+    with pytest.raises(TypeError):
+        ConRFTLoss(plain, critic)
+    with pytest.raises(TypeError):
+        ConRFTLoss(actor, plain)

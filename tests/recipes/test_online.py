@@ -1,0 +1,111 @@
+"""The online recipe and the whole pipeline at toy sizes; checkpoints restore the learner exactly."""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.checkpoint import Checkpoint, GlobalRNGState
+from torchrl.objectives import SoftUpdate
+
+from kf_torchrl.data import DemoOnlineReplay
+from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
+from kf_torchrl.objectives import ConRFTLoss
+
+RECIPES = Path(__file__).resolve().parents[2] / "recipes"
+
+
+def recipe(name):
+    spec = importlib.util.spec_from_file_location(name, RECIPES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def learner(seed):
+    torch.manual_seed(seed)
+    backbone = lambda: LatentBackbone(("z",), (6,), None, projection_dim=4)  # noqa: E731
+    loss = ConRFTLoss(ConsistencyActor(backbone(), 2, hidden=(16,)), EnsembleCritic(backbone(), 2, hidden=(16,)))
+    optimiser = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    replay = DemoOnlineReplay(demo_capacity=64, online_capacity=32, batch_size=16)
+    return loss, optimiser, replay, SoftUpdate(loss, tau=0.1)
+
+
+def transitions(n, intervened):
+    return TensorDict({"z": torch.randn(n, 6), "action": torch.rand(n, 2) * 2 - 1,
+                       "intervened": torch.full((n, 1), intervened), "next": {
+                           "z": torch.randn(n, 6), "reward": torch.randn(n, 1),
+                           "done": torch.zeros(n, 1, dtype=torch.bool),
+                           "terminated": torch.zeros(n, 1, dtype=torch.bool)}}, [n])
+
+
+def step(loss, optimiser, replay, updater):
+    out = loss(replay.sample())
+    optimiser.zero_grad()
+    (out["loss_actor"] + out["loss_qvalue"]).backward()
+    optimiser.step()
+    updater.step()
+
+
+def test_checkpoint_restores_networks_optimiser_buffers_and_rng_so_training_continues_identically(tmp_path):
+    loss, optimiser, replay, updater = learner(0)
+    replay.add_demos(transitions(20, True))
+    replay.extend(transitions(40, False))  # overflows the online buffer: the FIFO cursor must be restored too
+    for _ in range(3):
+        step(loss, optimiser, replay, updater)
+    Checkpoint(loss=loss, optimiser=optimiser, replay=replay, rng=GlobalRNGState()).save(tmp_path / "ckpt")
+
+    restored = learner(1)  # different initial weights: everything must come from the checkpoint
+    Checkpoint(loss=restored[0], optimiser=restored[1], replay=restored[2], rng=GlobalRNGState()).load(
+        tmp_path / "ckpt")
+    assert (restored[2].num_demo, restored[2].num_online) == (replay.num_demo, replay.num_online) == (20, 32)
+    original_state = {k: v.clone() for k, v in loss.state_dict().items()}
+    for k, v in restored[0].state_dict().items():
+        torch.testing.assert_close(v, original_state[k], rtol=0, atol=0)
+
+    more = transitions(5, False)
+    torch.manual_seed(7)
+    replay.extend(more)
+    step(loss, optimiser, replay, updater)
+    torch.manual_seed(7)
+    restored[2].extend(more)
+    step(*restored)
+    for (k, a), b in zip(loss.state_dict().items(), restored[0].state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=f"{k} differs after one more update")
+
+
+@pytest.mark.slow
+def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, monkeypatch):
+    """Demos -> encoder -> generator -> online HIL-ConRFT -> evaluation, at toy sizes, then a resumed run."""
+    monkeypatch.syspath_prepend(str(RECIPES))  # the recipes import each other as scripts do
+    pipeline, online = recipe("pipeline"), recipe("train_online")
+    small = dict(frames=200, frames_per_batch=50, offline_updates=5, batch_size=32, hidden=(32, 32), eval_every=100,
+                 eval_episodes=1, final_eval_episodes=1, checkpoint_every=100, wandb=False, threads=1)
+    summary = pipeline.main(pipeline.Config(
+        demos=2, image_size=48, wrist_image_size=32, encoder_steps=20, generator_steps=10, holdout_demos=1,
+        online=online.Config(**small), output_dir=tmp_path / "run"))
+    assert summary["frames"] == 200 and 0.0 <= summary["final_success_rate"] <= 1.0
+    out = tmp_path / "run" / "online"
+    assert (out / "curves.png").stat().st_size > 0
+    assert (out / "summary.md").read_text().startswith("| task |")
+    history = json.loads((out / "history.json").read_text())
+    assert any("eval/success_rate" in row for row in history)
+    rates = [row["train/intervention_rate"] for row in history if "train/intervention_rate" in row]
+    assert rates and all(0.0 <= r <= 1.0 for r in rates)
+
+    # A second invocation with a larger budget resumes: it continues from 200 steps and stores every new step.
+    resumed = online.main(online.Config(**{**small, "frames": 300}, run_dir=tmp_path / "run", output_dir=out,
+                                         resume=True))
+    assert resumed["frames"] == 300
+    replay = DemoOnlineReplay(demo_capacity=1, online_capacity=1)
+    progress = json.loads((out / "progress.json").read_text())
+    assert progress["frames"] == 300
+    components = Checkpoint(replay=replay)
+    with pytest.raises(Exception, match="capacity"):  # capacities are checked before anything is replaced
+        components.load(out / "checkpoint", components=["replay"])
+    meta = json.loads(next((out / "checkpoint").rglob("demo_online_replay.json")).read_text())
+    assert meta["counts"]["online"] == 300
