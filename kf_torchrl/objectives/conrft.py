@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import dispatch
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives import LossModule, ValueEstimators
 from torchrl.objectives.utils import dispatch_value_estimator
 
@@ -136,7 +136,7 @@ class ConRFTLoss(LossModule):
             keys = {self.tensor_keys.action, *observation, *(("next", k) for k in observation),
                     *(("next", k) for k in (self.tensor_keys.reward, self.tensor_keys.done,
                                             self.tensor_keys.terminated))}
-            self._in_keys = sorted(keys, key=str)
+            self._in_keys = sorted({unravel_key(key) for key in keys}, key=str)
         return self._in_keys
 
     def _bc_term(self, features: torch.Tensor, target_features: torch.Tensor | None, action: torch.Tensor):
