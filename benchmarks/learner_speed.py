@@ -3,9 +3,9 @@
 Both learners use the default networks of the online recipe (``LatentBackbone`` over the two views' VQ latents,
 8 x 8 x 8 grids pooled 2 x 2 to 128-d as the recipe stores them, proprioception and a 64-d task vector; 256-256
 heads; two critics) on the same random batches, one fused Adam step over actor and critic per update, and soft
-target updates. SAC's actor is the same backbone and
-head with a TanhNormal output; its critic is one member of the same width, which ``SACLoss`` turns into an ensemble
-of two with ``torch.vmap``. Goal: ConRFT at least 200 updates/s, and no slower than SAC.
+target updates. SAC's actor is the same backbone and head with a TanhNormal output (``make_gaussian_actor``); its
+critic is one member of the same width, which ``SACLoss`` turns into an ensemble of two with ``torch.vmap`` (the
+recipe's ``--loss sac``). Goal: ConRFT at least 200 updates/s, and no slower than SAC.
 
 Run: ``.venv/bin/python benchmarks/learner_speed.py [--updates 300] [--threads 2]``
 """
@@ -18,12 +18,9 @@ from dataclasses import dataclass
 import torch
 import tyro
 from tensordict import TensorDict
-from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
-from torch import nn
-from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.objectives import SACLoss, SoftUpdate
 
-from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
+from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone, make_gaussian_actor
 from kf_torchrl.objectives import ConRFTLoss
 
 PROPRIO, TASK, ACTION = 7, 64, 7
@@ -68,31 +65,9 @@ def conrft_learner(cfg: Config):
 
 
 def sac_learner(cfg: Config):
-    class Head(nn.Module):  # the same backbone and widths as ConsistencyActor's head, with a Gaussian output
-        def __init__(self, out: int, with_action: bool):
-            super().__init__()
-            self.backbone, self.with_action = backbone(cfg), with_action
-            widths = (self.backbone.feature_dim + (ACTION if with_action else 0), *cfg.hidden)
-            layers = []
-            for width_in, width_out in zip(widths[:-1], widths[1:]):
-                layers += [nn.Linear(width_in, width_out), nn.LayerNorm(width_out) if with_action else nn.Identity(),
-                           nn.ReLU()]
-            self.mlp = nn.Sequential(*layers, nn.Linear(widths[-1], out))
-
-        def forward(self, front, wrist, proprio, action=None):
-            td = TensorDict({"image_latent": front, "wrist_image_latent": wrist, "proprio": proprio},
-                            front.shape[:-1])
-            features = self.backbone.features(td)
-            return self.mlp(torch.cat([features, action], -1) if self.with_action else features)
-
-    keys = ["image_latent", "wrist_image_latent", "proprio"]
-    policy = TensorDictSequential(
-        TensorDictModule(Head(2 * ACTION, False), keys, ["params"]),
-        TensorDictModule(NormalParamExtractor(), ["params"], ["loc", "scale"]))
-    actor = ProbabilisticActor(policy, in_keys=["loc", "scale"], distribution_class=TanhNormal,
-                               distribution_kwargs={"low": -1.0, "high": 1.0})
-    critic = TensorDictModule(Head(1, True), [*keys, "action"], ["state_action_value"])
-    loss = SACLoss(actor, critic, num_qvalue_nets=2, target_entropy=-float(ACTION))
+    critic = EnsembleCritic(backbone(cfg), ACTION, num_critics=1, hidden=cfg.hidden)  # SACLoss makes two copies
+    loss = SACLoss(make_gaussian_actor(backbone(cfg), ACTION, hidden=cfg.hidden), critic, num_qvalue_nets=2,
+                   target_entropy=-float(ACTION))
     loss.make_value_estimator(gamma=0.97)
     return loss, ("loss_actor", "loss_qvalue", "loss_alpha")
 

@@ -33,7 +33,7 @@ from torchrl.data import Unbounded
 from torchrl.envs import Compose, GymEnv, InitTracker, StepCounter, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.objectives import SoftUpdate
+from torchrl.objectives import SACLoss, SoftUpdate
 from torchrl.record.loggers import CSVLogger, WandbLogger
 from tqdm import tqdm
 
@@ -42,6 +42,7 @@ from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.hil import InterventionConfig, InterventionPolicy, ScriptedIntervener
 from kf_torchrl.modules import (
     ConsistencyActor, EDMConfig, EnsembleCritic, GeneratorTargets, GridPooling, LatentBackbone, load_generator,
+    make_gaussian_actor,
 )
 from kf_torchrl.objectives import BC_LOSSES, ConRFTLoss
 from kf_torchrl.record import markdown_table, save_results
@@ -67,6 +68,8 @@ class Config:
     """where pipeline.py put the demos, encoder and generator (default outputs/pipeline/<task>)"""
     reward: str = "keyframe"
     """keyframe (KeyframeProgressReward with generated targets) or sparse (-0.05 per step, +10 on success)"""
+    loss: str = "conrft"
+    """conrft (consistency actor, ConRFTLoss) or sac (TanhNormal actor, TorchRL's SACLoss: HIL-SERL's learner)"""
     bc_loss: str = "reconstruction"
     """ConRFT BC term: reconstruction (the released code's) or consistency (true consistency training)"""
     frames: int = 6_000
@@ -89,6 +92,8 @@ class Config:
     """soft target update rate"""
     bc_weight: float = 0.5
     q_weight: float = 1.0
+    sample_bc: bool = True
+    """BC also on the one-step sample the policy acts with (ConRFTLoss.sample_bc): keeps fine-tuning stable"""
     bc_on_demos_only: bool = True
     """apply the BC term to demo-buffer rows only (else to every row, as the released code does)"""
     exploration_sigma: float = 0.1
@@ -122,6 +127,8 @@ class Config:
             raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
         if self.reward not in ("keyframe", "sparse"):
             raise ValueError(f"reward must be 'keyframe' or 'sparse', got {self.reward!r}")
+        if self.loss not in ("conrft", "sac"):
+            raise ValueError(f"loss must be 'conrft' or 'sac', got {self.loss!r}")
         if self.bc_loss not in BC_LOSSES:
             raise ValueError(f"bc_loss must be one of {BC_LOSSES}, got {self.bc_loss!r}")
         if min(self.frames, self.frames_per_batch, self.batch_size, self.eval_every, self.eval_episodes,
@@ -157,17 +164,28 @@ def make_env(cfg: Config, encoder: LatentEncoder, reward, sizes: tuple[int, int]
         LatentEncoding(pooling, latent_dims=(pooling.module.out_dim,) * 2), reward))
 
 
-def make_networks(cfg: Config, encoder: LatentEncoder, task_vector: torch.Tensor):
+def make_learner(cfg: Config, encoder: LatentEncoder, task_vector: torch.Tensor):
+    """The actor and its loss (``ConRFTLoss`` or TorchRL's ``SACLoss``) on the same backbone and widths."""
     dim = make_pooling(cfg, encoder).module.out_dim
 
     def backbone():
         return LatentBackbone(POOLED, (dim, dim), "proprio", kf_lab.conventions.STATE_DIM, task_vector=task_vector)
 
     action_dim = kf_lab.conventions.ACTION_DIM
+    if cfg.loss == "sac":
+        actor = make_gaussian_actor(backbone(), action_dim, hidden=cfg.hidden)
+        # One member: SACLoss makes its own ensemble of num_qvalue_nets copies.
+        loss = SACLoss(actor, EnsembleCritic(backbone(), action_dim, num_critics=1, hidden=cfg.hidden),
+                       num_qvalue_nets=2, target_entropy=-float(action_dim))
+        loss.make_value_estimator(gamma=cfg.gamma)
+        return actor, loss
     actor = ConsistencyActor(backbone(), action_dim, hidden=cfg.hidden, edm=EDMConfig(),
                              exploration_sigma=cfg.exploration_sigma)
     critic = EnsembleCritic(backbone(), action_dim, num_critics=2, hidden=cfg.hidden)
-    return actor, critic
+    loss = ConRFTLoss(actor, critic, bc_weight=cfg.bc_weight, q_weight=cfg.q_weight, bc_loss=cfg.bc_loss,
+                      bc_mask_key="from_demo" if cfg.bc_on_demos_only else None, gamma=cfg.gamma,
+                      sample_bc=cfg.sample_bc)
+    return actor, loss
 
 
 def demo_buffer_rows(demos, encoder: LatentEncoder, reward, cfg: Config) -> TensorDict:
@@ -244,9 +262,7 @@ def main(cfg: Config) -> dict:
         task_vector = generator.instruction_encoder([extra["instruction"]])[0]
 
     # -- networks, loss, optimiser, replay
-    actor, critic = make_networks(cfg, encoder, task_vector)
-    loss = ConRFTLoss(actor, critic, bc_weight=cfg.bc_weight, q_weight=cfg.q_weight, bc_loss=cfg.bc_loss,
-                      bc_mask_key="from_demo" if cfg.bc_on_demos_only else None, gamma=cfg.gamma)
+    actor, loss = make_learner(cfg, encoder, task_vector)
     updater = SoftUpdate(loss, tau=cfg.tau)
     optimiser = torch.optim.Adam(loss.parameters(), lr=cfg.lr, fused=True)
     reward = make_reward(cfg, generator, extra, seed=cfg.seed)
@@ -266,25 +282,28 @@ def main(cfg: Config) -> dict:
 
     def save():
         checkpoint.save(checkpoint_path)
-        (cfg.output_dir / "progress.json").write_text(json.dumps(progress))
+        (cfg.output_dir / "history.json").write_text(json.dumps(loggers.history))
+        (cfg.output_dir / "progress.json").write_text(json.dumps(progress))  # last: marks the save complete
 
     def update() -> TensorDict:
         out = loss(replay.sample())
         optimiser.zero_grad(set_to_none=True)
-        (out["loss_actor"] + out["loss_qvalue"]).backward()
+        sum(value for key, value in out.items() if key.startswith("loss_")).backward()
         optimiser.step()
         updater.step()
         progress["updates"] += 1
         return out
 
-    name = f"{cfg.task}__{cfg.reward}__{cfg.bc_loss}__{cfg.seed}"
+    name = f"{cfg.task}__{cfg.reward}__{cfg.loss}__{cfg.seed}"
     loggers = Loggers(cfg, name)
+    if progress["frames"] or progress["offline_done"]:  # resumed: the figure covers the whole run
+        loggers.history = json.loads((cfg.output_dir / "history.json").read_text())
     eval_env = make_env(cfg, encoder, make_reward(cfg, generator, extra, seed=cfg.seed + 1), sizes)
     eval_seed = 200_000 + 1000 * cfg.seed  # held out: demos use seeds from 0, the generator's evaluation 50000
     started = time.perf_counter() - progress["seconds"]
 
     # -- optional offline stage: imitation and a critic warm-up on demos only
-    if not progress["offline_done"] and cfg.offline_updates:
+    if not progress["offline_done"] and cfg.offline_updates and cfg.loss == "conrft":  # SAC (HIL-SERL): none
         q_weight, loss.q_weight = loss.q_weight, 0.0
         for _ in tqdm(range(cfg.offline_updates), desc="offline (demos)"):
             out = update()
@@ -294,12 +313,14 @@ def main(cfg: Config) -> dict:
                      "train/bc_loss": out["bc_loss"].item(), "time/seconds": time.perf_counter() - started}, 0)
         print(f"after {cfg.offline_updates} offline updates: eval success {result['success_rate']:.2f}")
         progress["offline_done"] = True
+        save()
 
     # -- online stage
     env = make_env(cfg, encoder, reward, sizes)
     rules = cfg.intervention if cfg.interventions else replace(cfg.intervention, intervention_probability=0.0)
     intervener = ScriptedIntervener(kf_lab.ScriptedExpert(env.base_env._env, "expert").act, rules, seed=cfg.seed)
-    policy = InterventionPolicy(actor, intervener, low=actor.low, high=actor.high)
+    bound = torch.ones(kf_lab.conventions.ACTION_DIM)
+    policy = InterventionPolicy(actor, intervener, low=-bound, high=bound)
     env.set_seed(10_000 + 1000 * cfg.seed + progress["frames"])
     remaining = cfg.frames - progress["frames"]
     collector = Collector(env, policy, frames_per_batch=cfg.frames_per_batch,
@@ -324,8 +345,8 @@ def main(cfg: Config) -> dict:
         row["train/takeovers"] = progress["takeovers"]
         for _ in range(int(round(cfg.updates_per_frame * batch.numel()))):
             out = update()
-        row.update({"train/loss_qvalue": out["loss_qvalue"].item(), "train/bc_loss": out["bc_loss"].item(),
-                    "train/q_policy": out["q_policy"].item(), "train/updates": progress["updates"]})
+        row.update({f"train/{key}": out[key].item() for key in ("loss_qvalue", "bc_loss", "q_policy") if key in out})
+        row["train/updates"] = progress["updates"]
         if progress["frames"] >= next_eval:
             result = evaluate(eval_env, actor, cfg.eval_episodes, eval_seed)
             row.update({"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"]})
@@ -349,7 +370,7 @@ def main(cfg: Config) -> dict:
                 progress["frames"])
     eval_env.close()
     env.close()
-    summary = {"task": cfg.task, "reward": cfg.reward, "bc_loss": cfg.bc_loss, "seed": cfg.seed,
+    summary = {"task": cfg.task, "reward": cfg.reward, "loss": cfg.loss, "bc_loss": cfg.bc_loss, "seed": cfg.seed,
                "frames": progress["frames"], "updates": progress["updates"], "minutes": minutes,
                "final_success_rate": result["success_rate"], "final_episode_length": result["episode_length"],
                "final_eval_episodes": cfg.final_eval_episodes, "intervention_reasons": dict(intervener.reasons)}

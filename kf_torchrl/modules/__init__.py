@@ -3,6 +3,7 @@
 from .backbone import GridPooling, LatentBackbone, backbone_features
 from .consistency_actor import ConsistencyActor, EDMConfig
 from .critic import EnsembleCritic, EnsembleLinear
+from .gaussian_actor import make_gaussian_actor
 from .keyframe_generator import (
     GeneratorConfig, GeneratorHistory, GeneratorTargets, KeyframeGenerator, SentenceEmbedding, TaskEmbedding,
     load_generator, save_generator, train_generator,
@@ -10,4 +11,4 @@ from .keyframe_generator import (
 
 __all__ = ["ConsistencyActor", "EDMConfig", "EnsembleCritic", "EnsembleLinear", "GeneratorConfig",
            "GeneratorHistory", "GeneratorTargets", "GridPooling", "KeyframeGenerator", "LatentBackbone", "SentenceEmbedding",
-           "TaskEmbedding", "backbone_features", "load_generator", "save_generator", "train_generator"]
+           "TaskEmbedding", "backbone_features", "load_generator", "make_gaussian_actor", "save_generator", "train_generator"]

@@ -29,6 +29,11 @@ class ConRFTLoss(LossModule):
       ``1 / (s_{n+1} - s_n)`` weighting): ``||f(a + s_{n+1} z, s_{n+1}) - f^-(a + s_n z, s_n)||^2`` against the
       target (EMA) actor, which keeps the modes of multi-modal demos. The BC term is taken over every row, or,
       with ``bc_mask_key``, over the rows where that flag is set (e.g. the replay's ``from_demo``).
+      ``sample_bc`` adds the one-step sample's own error ``||pi(s) - a||^2`` (with the reconstruction weight at
+      ``sigma_max``), as TD3+BC's BC term does. The policy samples at ``sigma_max`` only, a level the uniform draw
+      of either loss visits once in 40 updates, while the Q term acts on exactly that sample: without this term
+      fine-tuning moved the sampled action off the demos (petri dish de-lidding: 0.7 success after offline BC,
+      0.0 after 2000 online steps).
     - **Actor, Q term.** ``L_Q = -mean over the ensemble of Q(s, pi(s))`` with the critic's parameters detached.
       ``normalize_q`` divides it by the batch's mean ``|Q|`` (detached), as TD3+BC does, so the balance of the two
       terms does not drift as returns grow: without it the Q term swamps imitation and fine-tuning from a BC start
@@ -46,6 +51,7 @@ class ConRFTLoss(LossModule):
         normalize_q: scale the Q term by ``1 / mean |Q|``.
         bc_mask_key: optional bool key restricting the BC term to some rows.
         gamma: discount (the paper's tasks use 0.97-0.98).
+        sample_bc: add the one-step sample's imitation error to the BC term.
 
     Examples:
         >>> import torch
@@ -95,7 +101,7 @@ class ConRFTLoss(LossModule):
 
     def __init__(self, actor_network: ConsistencyActor, qvalue_network: EnsembleCritic, *, bc_weight: float = 0.5,
                  q_weight: float = 1.0, bc_loss: str = "reconstruction", normalize_q: bool = True,
-                 bc_mask_key: NestedKey | None = None, gamma: float = 0.97):
+                 bc_mask_key: NestedKey | None = None, gamma: float = 0.97, sample_bc: bool = True):
         if bc_loss not in BC_LOSSES:
             raise ValueError(f"bc_loss must be one of {BC_LOSSES}, got {bc_loss!r}")
         if bc_weight < 0 or q_weight < 0 or bc_weight + q_weight == 0:
@@ -106,7 +112,7 @@ class ConRFTLoss(LossModule):
             raise TypeError("ConRFTLoss needs a ConsistencyActor and an EnsembleCritic")
         super().__init__()
         self.bc_weight, self.q_weight, self.bc_loss = float(bc_weight), float(q_weight), bc_loss
-        self.normalize_q, self.bc_mask_key, self.gamma = normalize_q, bc_mask_key, gamma
+        self.normalize_q, self.bc_mask_key, self.gamma, self.sample_bc = normalize_q, bc_mask_key, gamma, sample_bc
         self.num_critics, self.edm = qvalue_network.num_critics, actor_network.edm
         self.convert_to_functional(actor_network, "actor_network", create_target_params=True)
         self.convert_to_functional(qvalue_network, "qvalue_network", create_target_params=True)
@@ -171,6 +177,9 @@ class ConRFTLoss(LossModule):
                     target_features = actor.features(tensordict)
             bc = self._bc_term(features, target_features, action)
             policy_action = actor.sample(features, torch.randn_like(action))
+            if self.sample_bc:
+                bc = bc + ((policy_action - action) ** 2).mean(-1) * (1 / self.edm.sigma_max ** 2
+                                                                       + 1 / self.edm.sigma_data ** 2)
 
         # Critic: Bellman target from the current actor's next action and the min over two target critics.
         with torch.no_grad():

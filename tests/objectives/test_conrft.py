@@ -278,7 +278,7 @@ def train_on_bimodal_demos(bc_loss, steps=400, seed=0):
     torch.manual_seed(seed)
     one_dim = lambda: LatentBackbone(("obs",), (1,), None, projection_dim=8)
     actor = ConsistencyActor(one_dim(), 1, hidden=(64, 64), exploration_sigma=0.0)
-    loss = ConRFTLoss(actor, EnsembleCritic(one_dim(), 1, hidden=(8,)), bc_weight=1.0, q_weight=0.0,
+    loss = ConRFTLoss(actor, EnsembleCritic(one_dim(), 1, hidden=(8,)), bc_weight=1.0, q_weight=0.0, sample_bc=False,
                       bc_loss=bc_loss)
     updater = SoftUpdate(loss, tau=0.05)  # the EMA target of consistency training (mu = 0.95)
     optimiser = torch.optim.Adam(trainable(loss.actor_network_params), lr=1e-3)
@@ -343,3 +343,22 @@ def test_rejects_wrong_network_types():
         ConRFTLoss(plain, critic)
     with pytest.raises(TypeError):
         ConRFTLoss(actor, plain)
+
+
+def test_sample_bc_adds_the_one_step_samples_weighted_imitation_error():
+    batch = make_batch()
+    with_sample, without = make_loss(sample_bc=True), make_loss(sample_bc=False)
+    torch.manual_seed(3)
+    added = with_sample(batch.clone())["bc_loss"]
+    torch.manual_seed(3)
+    plain = without(batch.clone())["bc_loss"]
+    # the same draws: the sample the policy acts with is f(sigma_max z, sigma_max) with the loss's third draw of z
+    actor, edm = without.actor_network, without.edm
+    torch.manual_seed(3)
+    torch.randn_like(batch["action"])  # next action (critic target)
+    torch.randn_like(batch["action"])  # BC noise
+    torch.randint(len(without.sigmas), (BATCH, 1))  # BC noise level
+    with without.actor_network_params.to_module(actor):
+        sample = actor.sample(actor.features(batch), torch.randn_like(batch["action"]))
+    expected = ((sample - batch["action"]) ** 2).mean(-1).mean() * (1 / edm.sigma_max ** 2 + 1 / edm.sigma_data ** 2)
+    torch.testing.assert_close(added - plain, expected.detach(), rtol=1e-4, atol=1e-6)

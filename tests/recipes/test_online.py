@@ -109,3 +109,8 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, monkeypatc
         components.load(out / "checkpoint", components=["replay"])
     meta = json.loads(next((out / "checkpoint").rglob("demo_online_replay.json")).read_text())
     assert meta["counts"]["online"] == 300
+
+    # Swapping the loss is one config change: TorchRL's SACLoss on the same observations, with the sparse reward.
+    sac = online.main(online.Config(**{**small, "frames": 100}, loss="sac", reward="sparse",
+                                    run_dir=tmp_path / "run", output_dir=tmp_path / "sac"))
+    assert sac["loss"] == "sac" and sac["frames"] == 100
