@@ -12,13 +12,7 @@ from kf_torchrl.encoders import (
 TINY = dict(image_size=32, hidden_channels=(16, 32), latent_channels=4, codebook_size=32)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Small convolutions run faster on one thread, and much faster when the CPU is shared.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tiny networks: a second thread only slows them
 
 
 def squares(count: int = 16, size: int = 32, side: int = 10, seed: int = 0) -> torch.Tensor:

@@ -21,13 +21,7 @@ LATENT, ACTION, BATCH = 8, 2, 8
 OUTPUT_WEIGHT, OUTPUT_BIAS = ("body", "3", "weight"), ("body", "3", "bias")
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """These networks are tiny: on a busy CPU a second intra-op thread makes every call ~20x slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tiny networks: a second thread only slows them
 
 
 def backbone():

@@ -1,9 +1,6 @@
 """The online recipe and the whole pipeline at toy sizes; checkpoints restore the learner exactly."""
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -14,16 +11,6 @@ from torchrl.objectives import SoftUpdate
 from kf_torchrl.data import DemoOnlineReplay
 from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
 from kf_torchrl.objectives import ConRFTLoss
-
-RECIPES = Path(__file__).resolve().parents[2] / "recipes"
-
-
-def recipe(name):
-    spec = importlib.util.spec_from_file_location(name, RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 def learner(seed):
@@ -79,9 +66,8 @@ def test_checkpoint_restores_networks_optimiser_buffers_and_rng_so_training_cont
 
 
 @pytest.mark.slow
-def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, monkeypatch):
+def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     """Demos -> encoder -> generator -> online HIL-ConRFT -> evaluation, at toy sizes, then a resumed run."""
-    monkeypatch.syspath_prepend(str(RECIPES))  # the recipes import each other as scripts do
     pipeline, online = recipe("pipeline"), recipe("train_online")
     small = dict(frames=200, frames_per_batch=50, offline_updates=5, batch_size=32, hidden=(32, 32), eval_every=100,
                  eval_episodes=1, final_eval_episodes=1, checkpoint_every=100, wandb=False, threads=1)

@@ -1,27 +1,14 @@
 """Smoke runs of the recipes at tiny sizes: they must run end to end and write what they promise."""
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
 from kf_torchrl.data import load_demos
 
-RECIPES = Path(__file__).resolve().parents[2] / "recipes"
-
-
-def recipe(name):
-    spec = importlib.util.spec_from_file_location(name, RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
-
 
 @pytest.mark.slow
-def test_scripted_rollout(tmp_path):
+def test_scripted_rollout(tmp_path, recipe):
     rollout = recipe("scripted_rollout")
     results = rollout.main(rollout.Config(tasks=("petri_dish_delidding",), episodes=2, image_size=48,
                                           wrist_image_size=32, output_dir=tmp_path))
@@ -32,7 +19,7 @@ def test_scripted_rollout(tmp_path):
 
 
 @pytest.mark.slow
-def test_collect_demos_stores_loadable_labelled_demos(tmp_path):
+def test_collect_demos_stores_loadable_labelled_demos(tmp_path, recipe):
     collect = recipe("collect_demos")
     path = collect.main(collect.Config(demos=2, image_size=32, wrist_image_size=24, output=tmp_path / "demos"))
     demos = load_demos(path, min_length=8)
@@ -45,7 +32,7 @@ def test_collect_demos_stores_loadable_labelled_demos(tmp_path):
 
 
 @pytest.mark.slow
-def test_calibrate_difficulty(tmp_path):
+def test_calibrate_difficulty(tmp_path, recipe):
     calibrate = recipe("calibrate_difficulty")
     results = calibrate.main(calibrate.Config(tasks=("tip_attachment",), noise_levels=(0.0,), expert_episodes=2,
                                               demos=2, bc_steps=20, eval_episodes=2, output_dir=tmp_path))
@@ -55,9 +42,8 @@ def test_calibrate_difficulty(tmp_path):
 
 
 @pytest.mark.slow
-def test_keyframe_pipeline_end_to_end(tmp_path, monkeypatch):
+def test_keyframe_pipeline_end_to_end(tmp_path, recipe):
     """Demos -> encoder -> keyframe table -> generator -> reward validation, at toy sizes."""
-    monkeypatch.syspath_prepend(str(RECIPES))  # the recipes import each other as scripts do
     table = recipe("keyframe_table")
     results = table.main(table.Config(tasks=("petri_dish_delidding",), seeds=(0,), demos=3, image_size=48,
                                       wrist_image_size=32, encoder_steps=30, output_dir=tmp_path / "keyframes"))
