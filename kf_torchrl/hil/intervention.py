@@ -145,7 +145,9 @@ class InterventionConfig:
     """When :class:`ScriptedIntervener` takes over, and for how long.
 
     Args:
-        stall_steps: policy steps without progress after which the expert takes over.
+        stall_steps: policy steps without progress after which the expert takes over (the default, 30, is about
+            twice the scripted expert's mean stage duration: with 15 a policy working at the expert's pace was taken
+            over in ordinary long stages, and the intervention rate could not fall).
         takeover_steps: the longest a takeover lasts (it ends earlier when progress increases).
         max_takeovers: takeovers allowed per episode.
         intervention_probability: chance that a triggered rule actually starts a takeover.
@@ -162,7 +164,7 @@ class InterventionConfig:
         ValueError: intervention_probability must be in [0, 1], got 1.5
     """
 
-    stall_steps: int = 15
+    stall_steps: int = 30
     takeover_steps: int = 10
     max_takeovers: int = 5
     intervention_probability: float = 1.0
