@@ -15,6 +15,7 @@ Run: ``.venv/bin/python recipes/train_online.py --task petri_dish_delidding [--r
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -106,6 +107,8 @@ class Config:
     """let the scripted expert take over (HIL); off (intervention probability 0): plain RL from demos"""
     intervention: InterventionConfig = field(default_factory=InterventionConfig)
     """scripted intervener rules (stall, tool disagreement, workspace), takeover length, per-episode budget"""
+    eval_ema: bool = True
+    """evaluate the EMA of the actor (ConRFT's target actor, tau) rather than its latest weights"""
     eval_every: int = 2000
     """env steps between evaluations"""
     eval_episodes: int = 10
@@ -201,11 +204,13 @@ def demo_buffer_rows(demos, encoder: LatentEncoder, reward, cfg: Config) -> Tens
     return torch.cat(rows)
 
 
-def evaluate(env: TransformedEnv, actor: ConsistencyActor, episodes: int, seed: int) -> dict:
-    """Deterministic-mode rollouts on held-out seeds, no interventions."""
+def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, weights=None) -> dict:
+    """Deterministic-mode rollouts on held-out seeds, no interventions; ``weights`` (e.g. the EMA actor's) are
+    swapped into the actor for the evaluation."""
     successes, lengths = [], []
     max_steps = env.base_env._env.spec.max_episode_steps
-    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+    swap = weights.to_module(actor) if weights is not None else contextlib.nullcontext()
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad(), swap:
         for episode in range(episodes):
             env.set_seed(seed + episode)
             data = env.rollout(max_steps, actor, break_when_any_done=True)
@@ -294,6 +299,8 @@ def main(cfg: Config) -> dict:
         progress["updates"] += 1
         return out
 
+    # SACLoss keeps no target actor: its runs evaluate the latest weights.
+    eval_weights = loss.target_actor_network_params if cfg.eval_ema and cfg.loss == "conrft" else None
     name = f"{cfg.task}__{cfg.reward}__{cfg.loss}__{cfg.seed}"
     loggers = Loggers(cfg, name)
     if progress["frames"] or progress["offline_done"]:  # resumed: the figure covers the whole run
@@ -308,7 +315,7 @@ def main(cfg: Config) -> dict:
         for _ in tqdm(range(cfg.offline_updates), desc="offline (demos)"):
             out = update()
         loss.q_weight = q_weight
-        result = evaluate(eval_env, actor, cfg.eval_episodes, eval_seed)
+        result = evaluate(eval_env, actor, cfg.eval_episodes, eval_seed, eval_weights)
         loggers.log({"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"],
                      "train/bc_loss": out["bc_loss"].item(), "time/seconds": time.perf_counter() - started}, 0)
         print(f"after {cfg.offline_updates} offline updates: eval success {result['success_rate']:.2f}")
@@ -348,7 +355,7 @@ def main(cfg: Config) -> dict:
         row.update({f"train/{key}": out[key].item() for key in ("loss_qvalue", "bc_loss", "q_policy") if key in out})
         row["train/updates"] = progress["updates"]
         if progress["frames"] >= next_eval:
-            result = evaluate(eval_env, actor, cfg.eval_episodes, eval_seed)
+            result = evaluate(eval_env, actor, cfg.eval_episodes, eval_seed, eval_weights)
             row.update({"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"]})
             bar.set_postfix(success=result["success_rate"], interventions=row["train/intervention_rate"])
             next_eval += cfg.eval_every
@@ -364,7 +371,7 @@ def main(cfg: Config) -> dict:
     save()
 
     # -- final evaluation, table, figure
-    result = evaluate(eval_env, actor, cfg.final_eval_episodes, eval_seed + 500)
+    result = evaluate(eval_env, actor, cfg.final_eval_episodes, eval_seed + 500, eval_weights)
     minutes = (time.perf_counter() - started) / 60
     loggers.log({"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"]},
                 progress["frames"])
