@@ -163,6 +163,9 @@ class ConRFTLoss(LossModule):
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys, actor, critic = self.tensor_keys, self.actor_network, self.qvalue_network
+        missing = [key for key in self.in_keys if key not in tensordict.keys(True)]
+        if missing:
+            raise KeyError(f"ConRFTLoss needs {missing} in the batch (rename keys with set_keys)")
         action, next_td = tensordict.get(keys.action), tensordict.get("next")
         batch = tensordict.batch_size
 

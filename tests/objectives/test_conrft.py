@@ -211,7 +211,7 @@ def test_set_keys_renames_the_action():
     for key in ("loss_actor", "loss_qvalue", "bc_loss", "target_value"):
         torch.testing.assert_close(out[key], reference[key])
     assert renamed["priority"].shape == (BATCH,)
-    with pytest.raises((KeyError, TypeError)):  # tensordict's get returns None for a missing key
+    with pytest.raises(KeyError, match="'act'"):
         loss(batch.clone())  # the old key is no longer read
 
 
