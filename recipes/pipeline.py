@@ -55,25 +55,37 @@ class Config:
         self.output_dir = self.output_dir or Path("outputs/pipeline") / self.task
 
 
-def main(cfg: Config) -> dict:
+def prepare(cfg: Config, targets: tuple[str, ...] = ("keyframes",)) -> Path:
+    """Stages 1-3 for ``cfg.task`` under ``cfg.output_dir``: demos, encoder, and one generator per target kind
+    (``keyframes``: w/ KE; ``uniform``: the w/o KE ablation, in ``train_online.GENERATOR_DIRS``); each stage is
+    skipped when its output is on disk. Returns the run directory ``train_online`` reads."""
     run = cfg.output_dir
-    demos, encoder, generator = run / "demos", run / "encoder" / "encoder.pt", run / "generator" / "generator.pt"
+    demos, encoder = run / "demos", run / "encoder" / "encoder.pt"
     if not (demos / "manifest.json").exists():
         collect_demos.main(collect_demos.Config(task=cfg.task, demos=cfg.demos, output=demos,
                                                 image_size=cfg.image_size, wrist_image_size=cfg.wrist_image_size))
     if not encoder.exists():
         train_encoder.main(train_encoder.Config(task=cfg.task, demos_path=demos, output_dir=encoder.parent,
                                                 steps=cfg.encoder_steps))
-    if not generator.exists():
-        train_generator.main(train_generator.Config(task=cfg.task, demos_path=demos, encoder_path=encoder,
-                                                    steps=cfg.generator_steps, holdout_demos=cfg.holdout_demos,
-                                                    output_dir=generator.parent))
+    for kind in targets:
+        generator = train_online.generator_path(run, kind)
+        if not generator.exists():
+            train_generator.main(train_generator.Config(task=cfg.task, demos_path=demos, encoder_path=encoder,
+                                                        targets=kind, steps=cfg.generator_steps,
+                                                        holdout_demos=cfg.holdout_demos,
+                                                        output_dir=generator.parent))
+    return run
+
+
+def main(cfg: Config) -> dict:
+    run = prepare(cfg)
+    encoder, generator = run / "encoder", train_online.generator_path(run, "keyframes").parent
     online = dataclasses.replace(cfg.online, task=cfg.task, run_dir=run, output_dir=run / "online", resume=True)
     summary = train_online.main(online)
     print(f"\n{cfg.task}: success rate {summary['final_success_rate']:.2f} over {summary['final_eval_episodes']} "
           f"held-out episodes after {summary['frames']} online env steps ({summary['minutes']:.1f} min online).\n"
-          f"Pictures: {encoder.parent / 'reconstructions.png'} (encoder), {online.output_dir / 'curves.png'} "
-          f"(learning curves); tables in {generator.parent / 'evaluation.md'} and {online.output_dir / 'summary.md'}")
+          f"Pictures: {encoder / 'reconstructions.png'} (encoder), {online.output_dir / 'curves.png'} "
+          f"(learning curves); tables in {generator / 'evaluation.md'} and {online.output_dir / 'summary.md'}")
     return summary
 
 

@@ -34,7 +34,7 @@ from torchrl.data import Unbounded
 from torchrl.envs import Compose, GymEnv, InitTracker, StepCounter, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.objectives import SACLoss, SoftUpdate
+from torchrl.objectives import SoftUpdate
 from torchrl.record.loggers import CSVLogger, WandbLogger
 from tqdm import tqdm
 
@@ -45,7 +45,7 @@ from kf_torchrl.modules import (
     ConsistencyActor, EDMConfig, EnsembleCritic, GeneratorTargets, GridPooling, LatentBackbone, load_generator,
     make_gaussian_actor,
 )
-from kf_torchrl.objectives import BC_LOSSES, ConRFTLoss
+from kf_torchrl.objectives import BC_LOSSES, ConRFTLoss, HILSERLLoss
 from kf_torchrl.record import markdown_table, save_results
 from kf_torchrl.transforms import KeyframeProgressReward, LatentEncoding, SparseSuccessReward
 
@@ -55,6 +55,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 VIEWS = ("image_latent", "wrist_image_latent")  # what the keyframe reward reads
 POOLED = ("image_latent_pooled", "wrist_image_latent_pooled")  # what the actor and critic read, and the replay keeps
 OBSERVATION = (*POOLED, "proprio")
+LOSSES = ("conrft", "bc", "sac")
+GENERATOR_DIRS = {"keyframes": "generator", "uniform": "generator_uniform"}  # under run_dir, by target kind
 STORED = (*OBSERVATION, "action", "intervened",
           *(("next", key) for key in (*OBSERVATION, "reward", "done", "terminated", "truncated")))
 
@@ -69,8 +71,11 @@ class Config:
     """where pipeline.py put the demos, encoder and generator (default outputs/pipeline/<task>)"""
     reward: str = "keyframe"
     """keyframe (KeyframeProgressReward with generated targets) or sparse (-0.05 per step, +10 on success)"""
+    targets: str = "keyframes"
+    """what the keyframe reward's generator was trained on: keyframes (w/ KE) or uniform (w/o KE, the ablation)"""
     loss: str = "conrft"
-    """conrft (consistency actor, ConRFTLoss) or sac (TanhNormal actor, TorchRL's SACLoss: HIL-SERL's learner)"""
+    """conrft (consistency actor, ConRFTLoss); bc (the same actor, BC term only: HG-DAgger's learner, use with
+    --demo-fraction 1 so it learns from demos and corrections); sac (TanhNormal actor, HILSERLLoss: HIL-SERL's SAC)"""
     bc_loss: str = "reconstruction"
     """ConRFT BC term: reconstruction (the released code's) or consistency (true consistency training)"""
     frames: int = 6_000
@@ -130,8 +135,10 @@ class Config:
             raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
         if self.reward not in ("keyframe", "sparse"):
             raise ValueError(f"reward must be 'keyframe' or 'sparse', got {self.reward!r}")
-        if self.loss not in ("conrft", "sac"):
-            raise ValueError(f"loss must be 'conrft' or 'sac', got {self.loss!r}")
+        if self.targets not in GENERATOR_DIRS:
+            raise ValueError(f"targets must be one of {tuple(GENERATOR_DIRS)}, got {self.targets!r}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
         if self.bc_loss not in BC_LOSSES:
             raise ValueError(f"bc_loss must be one of {BC_LOSSES}, got {self.bc_loss!r}")
         if min(self.frames, self.frames_per_batch, self.batch_size, self.eval_every, self.eval_episodes,
@@ -142,6 +149,11 @@ class Config:
             raise ValueError("updates_per_frame and offline_updates must be >= 0")
         self.run_dir = self.run_dir or Path("outputs/pipeline") / self.task
         self.output_dir = self.output_dir or Path("outputs/online") / self.task / f"{self.reward}_seed{self.seed}"
+
+
+def generator_path(run_dir: Path, targets: str) -> Path:
+    """Where ``pipeline.prepare`` puts the generator trained on ``targets`` sequences."""
+    return run_dir / GENERATOR_DIRS[targets] / "generator.pt"
 
 
 def make_reward(cfg: Config, generator, extra: dict, seed: int):
@@ -168,7 +180,8 @@ def make_env(cfg: Config, encoder: LatentEncoder, reward, sizes: tuple[int, int]
 
 
 def make_learner(cfg: Config, encoder: LatentEncoder, task_vector: torch.Tensor):
-    """The actor and its loss (``ConRFTLoss`` or TorchRL's ``SACLoss``) on the same backbone and widths."""
+    """The actor and its loss (``ConRFTLoss``, with or without a critic, or ``HILSERLLoss``) on the same backbone
+    and widths."""
     dim = make_pooling(cfg, encoder).module.out_dim
 
     def backbone():
@@ -177,15 +190,16 @@ def make_learner(cfg: Config, encoder: LatentEncoder, task_vector: torch.Tensor)
     action_dim = kf_lab.conventions.ACTION_DIM
     if cfg.loss == "sac":
         actor = make_gaussian_actor(backbone(), action_dim, hidden=cfg.hidden)
-        # One member: SACLoss makes its own ensemble of num_qvalue_nets copies.
-        loss = SACLoss(actor, EnsembleCritic(backbone(), action_dim, num_critics=1, hidden=cfg.hidden),
-                       num_qvalue_nets=2, target_entropy=-float(action_dim))
+        # One member: SACLoss makes its own ensemble of num_qvalue_nets copies. HIL-SERL's target entropy.
+        loss = HILSERLLoss(actor, EnsembleCritic(backbone(), action_dim, num_critics=1, hidden=cfg.hidden),
+                           num_qvalue_nets=2, target_entropy=-action_dim / 2)
         loss.make_value_estimator(gamma=cfg.gamma)
         return actor, loss
     actor = ConsistencyActor(backbone(), action_dim, hidden=cfg.hidden, edm=EDMConfig(),
                              exploration_sigma=cfg.exploration_sigma)
-    critic = EnsembleCritic(backbone(), action_dim, num_critics=2, hidden=cfg.hidden)
-    loss = ConRFTLoss(actor, critic, bc_weight=cfg.bc_weight, q_weight=cfg.q_weight, bc_loss=cfg.bc_loss,
+    critic = EnsembleCritic(backbone(), action_dim, num_critics=2, hidden=cfg.hidden) if cfg.loss == "conrft" else None
+    loss = ConRFTLoss(actor, critic, bc_weight=cfg.bc_weight, q_weight=cfg.q_weight if critic else 0.0,
+                      bc_loss=cfg.bc_loss,
                       bc_mask_key="from_demo" if cfg.bc_on_demos_only else None, gamma=cfg.gamma,
                       sample_bc=cfg.sample_bc)
     return actor, loss
@@ -237,6 +251,26 @@ class Loggers:
                 logger.log_scalar(key, value, step=step)
 
 
+class EpisodeLog:
+    """One row per finished training episode (success, length, share of intervened steps, env steps and seconds
+    at its end), for curves averaged over episodes; an episode may span collector batches."""
+
+    def __init__(self, rows: list[dict] | None = None):
+        self.rows, self._steps, self._intervened = rows or [], 0, 0
+
+    def add(self, batch: TensorDict, frames_before: int, seconds: float) -> None:
+        done, success = batch["next", "done"].reshape(-1), batch["next", "is_success"].reshape(-1)
+        intervened, start = batch["intervened"].reshape(-1), 0
+        for end in (done.nonzero().flatten() + 1).tolist():
+            self._steps += end - start
+            self._intervened += int(intervened[start:end].sum())
+            self.rows.append({"frames": frames_before + end, "seconds": seconds, "success": bool(success[end - 1]),
+                              "length": self._steps, "intervention_rate": self._intervened / self._steps})
+            self._steps, self._intervened, start = 0, 0, end
+        self._steps += len(done) - start
+        self._intervened += int(intervened[start:].sum())
+
+
 def plot_curves(history: list[dict], path: Path, title: str) -> None:
     """Success rate (evaluation), intervention rate and episode length (training) against env steps."""
     panels = [("eval/success_rate", "success rate (eval)"), ("train/intervention_rate", "intervention rate"),
@@ -260,7 +294,7 @@ def main(cfg: Config) -> dict:
     torch.manual_seed(cfg.seed)
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
     encoder = LatentEncoder(load_checkpoint(cfg.run_dir / "encoder" / "encoder.pt"))
-    generator, extra = load_generator(cfg.run_dir / "generator" / "generator.pt", return_extra=True)
+    generator, extra = load_generator(generator_path(cfg.run_dir, cfg.targets), return_extra=True)
     demos = load_demos(cfg.run_dir / "demos")
     sizes = (demos.metadata["image_size"], demos.metadata["wrist_image_size"])
     with torch.no_grad():
@@ -288,6 +322,7 @@ def main(cfg: Config) -> dict:
     def save():
         checkpoint.save(checkpoint_path)
         (cfg.output_dir / "history.json").write_text(json.dumps(loggers.history))
+        (cfg.output_dir / "episodes.json").write_text(json.dumps(episodes.rows))
         (cfg.output_dir / "progress.json").write_text(json.dumps(progress))  # last: marks the save complete
 
     def update() -> TensorDict:
@@ -300,17 +335,18 @@ def main(cfg: Config) -> dict:
         return out
 
     # SACLoss keeps no target actor: its runs evaluate the latest weights.
-    eval_weights = loss.target_actor_network_params if cfg.eval_ema and cfg.loss == "conrft" else None
+    eval_weights = loss.target_actor_network_params if cfg.eval_ema and cfg.loss != "sac" else None
     name = f"{cfg.task}__{cfg.reward}__{cfg.loss}__{cfg.seed}"
-    loggers = Loggers(cfg, name)
+    loggers, episodes = Loggers(cfg, name), EpisodeLog()
     if progress["frames"] or progress["offline_done"]:  # resumed: the figure covers the whole run
         loggers.history = json.loads((cfg.output_dir / "history.json").read_text())
+        episodes.rows = json.loads((cfg.output_dir / "episodes.json").read_text())
     eval_env = make_env(cfg, encoder, make_reward(cfg, generator, extra, seed=cfg.seed + 1), sizes)
     eval_seed = 200_000 + 1000 * cfg.seed  # held out: demos use seeds from 0, the generator's evaluation 50000
     started = time.perf_counter() - progress["seconds"]
 
     # -- optional offline stage: imitation and a critic warm-up on demos only
-    if not progress["offline_done"] and cfg.offline_updates and cfg.loss == "conrft":  # SAC (HIL-SERL): none
+    if not progress["offline_done"] and cfg.offline_updates and cfg.loss != "sac":  # SAC (HIL-SERL): none
         q_weight, loss.q_weight = loss.q_weight, 0.0
         for _ in tqdm(range(cfg.offline_updates), desc="offline (demos)"):
             out = update()
@@ -341,6 +377,7 @@ def main(cfg: Config) -> dict:
         replay.extend(batch.select(*STORED))
         progress["frames"] += batch.numel()
         bar.update(batch.numel())
+        episodes.add(batch, progress["frames"] - batch.numel(), time.perf_counter() - started)
         done = batch["next", "done"].squeeze(-1)
         row = {"train/intervention_rate": batch["intervened"].float().mean().item(),
                "time/seconds": time.perf_counter() - started}
@@ -387,6 +424,7 @@ def main(cfg: Config) -> dict:
                              result["episode_length"]]])
     save_results(cfg.output_dir, "summary", table, summary)
     (cfg.output_dir / "history.json").write_text(json.dumps(loggers.history))
+    (cfg.output_dir / "episodes.json").write_text(json.dumps(episodes.rows))
     plot_curves(loggers.history, cfg.output_dir / "curves.png", f"{cfg.task}, {cfg.reward} reward")
     print(f"\n{table}\n\nfigure {cfg.output_dir / 'curves.png'}; logs and checkpoint in {cfg.output_dir}")
     return summary

@@ -39,13 +39,17 @@ class ConRFTLoss(LossModule):
       terms does not drift as returns grow: without it the Q term swamps imitation and fine-tuning from a BC start
       collapses.
 
+    - **Without a critic** (``qvalue_network=None``, ``q_weight=0``) the loss is the BC term alone: behaviour
+      cloning of the consistency policy on whatever the batch holds, HG-DAgger's learner when the batches come from
+      the demo buffer (demos plus human corrections). It returns ``loss_actor`` and ``bc_loss`` only.
+
     Keys are configurable with ``set_keys`` (``action``, ``state_action_value``, ``reward``, ``done``,
     ``terminated``, ``priority``). ``forward`` returns ``loss_actor``, ``loss_qvalue`` and detached diagnostics;
     optimise ``loss_actor + loss_qvalue`` (the Q term cannot move the critic).
 
     Args:
         actor_network: the ``ConsistencyActor``.
-        qvalue_network: the ``EnsembleCritic`` (its own backbone).
+        qvalue_network: the ``EnsembleCritic`` (its own backbone), or ``None`` for BC only.
         bc_weight, q_weight: lambda_BC and lambda_Q (the paper's 0.5 and 1.0).
         bc_loss: ``"reconstruction"`` or ``"consistency"``.
         normalize_q: scale the Q term by ``1 / mean |Q|``.
@@ -99,7 +103,7 @@ class ConRFTLoss(LossModule):
     SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0,)
     out_keys = ["loss_actor", "loss_qvalue", "bc_loss", "q_policy", "q_scale", "pred_value", "target_value"]
 
-    def __init__(self, actor_network: ConsistencyActor, qvalue_network: EnsembleCritic, *, bc_weight: float = 0.5,
+    def __init__(self, actor_network: ConsistencyActor, qvalue_network: EnsembleCritic | None, *, bc_weight: float = 0.5,
                  q_weight: float = 1.0, bc_loss: str = "reconstruction", normalize_q: bool = True,
                  bc_mask_key: NestedKey | None = None, gamma: float = 0.97, sample_bc: bool = True):
         if bc_loss not in BC_LOSSES:
@@ -108,14 +112,20 @@ class ConRFTLoss(LossModule):
             raise ValueError(f"bc_weight and q_weight must be >= 0 and not both 0, got {bc_weight}, {q_weight}")
         if not 0 <= gamma <= 1:
             raise ValueError(f"gamma must be in [0, 1], got {gamma}")
-        if not isinstance(actor_network, ConsistencyActor) or not isinstance(qvalue_network, EnsembleCritic):
-            raise TypeError("ConRFTLoss needs a ConsistencyActor and an EnsembleCritic")
+        if not isinstance(actor_network, ConsistencyActor) or not isinstance(qvalue_network, EnsembleCritic | None):
+            raise TypeError("ConRFTLoss needs a ConsistencyActor and an EnsembleCritic (or None for BC only)")
+        if qvalue_network is None and q_weight != 0:
+            raise ValueError(f"without a critic the loss is BC only: pass q_weight=0 (got {q_weight})")
         super().__init__()
         self.bc_weight, self.q_weight, self.bc_loss = float(bc_weight), float(q_weight), bc_loss
         self.normalize_q, self.bc_mask_key, self.gamma, self.sample_bc = normalize_q, bc_mask_key, gamma, sample_bc
-        self.num_critics, self.edm = qvalue_network.num_critics, actor_network.edm
+        self.edm, self.has_critic = actor_network.edm, qvalue_network is not None
         self.convert_to_functional(actor_network, "actor_network", create_target_params=True)
-        self.convert_to_functional(qvalue_network, "qvalue_network", create_target_params=True)
+        if self.has_critic:
+            self.num_critics = qvalue_network.num_critics
+            self.convert_to_functional(qvalue_network, "qvalue_network", create_target_params=True)
+        else:
+            self.out_keys = ["loss_actor", "bc_loss"]
         self.register_buffer("sigmas", self.edm.sigmas())
         self._in_keys = None
 
@@ -138,10 +148,13 @@ class ConRFTLoss(LossModule):
     @property
     def in_keys(self):
         if self._in_keys is None:
-            observation = [*self.actor_network.in_keys, *self.qvalue_network.backbone.in_keys]
-            keys = {self.tensor_keys.action, *observation, *(("next", k) for k in observation),
-                    *(("next", k) for k in (self.tensor_keys.reward, self.tensor_keys.done,
-                                            self.tensor_keys.terminated))}
+            if not self.has_critic:  # BC reads the observation and the action only
+                keys = {self.tensor_keys.action, *self.actor_network.in_keys}
+            else:
+                observation = [*self.actor_network.in_keys, *self.qvalue_network.backbone.in_keys]
+                keys = {self.tensor_keys.action, *observation, *(("next", k) for k in observation),
+                        *(("next", k) for k in (self.tensor_keys.reward, self.tensor_keys.done,
+                                                self.tensor_keys.terminated))}
             self._in_keys = sorted({unravel_key(key) for key in keys}, key=str)
         return self._in_keys
 
@@ -162,27 +175,36 @@ class ConRFTLoss(LossModule):
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        keys, actor, critic = self.tensor_keys, self.actor_network, self.qvalue_network
+        keys, actor = self.tensor_keys, self.actor_network
         missing = [key for key in self.in_keys if key not in tensordict.keys(True)]
         if missing:
             raise KeyError(f"ConRFTLoss needs {missing} in the batch (rename keys with set_keys)")
-        action, next_td = tensordict.get(keys.action), tensordict.get("next")
-        batch = tensordict.batch_size
+        action, batch = tensordict.get(keys.action), tensordict.batch_size
 
         # One swap of the actor's parameters for everything the actor does (swaps cost as much as a small layer).
         with self.actor_network_params.to_module(actor):
-            with torch.no_grad():
-                next_action = actor.sample(actor.features(next_td), torch.randn_like(action))
+            if self.has_critic:
+                with torch.no_grad():
+                    next_action = actor.sample(actor.features(tensordict.get("next")), torch.randn_like(action))
             features = actor.features(tensordict)
             target_features = None
             if self.bc_loss == "consistency":
                 with torch.no_grad(), self.target_actor_network_params.to_module(actor):
                     target_features = actor.features(tensordict)
             bc = self._bc_term(features, target_features, action)
-            policy_action = actor.sample(features, torch.randn_like(action))
+            if self.sample_bc or self.has_critic:
+                policy_action = actor.sample(features, torch.randn_like(action))
             if self.sample_bc:
                 bc = bc + ((policy_action - action) ** 2).mean(-1) * (1 / self.edm.sigma_max ** 2
                                                                        + 1 / self.edm.sigma_data ** 2)
+        if self.bc_mask_key is not None:
+            mask = tensordict.get(self.bc_mask_key).reshape(bc.shape).float()
+            loss_bc = (bc * mask).sum() / mask.sum().clamp_min(1)
+        else:
+            loss_bc = bc.mean()
+        if not self.has_critic:
+            return TensorDict({"loss_actor": self.bc_weight * loss_bc, "bc_loss": loss_bc.detach()}, [])
+        critic, next_td = self.qvalue_network, tensordict.get("next")
 
         # Critic: Bellman target from the current actor's next action and the min over two target critics.
         with torch.no_grad():
@@ -200,11 +222,6 @@ class ConRFTLoss(LossModule):
         # Actor's Q term through the critic with detached parameters: it cannot move the critic.
         with self.qvalue_network_params.detach().to_module(critic):
             q_policy = critic.values(critic_features.detach(), policy_action).mean(-1)
-        if self.bc_mask_key is not None:
-            mask = tensordict.get(self.bc_mask_key).reshape(bc.shape).float()
-            loss_bc = (bc * mask).sum() / mask.sum().clamp_min(1)
-        else:
-            loss_bc = bc.mean()
         q_scale = 1 / q_policy.abs().mean().detach().clamp_min(1e-3) if self.normalize_q else torch.ones(())
         loss_actor = self.bc_weight * loss_bc - self.q_weight * q_scale * q_policy.mean()
 

@@ -12,8 +12,6 @@ from torchrl.objectives import SoftUpdate
 from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
 from kf_torchrl.objectives import ConRFTLoss
 
-# target parameters are read without an updater in most tests here; TorchRL warns about that every time
-pytestmark = pytest.mark.filterwarnings("ignore:No target network updater")
 
 LATENT, ACTION, BATCH = 8, 2, 8
 # The critic's body for hidden=(16,) is [EnsembleLinear, LayerNorm, ReLU, EnsembleLinear]: its output layer's
@@ -21,7 +19,11 @@ LATENT, ACTION, BATCH = 8, 2, 8
 OUTPUT_WEIGHT, OUTPUT_BIAS = ("body", "3", "weight"), ("body", "3", "bias")
 
 
-pytestmark = pytest.mark.usefixtures("one_thread")  # tiny networks: a second thread only slows them
+pytestmark = [
+    pytest.mark.usefixtures("one_thread"),  # tiny networks: a second thread only slows them
+    # target parameters are read without an updater in most tests here; TorchRL warns about that every time
+    pytest.mark.filterwarnings("ignore:No target network updater"),
+]
 
 
 def backbone():
@@ -356,3 +358,45 @@ def test_sample_bc_adds_the_one_step_samples_weighted_imitation_error():
         sample = actor.sample(actor.features(batch), torch.randn_like(batch["action"]))
     expected = ((sample - batch["action"]) ** 2).mean(-1).mean() * (1 / edm.sigma_max ** 2 + 1 / edm.sigma_data ** 2)
     torch.testing.assert_close(added - plain, expected.detach(), rtol=1e-4, atol=1e-6)
+
+
+def make_bc_loss(seed=0, **kwargs):
+    torch.manual_seed(seed)
+    return ConRFTLoss(ConsistencyActor(backbone(), ACTION, hidden=(16,)), None, q_weight=0.0, **kwargs)
+
+
+@pytest.mark.parametrize("bc_loss", ["reconstruction", "consistency"])
+def test_without_a_critic_the_loss_is_the_bc_term_alone(bc_loss):
+    bc_only, batch = make_bc_loss(bc_loss=bc_loss), make_batch()
+    assert set(bc_only.in_keys) == {"action", "z"}  # no reward, done or next observation needed
+    out = bc_only(batch.select("z", "action"))
+    assert sorted(out.keys()) == ["bc_loss", "loss_actor"] == sorted(bc_only.out_keys)
+    torch.testing.assert_close(out["loss_actor"], 0.5 * out["bc_loss"])
+    out["loss_actor"].backward()
+    assert all(p.grad is not None for p in trainable(bc_only.actor_network_params))
+
+
+def test_bc_only_loss_matches_the_full_loss_bc_term_on_the_same_draws():
+    full, bc_only = make_loss(q_weight=0.0), make_bc_loss()
+    bc_only.actor_network_params.data.copy_(full.actor_network_params.data)
+    batch = make_batch()
+    torch.manual_seed(4)
+    expected = full(batch.clone())["bc_loss"]
+    torch.manual_seed(4)
+    torch.randn_like(batch["action"])  # the full loss's first draw: the next action of the critic target
+    torch.testing.assert_close(bc_only(batch.clone())["bc_loss"], expected)
+
+
+def test_bc_only_needs_q_weight_zero_and_soft_updates_its_ema_actor():
+    with pytest.raises(ValueError, match="q_weight=0"):
+        ConRFTLoss(ConsistencyActor(backbone(), ACTION, hidden=(16,)), None)
+    loss = make_bc_loss()
+    updater = SoftUpdate(loss, tau=0.5)
+    before = loss.target_actor_network_params.detach().clone()
+    with torch.no_grad():
+        for p in trainable(loss.actor_network_params):
+            p.add_(1.0)
+    updater.step()
+    online, target = loss.actor_network_params.detach(), loss.target_actor_network_params
+    for key, value in before.items(True, True):
+        torch.testing.assert_close(target.get(key), value + 0.5 * (online.get(key) - value))

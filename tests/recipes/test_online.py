@@ -65,6 +65,23 @@ def test_checkpoint_restores_networks_optimiser_buffers_and_rng_so_training_cont
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=f"{k} differs after one more update")
 
 
+def test_episode_log_keeps_episodes_that_span_collector_batches(recipe):
+    online = recipe("train_online")
+    log = online.EpisodeLog()
+
+    def batch(done, success, intervened):
+        n = len(done)
+        return TensorDict({"intervened": torch.tensor(intervened).reshape(n, 1), "next": {
+            "done": torch.tensor(done).reshape(n, 1), "is_success": torch.tensor(success).reshape(n, 1)}}, [n])
+
+    # episode 1: 3 steps (2 intervened) ending in the first batch; episode 2: 5 steps over both batches, a success
+    log.add(batch([0, 0, 1, 0], [0, 0, 0, 0], [1, 1, 0, 1]), frames_before=0, seconds=1.0)
+    log.add(batch([0, 0, 0, 1], [0, 0, 0, 1], [0, 0, 1, 1]), frames_before=4, seconds=2.0)
+    assert log.rows == [
+        {"frames": 3, "seconds": 1.0, "success": False, "length": 3, "intervention_rate": 2 / 3},
+        {"frames": 8, "seconds": 2.0, "success": True, "length": 5, "intervention_rate": 3 / 5}]
+
+
 @pytest.mark.slow
 def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     """Demos -> encoder -> generator -> online HIL-ConRFT -> evaluation, at toy sizes, then a resumed run."""
@@ -96,7 +113,7 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     meta = json.loads(next((out / "checkpoint").rglob("demo_online_replay.json")).read_text())
     assert meta["counts"]["online"] == 300
 
-    # Swapping the loss is one config change: TorchRL's SACLoss on the same observations, with the sparse reward.
+    # Swapping the loss is one config change: HIL-SERL's SAC on the same observations, with the sparse reward.
     sac = online.main(online.Config(**{**small, "frames": 100}, loss="sac", reward="sparse",
                                     run_dir=tmp_path / "run", output_dir=tmp_path / "sac"))
     assert sac["loss"] == "sac" and sac["frames"] == 100

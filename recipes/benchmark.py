@@ -1,0 +1,285 @@
+"""The paper's comparison in simulation (its section IV, Table I): lab tasks x methods x seeds.
+
+Every method is a configuration of ``train_online`` (``METHODS``): the same encoder, demos, observations,
+intervention rules, budget and seeds, only the method differs. The sweep
+
+1. prepares each task's demos, encoder and generators with ``pipeline.prepare`` (shared with the main job;
+   skipped when on disk),
+2. runs every (task, method, seed) not finished yet: a finished run has its ``summary.json``; an interrupted one
+   resumes from its checkpoint, so a sweep stopped at any point continues in a later invocation,
+3. writes Table I (final deterministic success per task and method, mean and spread over seeds; steps to 80%
+   success) as Markdown and JSON, and the learning-curve figure (success, intervention rate and episode length of
+   the training episodes against training time, running average over 10 episodes, one row per task).
+
+Runs go one after another in this process, or over ``--workers`` Ray worker processes on this machine, or onto a
+running Ray cluster with ``--ray-address`` (every node needs this repository and its environment at the same path).
+Ray rather than a home-made scheduler: it places, retries and reports the runs, on one machine or many.
+
+Run: ``.venv/bin/python recipes/benchmark.py`` (the full 4 x 5 sweep, one seed, default budget, 2 workers);
+``--tasks``, ``--methods``, ``--seeds`` select a subset; ``--budget paper`` gives the paper's interaction budget.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import kf_lab
+import matplotlib
+import numpy as np
+import pipeline
+import train_online
+import tyro
+from tqdm import tqdm
+
+from kf_torchrl.record import markdown_table, save_results
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+# name -> (label, train_online.Config fields). Settings each method's authors recommend; see the README.
+METHODS = {
+    "ours": ("Ours", {}),  # keyframe reward with generated targets, consistency actor, ConRFTLoss
+    "ours_wo_ke": ("Ours w/o KE", {"targets": "uniform"}),  # generator trained on uniform time-split targets
+    "hil_conrft": ("HIL-ConRFT (sparse)", {"reward": "sparse"}),
+    # SAC from scratch (no offline stage) with demos in the buffer, HIL-SERL's critic target and entropy target.
+    "hil_serl": ("HIL-SERL", {"reward": "sparse", "loss": "sac"}),
+    # BC of the same actor on demos and corrections only; it reads no reward (sparse is the cheaper to compute).
+    "hg_dagger": ("HG-DAgger", {"loss": "bc", "demo_fraction": 1.0, "reward": "sparse"}),
+}
+# name -> train_online.Config fields. "default": one seed of the 4 x 5 sweep in about two hours on a 2-core CPU;
+# "paper": the paper's 40-60 minutes of interaction at 10 Hz (30k env steps) and Cal-ConRFT's ~20k offline updates;
+# "smoke": checks the machinery in seconds (CI), its figures mean nothing.
+BUDGETS = {
+    "default": {"frames": 2000, "offline_updates": 3000, "eval_every": 1000, "eval_episodes": 10,
+                "final_eval_episodes": 30},
+    "paper": {"frames": 30_000, "offline_updates": 20_000, "eval_every": 3000, "eval_episodes": 20,
+              "final_eval_episodes": 50},
+    "smoke": {"frames": 80, "frames_per_batch": 40, "offline_updates": 2, "eval_every": 80, "eval_episodes": 1,
+              "final_eval_episodes": 1, "batch_size": 16, "checkpoint_every": 40, "hidden": (32,)},
+}
+SUCCESS_GOAL = 0.8
+CURVE_WINDOW = 10  # episodes in the learning curves' running average
+
+
+@dataclass
+class Config:
+    """Tasks x methods x seeds of train_online, with Table I and the learning-curve figure."""
+
+    tasks: tuple[str, ...] = kf_lab.TASK_NAMES
+    methods: tuple[str, ...] = tuple(METHODS)
+    seeds: tuple[int, ...] = (0,)
+    budget: str = "default"
+    """default (about two hours for one seed of 4 x 5 here), paper (30k env steps per run) or smoke"""
+    workers: int = 2
+    """Ray worker processes on this machine (1: every run in this process, no Ray)"""
+    ray_address: str | None = None
+    """a running Ray cluster to send the runs to ("auto" or host:port) instead of local workers"""
+    threads: int = 0
+    """torch threads per run (0: this machine's cores divided by the workers)"""
+    wandb: bool = False
+    """also log each run to wandb (offline)"""
+    pipeline: pipeline.Config = field(default_factory=pipeline.Config)
+    """demos, encoder and generator sizes (its task and online fields are not used here)"""
+    artefacts_dir: Path = Path("outputs/pipeline")
+    """per-task demos, encoder and generators (shared with recipes/pipeline.py)"""
+    output_dir: Path = Path("outputs/benchmark")
+
+    def __post_init__(self):
+        for name, chosen, known in (("task", self.tasks, kf_lab.TASK_NAMES), ("method", self.methods, METHODS),
+                                    ("budget", (self.budget,), BUDGETS)):
+            unknown = [value for value in chosen if value not in known]
+            if unknown or not chosen:
+                raise ValueError(f"unknown or no {name} {unknown}; expected some of {tuple(known)}")
+        if self.workers < 1 or self.threads < 0:
+            raise ValueError(f"workers must be >= 1 and threads >= 0, got {self.workers}, {self.threads}")
+        if len(set(self.seeds)) != len(self.seeds) or not self.seeds:
+            raise ValueError(f"seeds must be distinct and not empty, got {self.seeds}")
+        self.threads = self.threads or max(1, (os.cpu_count() or 1) // self.workers)
+        # absolute: Ray workers need not start in this directory
+        self.artefacts_dir, self.output_dir = self.artefacts_dir.resolve(), self.output_dir.resolve()
+
+
+def run_dir(cfg: Config, task: str, method: str, seed: int) -> Path:
+    return cfg.output_dir / "runs" / task / method / f"seed{seed}"
+
+
+def run_config(cfg: Config, task: str, method: str, seed: int) -> train_online.Config:
+    """The one online recipe, configured for this method and budget."""
+    return train_online.Config(task=task, seed=seed, run_dir=cfg.artefacts_dir / task, resume=True,
+                               output_dir=run_dir(cfg, task, method, seed), wandb=cfg.wandb, threads=cfg.threads,
+                               **{**BUDGETS[cfg.budget], **METHODS[method][1]})
+
+
+def finished(config: train_online.Config) -> bool:
+    summary = config.output_dir / "summary.json"
+    return summary.exists() and json.loads(summary.read_text())["frames"] >= config.frames
+
+
+def prepare_task(cfg: Config, task: str) -> Path:
+    """Demos, encoder and the generators this sweep's methods read, for one task."""
+    targets = sorted({METHODS[method][1].get("targets", "keyframes") for method in cfg.methods})
+    return pipeline.prepare(dataclasses.replace(cfg.pipeline, task=task, output_dir=cfg.artefacts_dir / task),
+                            targets=tuple(targets))
+
+
+def execute(cfg: Config, jobs: list[tuple[str, callable, tuple]]) -> list[str]:
+    """Runs ``(name, function, args)`` jobs here or on Ray workers; returns the names of those that failed (their
+    errors are printed; the others still run)."""
+    failed = []
+    if cfg.workers == 1 and cfg.ray_address is None:
+        for name, function, args in jobs:
+            print(f"\n== {name}")
+            try:
+                function(*args)
+            except Exception:  # noqa: BLE001 -- one broken run must not stop the sweep; it is reported at the end
+                traceback.print_exc()
+                failed.append(name)
+        return failed
+    import ray  # the sweep extra: pip install -e ".[sweep]"
+
+    recipes = str(Path(__file__).resolve().parent)
+    environment = {"PYTHONPATH": os.pathsep.join(filter(None, [recipes, os.environ.get("PYTHONPATH")])),
+                   "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    # Runs log to their own directories (CSV, summary); their progress bars would interleave on the driver.
+    ray.init(address=cfg.ray_address, num_cpus=None if cfg.ray_address else cfg.workers, log_to_driver=False,
+             runtime_env={"env_vars": environment}, include_dashboard=False,
+             ignore_reinit_error=True)
+    try:
+        remote = ray.remote(num_cpus=cfg.threads if cfg.ray_address else 1)(lambda function, args: function(*args))
+        pending = {remote.remote(function, args): name for name, function, args in jobs}
+        with tqdm(total=len(pending), desc="sweep jobs") as bar:
+            while pending:
+                [ready], _ = ray.wait(list(pending))
+                name = pending.pop(ready)
+                try:
+                    ray.get(ready)
+                except Exception:  # noqa: BLE001 -- as above
+                    traceback.print_exc()
+                    failed.append(name)
+                bar.set_postfix_str(f"last: {name}")
+                bar.update()
+    finally:
+        ray.shutdown()
+    return failed
+
+
+def running_average(values: list[float], window: int = CURVE_WINDOW) -> np.ndarray:
+    """Mean of each value and the up to ``window - 1`` before it."""
+    cumulative = np.cumsum(np.insert(np.asarray(values, dtype=float), 0, 0.0))
+    counts = np.minimum(np.arange(1, len(values) + 1), window)
+    return (cumulative[1:] - cumulative[np.arange(1, len(values) + 1) - counts]) / counts
+
+
+def steps_to_goal(history: list[dict], goal: float = SUCCESS_GOAL) -> int | None:
+    """Env steps at the first deterministic evaluation with success >= goal (0: after the offline stage)."""
+    for row in history:
+        if row.get("eval/success_rate", -1) >= goal:
+            return row["frames"]
+    return None
+
+
+def load_run(config: train_online.Config) -> dict:
+    read = lambda name: json.loads((config.output_dir / f"{name}.json").read_text())  # noqa: E731
+    summary = read("summary")
+    return {**summary, "steps_to_goal": steps_to_goal(read("history")), "episodes": read("episodes")}
+
+
+def spread(values: list[float]) -> str:
+    if not values:
+        return "-"
+    if len(values) == 1:
+        return f"{values[0]:.2f}"
+    return f"{np.mean(values):.2f} ± {np.std(values, ddof=1):.2f}"
+
+
+def write_table(cfg: Config, results: dict) -> Path:
+    """Table I: final success per task and method (mean ± std over seeds) and the mean over tasks; then the env
+    steps to the first evaluation at >= 80% success (mean over the seeds that got there, and how many did)."""
+    labels = [METHODS[method][0] for method in cfg.methods]
+    success_rows, steps_rows, per_method = [], [], {method: [] for method in cfg.methods}
+    for task in cfg.tasks:
+        success_row, steps_row = [task], [task]
+        for method in cfg.methods:
+            runs = [results[task, method, seed] for seed in cfg.seeds if (task, method, seed) in results]
+            rates = [run["final_success_rate"] for run in runs]
+            per_method[method].append(np.mean(rates) if rates else np.nan)
+            success_row.append(spread(rates))
+            reached = [run["steps_to_goal"] for run in runs if run["steps_to_goal"] is not None]
+            steps_row.append(f"{np.mean(reached):.0f} ({len(reached)}/{len(runs)})" if reached else
+                             f"not reached (0/{len(runs)})" if runs else "-")
+        success_rows.append(success_row)
+        steps_rows.append(steps_row)
+    success_rows.append(["**mean over tasks**", *(f"**{np.mean(per_method[m]):.2f}**" if not np.isnan(
+        per_method[m]).any() else "-" for m in cfg.methods)])
+    budget = BUDGETS[cfg.budget]
+    text = (f"Final success rate, deterministic evaluation of {budget['final_eval_episodes']} held-out episodes "
+            f"after {budget['frames']} online env steps (mean ± std over seeds {list(cfg.seeds)}):\n\n"
+            + markdown_table(["task", *labels], success_rows)
+            + f"\n\nEnv steps to the first periodic evaluation ({budget['eval_episodes']} episodes every "
+              f"{budget['eval_every']} steps; 0 = after the offline stage) with success >= {SUCCESS_GOAL:.0%}:\n\n"
+            + markdown_table(["task", *labels], steps_rows))
+    payload = {"budget": cfg.budget, "budget_settings": budget, "seeds": list(cfg.seeds), "runs": [
+        {key: value for key, value in run.items() if key != "episodes"} | {"method": method}
+        for (task, method, seed), run in sorted(results.items())]}
+    return save_results(cfg.output_dir, "table", text, payload)
+
+
+def plot_learning_curves(cfg: Config, results: dict) -> Path:
+    """Training episodes' success, intervention rate and length against training minutes, one row per task."""
+    panels = [("success", "success rate"), ("intervention_rate", "intervention rate"), ("length", "episode length")]
+    figure, axes = plt.subplots(len(cfg.tasks), 3, figsize=(13, 2.8 * len(cfg.tasks)), squeeze=False)
+    colours = dict(zip(METHODS, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+    for row, task in zip(axes, cfg.tasks):
+        for method in cfg.methods:
+            for index, seed in enumerate(cfg.seeds):
+                episodes = results.get((task, method, seed), {}).get("episodes", [])
+                if not episodes:
+                    continue
+                minutes = [episode["seconds"] / 60 for episode in episodes]
+                for axis, (key, _) in zip(row, panels):
+                    axis.plot(minutes, running_average([float(episode[key]) for episode in episodes]),
+                              color=colours[method], alpha=0.9 if len(cfg.seeds) == 1 else 0.6,
+                              label=METHODS[method][0] if index == 0 else None)
+        for axis, (_, label) in zip(row, panels):
+            axis.set_title(f"{task}: {label}", fontsize=9)
+            axis.set_xlabel("training time (min)")
+            axis.grid(alpha=0.3)
+    if axes[0, 0].get_legend_handles_labels()[0]:  # no finished episode yet: nothing to name
+        axes[0, 0].legend(fontsize=7)
+    figure.suptitle(f"training episodes, running average over {CURVE_WINDOW} episodes ({cfg.budget} budget)")
+    figure.tight_layout()
+    path = cfg.output_dir / "learning_curves.png"
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+    return path
+
+
+def main(cfg: Config) -> dict:
+    started = time.perf_counter()
+    cfg.output_dir.mkdir(parents=True, exist_ok=True)
+    failed = execute(cfg, [(f"prepare {task}", prepare_task, (cfg, task)) for task in cfg.tasks])
+    if failed:
+        raise RuntimeError(f"preparation failed for {failed}; no run started")
+    configs = {(task, method, seed): run_config(cfg, task, method, seed)
+               for task in cfg.tasks for method in cfg.methods for seed in cfg.seeds}
+    todo = [key for key, config in configs.items() if not finished(config)]
+    print(f"{len(configs) - len(todo)} of {len(configs)} runs already finished; running {len(todo)}")
+    failed = execute(cfg, [("/".join(map(str, key)), train_online.main, (configs[key],)) for key in todo])
+    results = {key: load_run(config) for key, config in configs.items() if finished(config)}
+    table, figure = write_table(cfg, results), plot_learning_curves(cfg, results)
+    minutes = (time.perf_counter() - started) / 60
+    print(f"\n{table.read_text()}\n\ntable {table} (and .json), figure {figure}; this invocation took {minutes:.1f} "
+          f"min for {len(todo)} runs")
+    if failed:
+        raise RuntimeError(f"{len(failed)} runs failed: {failed}; run the sweep again to retry them")
+    return results
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))

@@ -1,0 +1,102 @@
+"""The benchmark sweep: each method is a config of the online recipe and runs; the table and figure writers make
+valid files; an interrupted sweep resumes without redoing finished runs; Ray workers run the same sweep."""
+
+import json
+
+import matplotlib.image
+import numpy as np
+import pytest
+
+TASK = "tip_attachment"  # the shortest episodes
+
+
+@pytest.fixture
+def benchmark(recipe):
+    return recipe("benchmark")
+
+
+def tiny_sweep(benchmark, recipe, tmp_path, **kwargs):
+    """A sweep on the smoke budget with toy-sized demos, encoder and generators."""
+    pipeline = recipe("pipeline")
+    kwargs = {"tasks": (TASK,), "budget": "smoke", "workers": 1, "artefacts_dir": tmp_path / "artefacts",
+              "output_dir": tmp_path / "benchmark", **kwargs}
+    return benchmark.Config(pipeline=pipeline.Config(demos=2, image_size=48, wrist_image_size=32, encoder_steps=5,
+                                                     generator_steps=5, holdout_demos=1), **kwargs)
+
+
+def test_each_method_is_a_config_of_the_one_online_recipe(benchmark, tmp_path):
+    cfg = benchmark.Config(workers=1, output_dir=tmp_path)
+    configs = {method: benchmark.run_config(cfg, TASK, method, 3) for method in benchmark.METHODS}
+    assert {(c.reward, c.loss, c.targets, c.demo_fraction) for c in configs.values()} == {
+        ("keyframe", "conrft", "keyframes", 0.5), ("keyframe", "conrft", "uniform", 0.5),
+        ("sparse", "conrft", "keyframes", 0.5), ("sparse", "sac", "keyframes", 0.5), ("sparse", "bc", "keyframes", 1.0)}
+    shared = {"frames", "offline_updates", "seed", "interventions", "intervention", "batch_size", "hidden", "pool",
+              "final_eval_episodes", "run_dir"}
+    for config in configs.values():  # same budget, seeds, interventions, networks and demos for every method
+        assert {key: getattr(config, key) for key in shared} == {key: getattr(configs["ours"], key) for key in shared}
+    assert len({config.output_dir for config in configs.values()}) == len(configs)
+
+
+@pytest.mark.parametrize("kwargs", [{"tasks": ("nope",)}, {"methods": ()}, {"methods": ("dagger",)},
+                                    {"budget": "huge"}, {"workers": 0}, {"seeds": (1, 1)}])
+def test_rejects_bad_selections(benchmark, kwargs):
+    with pytest.raises(ValueError):
+        benchmark.Config(**kwargs)
+
+
+def test_running_average_and_steps_to_goal(benchmark):
+    np.testing.assert_allclose(benchmark.running_average([1, 0, 1, 1], window=2), [1, 0.5, 0.5, 1])
+    np.testing.assert_allclose(benchmark.running_average([0, 1, 1]), [0, 0.5, 2 / 3])
+    history = [{"frames": 0, "eval/success_rate": 0.5}, {"frames": 100, "train/x": 1},
+               {"frames": 200, "eval/success_rate": 0.8}, {"frames": 300, "eval/success_rate": 1.0}]
+    assert benchmark.steps_to_goal(history) == 200
+    assert benchmark.steps_to_goal(history[:2]) is None
+
+
+@pytest.mark.slow
+def test_sweep_runs_every_method_writes_table_and_figure_and_resumes_only_what_is_unfinished(
+        benchmark, recipe, tmp_path, monkeypatch):
+    cfg = tiny_sweep(benchmark, recipe, tmp_path)
+    online, calls = benchmark.train_online, []
+    real_main = online.main
+
+    def interrupted_main(config):  # the HG-DAgger run is "interrupted" (it raises) in the first invocation
+        calls.append(config.output_dir)
+        if "hg_dagger" in str(config.output_dir) and len(calls) <= len(benchmark.METHODS):
+            raise RuntimeError("interrupted")
+        return real_main(config)
+
+    monkeypatch.setattr(online, "main", interrupted_main)
+    with pytest.raises(RuntimeError, match="1 runs failed"):
+        benchmark.main(cfg)
+    assert len(calls) == len(benchmark.METHODS)
+    table = json.loads((cfg.output_dir / "table.json").read_text())
+    assert sorted(run["method"] for run in table["runs"]) == sorted(set(benchmark.METHODS) - {"hg_dagger"})
+    finished = {path: (path / "summary.json").stat().st_mtime_ns for path in calls if "hg_dagger" not in str(path)}
+
+    results = benchmark.main(cfg)  # the second invocation runs the interrupted one only
+    assert len(calls) == len(benchmark.METHODS) + 1 and "hg_dagger" in str(calls[-1])
+    assert all((path / "summary.json").stat().st_mtime_ns == mtime for path, mtime in finished.items())
+    assert {key[1] for key in results} == set(benchmark.METHODS)
+    for (task, method, seed), run in results.items():
+        assert run["frames"] == benchmark.BUDGETS["smoke"]["frames"] and 0 <= run["final_success_rate"] <= 1
+        assert run["loss"] == {"hil_serl": "sac", "hg_dagger": "bc"}.get(method, "conrft")
+
+    text = (cfg.output_dir / "table.md").read_text()
+    for label, _ in benchmark.METHODS.values():
+        assert label in text
+    assert f"| {TASK} |" in text and "**mean over tasks**" in text
+    table = json.loads((cfg.output_dir / "table.json").read_text())
+    assert len(table["runs"]) == len(benchmark.METHODS) and table["budget"] == "smoke"
+    image = matplotlib.image.imread(cfg.output_dir / "learning_curves.png")
+    assert image.ndim == 3 and image.shape[0] > 100 and image.std() > 0
+
+
+@pytest.mark.slow
+def test_ray_workers_run_the_sweep(benchmark, recipe, tmp_path):
+    pytest.importorskip("ray")
+    cfg = tiny_sweep(benchmark, recipe, tmp_path, methods=("ours", "hil_serl"), workers=2)
+    results = benchmark.main(cfg)
+    assert sorted(key[1] for key in results) == ["hil_serl", "ours"]
+    assert all((cfg.output_dir / "runs" / TASK / method / "seed0" / "summary.json").exists()
+               for method in ("ours", "hil_serl"))
