@@ -85,7 +85,8 @@ def main(cfg: Config) -> dict:
     print(f"\n{cfg.task}: success rate {summary['final_success_rate']:.2f} over {summary['final_eval_episodes']} "
           f"held-out episodes after {summary['frames']} online env steps ({summary['minutes']:.1f} min online).\n"
           f"Pictures: {encoder / 'reconstructions.png'} (encoder), {online.output_dir / 'curves.png'} "
-          f"(learning curves); tables in {generator / 'evaluation.md'} and {online.output_dir / 'summary.md'}")
+          f"(learning curves), {online.output_dir / 'eval_episode.gif'} (an evaluation episode, both cameras); "
+          f"tables in {generator / 'evaluation.md'} and {online.output_dir / 'summary.md'}")
     return summary
 
 

@@ -46,7 +46,7 @@ from kf_torchrl.modules import (
     make_gaussian_actor,
 )
 from kf_torchrl.objectives import BC_LOSSES, ConRFTLoss, HILSERLLoss
-from kf_torchrl.record import markdown_table, save_results
+from kf_torchrl.record import markdown_table, save_results, save_video
 from kf_torchrl.transforms import KeyframeProgressReward, LatentEncoding, SparseSuccessReward
 
 matplotlib.use("Agg")
@@ -118,6 +118,8 @@ class Config:
     """env steps between evaluations"""
     eval_episodes: int = 10
     final_eval_episodes: int = 50
+    video: bool = True
+    """save the first final-evaluation episode (front view above the wrist view) as eval_episode.gif"""
     checkpoint_every: int = 3000
     """env steps between checkpoints"""
     resume: bool = False
@@ -218,9 +220,9 @@ def demo_buffer_rows(demos, encoder: LatentEncoder, reward, cfg: Config) -> Tens
     return torch.cat(rows)
 
 
-def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, weights=None) -> dict:
+def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, weights=None, video: Path | None = None) -> dict:
     """Deterministic-mode rollouts on held-out seeds, no interventions; ``weights`` (e.g. the EMA actor's) are
-    swapped into the actor for the evaluation."""
+    swapped into the actor for the evaluation; ``video``: where to save the first episode (both cameras, GIF)."""
     successes, lengths = [], []
     max_steps = env.base_env._env.spec.max_episode_steps
     swap = weights.to_module(actor) if weights is not None else contextlib.nullcontext()
@@ -230,6 +232,9 @@ def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, weights=None)
             data = env.rollout(max_steps, actor, break_when_any_done=True)
             successes.append(bool(data["next", "is_success"].any()))
             lengths.append(data.batch_size[0])
+            if video is not None and episode == 0:
+                views = [torch.cat([data[key], data["next", key][-1:]]).numpy() for key in ("image", "wrist_image")]
+                save_video(list(zip(*views)), video)
     return {"success_rate": float(np.mean(successes)), "episode_length": float(np.mean(lengths))}
 
 
@@ -408,7 +413,8 @@ def main(cfg: Config) -> dict:
     save()
 
     # -- final evaluation, table, figure
-    result = evaluate(eval_env, actor, cfg.final_eval_episodes, eval_seed + 500, eval_weights)
+    video = cfg.output_dir / "eval_episode.gif" if cfg.video else None
+    result = evaluate(eval_env, actor, cfg.final_eval_episodes, eval_seed + 500, eval_weights, video)
     minutes = (time.perf_counter() - started) / 60
     loggers.log({"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"]},
                 progress["frames"])
@@ -426,7 +432,8 @@ def main(cfg: Config) -> dict:
     (cfg.output_dir / "history.json").write_text(json.dumps(loggers.history))
     (cfg.output_dir / "episodes.json").write_text(json.dumps(episodes.rows))
     plot_curves(loggers.history, cfg.output_dir / "curves.png", f"{cfg.task}, {cfg.reward} reward")
-    print(f"\n{table}\n\nfigure {cfg.output_dir / 'curves.png'}; logs and checkpoint in {cfg.output_dir}")
+    print(f"\n{table}\n\nfigure {cfg.output_dir / 'curves.png'}"
+          f"{f', evaluation video {video}' if video else ''}; logs and checkpoint in {cfg.output_dir}")
     return summary
 
 

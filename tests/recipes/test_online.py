@@ -2,6 +2,7 @@
 
 import json
 
+import imageio.v3 as iio
 import pytest
 import torch
 from tensordict import TensorDict
@@ -94,6 +95,8 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     assert summary["frames"] == 200 and 0.0 <= summary["final_success_rate"] <= 1.0
     out = tmp_path / "run" / "online"
     assert (out / "curves.png").stat().st_size > 0
+    video = iio.imread(out / "eval_episode.gif")  # the first final-evaluation episode, front above wrist view
+    assert video.shape[0] == summary["final_episode_length"] + 1 and video.shape[1] == 48 + 32
     assert (out / "summary.md").read_text().startswith("| task |")
     history = json.loads((out / "history.json").read_text())
     assert any("eval/success_rate" in row for row in history)
