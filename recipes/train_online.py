@@ -341,7 +341,7 @@ def main(cfg: Config) -> dict:
 
     # SACLoss keeps no target actor: its runs evaluate the latest weights.
     eval_weights = loss.target_actor_network_params if cfg.eval_ema and cfg.loss != "sac" else None
-    name = f"{cfg.task}__{cfg.reward}__{cfg.loss}__{cfg.seed}"
+    name = f"{cfg.task}__{cfg.reward}__{cfg.targets}__{cfg.loss}__{cfg.seed}"
     loggers, episodes = Loggers(cfg, name), EpisodeLog()
     if progress["frames"] or progress["offline_done"]:  # resumed: the figure covers the whole run
         loggers.history = json.loads((cfg.output_dir / "history.json").read_text())
@@ -361,6 +361,7 @@ def main(cfg: Config) -> dict:
                      "train/bc_loss": out["bc_loss"].item(), "time/seconds": time.perf_counter() - started}, 0)
         print(f"after {cfg.offline_updates} offline updates: eval success {result['success_rate']:.2f}")
         progress["offline_done"] = True
+        progress["seconds"] = time.perf_counter() - started  # a resumed run's clock includes the offline stage
         save()
 
     # -- online stage

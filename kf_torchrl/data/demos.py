@@ -37,7 +37,23 @@ REQUIRED_KEYS = ("action", "reward", "is_first", "is_last", "is_terminal")
 
 
 class DemoFormatError(ValueError):
-    """A demo set that is missing, corrupt, truncated or does not meet a requirement; says which file and episode."""
+    """A demo set that is missing, corrupt, truncated or does not meet a requirement; says which file and episode.
+
+    Examples:
+        >>> import numpy as np, os, tempfile
+        >>> obs = [{"proprio": np.zeros(7, np.float32)} for _ in range(4)]
+        >>> path = os.path.join(tempfile.mkdtemp(), "demos")
+        >>> with DemoWriter(path) as writer:
+        ...     writer.add_episode(make_episode(obs, np.ones((3, 7)), np.zeros(3), terminated=True))
+        >>> with open(os.path.join(path, "episodes", "000000", "action.memmap"), "r+b") as file:
+        ...     _ = file.truncate(8)  # a copy cut short
+        >>> load_demos(path)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        kf_torchrl.data.demos.DemoFormatError: ...action.memmap: truncated... (episode 0 ..., key 'action')
+        >>> issubclass(DemoFormatError, ValueError)
+        True
+    """
 
 
 def make_episode(observations: list[dict], actions, rewards, terminated: bool, stages=None) -> TensorDict:
@@ -180,7 +196,28 @@ class DemoWriter:
 
 
 class DemoSet:
-    """A loaded demo set: ``len``, indexing and iteration give memory-mapped episode TensorDicts."""
+    """A loaded demo set: ``len``, indexing and iteration give memory-mapped episode TensorDicts.
+
+    ``load_demos`` builds it after checking the files; it is not meant to be constructed directly.
+
+    Args:
+        path: the demo set directory.
+        manifest: the parsed ``manifest.json``; its ``metadata`` becomes ``DemoSet.metadata``.
+        episodes: the loaded episodes, in manifest order.
+
+    Examples:
+        >>> import numpy as np, os, tempfile
+        >>> path = os.path.join(tempfile.mkdtemp(), "demos")
+        >>> with DemoWriter(path, metadata={"task": "toy"}) as writer:
+        ...     for steps in (3, 5):
+        ...         obs = [{"proprio": np.zeros(7, np.float32)} for _ in range(steps + 1)]
+        ...         writer.add_episode(make_episode(obs, np.ones((steps, 7)), np.zeros(steps), terminated=True))
+        >>> demos = load_demos(path)
+        >>> len(demos), demos.lengths, demos.metadata
+        (2, [4, 6], {'task': 'toy'})
+        >>> [episode["is_last"].sum().item() for episode in demos], demos[1]["proprio"].shape
+        ([1, 1], torch.Size([6, 7]))
+    """
 
     def __init__(self, path: Path, manifest: dict, episodes: list[TensorDict]):
         self.path, self.metadata = path, manifest["metadata"]

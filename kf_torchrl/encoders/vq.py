@@ -504,7 +504,22 @@ def prepare_frames(model: VQAutoencoder, frames, chunk: int = 256) -> torch.Tens
 
 @dataclass
 class TrainHistory:
-    """What ``train_vq`` measured: one row per logged step."""
+    """What ``train_vq`` measured: one row per logged step.
+
+    Args:
+        rows: one dict per logged step: ``step``, the averaged losses, codebook ``usage`` and ``perplexity``,
+            ``restarted_codes``, ``lr`` and ``seconds`` since the start.
+        seconds: wall-clock duration of the whole run.
+
+    Examples:
+        >>> frames = torch.randint(0, 256, (8, 16, 16, 3), dtype=torch.uint8)
+        >>> config = VQConfig(image_size=8, hidden_channels=(4,), latent_channels=2, codebook_size=4)
+        >>> _, history = train_vq(frames, config, steps=3, batch_size=2, log_every=2, progress=False)
+        >>> [row["step"] for row in history.rows], history.final["step"], history.seconds > 0
+        ([2, 3], 3, True)
+        >>> TrainHistory(rows=[{"step": 1, "loss": 0.5}, {"step": 2, "loss": 0.25}], seconds=1.0).final["loss"]
+        0.25
+    """
 
     rows: list[dict]
     seconds: float

@@ -40,6 +40,19 @@ class KeyframeConfig:
             units (per frame, per frame squared) and ``|a|`` is usually several times smaller, so the raw score
             ranks almost only by velocity, i.e. mid-motion frames; normalising lets the starts and stops of
             motion, where milestones tend to fall, compete.
+
+    Examples:
+        >>> config = KeyframeConfig(num_keyframes=3, horizon=5, score="normalised")
+        >>> config.num_keyframes, config.horizon, config.fill
+        (3, 5, 'even')
+        >>> KeyframeConfig(num_keyframes=6, horizon=6)
+        Traceback (most recent call last):
+        ...
+        ValueError: horizon (6) must leave a slot for the final frame after 6 keyframes
+        >>> KeyframeConfig(fill="linear")
+        Traceback (most recent call last):
+        ...
+        ValueError: fill must be 'even' or 'random', got 'linear'
     """
 
     num_keyframes: int = 6

@@ -18,6 +18,21 @@ class EnsembleLinear(nn.Module):
 
     Written by hand because running ``E`` separate MLPs (or ``torch.vmap`` over them, as TorchRL's losses do) costs
     ``E`` times the kernel launches; with small layers on a CPU that overhead, not arithmetic, sets the pace.
+
+    Args:
+        members: ``E``, the number of independent layers (ensemble members).
+        width_in: input features of each member.
+        width_out: output features of each member.
+
+    Examples:
+        >>> _ = torch.manual_seed(0)
+        >>> layer = EnsembleLinear(members=3, width_in=4, width_out=2)
+        >>> x = torch.randn(3, 5, 6, 4)  # member, then any batch dimensions, then features
+        >>> out = layer(x)
+        >>> out.shape
+        torch.Size([3, 5, 6, 2])
+        >>> bool(torch.allclose(out[1], x[1] @ layer.weight[1] + layer.bias[1], atol=1e-6))  # member 1 alone
+        True
     """
 
     def __init__(self, members: int, width_in: int, width_out: int):
