@@ -60,6 +60,19 @@ class ActionScale:
         translation: metres per step for an action of magnitude 1 on a translation axis.
         rotation: radians per step for an action of magnitude 1 on a rotation axis.
         plunger: fraction of the full plunger stroke per step for a pipette tool command of 1.
+
+    Examples:
+        >>> import numpy as np, kf_lab
+        >>> env = kf_lab.LabEnv("petri_dish_delidding", obs_mode="state", action_scale=ActionScale(translation=0.02))
+        >>> _ = env.reset(seed=0)
+        >>> before = env.robot.target_pos.copy()
+        >>> _ = env.step(np.array([1, 0, 0, 0, 0, 0, 0], dtype=np.float32))  # full speed along +x
+        >>> round(float(env.robot.target_pos[0] - before[0]), 6)  # metres commanded in one step
+        0.02
+        >>> ActionScale(rotation=0.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: ActionScale.rotation must be a positive finite number, got 0.0
     """
 
     translation: float = 0.01
@@ -81,6 +94,19 @@ class Workspace:
         low: lower corner (x, y, z) of the reachable box.
         high: upper corner (x, y, z).
         max_tilt: largest roll or pitch away from the tool-down orientation.
+
+    Examples:
+        >>> import numpy as np, kf_lab
+        >>> env = kf_lab.LabEnv("petri_dish_delidding", obs_mode="state", workspace=Workspace(high=(0.25, 0.2, 0.21)))
+        >>> _ = env.reset(seed=0)  # the TCP starts 0.2 m above the bench
+        >>> for _ in range(3):  # command 1 cm up per step, three times
+        ...     _ = env.step(np.array([0, 0, 1, 0, 0, 0, 0], dtype=np.float32))
+        >>> round(float(env.robot.target_pos[2]), 6)  # clipped to the top of the workspace
+        0.21
+        >>> Workspace(low=(0.0, 0.0, 0.1), high=(0.2, 0.2, 0.1))
+        Traceback (most recent call last):
+        ...
+        ValueError: Workspace low (0.0, 0.0, 0.1) must be below high (0.2, 0.2, 0.1) on every axis
     """
 
     low: tuple[float, float, float] = (-0.25, -0.2, 0.005)

@@ -29,6 +29,21 @@ class ExpertConfig:
         detour_size: largest displacement of a detour target per axis, in metres.
         detour_steps: (min, max) length of a detour in steps.
         gain: proportional gain from position error to action.
+
+    Examples:
+        >>> import kf_lab
+        >>> config = ExpertConfig(noise=0.1, pause_prob=0.05)
+        >>> config.pause_steps, config.detour_prob
+        ((2, 5), 0.0)
+        >>> env = kf_lab.LabEnv("petri_dish_delidding", obs_mode="state")
+        >>> _ = env.reset(seed=0)
+        >>> action = kf_lab.ScriptedExpert(env, config, seed=0).act()
+        >>> action.shape, action.dtype, bool(abs(action).max() <= 1)
+        ((7,), dtype('float32'), True)
+        >>> ExpertConfig(pause_steps=(5, 2))
+        Traceback (most recent call last):
+        ...
+        ValueError: ExpertConfig.pause_steps must be (min, max) with 1 <= min <= max, got (5, 2)
     """
 
     noise: float = 0.0
@@ -142,6 +157,28 @@ class Episode:
     ``observations`` holds the ``length + 1`` observations (the final one included), ``actions``, ``rewards`` and
     ``stages`` (ground-truth stage after each reset or step) one per step and observation respectively, and
     ``frames`` the ``(front, wrist)`` camera frames when recorded.
+
+    Args:
+        success: the task's success predicate at the end of the episode.
+        length: number of steps taken.
+        info: the ``info`` dict of the last step (or of the reset if no step was taken).
+        terminated: whether the episode ended by termination rather than truncation.
+        observations: the ``length + 1`` observations.
+        actions: the ``length`` actions.
+        rewards: the ``length`` rewards.
+        stages: the ``length + 1`` ground-truth stage indices.
+        frames: the ``(front, wrist)`` frames of every observation, or empty when not recorded.
+
+    Examples:
+        >>> import kf_lab
+        >>> env = kf_lab.LabEnv("petri_dish_delidding", obs_mode="state")
+        >>> episode = kf_lab.run_expert_episode(env, kf_lab.ScriptedExpert(env, "expert"), seed=0)
+        >>> episode.success, episode.terminated, episode.info["stage_name"], episode.stages[0], episode.stages[-1]
+        (True, True, 'done', 0, 4)
+        >>> len(episode.observations) == len(episode.stages) == episode.length + 1 == len(episode.actions) + 1
+        True
+        >>> episode.frames  # record=True keeps the camera frames
+        []
     """
 
     success: bool

@@ -77,6 +77,14 @@ class FixedTargets(TensorDictModuleBase):
     Args:
         targets: a TensorDict (or dict) of one ``[H, D_v]`` tensor per latent key.
         targets_key: where the targets are written.
+
+    Examples:
+        >>> source = FixedTargets({"z": torch.eye(4)[:2]})  # H = 2 targets of a 4-d latent
+        >>> source.out_keys
+        [('keyframe_targets', 'z')]
+        >>> out = source(TensorDict(batch_size=[3]))  # e.g. the reset tensordict of 3 envs
+        >>> out["keyframe_targets", "z"].shape, out["keyframe_targets", "z"][2, 1].tolist()
+        (torch.Size([3, 2, 4]), [0.0, 1.0, 0.0, 0.0])
     """
 
     def __init__(self, targets: TensorDictBase | dict, targets_key: NestedKey = "keyframe_targets"):

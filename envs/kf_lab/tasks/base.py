@@ -23,6 +23,18 @@ class Difficulty:
 
     Args:
         object_range: side of the square (metres) in which the initial object position is drawn uniformly.
+
+    Examples:
+        >>> import kf_lab
+        >>> Difficulty().object_range
+        0.03
+        >>> Difficulty(object_range=-0.01)
+        Traceback (most recent call last):
+        ...
+        ValueError: Difficulty.object_range must be finite and >= 0, got -0.01
+        >>> easy = kf_lab.tasks.PetriDishDifficulty(object_range=0.0)  # a task's own subclass
+        >>> isinstance(easy, Difficulty), kf_lab.make_task("petri_dish_delidding", easy).difficulty.object_range
+        (True, 0.0)
     """
 
     object_range: float = 0.03
@@ -57,6 +69,21 @@ class LabTask(abc.ABC):
 
     Args:
         difficulty: an instance of the task's ``difficulty_class``; its defaults are the paper's settings.
+
+    Examples:
+        >>> import kf_lab
+        >>> task = kf_lab.make_task("petri_dish_delidding")
+        >>> isinstance(task, LabTask), task.stages, type(task.difficulty).__name__
+        (True, ('Reach', 'Grasp', 'Lift', 'Relocate'), 'PetriDishDifficulty')
+        >>> env = kf_lab.LabEnv(task, obs_mode="state")  # the env compiles the scene and binds the task
+        >>> _ = env.reset(seed=0)
+        >>> info = task.info()
+        >>> int(info["stage"]), info["stage_name"], bool(info["is_success"]), sorted(task.failures)
+        (0, 'Reach', False, ['base_collision', 'insufficient_lift', 'missed_grasp', 'premature_release'])
+        >>> kf_lab.make_task("petri_dish_delidding", Difficulty())
+        Traceback (most recent call last):
+        ...
+        TypeError: petri_dish_delidding expects a PetriDishDifficulty, got Difficulty
     """
 
     name: ClassVar[str]

@@ -1,0 +1,45 @@
+"""The documentation: every public class has a runnable example (the doctests run them), the API reference builds
+from the docstrings, and the architecture page names files that exist."""
+
+import importlib
+import inspect
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ["kf_torchrl.data", "kf_torchrl.encoders", "kf_torchrl.hil", "kf_torchrl.keyframes", "kf_torchrl.modules",
+            "kf_torchrl.objectives", "kf_torchrl.record", "kf_torchrl.transforms", "kf_lab"]
+
+
+def public_classes():
+    for package in PACKAGES:
+        module = importlib.import_module(package)
+        for name in module.__all__:
+            if inspect.isclass(getattr(module, name)):
+                yield package, name, getattr(module, name)
+
+
+def test_every_public_class_has_a_runnable_example():
+    missing = [f"{package}.{name}" for package, name, cls in public_classes() if ">>>" not in (cls.__doc__ or "")]
+    assert not missing, f"public classes without an Examples: block: {missing}"
+
+
+def test_the_api_reference_builds_and_covers_every_public_class(tmp_path):
+    pytest.importorskip("pdoc")
+    subprocess.run([sys.executable, "-m", "pdoc", "--docformat", "google", "-o", str(tmp_path), "kf_torchrl",
+                    "kf_lab"], check=True, capture_output=True, cwd=ROOT)
+    for package, name, _ in public_classes():
+        page = tmp_path.joinpath(*package.split(".")).with_suffix(".html")
+        assert f'id="{name}"' in page.read_text(), f"{package}.{name} is not in {page.name}"
+
+
+def test_the_architecture_page_names_files_that_exist():
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    paths = set(re.findall(r"`((?:kf_torchrl|recipes|envs|notebooks)/[\w/.*]+)`", text))
+    assert paths
+    for path in paths:
+        assert list(ROOT.glob(path)), f"docs/architecture.md names {path}, which does not exist"
