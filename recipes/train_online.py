@@ -38,7 +38,7 @@ from torchrl.objectives import SoftUpdate
 from torchrl.record.loggers import CSVLogger, WandbLogger
 from tqdm import tqdm
 
-from kf_torchrl.data import DemoOnlineReplay, episode_transitions, load_demos, relabel_rewards
+from kf_torchrl.data import DemoOnlineReplay, episode_transitions, load_demos, monte_carlo_returns, relabel_rewards
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.hil import InterventionConfig, InterventionPolicy, ScriptedIntervener
 from kf_torchrl.modules import (
@@ -87,6 +87,8 @@ class Config:
     offline_updates: int = 3000
     """updates on demos alone before online training (BC term only, critic warm-up); 1000 left the policy at 0
     success on petri dish de-lidding, 3000 reached 0.75 (8 episodes)"""
+    calql_weight: float = 0.0
+    """Cal-QL weight in the offline stage's critic loss (Cal-ConRFT; 0: a plain TD warm-up); conrft loss only"""
     batch_size: int = 256
     online_capacity: int = 50_000
     """online replay capacity (FIFO beyond it); the demo buffer holds the demos plus as many interventions"""
@@ -147,8 +149,10 @@ class Config:
                self.final_eval_episodes, self.checkpoint_every, self.threads, self.online_capacity) < 1:
             raise ValueError("frames, frames_per_batch, batch_size, eval/checkpoint periods, episode counts and "
                              "threads must be >= 1")
-        if self.updates_per_frame < 0 or self.offline_updates < 0:
-            raise ValueError("updates_per_frame and offline_updates must be >= 0")
+        if self.updates_per_frame < 0 or self.offline_updates < 0 or self.calql_weight < 0:
+            raise ValueError("updates_per_frame, offline_updates and calql_weight must be >= 0")
+        if self.calql_weight and self.loss != "conrft":
+            raise ValueError(f"Cal-QL regularises ConRFT's critic: calql_weight needs --loss conrft, not {self.loss}")
         self.run_dir = self.run_dir or Path("outputs/pipeline") / self.task
         self.output_dir = self.output_dir or Path("outputs/online") / self.task / f"{self.reward}_seed{self.seed}"
 
@@ -208,7 +212,8 @@ def make_learner(cfg: Config, encoder: LatentEncoder, task_vector: torch.Tensor)
 
 
 def demo_buffer_rows(demos, encoder: LatentEncoder, reward, cfg: Config) -> TensorDict:
-    """Every demo transition with latents, and the reward the online env would give it."""
+    """Every demo transition with latents, the reward the online env would give it, and its discounted return to
+    go (``mc_return``, for Cal-QL in the offline stage; the replay does not keep it)."""
     rows, pooling = [], make_pooling(cfg, encoder)
     for episode in tqdm(demos, desc="demo transitions"):
         episode = episode.to_tensordict()
@@ -216,7 +221,7 @@ def demo_buffer_rows(demos, encoder: LatentEncoder, reward, cfg: Config) -> Tens
         transitions = episode_transitions(episode, (*OBSERVATION, *VIEWS))
         if cfg.reward == "sparse":  # demos are successful episodes: success is where they terminate
             transitions["next", "is_success"] = transitions["next", "terminated"].clone()
-        rows.append(relabel_rewards(transitions, reward, VIEWS).select(*STORED))
+        rows.append(monte_carlo_returns(relabel_rewards(transitions, reward, VIEWS).select(*STORED), cfg.gamma))
     return torch.cat(rows)
 
 
@@ -322,7 +327,7 @@ def main(cfg: Config) -> dict:
         progress.update(json.loads((cfg.output_dir / "progress.json").read_text()))
         print(f"resumed from {checkpoint_path} at {progress['frames']} env steps, {progress['updates']} updates")
     else:
-        replay.add_demos(demo_rows)
+        replay.add_demos(demo_rows.exclude("mc_return"))
 
     def save():
         checkpoint.save(checkpoint_path)
@@ -330,8 +335,8 @@ def main(cfg: Config) -> dict:
         (cfg.output_dir / "episodes.json").write_text(json.dumps(episodes.rows))
         (cfg.output_dir / "progress.json").write_text(json.dumps(progress))  # last: marks the save complete
 
-    def update() -> TensorDict:
-        out = loss(replay.sample())
+    def update(batch: TensorDict) -> TensorDict:
+        out = loss(batch)
         optimiser.zero_grad(set_to_none=True)
         sum(value for key, value in out.items() if key.startswith("loss_")).backward()
         optimiser.step()
@@ -353,12 +358,15 @@ def main(cfg: Config) -> dict:
     # -- optional offline stage: imitation and a critic warm-up on demos only
     if not progress["offline_done"] and cfg.offline_updates and cfg.loss != "sac":  # SAC (HIL-SERL): none
         q_weight, loss.q_weight = loss.q_weight, 0.0
-        for _ in tqdm(range(cfg.offline_updates), desc="offline (demos)"):
-            out = update()
-        loss.q_weight = q_weight
+        loss.calql_weight = cfg.calql_weight
+        demo_rows["from_demo"] = torch.ones(len(demo_rows), dtype=torch.bool)
+        for _ in tqdm(range(cfg.offline_updates), desc="offline (demos)"):  # demo rows only, with mc_return
+            out = update(demo_rows[torch.randint(len(demo_rows), (cfg.batch_size,))])
+        loss.q_weight, loss.calql_weight = q_weight, 0.0
         result = evaluate(eval_env, actor, cfg.eval_episodes, eval_seed, eval_weights)
         loggers.log({"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"],
-                     "train/bc_loss": out["bc_loss"].item(), "time/seconds": time.perf_counter() - started}, 0)
+                     "train/bc_loss": out["bc_loss"].item(), "time/seconds": time.perf_counter() - started,
+                     **({"train/calql_loss": out["calql_loss"].item()} if "calql_loss" in out else {})}, 0)
         print(f"after {cfg.offline_updates} offline updates: eval success {result['success_rate']:.2f}")
         progress["offline_done"] = True
         progress["seconds"] = time.perf_counter() - started  # a resumed run's clock includes the offline stage
@@ -394,7 +402,7 @@ def main(cfg: Config) -> dict:
         progress["takeovers"] = takeovers_before + sum(intervener.reasons.values())
         row["train/takeovers"] = progress["takeovers"]
         for _ in range(int(round(cfg.updates_per_frame * batch.numel()))):
-            out = update()
+            out = update(replay.sample())
         row.update({f"train/{key}": out[key].item() for key in ("loss_qvalue", "bc_loss", "q_policy") if key in out})
         row["train/updates"] = progress["updates"]
         if progress["frames"] >= next_eval:
@@ -421,7 +429,8 @@ def main(cfg: Config) -> dict:
                 progress["frames"])
     eval_env.close()
     env.close()
-    summary = {"task": cfg.task, "reward": cfg.reward, "loss": cfg.loss, "bc_loss": cfg.bc_loss, "seed": cfg.seed,
+    summary = {"task": cfg.task, "reward": cfg.reward, "targets": cfg.targets, "loss": cfg.loss,
+               "bc_loss": cfg.bc_loss, "calql_weight": cfg.calql_weight, "seed": cfg.seed,
                "frames": progress["frames"], "updates": progress["updates"], "minutes": minutes,
                "final_success_rate": result["success_rate"], "final_episode_length": result["episode_length"],
                "final_eval_episodes": cfg.final_eval_episodes, "intervention_reasons": dict(intervener.reasons)}

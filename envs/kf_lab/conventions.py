@@ -107,6 +107,10 @@ class Workspace:
         Traceback (most recent call last):
         ...
         ValueError: Workspace low (0.0, 0.0, 0.1) must be below high (0.2, 0.2, 0.1) on every axis
+        >>> Workspace(low=(0.0,))
+        Traceback (most recent call last):
+        ...
+        ValueError: Workspace.low must be 3 finite numbers (x, y, z), got (0.0,)
     """
 
     low: tuple[float, float, float] = (-0.25, -0.2, 0.005)
@@ -114,6 +118,14 @@ class Workspace:
     max_tilt: float = 0.5
 
     def __post_init__(self):
+        for name in ("low", "high"):
+            value = getattr(self, name)
+            try:
+                bound = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError):
+                bound = None
+            if bound is None or bound.shape != (3,) or not np.all(np.isfinite(bound)):
+                raise ValueError(f"Workspace.{name} must be 3 finite numbers (x, y, z), got {value!r}")
         if any(lo >= hi for lo, hi in zip(self.low, self.high)):
             raise ValueError(f"Workspace low {self.low} must be below high {self.high} on every axis")
         if not 0 <= self.max_tilt < math.pi / 2:

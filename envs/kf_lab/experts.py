@@ -8,6 +8,8 @@ adds the imperfections of a human operator: jitter, hesitations (pauses) and sma
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,17 +57,29 @@ class ExpertConfig:
     gain: float = 1.0
 
     def __post_init__(self):
+        for name in ("noise", "pause_prob", "detour_prob", "detour_size", "gain"):
+            value = getattr(self, name)
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+                raise ValueError(f"ExpertConfig.{name} must be a number, got {value!r}")
         if not 0 <= self.noise <= 1:
             raise ValueError(f"ExpertConfig.noise must be in [0, 1], got {self.noise}")
         for name in ("pause_prob", "detour_prob"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"ExpertConfig.{name} must be a probability, got {getattr(self, name)}")
         for name in ("pause_steps", "detour_steps"):
-            low, high = getattr(self, name)
-            if not 1 <= low <= high:
+            steps = getattr(self, name)
+            try:
+                low, high = steps
+            except (TypeError, ValueError):
+                raise ValueError(f"ExpertConfig.{name} must be (min, max) with 1 <= min <= max, got {steps!r}") \
+                    from None
+            if not (all(isinstance(n, numbers.Integral) and not isinstance(n, bool) for n in (low, high))
+                    and 1 <= low <= high):
                 raise ValueError(f"ExpertConfig.{name} must be (min, max) with 1 <= min <= max, got {(low, high)}")
-        if self.detour_size < 0 or self.gain <= 0:
-            raise ValueError("ExpertConfig.detour_size must be >= 0 and gain > 0")
+        if not (math.isfinite(self.detour_size) and self.detour_size >= 0):
+            raise ValueError(f"ExpertConfig.detour_size must be finite and >= 0, got {self.detour_size}")
+        if not (math.isfinite(self.gain) and self.gain > 0):
+            raise ValueError(f"ExpertConfig.gain must be finite and > 0, got {self.gain}")
 
 
 EXPERT = ExpertConfig()

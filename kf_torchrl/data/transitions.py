@@ -74,3 +74,30 @@ def relabel_rewards(transitions: TensorDictBase, reward: Transform, reset_keys: 
         rows.append(row)
         state = next_td.exclude("reward", "done", "terminated", "truncated").clone()
     return torch.stack(rows)
+
+
+def monte_carlo_returns(transitions: TensorDictBase, gamma: float, out_key: NestedKey = "mc_return") -> TensorDict:
+    """Writes each row's discounted return-to-go ``sum_k gamma^k r_{t+k}`` over the rest of its episode.
+
+    Episodes end where ``("next", "done")`` is set; a return does not run past an episode's end. A final episode
+    that is cut off (no ``done`` on its last row) is treated as if it ended there, which under-estimates its
+    returns. Cal-QL lower-bounds the critic's values of policy actions by these returns
+    (``ConRFTLoss(calql_weight=...)``).
+
+    Examples:
+        >>> import torch
+        >>> rows = TensorDict({"next": {"reward": torch.tensor([[1.0], [1.0], [2.0], [4.0]]),
+        ...                             "done": torch.tensor([[False], [True], [False], [True]])}}, [4])
+        >>> monte_carlo_returns(rows, gamma=0.5)["mc_return"].squeeze(-1).tolist()
+        [1.5, 1.0, 4.0, 4.0]
+    """
+    if not 0 <= gamma <= 1:
+        raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+    reward = transitions["next", "reward"].reshape(-1)
+    done = transitions["next", "done"].reshape(-1)
+    returns, running = torch.empty_like(reward), torch.zeros(())
+    for t in range(reward.numel() - 1, -1, -1):  # backwards: one pass, O(T)
+        running = reward[t] + gamma * running * (~done[t])
+        returns[t] = running
+    transitions.set(out_key, returns.reshape(*transitions.batch_size, 1))
+    return transitions

@@ -13,6 +13,7 @@ different lengths.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 import torch
@@ -53,6 +54,10 @@ class KeyframeConfig:
         Traceback (most recent call last):
         ...
         ValueError: fill must be 'even' or 'random', got 'linear'
+        >>> KeyframeConfig(num_keyframes=2.5)
+        Traceback (most recent call last):
+        ...
+        ValueError: num_keyframes must be an int, got 2.5
     """
 
     num_keyframes: int = 6
@@ -64,6 +69,10 @@ class KeyframeConfig:
     score: str = "raw"
 
     def __post_init__(self):
+        for name in ("num_keyframes", "horizon", "min_separation"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+                raise ValueError(f"{name} must be an int, got {value!r}")
         if self.num_keyframes < 1:
             raise ValueError(f"num_keyframes must be >= 1, got {self.num_keyframes}")
         if self.horizon < self.num_keyframes + 1:

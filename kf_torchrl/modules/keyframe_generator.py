@@ -14,6 +14,7 @@ sentence works and nothing is downloaded at run time.
 from __future__ import annotations
 
 import math
+import numbers
 import os
 import time
 from collections.abc import Sequence
@@ -96,6 +97,15 @@ class SentenceEmbedding(nn.Module):
         return {"kind": "sentence", "dim": self.dim}
 
 
+def _is_positive_int(value) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= 1
+
+
+def _check_positive_int(value, name: str) -> None:
+    if not _is_positive_int(value):
+        raise ValueError(f"{name} must be a positive int, got {value!r}")
+
+
 @dataclass(frozen=True)
 class GeneratorConfig:
     """Architecture and sampling of the keyframe generator.
@@ -117,7 +127,11 @@ class GeneratorConfig:
         >>> GeneratorConfig(width=30, heads=4)
         Traceback (most recent call last):
         ...
-        ValueError: width must be a multiple of heads; layers and sampling_steps must be >= 1
+        ValueError: width must be a multiple of heads, got width=30, heads=4
+        >>> GeneratorConfig(heads=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: heads must be a positive int, got 0
     """
 
     horizon: int = 8
@@ -129,10 +143,13 @@ class GeneratorConfig:
     std_floor: float = 1e-2
 
     def __post_init__(self):
-        if self.horizon < 1 or not self.latent_dims or min(self.latent_dims) < 1:
-            raise ValueError(f"horizon and every latent dim must be >= 1, got {self.horizon}, {self.latent_dims}")
-        if self.width % self.heads or self.layers < 1 or self.sampling_steps < 1:
-            raise ValueError("width must be a multiple of heads; layers and sampling_steps must be >= 1")
+        for name in ("horizon", "width", "layers", "heads", "sampling_steps"):
+            _check_positive_int(getattr(self, name), name)
+        if not isinstance(self.latent_dims, (tuple, list)) or not self.latent_dims or not all(
+                _is_positive_int(dim) for dim in self.latent_dims):
+            raise ValueError(f"latent_dims must be a non-empty tuple of positive ints, got {self.latent_dims!r}")
+        if self.width % self.heads:
+            raise ValueError(f"width must be a multiple of heads, got width={self.width}, heads={self.heads}")
         if not (math.isfinite(self.std_floor) and self.std_floor > 0):
             raise ValueError(f"std_floor must be finite and > 0, got {self.std_floor}")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -39,6 +40,14 @@ class ConRFTLoss(LossModule):
       terms does not drift as returns grow: without it the Q term swamps imitation and fine-tuning from a BC start
       collapses.
 
+    - **Cal-QL** (``calql_weight > 0``, Cal-ConRFT's offline stage): the critic loss also gets
+      ``calql_weight * (log mean exp Q(s, a~) - Q(s, a))`` per member, over ``calql_actions`` uniform random and as
+      many one-step policy actions ``a~`` at ``s``, pushing down values of actions the demos did not take (CQL); the
+      policy actions' values are first lower-bounded by the batch's Monte Carlo return (``mc_return`` key, see
+      ``kf_torchrl.data.monte_carlo_returns``), Cal-QL's calibration, so the critic does not fall below the demos'
+      own returns and the online stage does not start by unlearning. A consistency policy has no log-probability,
+      so the proposal is not importance-weighted (a plain mean over the sampled actions). Off by default: the
+      batch then needs no ``mc_return``.
     - **Without a critic** (``qvalue_network=None``, ``q_weight=0``) the loss is the BC term alone: behaviour
       cloning of the consistency policy on whatever the batch holds, HG-DAgger's learner when the batches come from
       the demo buffer (demos plus human corrections). It returns ``loss_actor`` and ``bc_loss`` only.
@@ -54,6 +63,8 @@ class ConRFTLoss(LossModule):
         bc_loss: ``"reconstruction"`` or ``"consistency"``.
         normalize_q: scale the Q term by ``1 / mean |Q|``.
         bc_mask_key: optional bool key restricting the BC term to some rows.
+        calql_weight: weight of the Cal-QL term in the critic loss (0: none); it can be changed between updates.
+        calql_actions: random and policy actions sampled per state for it.
         gamma: discount (the paper's tasks use 0.97-0.98).
         sample_bc: add the one-step sample's imitation error to the BC term.
 
@@ -82,6 +93,7 @@ class ConRFTLoss(LossModule):
             state_action_value: what the critic writes. Defaults to ``"state_action_value"``.
             reward, done, terminated: read under ``"next"``.
             priority: where per-row TD errors are written. Defaults to ``"td_error"``.
+            mc_return: the Monte Carlo return-to-go Cal-QL reads. Defaults to ``"mc_return"``.
         """
 
         action: NestedKey = "action"
@@ -90,6 +102,7 @@ class ConRFTLoss(LossModule):
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
         priority: NestedKey = "td_error"
+        mc_return: NestedKey = "mc_return"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -105,13 +118,19 @@ class ConRFTLoss(LossModule):
 
     def __init__(self, actor_network: ConsistencyActor, qvalue_network: EnsembleCritic | None, *, bc_weight: float = 0.5,
                  q_weight: float = 1.0, bc_loss: str = "reconstruction", normalize_q: bool = True,
-                 bc_mask_key: NestedKey | None = None, gamma: float = 0.97, sample_bc: bool = True):
+                 bc_mask_key: NestedKey | None = None, gamma: float = 0.97, sample_bc: bool = True,
+                 calql_weight: float = 0.0, calql_actions: int = 4):
         if bc_loss not in BC_LOSSES:
             raise ValueError(f"bc_loss must be one of {BC_LOSSES}, got {bc_loss!r}")
         if bc_weight < 0 or q_weight < 0 or bc_weight + q_weight == 0:
             raise ValueError(f"bc_weight and q_weight must be >= 0 and not both 0, got {bc_weight}, {q_weight}")
         if not 0 <= gamma <= 1:
             raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+        if not calql_weight >= 0 or int(calql_actions) != calql_actions or calql_actions < 1:
+            raise ValueError(f"calql_weight must be >= 0 and calql_actions a positive int, got {calql_weight}, "
+                             f"{calql_actions}")
+        if qvalue_network is None and calql_weight:
+            raise ValueError("Cal-QL regularises a critic: without one, calql_weight must be 0")
         if not isinstance(actor_network, ConsistencyActor) or not isinstance(qvalue_network, EnsembleCritic | None):
             raise TypeError("ConRFTLoss needs a ConsistencyActor and an EnsembleCritic (or None for BC only)")
         if qvalue_network is None and q_weight != 0:
@@ -120,6 +139,7 @@ class ConRFTLoss(LossModule):
         self.bc_weight, self.q_weight, self.bc_loss = float(bc_weight), float(q_weight), bc_loss
         self.normalize_q, self.bc_mask_key, self.gamma, self.sample_bc = normalize_q, bc_mask_key, gamma, sample_bc
         self.edm, self.has_critic = actor_network.edm, qvalue_network is not None
+        self.calql_weight, self.calql_actions = float(calql_weight), int(calql_actions)
         self.convert_to_functional(actor_network, "actor_network", create_target_params=True)
         if self.has_critic:
             self.num_critics = qvalue_network.num_critics
@@ -218,6 +238,11 @@ class ConRFTLoss(LossModule):
             critic_features = critic.features(tensordict)
             values = critic.values(critic_features, action)
         loss_qvalue = ((values - target_value.unsqueeze(-1)) ** 2).sum(-1).mean()
+        diagnostics = {}
+        if self.calql_weight:
+            loss_calql = self._calql_term(features.detach(), critic_features, values, tensordict)
+            loss_qvalue = loss_qvalue + self.calql_weight * loss_calql
+            diagnostics["calql_loss"] = loss_calql.detach()
 
         # Actor's Q term through the critic with detached parameters: it cannot move the critic.
         with self.qvalue_network_params.detach().to_module(critic):
@@ -229,4 +254,23 @@ class ConRFTLoss(LossModule):
         return TensorDict({
             "loss_actor": loss_actor, "loss_qvalue": loss_qvalue, "bc_loss": loss_bc.detach(),
             "q_policy": q_policy.mean().detach(), "q_scale": q_scale, "pred_value": values.mean().detach(),
-            "target_value": target_value.mean().detach()}, [])
+            "target_value": target_value.mean().detach(), **diagnostics}, [])
+
+    def _calql_term(self, actor_features, critic_features, values, tensordict) -> torch.Tensor:
+        """``mean_members(log mean_{a~} exp Q(s, a~) - Q(s, a))`` with policy actions' Q floored at ``mc_return``."""
+        actor, critic, n = self.actor_network, self.qvalue_network, self.calql_actions
+        if self.tensor_keys.mc_return not in tensordict.keys(True):
+            raise KeyError(f"Cal-QL needs the Monte Carlo return {self.tensor_keys.mc_return!r} in the batch "
+                           "(kf_torchrl.data.monte_carlo_returns)")
+        shape = (n, *values.shape[:-1], actor.action_dim)
+        with torch.no_grad(), self.actor_network_params.to_module(actor):  # sampled actions carry no gradient
+            policy_actions = actor.sample(actor_features.expand(n, *actor_features.shape),
+                                          torch.randn(shape, device=values.device))
+            random_actions = actor.low + (actor.high - actor.low) * torch.rand(shape, device=values.device)
+        with self.qvalue_network_params.to_module(critic):
+            features = critic_features.expand(n, *critic_features.shape)
+            q_random, q_policy = critic.values(features, random_actions), critic.values(features, policy_actions)
+        floor = tensordict.get(self.tensor_keys.mc_return).reshape(1, *values.shape[:-1], 1)
+        sampled = torch.cat([q_random, torch.maximum(q_policy, floor)])  # [2n, *batch, members]
+        pushed_down = torch.logsumexp(sampled, dim=0) - math.log(2 * n)
+        return (pushed_down - values).sum(-1).mean()

@@ -85,6 +85,8 @@ class FixedTargets(TensorDictModuleBase):
         >>> out = source(TensorDict(batch_size=[3]))  # e.g. the reset tensordict of 3 envs
         >>> out["keyframe_targets", "z"].shape, out["keyframe_targets", "z"][2, 1].tolist()
         (torch.Size([3, 2, 4]), [0.0, 1.0, 0.0, 0.0])
+        >>> source.to(torch.float64).targets["z"].dtype  # .to() converts the targets like a buffer
+        torch.float64
     """
 
     def __init__(self, targets: TensorDictBase | dict, targets_key: NestedKey = "keyframe_targets"):
@@ -92,6 +94,13 @@ class FixedTargets(TensorDictModuleBase):
         self.targets = TensorDict(dict(targets.items()) if isinstance(targets, TensorDictBase) else targets, [])
         self.targets_key = targets_key
         self.in_keys, self.out_keys = [], [(targets_key, key) for key in self.targets.keys()]
+
+    def _apply(self, fn, recurse=True):
+        # The targets are a TensorDict, not a parameter or buffer, so nn.Module would not convert them: ``.to()``,
+        # ``.double()``, ... apply to them as to a buffer (and they stay out of the state dict, as before).
+        super()._apply(fn, recurse)
+        self.targets = self.targets.apply(fn)
+        return self
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(self.targets_key, self.targets.expand(tensordict.batch_size).clone())

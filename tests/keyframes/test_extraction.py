@@ -87,6 +87,15 @@ def test_bad_inputs():
         uniform_sequence(8, 8)
 
 
+@pytest.mark.parametrize("field, value", [
+    ("num_keyframes", 2.5), ("num_keyframes", True), ("horizon", 8.0), ("min_separation", 2.5),
+    ("min_separation", "3"),
+])
+def test_config_integer_fields_must_be_ints(field, value):
+    with pytest.raises(ValueError, match=f"{field} must be an int, got {value!r}"):
+        KeyframeConfig(**{field: value})
+
+
 def test_normalised_score_lets_acceleration_peaks_compete():
     velocity = torch.tensor([0, 4.0, 3.5, 3.8, 0, 0, 0, 0, 0])
     acceleration = torch.tensor([0, 0, 0, 0, 0, 0, 0.5, 0, 0])  # a small but sharp change at frame 6

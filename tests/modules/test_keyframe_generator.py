@@ -54,6 +54,21 @@ def test_target_source_module_writes_per_view_targets_for_any_batch(tmp_path):
     torch.testing.assert_close(again["keyframe_targets"], out["keyframe_targets"])
 
 
+@pytest.mark.parametrize("field, value", [
+    ("heads", 0), ("heads", -2), ("heads", 2.0), ("width", 0), ("layers", 0), ("layers", True), ("horizon", 0),
+    ("horizon", 1.5), ("sampling_steps", 0),
+])
+def test_config_rejects_non_positive_or_non_int_sizes(field, value):
+    with pytest.raises(ValueError, match=f"{field} must be a positive int, got {value!r}"):
+        GeneratorConfig(**{field: value})
+
+
+@pytest.mark.parametrize("dims", [(), (0, 4), (4, -1), (4.0, 4), (True, 4)])
+def test_config_rejects_bad_latent_dims(dims):
+    with pytest.raises(ValueError, match="latent_dims must be a non-empty tuple of positive ints"):
+        GeneratorConfig(latent_dims=dims)
+
+
 def test_bad_inputs():
     with pytest.raises(ValueError, match="multiple of heads"):
         GeneratorConfig(width=30, heads=4)

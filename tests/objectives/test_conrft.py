@@ -400,3 +400,65 @@ def test_bc_only_needs_q_weight_zero_and_soft_updates_its_ema_actor():
     online, target = loss.actor_network_params.detach(), loss.target_actor_network_params
     for key, value in before.items(True, True):
         torch.testing.assert_close(target.get(key), value + 0.5 * (online.get(key) - value))
+
+
+def with_returns(batch, value):
+    batch["mc_return"] = torch.full((batch.shape[0], 1), float(value))
+    return batch
+
+
+def test_calql_adds_a_term_that_pushes_sampled_actions_down_and_data_actions_up():
+    loss, batch = make_loss(calql_weight=1.0), with_returns(make_batch(), -1e6)  # a floor that never binds
+    assert "calql_loss" in loss(batch.clone()).keys() and "calql_loss" not in make_loss()(batch.clone()).keys()
+    features, values = critic_parts(loss, batch)
+
+    def term(values):
+        torch.manual_seed(1)  # the same sampled actions each time
+        return loss._calql_term(actor_parts(loss, batch), features, values, batch)
+
+    # raising the data actions' Q lowers the term one for one per member: minimising it pushes them up
+    torch.testing.assert_close(term(values + 1.0), term(values) - loss.num_critics)
+    # a shift of the whole critic moves the sampled actions' log-mean-exp and the data actions' Q alike
+    params, critic = loss.qvalue_network_params, loss.qvalue_network
+    with params.to_module(critic):
+        shifted = critic.values(features, batch["action"])
+        term(shifted).backward()
+    torch.testing.assert_close(params.get(OUTPUT_BIAS).grad, torch.zeros_like(params.get(OUTPUT_BIAS)), atol=1e-5,
+                               rtol=0)
+
+
+def critic_parts(loss, batch):
+    critic = loss.qvalue_network
+    with loss.qvalue_network_params.to_module(critic):
+        features = critic.features(batch)
+        return features, critic.values(features, batch["action"])
+
+
+def actor_parts(loss, batch):
+    actor = loss.actor_network
+    with loss.actor_network_params.to_module(actor):
+        return actor.features(batch).detach()
+
+
+def test_calql_floor_lifts_policy_values_to_the_monte_carlo_return():
+    loss = make_loss(calql_weight=1.0)
+    set_constant_output(loss.qvalue_network_params, [0.0, 0.0])  # every Q is 0
+    low = loss(with_returns(make_batch(), -5.0))["calql_loss"]  # floor below Q: log mean exp 0 - 0 = 0
+    high = loss(with_returns(make_batch(), 3.0))["calql_loss"]  # policy values floored at 3: log((n + n e^3)/2n)
+    torch.testing.assert_close(low, torch.tensor(0.0), atol=1e-6, rtol=0)
+    expected = 2 * torch.log((1 + torch.exp(torch.tensor(3.0))) / 2)  # summed over the two members
+    torch.testing.assert_close(high, expected, atol=1e-5, rtol=1e-5)
+
+
+def test_calql_needs_the_return_key_and_a_critic():
+    with pytest.raises(KeyError, match="mc_return"):
+        make_loss(calql_weight=1.0)(make_batch())
+    with pytest.raises(ValueError, match="calql_weight"):
+        ConRFTLoss(ConsistencyActor(backbone(), ACTION, hidden=(16,)), None, q_weight=0.0, calql_weight=1.0)
+    with pytest.raises(ValueError):
+        make_loss(calql_weight=-1.0)
+    loss = make_loss(calql_weight=1.0)
+    loss.set_keys(mc_return="return_to_go")
+    batch = make_batch()
+    batch["return_to_go"] = torch.zeros(BATCH, 1)
+    assert "calql_loss" in loss(batch).keys()

@@ -3,6 +3,7 @@
 import json
 
 import imageio.v3 as iio
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -91,7 +92,7 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
                  eval_episodes=1, final_eval_episodes=1, checkpoint_every=100, wandb=False, threads=1)
     summary = pipeline.main(pipeline.Config(
         demos=2, image_size=48, wrist_image_size=32, encoder_steps=20, generator_steps=10, holdout_demos=1,
-        online=online.Config(**small), output_dir=tmp_path / "run"))
+        online=online.Config(**small, calql_weight=1.0), output_dir=tmp_path / "run"))
     assert summary["frames"] == 200 and 0.0 <= summary["final_success_rate"] <= 1.0
     out = tmp_path / "run" / "online"
     assert (out / "curves.png").stat().st_size > 0
@@ -100,6 +101,7 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     assert (out / "summary.md").read_text().startswith("| task |")
     history = json.loads((out / "history.json").read_text())
     assert any("eval/success_rate" in row for row in history)
+    assert np.isfinite(history[0]["train/calql_loss"])  # the offline stage ran with Cal-QL
     rates = [row["train/intervention_rate"] for row in history if "train/intervention_rate" in row]
     assert rates and all(0.0 <= r <= 1.0 for r in rates)
 

@@ -153,6 +153,18 @@ def test_geometric_bonuses_and_bad_inputs():
     assert preset.threshold == 0.8 and preset.view_weights.tolist() == pytest.approx([0.3, 0.7])
 
 
+def test_fixed_targets_move_with_to():
+    source = FixedTargets(random_targets())
+    transform = KeyframeProgressReward(source, horizon=H)
+    assert transform.to(torch.float64) is transform
+    assert all(target.dtype == torch.float64 for target in source.targets.values())
+    transform.to("meta")  # any device: the targets follow the module, as its buffers do
+    assert all(target.device.type == "meta" for target in source.targets.values())
+    assert transform.bonuses.device.type == "meta"
+    assert source(TensorDict(batch_size=[2]))["keyframe_targets", "image_latent"].device.type == "meta"
+    assert not source.state_dict()  # the targets are still not part of the state dict
+
+
 def test_centring_changes_what_counts_as_similar():
     targets = TensorDict({"z": torch.tensor([[1.0, 1.0, 0.0]])})
     latent = TensorDict({"z": torch.tensor([1.0, 0.9, 0.1])})

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import numbers
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -32,6 +33,10 @@ class Difficulty:
         Traceback (most recent call last):
         ...
         ValueError: Difficulty.object_range must be finite and >= 0, got -0.01
+        >>> Difficulty(object_range=-1)  # ints are checked too
+        Traceback (most recent call last):
+        ...
+        ValueError: Difficulty.object_range must be finite and >= 0, got -1
         >>> easy = kf_lab.tasks.PetriDishDifficulty(object_range=0.0)  # a task's own subclass
         >>> isinstance(easy, Difficulty), kf_lab.make_task("petri_dish_delidding", easy).difficulty.object_range
         (True, 0.0)
@@ -41,8 +46,12 @@ class Difficulty:
 
     def __post_init__(self):
         for field in dataclasses.fields(self):
+            if field.type not in ("float", "int", float, int):
+                continue  # a subclass's non-numeric knob: the subclass checks it
             value = getattr(self, field.name)
-            if isinstance(value, float) and not (np.isfinite(value) and value >= 0):
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+                raise ValueError(f"{type(self).__name__}.{field.name} must be a number, got {value!r}")
+            if not (np.isfinite(value) and value >= 0):
                 raise ValueError(f"{type(self).__name__}.{field.name} must be finite and >= 0, got {value!r}")
 
 
