@@ -183,6 +183,14 @@ class KeyframeProgressReward(Transform):
                 raise ValueError(f"centre has no entry for the latent keys {missing}")
         self.centre = None if centre is None else {key: torch.as_tensor(centre[key]).float() for key in latent_keys}
 
+    def _apply(self, fn, recurse=True):
+        # The centre is a dict of tensors kept out of the state dict (checkpoints of envs stay as they were), so
+        # nn.Module would not convert it: ``.to()`` applies to it as to a buffer.
+        super()._apply(fn, recurse)
+        if self.centre is not None:
+            self.centre = {key: fn(value) for key, value in self.centre.items()}
+        return self
+
     @classmethod
     def from_preset(cls, task: str, target_source: TargetSource, **kwargs) -> KeyframeProgressReward:
         """The paper's view weights and threshold for one of the four lab tasks; ``kwargs`` override anything."""

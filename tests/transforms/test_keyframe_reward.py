@@ -165,6 +165,14 @@ def test_fixed_targets_move_with_to():
     assert not source.state_dict()  # the targets are still not part of the state dict
 
 
+def test_the_centre_moves_with_to():
+    transform = KeyframeProgressReward(FixedTargets(random_targets()), horizon=H,
+                                       centre={key: torch.zeros(DIM) for key in ("image_latent", "wrist_image_latent")})
+    transform.to(torch.float64)
+    assert all(value.dtype == torch.float64 for value in transform.centre.values())
+    assert not transform.state_dict().keys() - {"view_weights", "bonuses"}  # still not in the state dict
+
+
 def test_centring_changes_what_counts_as_similar():
     targets = TensorDict({"z": torch.tensor([[1.0, 1.0, 0.0]])})
     latent = TensorDict({"z": torch.tensor([1.0, 0.9, 0.1])})
