@@ -100,6 +100,8 @@ class Config:
     """soft target update rate"""
     bc_weight: float = 0.5
     q_weight: float = 1.0
+    q_warmup_frames: int = 0
+    """online env steps over which the Q weight ramps linearly from 0 to q_weight (0: full weight at once)"""
     sample_bc: bool = True
     """BC also on the one-step sample the policy acts with (ConRFTLoss.sample_bc): keeps fine-tuning stable"""
     bc_on_demos_only: bool = True
@@ -149,8 +151,8 @@ class Config:
                self.final_eval_episodes, self.checkpoint_every, self.threads, self.online_capacity) < 1:
             raise ValueError("frames, frames_per_batch, batch_size, eval/checkpoint periods, episode counts and "
                              "threads must be >= 1")
-        if self.updates_per_frame < 0 or self.offline_updates < 0 or self.calql_weight < 0:
-            raise ValueError("updates_per_frame, offline_updates and calql_weight must be >= 0")
+        if min(self.updates_per_frame, self.offline_updates, self.calql_weight, self.q_warmup_frames) < 0:
+            raise ValueError("updates_per_frame, offline_updates, calql_weight and q_warmup_frames must be >= 0")
         if self.calql_weight and self.loss != "conrft":
             raise ValueError(f"Cal-QL regularises ConRFT's critic: calql_weight needs --loss conrft, not {self.loss}")
         self.run_dir = self.run_dir or Path("outputs/pipeline") / self.task
@@ -209,6 +211,12 @@ def make_learner(cfg: Config, encoder: LatentEncoder, task_vector: torch.Tensor)
                       bc_mask_key="from_demo" if cfg.bc_on_demos_only else None, gamma=cfg.gamma,
                       sample_bc=cfg.sample_bc)
     return actor, loss
+
+
+def q_weight_at(frames: int, cfg: Config) -> float:
+    """The actor loss's Q weight after ``frames`` online env steps: ramped linearly from 0 over
+    ``q_warmup_frames`` (from pure imitation to the full loss), then ``q_weight``."""
+    return cfg.q_weight * (min(1.0, frames / cfg.q_warmup_frames) if cfg.q_warmup_frames else 1.0)
 
 
 def demo_buffer_rows(demos, encoder: LatentEncoder, reward, cfg: Config) -> TensorDict:
@@ -401,6 +409,8 @@ def main(cfg: Config) -> dict:
             progress["episodes"] += int(done.sum())
         progress["takeovers"] = takeovers_before + sum(intervener.reasons.values())
         row["train/takeovers"] = progress["takeovers"]
+        if cfg.loss == "conrft":
+            loss.q_weight = q_weight_at(progress["frames"], cfg)
         for _ in range(int(round(cfg.updates_per_frame * batch.numel()))):
             out = update(replay.sample())
         row.update({f"train/{key}": out[key].item() for key in ("loss_qvalue", "bc_loss", "q_policy") if key in out})

@@ -84,6 +84,15 @@ def test_episode_log_keeps_episodes_that_span_collector_batches(recipe):
         {"frames": 8, "seconds": 2.0, "success": True, "length": 5, "intervention_rate": 3 / 5}]
 
 
+def test_q_weight_warms_up_linearly_then_stays(recipe):
+    online = recipe("train_online")
+    cfg = online.Config(q_weight=1.0, q_warmup_frames=1000)
+    assert [online.q_weight_at(frames, cfg) for frames in (0, 250, 1000, 5000)] == [0.0, 0.25, 1.0, 1.0]
+    assert online.q_weight_at(0, online.Config(q_weight=0.5)) == 0.5  # no warm-up: full weight at once
+    with pytest.raises(ValueError, match="q_warmup_frames"):
+        online.Config(q_warmup_frames=-1)
+
+
 @pytest.mark.slow
 def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     """Demos -> encoder -> generator -> online HIL-ConRFT -> evaluation, at toy sizes, then a resumed run."""
