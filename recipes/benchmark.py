@@ -176,18 +176,22 @@ def running_average(values: list[float], window: int = CURVE_WINDOW) -> np.ndarr
     return (cumulative[1:] - cumulative[np.arange(1, len(values) + 1) - counts]) / counts
 
 
-def steps_to_goal(history: list[dict], goal: float = SUCCESS_GOAL) -> int | None:
-    """Env steps at the first deterministic evaluation with success >= goal (0: after the offline stage)."""
-    for row in history:
-        if row.get("eval/success_rate", -1) >= goal:
-            return row["frames"]
-    return None
+def periodic_evaluations(history: list[dict]) -> list[tuple[int, float]]:
+    """(env steps, success rate) of each periodic evaluation (0: after the offline stage); the run's last
+    evaluation row is its final one, reported on its own."""
+    return [(row["frames"], row["eval/success_rate"]) for row in history if "eval/success_rate" in row][:-1]
+
+
+def steps_to_goal(evaluations: list[tuple[int, float]], goal: float = SUCCESS_GOAL) -> int | None:
+    """Env steps at the first periodic evaluation with success >= goal."""
+    return next((frames for frames, rate in evaluations if rate >= goal), None)
 
 
 def load_run(config: train_online.Config) -> dict:
     read = lambda name: json.loads((config.output_dir / f"{name}.json").read_text())  # noqa: E731
-    summary = read("summary")
-    return {**summary, "steps_to_goal": steps_to_goal(read("history")), "episodes": read("episodes")}
+    evaluations = periodic_evaluations(read("history"))
+    return {**read("summary"), "evaluations": evaluations, "steps_to_goal": steps_to_goal(evaluations),
+            "episodes": read("episodes")}
 
 
 def spread(values: list[float]) -> str:
@@ -199,21 +203,26 @@ def spread(values: list[float]) -> str:
 
 
 def write_table(cfg: Config, results: dict) -> Path:
-    """Table I: final success per task and method (mean ± std over seeds) and the mean over tasks; then the env
-    steps to the first evaluation at >= 80% success (mean over the seeds that got there, and how many did)."""
+    """Table I: final success per task and method (mean ± std over seeds) and the mean over tasks; the periodic
+    evaluations along the run (mean over seeds); the env steps to the first periodic evaluation at >= 80% success
+    (mean over the seeds that got there, and how many did)."""
     labels = [METHODS[method][0] for method in cfg.methods]
-    success_rows, steps_rows, per_method = [], [], {method: [] for method in cfg.methods}
+    success_rows, curve_rows, steps_rows, per_method = [], [], [], {method: [] for method in cfg.methods}
     for task in cfg.tasks:
-        success_row, steps_row = [task], [task]
+        success_row, curve_row, steps_row = [task], [task], [task]
         for method in cfg.methods:
             runs = [results[task, method, seed] for seed in cfg.seeds if (task, method, seed) in results]
             rates = [run["final_success_rate"] for run in runs]
             per_method[method].append(np.mean(rates) if rates else np.nan)
             success_row.append(spread(rates))
+            curves = [[rate for _, rate in run["evaluations"]] for run in runs]
+            length = min(map(len, curves), default=0)
+            curve_row.append(" / ".join(f"{np.mean([c[i] for c in curves]):.1f}" for i in range(length)) or "-")
             reached = [run["steps_to_goal"] for run in runs if run["steps_to_goal"] is not None]
             steps_row.append(f"{np.mean(reached):.0f} ({len(reached)}/{len(runs)})" if reached else
                              f"not reached (0/{len(runs)})" if runs else "-")
         success_rows.append(success_row)
+        curve_rows.append(curve_row)
         steps_rows.append(steps_row)
     success_rows.append(["**mean over tasks**", *(f"**{np.mean(per_method[m]):.2f}**" if not np.isnan(
         per_method[m]).any() else "-" for m in cfg.methods)])
@@ -221,8 +230,11 @@ def write_table(cfg: Config, results: dict) -> Path:
     text = (f"Final success rate, deterministic evaluation of {budget['final_eval_episodes']} held-out episodes "
             f"after {budget['frames']} online env steps (mean ± std over seeds {list(cfg.seeds)}):\n\n"
             + markdown_table(["task", *labels], success_rows)
-            + f"\n\nEnv steps to the first periodic evaluation ({budget['eval_episodes']} episodes every "
-              f"{budget['eval_every']} steps; 0 = after the offline stage) with success >= {SUCCESS_GOAL:.0%}:\n\n"
+            + f"\n\nPeriodic evaluations ({budget['eval_episodes']} episodes every {budget['eval_every']} env steps; "
+              "the first is after the offline stage, where a method has one):\n\n"
+            + markdown_table(["task", *labels], curve_rows)
+            + f"\n\nEnv steps to the first periodic evaluation with success >= {SUCCESS_GOAL:.0%} (0: already after "
+              "the offline stage):\n\n"
             + markdown_table(["task", *labels], steps_rows))
     payload = {"budget": cfg.budget, "budget_settings": budget, "seeds": list(cfg.seeds), "runs": [
         {key: value for key, value in run.items() if key != "episodes"} | {"method": method}

@@ -48,9 +48,12 @@ def test_running_average_and_steps_to_goal(benchmark):
     np.testing.assert_allclose(benchmark.running_average([1, 0, 1, 1], window=2), [1, 0.5, 0.5, 1])
     np.testing.assert_allclose(benchmark.running_average([0, 1, 1]), [0, 0.5, 2 / 3])
     history = [{"frames": 0, "eval/success_rate": 0.5}, {"frames": 100, "train/x": 1},
-               {"frames": 200, "eval/success_rate": 0.8}, {"frames": 300, "eval/success_rate": 1.0}]
-    assert benchmark.steps_to_goal(history) == 200
-    assert benchmark.steps_to_goal(history[:2]) is None
+               {"frames": 200, "eval/success_rate": 0.8}, {"frames": 300, "eval/success_rate": 0.6},
+               {"frames": 300, "eval/success_rate": 1.0}]  # the last row is the final evaluation
+    evaluations = benchmark.periodic_evaluations(history)
+    assert evaluations == [(0, 0.5), (200, 0.8), (300, 0.6)]
+    assert benchmark.steps_to_goal(evaluations) == 200
+    assert benchmark.steps_to_goal(evaluations[:1]) is None
 
 
 @pytest.mark.slow
@@ -85,7 +88,7 @@ def test_sweep_runs_every_method_writes_table_and_figure_and_resumes_only_what_i
     text = (cfg.output_dir / "table.md").read_text()
     for label, _ in benchmark.METHODS.values():
         assert label in text
-    assert f"| {TASK} |" in text and "**mean over tasks**" in text
+    assert f"| {TASK} |" in text and "**mean over tasks**" in text and "Periodic evaluations" in text
     table = json.loads((cfg.output_dir / "table.json").read_text())
     assert len(table["runs"]) == len(benchmark.METHODS) and table["budget"] == "smoke"
     image = matplotlib.image.imread(cfg.output_dir / "learning_curves.png")
