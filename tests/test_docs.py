@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ["kf_torchrl.data", "kf_torchrl.encoders", "kf_torchrl.hil", "kf_torchrl.keyframes", "kf_torchrl.modules",
+PACKAGES = ["kf_torchrl.data", "kf_torchrl.distributed", "kf_torchrl.encoders", "kf_torchrl.hil", "kf_torchrl.keyframes", "kf_torchrl.modules",
             "kf_torchrl.objectives", "kf_torchrl.record", "kf_torchrl.transforms", "kf_lab"]
 
 

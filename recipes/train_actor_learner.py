@@ -1,0 +1,196 @@
+"""HIL-ConRFT online training split as a real robot runs it: the learner in a Ray actor, the robot loop here.
+
+The learner process (a GPU box on a real setup) holds what ``train_online`` builds for learning: the loss and its
+networks, the optimiser, the demo/online replay filled with the relabelled demos; it pre-trains on the demos, then
+updates continuously and publishes the actor's weights. This process plays the robot's computer: the lab env with
+the frozen encoder and the reward, the consistency actor behind the scripted intervener, a TorchRL ``Collector``;
+every batch goes to the learner as a non-blocking Ray call and new weights are polled every few batches
+(``kf_torchrl.distributed``). The robot keeps acting on its last weights if the learner is slow or dies, and
+saves whatever it could not deliver.
+
+Differences from ``train_online``: the offline stage is plain learner updates on demo batches (the full loss,
+not its BC-only warm-up), there is no Q-weight ramp, and the final evaluation uses the robot's latest weights
+(not the EMA actor's). Both processes run on this machine unless ``--ray-address`` names a cluster (every node
+then needs this repository and its environment at the same path).
+
+Run: ``.venv/bin/python recipes/train_actor_learner.py --online.task petri_dish_delidding --frames 2000``
+(demos, encoder and generator default to those made by ``pipeline.py``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field, replace
+from functools import partial
+from pathlib import Path
+
+import kf_lab
+import torch
+import train_online
+import tyro
+from torchrl.objectives import SoftUpdate
+
+from kf_torchrl.data import DemoOnlineReplay, load_demos
+from kf_torchrl.distributed import ActorConfig, ActorLoop, LearnerComponents, launch_learner
+from kf_torchrl.distributed.ray_learner import require_ray
+from kf_torchrl.encoders import LatentEncoder, load_checkpoint
+from kf_torchrl.hil import InterventionPolicy, ScriptedIntervener
+from kf_torchrl.modules import load_generator
+from kf_torchrl.record import markdown_table, save_results
+
+
+@dataclass
+class Config:
+    """HIL-ConRFT with the learner in its own (Ray) process."""
+
+    online: train_online.Config = field(default_factory=lambda: train_online.Config(
+        offline_updates=1000, final_eval_episodes=10, wandb=False))
+    """task, paths, networks, loss, replay, reward and evaluation, as train_online reads them"""
+    frames: int = 2000
+    """robot env steps"""
+    actor: ActorConfig = field(default_factory=lambda: ActorConfig(frames_per_batch=50, poll_every=100,
+                                                                   poll_timeout_s=0.05))
+    """batches, weight polls, in-flight cap, the robot's backlog bound, retries"""
+    updates_per_publish: int = 50
+    """learner updates between two weight publications"""
+    min_transitions: int = 0
+    """online transitions the learner waits for before its online updates (it pre-trains on demos first)"""
+    learner_cpus: float = 1
+    learner_gpus: float = 0
+    """GPUs for the learner (its factory then puts the networks on cuda)"""
+    ray_address: str | None = None
+    """a Ray cluster to join (default: a local one of 2 CPUs started for this run)"""
+    output_dir: Path | None = None
+    """default outputs/actor_learner/<task>/<reward>_seed<seed>"""
+
+    def __post_init__(self):
+        if min(self.frames, self.updates_per_publish) < 1 or self.min_transitions < 0:
+            raise ValueError("frames and updates_per_publish must be >= 1, min_transitions >= 0")
+        self.output_dir = self.output_dir or (Path("outputs/actor_learner") / self.online.task
+                                              / f"{self.online.reward}_seed{self.online.seed}")
+        # Absolute: the learner's process reads the inputs and writes its checkpoint, maybe from another folder.
+        self.online = replace(self.online, output_dir=self.output_dir.absolute(),
+                              run_dir=self.online.run_dir.absolute())
+
+
+def load_inputs(cfg: train_online.Config):
+    """The frozen encoder, the generator (its instruction's task vector, the reward's targets) and the demos."""
+    encoder = LatentEncoder(load_checkpoint(cfg.run_dir / "encoder" / "encoder.pt"))
+    generator, extra = load_generator(train_online.generator_path(cfg.run_dir, cfg.targets), return_extra=True)
+    demos = load_demos(cfg.run_dir / "demos")
+    with torch.no_grad():
+        task_vector = generator.instruction_encoder([extra["instruction"]])[0]
+    return encoder, generator, extra, demos, task_vector
+
+
+def make_learner_components(cfg: train_online.Config, device: str) -> LearnerComponents:
+    """Runs in the learner's process: train_online's networks, loss, optimiser and replay, with the demos."""
+    torch.manual_seed(cfg.seed)
+    encoder, generator, extra, demos, task_vector = load_inputs(cfg)
+    actor, loss = train_online.make_learner(cfg, encoder, task_vector)
+    loss = loss.to(device)
+    replay_rows = train_online.demo_buffer_rows(demos, encoder, train_online.make_reward(cfg, generator, extra,
+                                                                                        seed=cfg.seed), cfg)
+    replay = DemoOnlineReplay(demo_capacity=len(replay_rows) + cfg.online_capacity,
+                              online_capacity=cfg.online_capacity, demo_fraction=cfg.demo_fraction,
+                              batch_size=cfg.batch_size)
+    replay.add_demos(replay_rows.exclude("mc_return"))
+    return LearnerComponents(loss, torch.optim.Adam(loss.parameters(), lr=cfg.lr), replay, actor,
+                             SoftUpdate(loss, tau=cfg.tau))
+
+
+def make_robot(cfg: train_online.Config):
+    """This process's side: the env (encoder and reward transforms run on the robot), the actor, the policy the
+    env runs (the actor behind the scripted intervener), the intervener and an evaluation env."""
+    encoder, generator, extra, demos, task_vector = load_inputs(cfg)
+    sizes = (demos.metadata["image_size"], demos.metadata["wrist_image_size"])
+    env = train_online.make_env(cfg, encoder, train_online.make_reward(cfg, generator, extra, seed=cfg.seed), sizes)
+    env.set_seed(10_000 + 1000 * cfg.seed)
+    actor, _ = train_online.make_learner(cfg, encoder, task_vector)  # its weights come from the learner
+    rules = cfg.intervention if cfg.interventions else replace(cfg.intervention, intervention_probability=0.0)
+    intervener = ScriptedIntervener(kf_lab.ScriptedExpert(env.base_env._env, "expert").act, rules, seed=cfg.seed)
+    bound = torch.ones(kf_lab.conventions.ACTION_DIM)
+    policy = InterventionPolicy(actor, intervener, low=-bound, high=bound)
+    eval_env = train_online.make_env(cfg, encoder, train_online.make_reward(cfg, generator, extra, seed=cfg.seed + 1),
+                                     sizes)
+    return env, actor, policy, intervener, eval_env
+
+
+def main(cfg: Config) -> dict:
+    ray = require_ray()  # the sweep extra: pip install -e ".[sweep]"
+    online = cfg.online
+    torch.set_num_threads(online.threads)
+    torch.manual_seed(online.seed)
+    cfg.output_dir.mkdir(parents=True, exist_ok=True)
+    recipes = str(Path(__file__).resolve().parent)  # the learner's process imports train_online too
+    environment = {"PYTHONPATH": os.pathsep.join(filter(None, [recipes, os.environ.get("PYTHONPATH")])),
+                   "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    ray.init(address=cfg.ray_address or "local", num_cpus=None if cfg.ray_address else 2, log_to_driver=False,
+             include_dashboard=False, runtime_env={"env_vars": environment})
+    try:
+        # -- learner: built in its process, pre-trained on the demos, then updating for as long as the robot acts
+        device = "cuda" if cfg.learner_gpus else "cpu"
+        learner = launch_learner(partial(make_learner_components, online, device), num_cpus=cfg.learner_cpus,
+                                 num_gpus=cfg.learner_gpus, min_transitions=cfg.min_transitions)
+        started = time.perf_counter()
+        offline_updates = ray.get(learner.update.remote(online.offline_updates))
+        print(f"learner: {offline_updates} offline updates on demos in {time.perf_counter() - started:.0f} s")
+        training = learner.run.remote(updates_per_publish=cfg.updates_per_publish)
+
+        # -- robot: act, send, poll; log per batch
+        env, actor, policy, intervener, eval_env = make_robot(online)
+        name = f"{online.task}__{online.reward}__actor_learner__{online.seed}"
+        loggers, episodes = train_online.Loggers(online, name), train_online.EpisodeLog()
+        started = time.perf_counter()
+        with ActorLoop(env, policy, learner, replace(cfg.actor, weights_submodule="policy"),
+                       send_keys=train_online.STORED) as loop:
+            while loop.report.steps < cfg.frames:
+                batch = loop.step().reshape(-1)
+                report = loop.report
+                episodes.add(batch, report.steps - batch.numel(), time.perf_counter() - started)
+                loggers.log({"train/intervention_rate": batch["intervened"].float().mean().item(),
+                             "robot/weights_version": report.weights_version, "robot/kept": report.kept,
+                             "robot/dropped": report.dropped, "time/seconds": time.perf_counter() - started},
+                            report.steps)
+            report = loop.finish(timeout_s=60)
+            kept = loop.kept_transitions()
+            if kept is not None:  # nowhere else: keep them for a learner that comes back
+                kept.memmap(cfg.output_dir / "undelivered")
+        robot_minutes = (time.perf_counter() - started) / 60
+        print(f"robot: {report.steps} steps, {report.delivered} delivered, {report.kept} kept, {report.dropped} "
+              f"dropped, acting on weights version {report.weights_version} ({report.weight_loads} loads)")
+
+        # -- stop the learner, checkpoint it, evaluate the robot's last weights
+        if report.learner_reachable:
+            ray.get(learner.stop.remote())
+            ray.get(training)
+            ray.get(learner.save.remote(online.output_dir / "learner_checkpoint"))
+            stats = ray.get(learner.stats.remote())
+        else:
+            stats = {}
+        eval_seed = 200_000 + 1000 * online.seed  # held out, as in train_online
+        result = train_online.evaluate(eval_env, actor, online.final_eval_episodes, eval_seed + 500)
+        eval_env.close()
+    finally:
+        ray.shutdown()
+
+    summary = {"task": online.task, "reward": online.reward, "seed": online.seed, "frames": report.steps,
+               "delivered": report.delivered, "kept": report.kept, "dropped": report.dropped,
+               "weights_version": report.weights_version, "learner_updates": stats.get("updates_done"),
+               "final_success_rate": result["success_rate"], "final_episode_length": result["episode_length"],
+               "final_eval_episodes": online.final_eval_episodes, "intervention_reasons": dict(intervener.reasons),
+               "robot_minutes": robot_minutes}
+    table = markdown_table(["task", "env steps", "learner updates", f"success ({online.final_eval_episodes} eval)",
+                            "episode length"],
+                           [[online.task, report.steps, stats.get("updates_done", "?"), result["success_rate"],
+                             result["episode_length"]]])
+    save_results(cfg.output_dir, "summary", table, summary)
+    (cfg.output_dir / "episodes.json").write_text(json.dumps(episodes.rows))
+    print(f"\n{table}\n\nlogs and learner checkpoint in {cfg.output_dir}")
+    return summary
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))
