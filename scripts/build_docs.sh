@@ -4,5 +4,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-docs/api}
-MUJOCO_GL=${MUJOCO_GL:-egl} .venv/bin/python -m pdoc --docformat google --no-show-source -o "$out" kf_torchrl kf_lab
+MUJOCO_GL=${MUJOCO_GL:-egl} .venv/bin/python -m pdoc --docformat google --no-show-source -o "$out" kf_torchrl kf_lab kf_robot
 echo "API reference in $out/index.html"
