@@ -17,11 +17,13 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import kf_lab
+import kf_robot
 import matplotlib
 import numpy as np
 import torch
@@ -40,7 +42,7 @@ from tqdm import tqdm
 
 from kf_torchrl.data import DemoOnlineReplay, episode_transitions, load_demos, monte_carlo_returns, relabel_rewards
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
-from kf_torchrl.hil import InterventionConfig, InterventionPolicy, ScriptedIntervener
+from kf_torchrl.hil import InterventionConfig, InterventionPolicy, Intervener, ScriptedIntervener
 from kf_torchrl.modules import (
     ConsistencyActor, EDMConfig, EnsembleCritic, GeneratorTargets, GridPooling, LatentBackbone, load_generator,
     make_gaussian_actor,
@@ -128,6 +130,11 @@ class Config:
     """env steps between checkpoints"""
     resume: bool = False
     """continue from the run's last checkpoint"""
+    robot_port: int | None = None
+    """train on a robot: kf_robot's RobotEnv talking to the robot's server at this port (its secret, if any, from
+    $KF_ROBOT_SECRET); evaluations then run on the same robot between collector batches. The scripted intervener
+    needs the simulator, so this needs --no-interventions"""
+    robot_host: str = "127.0.0.1"
     seed: int = 0
     output_dir: Path | None = None
     """default outputs/online/<task>/<reward>_seed<seed>"""
@@ -153,6 +160,8 @@ class Config:
                              "threads must be >= 1")
         if min(self.updates_per_frame, self.offline_updates, self.calql_weight, self.q_warmup_frames) < 0:
             raise ValueError("updates_per_frame, offline_updates, calql_weight and q_warmup_frames must be >= 0")
+        if self.robot_port is not None and self.interventions:
+            raise ValueError("the scripted intervener needs the simulator: pass --no-interventions with --robot-port")
         if self.calql_weight and self.loss != "conrft":
             raise ValueError(f"Cal-QL regularises ConRFT's critic: calql_weight needs --loss conrft, not {self.loss}")
         self.run_dir = self.run_dir or Path("outputs/pipeline") / self.task
@@ -178,7 +187,11 @@ def make_pooling(cfg: Config, encoder: LatentEncoder) -> TensorDictModule:
 
 def make_env(cfg: Config, encoder: LatentEncoder, reward, sizes: tuple[int, int]) -> TransformedEnv:
     """The lab env with ground truth for the intervener and the evaluation, latents, pooled latents, the reward."""
-    env = GymEnv(kf_lab.ENV_IDS[cfg.task], image_size=sizes[0], wrist_image_size=sizes[1])
+    if cfg.robot_port is None:
+        env = GymEnv(kf_lab.ENV_IDS[cfg.task], image_size=sizes[0], wrist_image_size=sizes[1])
+    else:  # the lab env's spaces and keys, over the robot protocol
+        env = GymEnv(kf_robot.ROBOT_ENV_ID, host=cfg.robot_host, port=cfg.robot_port, task=cfg.task,
+                     secret=os.environ.get("KF_ROBOT_SECRET"), image_size=sizes[0], wrist_image_size=sizes[1])
     env.set_info_dict_reader(default_info_dict_reader(["stage", "is_success"], spec={
         "stage": Unbounded(shape=(), dtype=torch.int64), "is_success": Unbounded(shape=(1,), dtype=torch.bool)}))
     pooling = make_pooling(cfg, encoder)
@@ -233,11 +246,11 @@ def demo_buffer_rows(demos, encoder: LatentEncoder, reward, cfg: Config) -> Tens
     return torch.cat(rows)
 
 
-def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, weights=None, video: Path | None = None) -> dict:
+def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, max_steps: int, weights=None,
+             video: Path | None = None) -> dict:
     """Deterministic-mode rollouts on held-out seeds, no interventions; ``weights`` (e.g. the EMA actor's) are
     swapped into the actor for the evaluation; ``video``: where to save the first episode (both cameras, GIF)."""
     successes, lengths = [], []
-    max_steps = env.base_env._env.spec.max_episode_steps
     swap = weights.to_module(actor) if weights is not None else contextlib.nullcontext()
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad(), swap:
         for episode in range(episodes):
@@ -249,6 +262,16 @@ def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, weights=None,
                 views = [torch.cat([data[key], data["next", key][-1:]]).numpy() for key in ("image", "wrist_image")]
                 save_video(list(zip(*views)), video)
     return {"success_rate": float(np.mean(successes)), "episode_length": float(np.mean(lengths))}
+
+
+class NoIntervention(Intervener):
+    """Lets the policy act at every step (where no scripted expert exists: a person's device goes here)."""
+
+    def __call__(self, tensordict):
+        return None
+
+    def reset(self):
+        pass
 
 
 class Loggers:
@@ -359,7 +382,11 @@ def main(cfg: Config) -> dict:
     if progress["frames"] or progress["offline_done"]:  # resumed: the figure covers the whole run
         loggers.history = json.loads((cfg.output_dir / "history.json").read_text())
         episodes.rows = json.loads((cfg.output_dir / "episodes.json").read_text())
-    eval_env = make_env(cfg, encoder, make_reward(cfg, generator, extra, seed=cfg.seed + 1), sizes)
+    env = make_env(cfg, encoder, reward, sizes)
+    # One robot serves one client: its evaluations run on the training env, between collector batches.
+    eval_env = env if cfg.robot_port is not None else make_env(
+        cfg, encoder, make_reward(cfg, generator, extra, seed=cfg.seed + 1), sizes)
+    max_steps = kf_lab.TASKS[cfg.task].max_episode_steps
     eval_seed = 200_000 + 1000 * cfg.seed  # held out: demos use seeds from 0, the generator's evaluation 50000
     started = time.perf_counter() - progress["seconds"]
 
@@ -371,7 +398,7 @@ def main(cfg: Config) -> dict:
         for _ in tqdm(range(cfg.offline_updates), desc="offline (demos)"):  # demo rows only, with mc_return
             out = update(demo_rows[torch.randint(len(demo_rows), (cfg.batch_size,))])
         loss.q_weight, loss.calql_weight = q_weight, 0.0
-        result = evaluate(eval_env, actor, cfg.eval_episodes, eval_seed, eval_weights)
+        result = evaluate(eval_env, actor, cfg.eval_episodes, eval_seed, max_steps, eval_weights)
         loggers.log({"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"],
                      "train/bc_loss": out["bc_loss"].item(), "time/seconds": time.perf_counter() - started,
                      **({"train/calql_loss": out["calql_loss"].item()} if "calql_loss" in out else {})}, 0)
@@ -381,9 +408,9 @@ def main(cfg: Config) -> dict:
         save()
 
     # -- online stage
-    env = make_env(cfg, encoder, reward, sizes)
     rules = cfg.intervention if cfg.interventions else replace(cfg.intervention, intervention_probability=0.0)
-    intervener = ScriptedIntervener(kf_lab.ScriptedExpert(env.base_env._env, "expert").act, rules, seed=cfg.seed)
+    intervener = (NoIntervention() if cfg.robot_port is not None else
+                  ScriptedIntervener(kf_lab.ScriptedExpert(env.base_env._env, "expert").act, rules, seed=cfg.seed))
     bound = torch.ones(kf_lab.conventions.ACTION_DIM)
     policy = InterventionPolicy(actor, intervener, low=-bound, high=bound)
     env.set_seed(10_000 + 1000 * cfg.seed + progress["frames"])
@@ -407,7 +434,7 @@ def main(cfg: Config) -> dict:
             row["train/episode_length"] = batch["next", "step_count"][done].float().mean().item()
             row["train/success"] = batch["next", "is_success"][done].float().mean().item()
             progress["episodes"] += int(done.sum())
-        progress["takeovers"] = takeovers_before + sum(intervener.reasons.values())
+        progress["takeovers"] = takeovers_before + sum(getattr(intervener, "reasons", {}).values())
         row["train/takeovers"] = progress["takeovers"]
         if cfg.loss == "conrft":
             loss.q_weight = q_weight_at(progress["frames"], cfg)
@@ -416,7 +443,9 @@ def main(cfg: Config) -> dict:
         row.update({f"train/{key}": out[key].item() for key in ("loss_qvalue", "bc_loss", "q_policy") if key in out})
         row["train/updates"] = progress["updates"]
         if progress["frames"] >= next_eval:
-            result = evaluate(eval_env, actor, cfg.eval_episodes, eval_seed, eval_weights)
+            result = evaluate(eval_env, actor, cfg.eval_episodes, eval_seed, max_steps, eval_weights)
+            if eval_env is env:  # the evaluation moved the robot: the collector starts a new episode
+                collector.reset()
             row.update({"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"]})
             bar.set_postfix(success=result["success_rate"], interventions=row["train/intervention_rate"])
             next_eval += cfg.eval_every
@@ -433,17 +462,19 @@ def main(cfg: Config) -> dict:
 
     # -- final evaluation, table, figure
     video = cfg.output_dir / "eval_episode.gif" if cfg.video else None
-    result = evaluate(eval_env, actor, cfg.final_eval_episodes, eval_seed + 500, eval_weights, video)
+    result = evaluate(eval_env, actor, cfg.final_eval_episodes, eval_seed + 500, max_steps, eval_weights, video)
     minutes = (time.perf_counter() - started) / 60
     loggers.log({"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"]},
                 progress["frames"])
     eval_env.close()
-    env.close()
+    if env is not eval_env:
+        env.close()
     summary = {"task": cfg.task, "reward": cfg.reward, "targets": cfg.targets, "loss": cfg.loss,
                "bc_loss": cfg.bc_loss, "calql_weight": cfg.calql_weight, "seed": cfg.seed,
                "frames": progress["frames"], "updates": progress["updates"], "minutes": minutes,
                "final_success_rate": result["success_rate"], "final_episode_length": result["episode_length"],
-               "final_eval_episodes": cfg.final_eval_episodes, "intervention_reasons": dict(intervener.reasons)}
+               "final_eval_episodes": cfg.final_eval_episodes,
+               "intervention_reasons": dict(getattr(intervener, "reasons", {}))}
     table = markdown_table(["task", "reward", "env steps", "minutes", f"success ({cfg.final_eval_episodes} eval)",
                             "episode length"],
                            [[cfg.task, cfg.reward, progress["frames"], minutes, result["success_rate"],

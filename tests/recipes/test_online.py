@@ -10,6 +10,8 @@ from tensordict import TensorDict
 from torchrl.checkpoint import Checkpoint, GlobalRNGState
 from torchrl.objectives import SoftUpdate
 
+from kf_robot import RobotServer, ServerConfig, SimulatedRobotBackend
+
 from kf_torchrl.data import DemoOnlineReplay
 from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
 from kf_torchrl.objectives import ConRFTLoss
@@ -126,6 +128,17 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
         components.load(out / "checkpoint", components=["replay"])
     meta = json.loads(next((out / "checkpoint").rglob("demo_online_replay.json")).read_text())
     assert meta["counts"]["online"] == 300
+
+    # The same recipe on a robot: RobotEnv over the protocol to a server whose arm is the simulated task.
+    server = RobotServer(SimulatedRobotBackend(image_size=48, wrist_image_size=32), ServerConfig(port=0)).start()
+    try:
+        robot = online.main(online.Config(**{**small, "frames": 100}, robot_port=server.port, interventions=False,
+                                          run_dir=tmp_path / "run", output_dir=tmp_path / "robot"))
+    finally:
+        server.close()
+    assert robot["frames"] == 100 and 0.0 <= robot["final_success_rate"] <= 1.0
+    with pytest.raises(ValueError, match="no-interventions"):
+        online.Config(robot_port=1234)
 
     # Swapping the loss is one config change: HIL-SERL's SAC on the same observations, with the sparse reward.
     sac = online.main(online.Config(**{**small, "frames": 100}, loss="sac", reward="sparse",
