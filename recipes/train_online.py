@@ -421,42 +421,49 @@ def main(cfg: Config) -> dict:
     next_checkpoint = (progress["frames"] // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     bar = tqdm(total=cfg.frames, initial=progress["frames"], desc=f"online ({cfg.reward} reward)")
     takeovers_before = progress["takeovers"]  # the intervener counts from zero in each invocation
-    for batch in collector if remaining > 0 else []:
-        batch = batch.reshape(-1)
-        replay.extend(batch.select(*STORED))
-        progress["frames"] += batch.numel()
-        bar.update(batch.numel())
-        episodes.add(batch, progress["frames"] - batch.numel(), time.perf_counter() - started)
-        done = batch["next", "done"].squeeze(-1)
-        row = {"train/intervention_rate": batch["intervened"].float().mean().item(),
-               "time/seconds": time.perf_counter() - started}
-        if done.any():
-            row["train/episode_length"] = batch["next", "step_count"][done].float().mean().item()
-            row["train/success"] = batch["next", "is_success"][done].float().mean().item()
-            progress["episodes"] += int(done.sum())
-        progress["takeovers"] = takeovers_before + sum(getattr(intervener, "reasons", {}).values())
-        row["train/takeovers"] = progress["takeovers"]
-        if cfg.loss == "conrft":
-            loss.q_weight = q_weight_at(progress["frames"], cfg)
-        for _ in range(int(round(cfg.updates_per_frame * batch.numel()))):
-            out = update(replay.sample())
-        row.update({f"train/{key}": out[key].item() for key in ("loss_qvalue", "bc_loss", "q_policy") if key in out})
-        row["train/updates"] = progress["updates"]
-        if progress["frames"] >= next_eval:
-            result = evaluate(eval_env, actor, cfg.eval_episodes, eval_seed, max_steps, eval_weights)
-            if eval_env is env:  # the evaluation moved the robot: the collector starts a new episode
-                collector.reset()
-            row.update({"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"]})
-            bar.set_postfix(success=result["success_rate"], interventions=row["train/intervention_rate"])
-            next_eval += cfg.eval_every
-        loggers.log(row, progress["frames"])
-        progress["seconds"] = time.perf_counter() - started
-        if progress["frames"] >= next_checkpoint:
-            save()
-            next_checkpoint += cfg.checkpoint_every
-        if progress["frames"] >= cfg.frames:
-            break
-    collector.shutdown()
+    try:
+        for batch in collector if remaining > 0 else []:
+            batch = batch.reshape(-1)
+            replay.extend(batch.select(*STORED))
+            progress["frames"] += batch.numel()
+            bar.update(batch.numel())
+            episodes.add(batch, progress["frames"] - batch.numel(), time.perf_counter() - started)
+            done = batch["next", "done"].squeeze(-1)
+            row = {"train/intervention_rate": batch["intervened"].float().mean().item(),
+                   "time/seconds": time.perf_counter() - started}
+            if done.any():
+                row["train/episode_length"] = batch["next", "step_count"][done].float().mean().item()
+                row["train/success"] = batch["next", "is_success"][done].float().mean().item()
+                progress["episodes"] += int(done.sum())
+            progress["takeovers"] = takeovers_before + sum(getattr(intervener, "reasons", {}).values())
+            row["train/takeovers"] = progress["takeovers"]
+            if cfg.loss == "conrft":
+                loss.q_weight = q_weight_at(progress["frames"], cfg)
+            for _ in range(int(round(cfg.updates_per_frame * batch.numel()))):
+                out = update(replay.sample())
+            row.update({f"train/{key}": out[key].item() for key in ("loss_qvalue", "bc_loss", "q_policy")
+                        if key in out})
+            row["train/updates"] = progress["updates"]
+            if progress["frames"] >= next_eval:
+                result = evaluate(eval_env, actor, cfg.eval_episodes, eval_seed, max_steps, eval_weights)
+                if eval_env is env:  # the evaluation moved the robot: the collector starts a new episode
+                    collector.reset()
+                row.update({"eval/success_rate": result["success_rate"],
+                            "eval/episode_length": result["episode_length"]})
+                bar.set_postfix(success=result["success_rate"], interventions=row["train/intervention_rate"])
+                next_eval += cfg.eval_every
+            loggers.log(row, progress["frames"])
+            progress["seconds"] = time.perf_counter() - started
+            if progress["frames"] >= next_checkpoint:
+                save()
+                next_checkpoint += cfg.checkpoint_every
+            if progress["frames"] >= cfg.frames:
+                break
+    except BaseException:  # a robot that stops answering, Ctrl-C...: keep every transition the buffers hold
+        save()
+        raise
+    finally:
+        collector.shutdown()
     bar.close()
     save()
 

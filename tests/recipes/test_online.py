@@ -10,7 +10,7 @@ from tensordict import TensorDict
 from torchrl.checkpoint import Checkpoint, GlobalRNGState
 from torchrl.objectives import SoftUpdate
 
-from kf_robot import RobotServer, ServerConfig, SimulatedRobotBackend
+from kf_robot import RobotError, RobotServer, ServerConfig, SimulatedRobotBackend
 
 from kf_torchrl.data import DemoOnlineReplay
 from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
@@ -139,6 +139,27 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     assert robot["frames"] == 100 and 0.0 <= robot["final_success_rate"] <= 1.0
     with pytest.raises(ValueError, match="no-interventions"):
         online.Config(robot_port=1234)
+
+    # A robot that dies mid-run: a clear error, and the checkpoint holds every transition the buffers had.
+    class DyingArm(SimulatedRobotBackend):
+        applies = 0
+
+        def apply(self, *args, **kwargs):
+            DyingArm.applies += 1
+            if DyingArm.applies > 400:  # past the offline evaluation (<= 150 steps) and several online batches
+                raise RuntimeError("the arm's controller crashed")
+            return super().apply(*args, **kwargs)
+
+    server = RobotServer(DyingArm(image_size=48, wrist_image_size=32), ServerConfig(port=0)).start()
+    try:
+        with pytest.raises(RobotError):
+            online.main(online.Config(**{**small, "frames": 1000, "eval_every": 1000}, robot_port=server.port,
+                                      interventions=False, run_dir=tmp_path / "run", output_dir=tmp_path / "dying"))
+    finally:
+        server.close()
+    progress = json.loads((tmp_path / "dying" / "progress.json").read_text())
+    meta = json.loads(next((tmp_path / "dying" / "checkpoint").rglob("demo_online_replay.json")).read_text())
+    assert progress["frames"] >= 250 and meta["counts"]["online"] == progress["frames"]
 
     # Swapping the loss is one config change: HIL-SERL's SAC on the same observations, with the sparse reward.
     sac = online.main(online.Config(**{**small, "frames": 100}, loss="sac", reward="sparse",
