@@ -36,7 +36,7 @@ from kf_torchrl.data import DemoOnlineReplay, load_demos
 from kf_torchrl.distributed import ActorConfig, ActorLoop, LearnerComponents, launch_learner
 from kf_torchrl.distributed.ray_learner import require_ray
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
-from kf_torchrl.hil import InterventionPolicy, ScriptedIntervener
+from kf_torchrl.hil import InterventionPolicy
 from kf_torchrl.modules import load_generator
 from kf_torchrl.record import markdown_table, save_results
 
@@ -109,8 +109,7 @@ def make_robot(cfg: train_online.Config):
     env = train_online.make_env(cfg, encoder, train_online.make_reward(cfg, generator, extra, seed=cfg.seed), sizes)
     env.set_seed(10_000 + 1000 * cfg.seed)
     actor, _ = train_online.make_learner(cfg, encoder, task_vector)  # its weights come from the learner
-    rules = cfg.intervention if cfg.interventions else replace(cfg.intervention, intervention_probability=0.0)
-    intervener = ScriptedIntervener(kf_lab.ScriptedExpert(env.base_env._env, "expert").act, rules, seed=cfg.seed)
+    intervener = train_online.make_intervener(cfg, env)
     bound = torch.ones(kf_lab.conventions.ACTION_DIM)
     policy = InterventionPolicy(actor, intervener, low=-bound, high=bound)
     eval_env = train_online.make_env(cfg, encoder, train_online.make_reward(cfg, generator, extra, seed=cfg.seed + 1),

@@ -19,7 +19,7 @@ import contextlib
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import kf_lab
@@ -42,7 +42,9 @@ from tqdm import tqdm
 
 from kf_torchrl.data import DemoOnlineReplay, episode_transitions, load_demos, monte_carlo_returns, relabel_rewards
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
-from kf_torchrl.hil import InterventionConfig, InterventionPolicy, Intervener, ScriptedIntervener
+from kf_torchrl.hil import (
+    GamepadIntervener, InterventionConfig, InterventionPolicy, Intervener, KeyboardIntervener, ScriptedIntervener,
+)
 from kf_torchrl.modules import (
     ConsistencyActor, EDMConfig, EnsembleCritic, GeneratorTargets, GridPooling, LatentBackbone, load_generator,
     make_gaussian_actor,
@@ -58,6 +60,7 @@ VIEWS = ("image_latent", "wrist_image_latent")  # what the keyframe reward reads
 POOLED = ("image_latent_pooled", "wrist_image_latent_pooled")  # what the actor and critic read, and the replay keeps
 OBSERVATION = (*POOLED, "proprio")
 LOSSES = ("conrft", "bc", "sac")
+INTERVENERS = ("scripted", "keyboard", "gamepad", "none")
 GENERATOR_DIRS = {"keyframes": "generator", "uniform": "generator_uniform"}  # under run_dir, by target kind
 STORED = (*OBSERVATION, "action", "intervened",
           *(("next", key) for key in (*OBSERVATION, "reward", "done", "terminated", "truncated")))
@@ -114,8 +117,9 @@ class Config:
     """actor head and critic widths"""
     pool: int = 2
     """VQ grid cells average-pooled on a side for the actor and critic inputs (2: 512-d latents become 128-d)"""
-    interventions: bool = True
-    """let the scripted expert take over (HIL); off (intervention probability 0): plain RL from demos"""
+    intervener: str = "scripted"
+    """who may take over (HIL): scripted (the task's expert; simulation only), keyboard or gamepad (a person, e.g. on
+    a robot; kf_torchrl.hil's devices, which need pynput or pygame), none (plain RL from demos)"""
     intervention: InterventionConfig = field(default_factory=InterventionConfig)
     """scripted intervener rules (stall, tool disagreement, workspace), takeover length, per-episode budget"""
     eval_ema: bool = True
@@ -133,7 +137,7 @@ class Config:
     robot_port: int | None = None
     """train on a robot: kf_robot's RobotEnv talking to the robot's server at this port (its secret, if any, from
     $KF_ROBOT_SECRET); evaluations then run on the same robot between collector batches. The scripted intervener
-    needs the simulator, so this needs --no-interventions"""
+    needs the simulator: pick another --intervener"""
     robot_host: str = "127.0.0.1"
     seed: int = 0
     output_dir: Path | None = None
@@ -160,8 +164,11 @@ class Config:
                              "threads must be >= 1")
         if min(self.updates_per_frame, self.offline_updates, self.calql_weight, self.q_warmup_frames) < 0:
             raise ValueError("updates_per_frame, offline_updates, calql_weight and q_warmup_frames must be >= 0")
-        if self.robot_port is not None and self.interventions:
-            raise ValueError("the scripted intervener needs the simulator: pass --no-interventions with --robot-port")
+        if self.intervener not in INTERVENERS:
+            raise ValueError(f"intervener must be one of {INTERVENERS}, got {self.intervener!r}")
+        if self.robot_port is not None and self.intervener == "scripted":
+            raise ValueError("the scripted intervener needs the simulator: with --robot-port pass --intervener "
+                             "keyboard, gamepad or none")
         if self.calql_weight and self.loss != "conrft":
             raise ValueError(f"Cal-QL regularises ConRFT's critic: calql_weight needs --loss conrft, not {self.loss}")
         self.run_dir = self.run_dir or Path("outputs/pipeline") / self.task
@@ -262,6 +269,14 @@ def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, max_steps: in
                 views = [torch.cat([data[key], data["next", key][-1:]]).numpy() for key in ("image", "wrist_image")]
                 save_video(list(zip(*views)), video)
     return {"success_rate": float(np.mean(successes)), "episode_length": float(np.mean(lengths))}
+
+
+def make_intervener(cfg: Config, env: TransformedEnv) -> Intervener:
+    """The scripted expert (reads the simulator's state), a person at a keyboard or a gamepad, or nobody."""
+    if cfg.intervener == "scripted":
+        return ScriptedIntervener(kf_lab.ScriptedExpert(env.base_env._env, "expert").act, cfg.intervention,
+                                  seed=cfg.seed)
+    return {"keyboard": KeyboardIntervener, "gamepad": GamepadIntervener, "none": NoIntervention}[cfg.intervener]()
 
 
 class NoIntervention(Intervener):
@@ -408,9 +423,7 @@ def main(cfg: Config) -> dict:
         save()
 
     # -- online stage
-    rules = cfg.intervention if cfg.interventions else replace(cfg.intervention, intervention_probability=0.0)
-    intervener = (NoIntervention() if cfg.robot_port is not None else
-                  ScriptedIntervener(kf_lab.ScriptedExpert(env.base_env._env, "expert").act, rules, seed=cfg.seed))
+    intervener = make_intervener(cfg, env)
     bound = torch.ones(kf_lab.conventions.ACTION_DIM)
     policy = InterventionPolicy(actor, intervener, low=-bound, high=bound)
     env.set_seed(10_000 + 1000 * cfg.seed + progress["frames"])

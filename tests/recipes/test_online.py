@@ -95,6 +95,18 @@ def test_q_weight_warms_up_linearly_then_stays(recipe):
         online.Config(q_warmup_frames=-1)
 
 
+def test_interveners_by_name(recipe):
+    online = recipe("train_online")
+    assert isinstance(online.make_intervener(online.Config(intervener="none"), env=None), online.NoIntervention)
+    with pytest.raises(ValueError, match="intervener must be one of"):
+        online.Config(intervener="joystick")
+    try:
+        import pynput  # noqa: F401
+    except ImportError:  # not installed here: the keyboard intervener says what it needs
+        with pytest.raises(ImportError, match="pynput"):
+            online.make_intervener(online.Config(intervener="keyboard"), env=None)
+
+
 @pytest.mark.slow
 def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     """Demos -> encoder -> generator -> online HIL-ConRFT -> evaluation, at toy sizes, then a resumed run."""
@@ -132,12 +144,12 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     # The same recipe on a robot: RobotEnv over the protocol to a server whose arm is the simulated task.
     server = RobotServer(SimulatedRobotBackend(image_size=48, wrist_image_size=32), ServerConfig(port=0)).start()
     try:
-        robot = online.main(online.Config(**{**small, "frames": 100}, robot_port=server.port, interventions=False,
+        robot = online.main(online.Config(**{**small, "frames": 100}, robot_port=server.port, intervener="none",
                                           run_dir=tmp_path / "run", output_dir=tmp_path / "robot"))
     finally:
         server.close()
     assert robot["frames"] == 100 and 0.0 <= robot["final_success_rate"] <= 1.0
-    with pytest.raises(ValueError, match="no-interventions"):
+    with pytest.raises(ValueError, match="scripted intervener needs the simulator"):
         online.Config(robot_port=1234)
 
     # A robot that dies mid-run: a clear error, and the checkpoint holds every transition the buffers had.
@@ -154,7 +166,7 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     try:
         with pytest.raises(RobotError):
             online.main(online.Config(**{**small, "frames": 1000, "eval_every": 1000}, robot_port=server.port,
-                                      interventions=False, run_dir=tmp_path / "run", output_dir=tmp_path / "dying"))
+                                      intervener="none", run_dir=tmp_path / "run", output_dir=tmp_path / "dying"))
     finally:
         server.close()
     progress = json.loads((tmp_path / "dying" / "progress.json").read_text())
