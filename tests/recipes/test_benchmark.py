@@ -30,7 +30,7 @@ def test_each_method_is_a_config_of_the_one_online_recipe(benchmark, tmp_path):
     assert {(c.reward, c.loss, c.targets, c.demo_fraction) for c in configs.values()} == {
         ("keyframe", "conrft", "keyframes", 0.5), ("keyframe", "conrft", "uniform", 0.5),
         ("sparse", "conrft", "keyframes", 0.5), ("sparse", "sac", "keyframes", 0.5), ("sparse", "bc", "keyframes", 1.0)}
-    shared = {"frames", "offline_updates", "seed", "interventions", "intervention", "batch_size", "hidden", "pool",
+    shared = {"frames", "offline_updates", "seed", "intervener", "intervention", "batch_size", "hidden", "pool",
               "final_eval_episodes", "run_dir"}
     for config in configs.values():  # same budget, seeds, interventions, networks and demos for every method
         assert {key: getattr(config, key) for key in shared} == {key: getattr(configs["ours"], key) for key in shared}
