@@ -10,8 +10,8 @@ disk (so an interrupted run picks up where it stopped; ``train_online`` resumes 
 4. ``train_online``: the keyframe reward with generated targets, the consistency actor trained online with the
    scripted intervener, evaluated in deterministic mode; prints the success rate and where the figures are.
 
-Run (the README's main command): ``.venv/bin/python recipes/pipeline.py`` (petri dish de-lidding, about 20 minutes
-on a 2-core CPU); ``--task``, ``--demos``, ``--encoder-steps``, ``--generator-steps``, ``--online.frames`` size it.
+Run (the README's main command): ``.venv/bin/python recipes/pipeline.py`` (petri dish de-lidding: 10-20 minutes
+on a 2-core CPU, measured); ``--task``, ``--demos``, ``--encoder-steps``, ``--generator-steps``, ``--online.frames`` size it.
 """
 
 from __future__ import annotations
