@@ -82,6 +82,8 @@ class Config:
     """a running Ray cluster to send the runs to ("auto" or host:port) instead of local workers"""
     threads: int = 0
     """torch threads per run (0: this machine's cores divided by the workers)"""
+    q_weight: float = 1.0
+    """lambda_Q of the ConRFT-based methods (Ours, w/o KE, HIL-ConRFT); the paper's 1.0"""
     wandb: bool = False
     """also log each run to wandb (offline)"""
     pipeline: pipeline.Config = field(default_factory=pipeline.Config)
@@ -113,7 +115,7 @@ def run_config(cfg: Config, task: str, method: str, seed: int) -> train_online.C
     """The one online recipe, configured for this method and budget."""
     return train_online.Config(task=task, seed=seed, run_dir=cfg.artefacts_dir / task, resume=True,
                                output_dir=run_dir(cfg, task, method, seed), wandb=cfg.wandb, threads=cfg.threads,
-                               **{**BUDGETS[cfg.budget], **METHODS[method][1]})
+                               q_weight=cfg.q_weight, **{**BUDGETS[cfg.budget], **METHODS[method][1]})
 
 
 def finished(config: train_online.Config) -> bool:
