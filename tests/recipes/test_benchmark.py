@@ -35,6 +35,7 @@ def test_each_method_is_a_config_of_the_one_online_recipe(benchmark, tmp_path):
     for config in configs.values():  # same budget, seeds, interventions, networks and demos for every method
         assert {key: getattr(config, key) for key in shared} == {key: getattr(configs["ours"], key) for key in shared}
     assert len({config.output_dir for config in configs.values()}) == len(configs)
+    assert benchmark.run_config(benchmark.Config(workers=1, q_weight=0.1), TASK, "ours", 0).q_weight == 0.1
 
 
 @pytest.mark.parametrize("kwargs", [{"tasks": ("nope",)}, {"methods": ()}, {"methods": ("dagger",)},
