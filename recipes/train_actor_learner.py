@@ -32,12 +32,10 @@ import train_online
 import tyro
 from torchrl.objectives import SoftUpdate
 
-from kf_torchrl.data import DemoOnlineReplay, load_demos
+from kf_torchrl.data import DemoOnlineReplay
 from kf_torchrl.distributed import ActorConfig, ActorLoop, LearnerComponents, launch_learner
 from kf_torchrl.distributed.ray_learner import require_ray
-from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.hil import InterventionPolicy
-from kf_torchrl.modules import load_generator
 from kf_torchrl.record import markdown_table, save_results
 
 
@@ -75,20 +73,10 @@ class Config:
                               run_dir=self.online.run_dir.absolute())
 
 
-def load_inputs(cfg: train_online.Config):
-    """The frozen encoder, the generator (its instruction's task vector, the reward's targets) and the demos."""
-    encoder = LatentEncoder(load_checkpoint(cfg.run_dir / "encoder" / "encoder.pt"))
-    generator, extra = load_generator(train_online.generator_path(cfg.run_dir, cfg.targets), return_extra=True)
-    demos = load_demos(cfg.run_dir / "demos")
-    with torch.no_grad():
-        task_vector = generator.instruction_encoder([extra["instruction"]])[0]
-    return encoder, generator, extra, demos, task_vector
-
-
 def make_learner_components(cfg: train_online.Config, device: str) -> LearnerComponents:
     """Runs in the learner's process: train_online's networks, loss, optimiser and replay, with the demos."""
     torch.manual_seed(cfg.seed)
-    encoder, generator, extra, demos, task_vector = load_inputs(cfg)
+    encoder, generator, extra, demos, task_vector = train_online.load_inputs(cfg)
     actor, loss = train_online.make_learner(cfg, encoder, task_vector)
     loss = loss.to(device)
     replay_rows = train_online.demo_buffer_rows(demos, encoder, train_online.make_reward(cfg, generator, extra,
@@ -104,7 +92,7 @@ def make_learner_components(cfg: train_online.Config, device: str) -> LearnerCom
 def make_robot(cfg: train_online.Config):
     """This process's side: the env (encoder and reward transforms run on the robot), the actor, the policy the
     env runs (the actor behind the scripted intervener), the intervener and an evaluation env."""
-    encoder, generator, extra, demos, task_vector = load_inputs(cfg)
+    encoder, generator, extra, demos, task_vector = train_online.load_inputs(cfg)
     sizes = (demos.metadata["image_size"], demos.metadata["wrist_image_size"])
     env = train_online.make_env(cfg, encoder, train_online.make_reward(cfg, generator, extra, seed=cfg.seed), sizes)
     env.set_seed(10_000 + 1000 * cfg.seed)

@@ -180,6 +180,16 @@ def generator_path(run_dir: Path, targets: str) -> Path:
     return run_dir / GENERATOR_DIRS[targets] / "generator.pt"
 
 
+def load_inputs(cfg: Config):
+    """The frozen encoder, the generator (its instruction's task vector, the reward's targets) and the demos."""
+    encoder = LatentEncoder(load_checkpoint(cfg.run_dir / "encoder" / "encoder.pt"))
+    generator, extra = load_generator(generator_path(cfg.run_dir, cfg.targets), return_extra=True)
+    demos = load_demos(cfg.run_dir / "demos")
+    with torch.no_grad():
+        task_vector = generator.instruction_encoder([extra["instruction"]])[0]
+    return encoder, generator, extra, demos, task_vector
+
+
 def make_reward(cfg: Config, generator, extra: dict, seed: int):
     if cfg.reward == "sparse":
         return SparseSuccessReward(success_key="is_success")
@@ -349,12 +359,8 @@ def main(cfg: Config) -> dict:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
-    encoder = LatentEncoder(load_checkpoint(cfg.run_dir / "encoder" / "encoder.pt"))
-    generator, extra = load_generator(generator_path(cfg.run_dir, cfg.targets), return_extra=True)
-    demos = load_demos(cfg.run_dir / "demos")
+    encoder, generator, extra, demos, task_vector = load_inputs(cfg)
     sizes = (demos.metadata["image_size"], demos.metadata["wrist_image_size"])
-    with torch.no_grad():
-        task_vector = generator.instruction_encoder([extra["instruction"]])[0]
 
     # -- networks, loss, optimiser, replay
     actor, loss = make_learner(cfg, encoder, task_vector)
