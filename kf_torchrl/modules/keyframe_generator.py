@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from tqdm import tqdm
@@ -289,11 +289,7 @@ class GeneratorTargets(TensorDictModuleBase):
         batch = tensordict.batch_size
         initial = torch.cat([tensordict.get(key).reshape(-1, tensordict.get(key).shape[-1]).float()
                              for key in self.latent_keys], dim=-1)
-        instructions = tensordict.get(self.instruction_key, None)
-        if instructions is None or isinstance(instructions, torch.Tensor):
-            instructions = [self.instruction] * initial.shape[0]
-        else:
-            instructions = list(instructions) if not isinstance(instructions, str) else [instructions]
+        instructions = self._instructions(tensordict, initial.shape[0])
         repeated = initial.repeat_interleave(self.samples, dim=0)
         sequences = self.generator.sample(repeated, [text for text in instructions for _ in range(self.samples)],
                                           generator=self._noise)
@@ -302,6 +298,32 @@ class GeneratorTargets(TensorDictModuleBase):
         tensordict.set(self.targets_key, TensorDict(
             {key: view.reshape(*batch, *view.shape[1:]) for key, view in zip(self.latent_keys, views)}, batch))
         return tensordict
+
+    def _instructions(self, tensordict: TensorDictBase, count: int) -> list[str]:
+        """One instruction per flattened batch element: the tensordict's own (one shared string or one per
+        element) or the default."""
+        if self.instruction_key not in tensordict.keys():
+            return [self.instruction] * count
+        value = tensordict.get(self.instruction_key)
+        # TensorDict stores a string as NonTensorData (one value for the whole batch) and per-element strings as a
+        # (possibly nested) NonTensorStack.
+        value = value.data if isinstance(value, NonTensorData) else value
+        value = value.tolist() if isinstance(value, NonTensorStack) else value
+        if isinstance(value, str):
+            return [value] * count
+        flat = list(_flatten(value))
+        if len(flat) != count or not all(isinstance(text, str) for text in flat):
+            raise ValueError(f"{self.instruction_key!r} must hold one string or one string per batch element "
+                             f"({count}), got {value!r}")
+        return flat
+
+
+def _flatten(value):
+    for item in value:
+        if isinstance(item, (list, tuple)):
+            yield from _flatten(item)
+        else:
+            yield item
 
 
 @dataclass

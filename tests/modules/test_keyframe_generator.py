@@ -1,6 +1,6 @@
 import pytest
 import torch
-from tensordict import TensorDict
+from tensordict import NonTensorStack, TensorDict
 
 from kf_torchrl.modules import (
     GeneratorConfig, GeneratorTargets, KeyframeGenerator, TaskEmbedding, load_generator, save_generator,
@@ -53,6 +53,25 @@ def test_target_source_module_writes_per_view_targets_for_any_batch(tmp_path):
     again = GeneratorTargets(load_generator(path), instruction="left", seed=0)(reset.exclude("keyframe_targets"))
     torch.testing.assert_close(again["keyframe_targets"], out["keyframe_targets"])
 
+
+
+def test_target_source_reads_the_instructions_of_each_batch_element():
+    generator = make()
+    reset = TensorDict({"image_latent": torch.rand(2, 4), "wrist_image_latent": torch.rand(2, 2)}, [2])
+
+    def targets(default, instruction=None):
+        td = reset.clone()
+        if instruction is not None:
+            td["instruction"] = instruction
+        return GeneratorTargets(generator, default, samples=2, seed=0)(td)["keyframe_targets"]
+
+    mixed = targets("left", NonTensorStack("left", "right"))
+    torch.testing.assert_close(mixed[0], targets("left")[0])
+    torch.testing.assert_close(mixed[1], targets("right")[1])
+    assert not torch.allclose(mixed["image_latent"][1], targets("left")["image_latent"][1])
+    torch.testing.assert_close(targets("left", "right"), targets("right"))  # one string for the whole batch
+    with pytest.raises(ValueError, match="one string per batch element"):
+        targets("left", torch.zeros(2))
 
 @pytest.mark.parametrize("field, value", [
     ("heads", 0), ("heads", -2), ("heads", 2.0), ("width", 0), ("layers", 0), ("layers", True), ("horizon", 0),
