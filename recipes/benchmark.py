@@ -205,17 +205,17 @@ def spread(values: list[float]) -> str:
 
 
 def write_table(cfg: Config, results: dict) -> Path:
-    """Table I: final success per task and method (mean ± std over seeds) and the mean over tasks; the periodic
+    """Table I: final success per task and method (mean ± std over seeds) and the mean over tasks (mean ± std
+    over the seeds that finished every task, of each seed's mean over tasks); the periodic
     evaluations along the run (mean over seeds); the env steps to the first periodic evaluation at >= 80% success
     (mean over the seeds that got there, and how many did)."""
     labels = [METHODS[method][0] for method in cfg.methods]
-    success_rows, curve_rows, steps_rows, per_method = [], [], [], {method: [] for method in cfg.methods}
+    success_rows, curve_rows, steps_rows = [], [], []
     for task in cfg.tasks:
         success_row, curve_row, steps_row = [task], [task], [task]
         for method in cfg.methods:
             runs = [results[task, method, seed] for seed in cfg.seeds if (task, method, seed) in results]
             rates = [run["final_success_rate"] for run in runs]
-            per_method[method].append(np.mean(rates) if rates else np.nan)
             success_row.append(spread(rates))
             curves = [[rate for _, rate in run["evaluations"]] for run in runs]
             length = min(map(len, curves), default=0)
@@ -226,8 +226,11 @@ def write_table(cfg: Config, results: dict) -> Path:
         success_rows.append(success_row)
         curve_rows.append(curve_row)
         steps_rows.append(steps_row)
-    success_rows.append(["**mean over tasks**", *(f"**{np.mean(per_method[m]):.2f}**" if not np.isnan(
-        per_method[m]).any() else "-" for m in cfg.methods)])
+    task_means = {method: [np.mean([results[task, method, seed]["final_success_rate"] for task in cfg.tasks])
+                           for seed in cfg.seeds if all((task, method, seed) in results for task in cfg.tasks)]
+                  for method in cfg.methods}
+    success_rows.append(["**mean over tasks**", *(f"**{spread(task_means[m])}**" if task_means[m] else "-"
+                                                  for m in cfg.methods)])
     budget = BUDGETS[cfg.budget]
     text = (f"Final success rate, deterministic evaluation of {budget['final_eval_episodes']} held-out episodes "
             f"after {budget['frames']} online env steps (mean ± std over seeds {list(cfg.seeds)}):\n\n"

@@ -57,6 +57,18 @@ def test_running_average_and_steps_to_goal(benchmark):
     assert benchmark.steps_to_goal(evaluations[:1]) is None
 
 
+def test_table_gives_the_spread_over_seeds_of_the_mean_over_tasks(benchmark, tmp_path):
+    tasks = ("petri_dish_delidding", "tip_attachment")
+    cfg = benchmark.Config(tasks=tasks, methods=("ours",), seeds=(0, 1, 2), workers=1, output_dir=tmp_path)
+    rates = {(tasks[0], 0): 1.0, (tasks[1], 0): 0.0, (tasks[0], 1): 0.6, (tasks[1], 1): 0.2, (tasks[0], 2): 0.9}
+    results = {(task, "ours", seed): {"final_success_rate": rate, "evaluations": [[0, rate]], "steps_to_goal": None}
+               for (task, seed), rate in rates.items()}
+    text = benchmark.write_table(cfg, results).read_text()
+    assert f"| {tasks[0]} | 0.83 ± 0.21 |" in text  # seeds 0, 1, 2
+    # seed 2 has not finished tip attachment: the mean over tasks is over seeds 0 and 1 (0.5 and 0.4)
+    assert "| **mean over tasks** | **0.45 ± 0.07** |" in text
+
+
 @pytest.mark.slow
 def test_sweep_runs_every_method_writes_table_and_figure_and_resumes_only_what_is_unfinished(
         benchmark, recipe, tmp_path, monkeypatch):
