@@ -82,8 +82,9 @@ class Config:
     """a running Ray cluster to send the runs to ("auto" or host:port) instead of local workers"""
     threads: int = 0
     """torch threads per run (0: this machine's cores divided by the workers)"""
-    q_weight: float = 1.0
-    """lambda_Q of the ConRFT-based methods (Ours, w/o KE, HIL-ConRFT); the paper's 1.0"""
+    q_weight: float = train_online.Config.q_weight
+    """lambda_Q of the ConRFT-based methods (Ours, w/o KE, HIL-ConRFT); the online recipe's 0.1 (the paper's 1.0
+    made them unlearn at this budget)"""
     wandb: bool = False
     """also log each run to wandb (offline)"""
     pipeline: pipeline.Config = field(default_factory=pipeline.Config)
@@ -107,6 +108,10 @@ class Config:
         self.artefacts_dir, self.output_dir = self.artefacts_dir.resolve(), self.output_dir.resolve()
 
 
+# train_online.Config fields that a run's summary.json records and that make it the run this sweep asks for
+SUMMARY_SETTINGS = ("task", "reward", "targets", "loss", "bc_loss", "calql_weight", "q_weight", "seed")
+
+
 def run_dir(cfg: Config, task: str, method: str, seed: int) -> Path:
     return cfg.output_dir / "runs" / task / method / f"seed{seed}"
 
@@ -119,8 +124,18 @@ def run_config(cfg: Config, task: str, method: str, seed: int) -> train_online.C
 
 
 def finished(config: train_online.Config) -> bool:
-    summary = config.output_dir / "summary.json"
-    return summary.exists() and json.loads(summary.read_text())["frames"] >= config.frames
+    """Whether the run's summary covers the budget; raises if the run there was made with other settings."""
+    path = config.output_dir / "summary.json"
+    if not path.exists():
+        return False
+    summary = json.loads(path.read_text())
+    # Only the settings a summary records can be checked (older summaries lack q_weight).
+    different = {key: value for key, value in summary.items()
+                 if key in SUMMARY_SETTINGS and value != getattr(config, key)}
+    if different:
+        raise ValueError(f"{config.output_dir} holds a run with {different}, not this sweep's "
+                         f"{ {key: getattr(config, key) for key in different} }: pick another --output-dir")
+    return summary["frames"] >= config.frames
 
 
 def prepare_task(cfg: Config, task: str) -> Path:

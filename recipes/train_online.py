@@ -104,7 +104,9 @@ class Config:
     tau: float = 0.005
     """soft target update rate"""
     bc_weight: float = 0.5
-    q_weight: float = 1.0
+    q_weight: float = 0.1
+    """lambda_Q. The paper's 1.0 made the ConRFT runs unlearn their offline start in the first 1000 online steps
+    (README: the benchmark, three seeds); ConRFTLoss itself keeps the paper's 1.0 as its default"""
     q_warmup_frames: int = 0
     """online env steps over which the Q weight ramps linearly from 0 to q_weight (0: full weight at once)"""
     sample_bc: bool = True
@@ -496,7 +498,7 @@ def main(cfg: Config) -> dict:
     if env is not eval_env:
         env.close()
     summary = {"task": cfg.task, "reward": cfg.reward, "targets": cfg.targets, "loss": cfg.loss,
-               "bc_loss": cfg.bc_loss, "calql_weight": cfg.calql_weight, "seed": cfg.seed,
+               "bc_loss": cfg.bc_loss, "calql_weight": cfg.calql_weight, "q_weight": cfg.q_weight, "seed": cfg.seed,
                "frames": progress["frames"], "updates": progress["updates"], "minutes": minutes,
                "final_success_rate": result["success_rate"], "final_episode_length": result["episode_length"],
                "final_eval_episodes": cfg.final_eval_episodes,
