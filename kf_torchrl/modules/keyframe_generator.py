@@ -302,9 +302,9 @@ class GeneratorTargets(TensorDictModuleBase):
     def _instructions(self, tensordict: TensorDictBase, count: int) -> list[str]:
         """One instruction per flattened batch element: the tensordict's own (one shared string or one per
         element) or the default."""
-        if self.instruction_key not in tensordict.keys():
+        value = tensordict.get(self.instruction_key, None)
+        if value is None:
             return [self.instruction] * count
-        value = tensordict.get(self.instruction_key)
         # TensorDict stores a string as NonTensorData (one value for the whole batch) and per-element strings as a
         # (possibly nested) NonTensorStack.
         value = value.data if isinstance(value, NonTensorData) else value
