@@ -69,7 +69,6 @@ def test_table_gives_the_spread_over_seeds_of_the_mean_over_tasks(benchmark, tmp
     assert "| **mean over tasks** | **0.45 ± 0.07** |" in text
 
 
-
 def test_a_finished_run_made_with_other_settings_is_an_error_not_a_result(benchmark, tmp_path):
     config = benchmark.run_config(benchmark.Config(workers=1, output_dir=tmp_path, q_weight=0.1), TASK, "ours", 0)
     assert not benchmark.finished(config)
