@@ -152,6 +152,9 @@ class InterventionConfig:
         max_takeovers: takeovers allowed per episode.
         intervention_probability: chance that a triggered rule actually starts a takeover.
         tool_tolerance: largest allowed ``|policy tool - expert tool|`` (``None`` disables the rule).
+        tool_patience: consecutive policy steps of tool disagreement before the rule fires. 1 fires at the first
+            step: a gripper closing one step later than the expert's was taken over, half of all takeovers in a
+            petri-dish run; a person reacts after about 0.2-0.3 s, 2-3 steps at 10 Hz.
         workspace_low: lower corner of the safe tool-centre box (``None`` with ``workspace_high`` disables it).
         workspace_high: upper corner of that box.
 
@@ -169,11 +172,12 @@ class InterventionConfig:
     max_takeovers: int = 5
     intervention_probability: float = 1.0
     tool_tolerance: float | None = 1.0
+    tool_patience: int = 1
     workspace_low: tuple[float, ...] | None = None
     workspace_high: tuple[float, ...] | None = None
 
     def __post_init__(self):
-        for name in ("stall_steps", "takeover_steps", "max_takeovers"):
+        for name in ("stall_steps", "takeover_steps", "max_takeovers", "tool_patience"):
             _positive_int(getattr(self, name), name)
         if not 0.0 <= self.intervention_probability <= 1.0:
             raise ValueError(f"intervention_probability must be in [0, 1], got {self.intervention_probability}")
@@ -201,7 +205,8 @@ class ScriptedIntervener(Intervener):
       ``config.workspace_low`` .. ``config.workspace_high`` (no box: rule off).
     - ``"tool"``: the policy is heading for a failure mode with its tool, ``|policy[tool_index] -
       expert[tool_index]| > config.tool_tolerance`` (with the default 1.0 on a ``[-1, 1]`` command this needs
-      opposite signs: opening the gripper while the expert holds the object, say). ``None`` turns it off.
+      opposite signs: opening the gripper while the expert holds the object, say), on ``config.tool_patience``
+      consecutive policy steps. ``None`` turns it off.
     - ``"stall"``: the progress scalar ``progress_key`` (int or float, shape ``[]`` or ``[1]``; the lab tasks'
       ``stage``) has not risen above its best value this episode over the last ``config.stall_steps`` policy
       steps. The count restarts on progress, after a takeover and after a declined trigger.
@@ -257,6 +262,7 @@ class ScriptedIntervener(Intervener):
         self.intervened_steps = 0
         self._best_progress: float | None = None
         self._since_progress = 0  # policy steps since progress, a takeover or a declined trigger
+        self._tool_disagreements = 0  # consecutive policy steps of tool disagreement
         self._remaining = 0  # steps left in the running takeover
 
     def __call__(self, tensordict: TensorDictBase) -> torch.Tensor | None:
@@ -275,6 +281,8 @@ class ScriptedIntervener(Intervener):
                 self.reasons[reason] += 1
             elif reason is not None:
                 self._since_progress = 0  # declined: the policy gets another stall_steps before the next look
+            if reason is not None:
+                self._tool_disagreements = 0
         if not self._remaining:
             self._since_progress += 1
             return None
@@ -306,7 +314,9 @@ class ScriptedIntervener(Intervener):
             if ((position < low) | (position > high)).any():
                 return "unsafe"
         if expert is not None:
-            if abs(float(proposed[self.tool_index]) - float(expert[self.tool_index])) > self.config.tool_tolerance:
+            tool = abs(float(proposed[self.tool_index]) - float(expert[self.tool_index]))
+            self._tool_disagreements = self._tool_disagreements + 1 if tool > self.config.tool_tolerance else 0
+            if self._tool_disagreements >= self.config.tool_patience:
                 return "tool"
         if self._since_progress >= self.config.stall_steps:
             return "stall"

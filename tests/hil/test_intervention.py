@@ -201,6 +201,15 @@ def test_tool_disagreement_triggers_and_can_be_disabled():
     assert pattern(scripted(expert=holding), [make_step(tool=-1.0)]) == [False]
 
 
+def test_tool_patience_needs_consecutive_disagreements():
+    holding = [0.0] * 6 + [1.0]
+    intervener = ScriptedIntervener(lambda: holding, InterventionConfig(tool_patience=3), seed=0)
+    opens, holds = make_step(tool=-1.0), make_step(tool=1.0)
+    # two opening steps, an agreeing one (the count restarts), then three in a row
+    assert pattern(intervener, [opens, opens, holds, opens, opens, opens]) == [False] * 5 + [True]
+    assert intervener.reasons == {"tool": 1}
+
+
 def test_max_takeovers_caps_each_episode_and_reset_renews_it():
     intervener = scripted(stall_steps=1, takeover_steps=1, max_takeovers=2)
     assert sum(pattern(intervener, [make_step()] * 20)) == 2
@@ -245,7 +254,7 @@ def test_reasons_count_every_rule_over_the_lifetime():
 
 
 @pytest.mark.parametrize("bad", [
-    {"stall_steps": 0}, {"takeover_steps": 2.5}, {"max_takeovers": True}, {"intervention_probability": -0.1},
+    {"stall_steps": 0}, {"takeover_steps": 2.5}, {"tool_patience": 0}, {"max_takeovers": True}, {"intervention_probability": -0.1},
     {"intervention_probability": float("nan")}, {"tool_tolerance": 0.0}, {"tool_tolerance": float("inf")},
     {"workspace_low": (0, 0, 0)}, {"workspace_low": (0, 0, 1), "workspace_high": (1, 1, 1)},
     {"workspace_low": (0, 0), "workspace_high": (1, 1, 1)},
