@@ -108,7 +108,7 @@ class Config:
         self.artefacts_dir, self.output_dir = self.artefacts_dir.resolve(), self.output_dir.resolve()
 
 
-# train_online.Config fields that a run's summary.json records and that make it the run this sweep asks for
+# train_online.Config fields that a run's summary.json records: what can be checked of a run without settings.json
 SUMMARY_SETTINGS = ("task", "reward", "targets", "loss", "bc_loss", "calql_weight", "q_weight", "seed")
 
 
@@ -129,12 +129,15 @@ def finished(config: train_online.Config) -> bool:
     if not path.exists():
         return False
     summary = json.loads(path.read_text())
-    # Only the settings a summary records can be checked (older summaries lack q_weight).
-    different = {key: value for key, value in summary.items()
-                 if key in SUMMARY_SETTINGS and value != getattr(config, key)}
-    if different:
-        raise ValueError(f"{config.output_dir} holds a run with {different}, not this sweep's "
-                         f"{ {key: getattr(config, key) for key in different} }: pick another --output-dir")
+    settings = config.output_dir / "settings.json"
+    if settings.exists():  # every setting, as a resumed run checks them
+        train_online.check_resumable(config, json.loads(settings.read_text()))
+    else:  # runs made before settings.json: only what the summary records (older ones lack q_weight)
+        different = {key: value for key, value in summary.items()
+                     if key in SUMMARY_SETTINGS and value != getattr(config, key)}
+        if different:
+            raise ValueError(f"{config.output_dir} holds a run with {different}, not this sweep's "
+                             f"{ {key: getattr(config, key) for key in different} }: pick another --output-dir")
     return summary["frames"] >= config.frames
 
 

@@ -177,6 +177,30 @@ class Config:
         self.output_dir = self.output_dir or Path("outputs/online") / self.task / f"{self.reward}_seed{self.seed}"
 
 
+# What a resumed run may change: its budget and how it reports. Anything else (the reward, the loss, the rules...)
+# would continue a run made one way as if it had been made another.
+RESUMABLE_CHANGES = ("frames", "resume", "output_dir", "threads", "wandb", "video", "eval_every", "eval_episodes",
+                     "final_eval_episodes", "checkpoint_every")
+
+
+def settings(cfg: Config) -> dict:
+    """The config as JSON values (paths resolved), as saved in a run's ``settings.json``."""
+    values = asdict(cfg)
+    values["run_dir"] = cfg.run_dir.resolve()
+    return json.loads(json.dumps(values, default=str))
+
+
+def check_resumable(cfg: Config, saved: dict) -> None:
+    """Raises ``ValueError`` if ``cfg`` differs from a checkpoint's saved settings beyond ``RESUMABLE_CHANGES``."""
+    current = settings(cfg)
+    different = sorted(key for key in saved.keys() | current.keys()
+                       if key not in RESUMABLE_CHANGES and saved.get(key) != current.get(key))
+    if different:
+        raise ValueError(f"{cfg.output_dir} holds a run made with other settings ("
+                         + ", ".join(f"{key}: {saved.get(key)!r} there, {current.get(key)!r} now" for key in different)
+                         + "): resume it with its own settings or pick another --output-dir")
+
+
 def generator_path(run_dir: Path, targets: str) -> Path:
     """Where ``pipeline.prepare`` puts the generator trained on ``targets`` sequences."""
     return run_dir / GENERATOR_DIRS[targets] / "generator.pt"
@@ -308,8 +332,7 @@ class Loggers:
         self.loggers = [CSVLogger(exp_name=name, log_dir=str(cfg.output_dir))]
         if cfg.wandb:
             self.loggers.append(WandbLogger(exp_name=name, offline=True, save_dir=str(cfg.output_dir),
-                                            project="kf_torchrl", config=json.loads(json.dumps(asdict(cfg),
-                                                                                               default=str))))
+                                            project="kf_torchrl", config=settings(cfg)))
         self.history: list[dict] = []
 
     def log(self, row: dict, step: int) -> None:
@@ -361,6 +384,12 @@ def main(cfg: Config) -> dict:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint_path, settings_path = cfg.output_dir / "checkpoint", cfg.output_dir / "settings.json"
+    resuming = cfg.resume and checkpoint_path.exists()
+    if resuming and settings_path.exists():  # runs saved before settings.json existed cannot be checked
+        check_resumable(cfg, json.loads(settings_path.read_text()))
+    elif not resuming:
+        settings_path.write_text(json.dumps(settings(cfg), indent=1))
     encoder, generator, extra, demos, task_vector = load_inputs(cfg)
     sizes = (demos.metadata["image_size"], demos.metadata["wrist_image_size"])
 
@@ -375,8 +404,7 @@ def main(cfg: Config) -> dict:
                               demo_fraction=cfg.demo_fraction, batch_size=cfg.batch_size)
     progress = {"frames": 0, "updates": 0, "episodes": 0, "takeovers": 0, "seconds": 0.0, "offline_done": False}
     checkpoint = Checkpoint(loss=loss, optimiser=optimiser, replay=replay, rng=GlobalRNGState())
-    checkpoint_path = cfg.output_dir / "checkpoint"
-    if cfg.resume and checkpoint_path.exists():
+    if resuming:
         checkpoint.load(checkpoint_path)
         progress.update(json.loads((cfg.output_dir / "progress.json").read_text()))
         print(f"resumed from {checkpoint_path} at {progress['frames']} env steps, {progress['updates']} updates")

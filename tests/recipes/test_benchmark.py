@@ -1,6 +1,7 @@
 """The benchmark sweep: each method is a config of the online recipe and runs; the table and figure writers make
 valid files; an interrupted sweep resumes without redoing finished runs; Ray workers run the same sweep."""
 
+import dataclasses
 import json
 
 import matplotlib.image
@@ -81,6 +82,15 @@ def test_a_finished_run_made_with_other_settings_is_an_error_not_a_result(benchm
     (config.output_dir / "summary.json").write_text(json.dumps({**summary, "q_weight": 1.0}))
     with pytest.raises(ValueError, match=r"holds a run with \{'q_weight': 1.0\}.*another --output-dir"):
         benchmark.finished(config)
+    # with the run's settings.json every setting is checked, the intervener's rules too
+    (config.output_dir / "summary.json").write_text(json.dumps(summary))
+    other = dataclasses.replace(config, intervention=benchmark.train_online.InterventionConfig(tool_patience=2))
+    (config.output_dir / "settings.json").write_text(json.dumps(benchmark.train_online.settings(other)))
+    with pytest.raises(ValueError, match="intervention"):
+        benchmark.finished(config)
+    (config.output_dir / "settings.json").write_text(json.dumps(benchmark.train_online.settings(config)))
+    assert benchmark.finished(config)
+
 
 @pytest.mark.slow
 def test_sweep_runs_every_method_writes_table_and_figure_and_resumes_only_what_is_unfinished(

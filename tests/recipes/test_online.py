@@ -95,6 +95,19 @@ def test_q_weight_warms_up_linearly_then_stays(recipe):
         online.Config(q_warmup_frames=-1)
 
 
+def test_a_resumed_run_must_keep_its_settings_but_may_change_its_budget(recipe, tmp_path):
+    online = recipe("train_online")
+    cfg = online.Config(run_dir=tmp_path / "run", output_dir=tmp_path / "out")
+    saved = online.settings(cfg)
+    online.check_resumable(online.Config(run_dir=tmp_path / "run" / ".." / "run", output_dir=tmp_path / "moved",
+                                         frames=24_000, threads=1, resume=True), saved)
+    with pytest.raises(ValueError, match=r"reward: 'keyframe' there, 'sparse' now"):
+        online.check_resumable(online.Config(run_dir=tmp_path / "run", reward="sparse"), saved)
+    with pytest.raises(ValueError, match="intervention"):  # nested settings count too
+        online.check_resumable(online.Config(run_dir=tmp_path / "run", intervention=online.InterventionConfig(
+            tool_patience=3)), saved)
+
+
 def test_interveners_by_name(recipe):
     online = recipe("train_online")
     assert isinstance(online.make_intervener(online.Config(intervener="none"), env=None), online.NoIntervention)
@@ -132,6 +145,9 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     resumed = online.main(online.Config(**{**small, "frames": 300}, run_dir=tmp_path / "run", output_dir=out,
                                          resume=True))
     assert resumed["frames"] == 300
+    with pytest.raises(ValueError, match="other settings"):  # resuming it as another method is refused
+        online.main(online.Config(**{**small, "frames": 400}, run_dir=tmp_path / "run", output_dir=out, resume=True,
+                                  reward="sparse"))
     replay = DemoOnlineReplay(demo_capacity=1, online_capacity=1)
     progress = json.loads((out / "progress.json").read_text())
     assert progress["frames"] == 300
