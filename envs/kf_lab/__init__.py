@@ -18,7 +18,9 @@ import gymnasium as gym
 
 from .conventions import ActionScale, Workspace
 from .env import LabEnv
-from .experts import EXPERT, EXPERT_LEVELS, NON_EXPERT, Episode, ExpertConfig, ScriptedExpert, run_expert_episode
+from .experts import (
+    EXPERT, EXPERT_LEVELS, NON_EXPERT, Episode, ExpertConfig, ScriptedExpert, expert_stage_steps, run_expert_episode,
+)
 from .tasks import TASK_NAMES, TASKS, Difficulty, LabTask, make_task
 
 ENV_IDS = {
@@ -35,4 +37,4 @@ for _name, _task in TASKS.items():
 
 __all__ = ["ENV_IDS", "TASKS", "TASK_NAMES", "ActionScale", "Workspace", "LabEnv", "LabTask", "Difficulty",
            "make_task", "ScriptedExpert", "ExpertConfig", "EXPERT", "NON_EXPERT", "EXPERT_LEVELS", "Episode",
-           "run_expert_episode"]
+           "run_expert_episode", "expert_stage_steps"]

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .conventions import ACTION_DIM
+from .env import LabEnv
 
 
 @dataclass(frozen=True)
@@ -235,3 +236,28 @@ def run_expert_episode(env, expert: ScriptedExpert, seed: int, record: bool = Fa
             break
     return Episode(bool(info["is_success"]), len(actions), info, bool(terminated), observations, actions, rewards,
                    stages, frames)
+
+
+def expert_stage_steps(task: str, episodes: int = 5, config: ExpertConfig | str = "expert") -> tuple[int, ...]:
+    """The most steps the scripted expert spends in each stage of ``task``, over ``episodes`` seeded episodes.
+
+    A simulated human's patience is relative to these: in petri dish de-lidding the expert itself needs 33 steps
+    to carry the lid aside, so a fixed 30-step stall limit takes over from a policy working at the expert's pace.
+    Runs on state observations (no rendering), about 0.1 s per episode.
+
+    Examples:
+        >>> expert_stage_steps("tip_attachment", episodes=2)
+        (18, 4, 7)
+    """
+    env = LabEnv(task, obs_mode="state")
+    expert, most = ScriptedExpert(env, config), {}
+    try:
+        for seed in range(episodes):
+            episode = run_expert_episode(env, expert, seed)
+            if not episode.success:
+                raise RuntimeError(f"the scripted expert failed {task} (seed {seed}): no stage durations to measure")
+            for stage in set(episode.stages[:-1]):
+                most[stage] = max(most.get(stage, 0), episode.stages[:-1].count(stage))
+    finally:
+        env.close()
+    return tuple(most[stage] for stage in sorted(most))

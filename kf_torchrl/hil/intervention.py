@@ -6,7 +6,7 @@ import abc
 import math
 import random
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -147,14 +147,20 @@ class InterventionConfig:
     Args:
         stall_steps: policy steps without progress after which the expert takes over (the default, 30, is about
             twice the scripted expert's mean stage duration: with 15 a policy working at the expert's pace was taken
-            over in ordinary long stages, and the intervention rate could not fall).
+            over in ordinary long stages, and the intervention rate could not fall). With the expert's steps per
+            stage given to the intervener, a stage's limit is the larger of this and ``stall_factor`` times them.
+        stall_factor: a stage's stall limit in multiples of the expert's own steps in it (with ``stage_steps``).
+            Without it the lab expert itself, 33 steps carrying the petri dish's lid aside, was taken over at 30 in
+            every episode (about one stall takeover per episode, 0.07-0.08 of all steps, after 24k steps at 0.98
+            success).
         takeover_steps: the longest a takeover lasts (it ends earlier when progress increases).
         max_takeovers: takeovers allowed per episode.
         intervention_probability: chance that a triggered rule actually starts a takeover.
         tool_tolerance: largest allowed ``|policy tool - expert tool|`` (``None`` disables the rule).
         tool_patience: consecutive policy steps of tool disagreement before the rule fires. 1 fires at the first
             step: a gripper closing one step later than the expert's was taken over, half of all takeovers in a
-            petri-dish run; a person reacts after about 0.2-0.3 s, 2-3 steps at 10 Hz.
+            petri-dish run; a person reacts after about 0.2-0.3 s, 2-3 steps at 10 Hz. With 3, tool takeovers fell
+            from 82 in 6000 online steps to 30 in 24000, at the same success.
         workspace_low: lower corner of the safe tool-centre box (``None`` with ``workspace_high`` disables it).
         workspace_high: upper corner of that box.
 
@@ -168,11 +174,12 @@ class InterventionConfig:
     """
 
     stall_steps: int = 30
+    stall_factor: float = 1.5
     takeover_steps: int = 10
     max_takeovers: int = 5
     intervention_probability: float = 1.0
     tool_tolerance: float | None = 1.0
-    tool_patience: int = 1
+    tool_patience: int = 3
     workspace_low: tuple[float, ...] | None = None
     workspace_high: tuple[float, ...] | None = None
 
@@ -181,6 +188,8 @@ class InterventionConfig:
             _positive_int(getattr(self, name), name)
         if not 0.0 <= self.intervention_probability <= 1.0:
             raise ValueError(f"intervention_probability must be in [0, 1], got {self.intervention_probability}")
+        if not (math.isfinite(self.stall_factor) and self.stall_factor > 0):
+            raise ValueError(f"stall_factor must be a positive finite number, got {self.stall_factor}")
         tolerance = self.tool_tolerance
         if tolerance is not None and not (math.isfinite(tolerance) and tolerance > 0):
             raise ValueError(f"tool_tolerance must be a positive finite number or None, got {tolerance}")
@@ -209,7 +218,10 @@ class ScriptedIntervener(Intervener):
       consecutive policy steps. ``None`` turns it off.
     - ``"stall"``: the progress scalar ``progress_key`` (int or float, shape ``[]`` or ``[1]``; the lab tasks'
       ``stage``) has not risen above its best value this episode over the last ``config.stall_steps`` policy
-      steps. The count restarts on progress, after a takeover and after a declined trigger.
+      steps, or, given ``stage_steps`` (the expert's most steps in each stage, e.g. ``kf_lab.expert_stage_steps``),
+      over ``max(config.stall_steps, ceil(config.stall_factor * stage_steps[stage]))`` steps of the stage being
+      worked on (the best progress so far, an int index). The count restarts on progress, after a takeover and
+      after a declined trigger.
 
     A fired rule starts a takeover with probability ``config.intervention_probability`` (a seeded RNG), at most
     ``config.max_takeovers`` times per episode. A takeover returns the expert's action for
@@ -229,6 +241,8 @@ class ScriptedIntervener(Intervener):
         position_slice: where the position sits in ``position_key``.
         tool_index: the tool command's index in the action.
         action_key: the policy's proposed action.
+        stage_steps: the expert's steps in each stage, scaling each stage's stall limit (``None``: the same
+            ``config.stall_steps`` for every stage).
 
     Examples:
         >>> import torch
@@ -243,12 +257,18 @@ class ScriptedIntervener(Intervener):
 
     def __init__(self, expert: Callable[[], object], config: InterventionConfig = InterventionConfig(), *,
                  seed: int | None = None, progress_key: NestedKey = "stage", position_key: NestedKey = "proprio",
-                 position_slice: slice = slice(0, 3), tool_index: int = 6, action_key: NestedKey = "action"):
+                 position_slice: slice = slice(0, 3), tool_index: int = 6, action_key: NestedKey = "action",
+                 stage_steps: Sequence[int] | None = None):
         if not callable(expert):
             raise TypeError(f"expert must be a callable returning an action, got {type(expert)}")
         if not isinstance(config, InterventionConfig):
             raise TypeError(f"config must be an InterventionConfig, got {type(config)}")
+        if stage_steps is not None and (not len(stage_steps) or any(
+                isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in stage_steps)):
+            raise ValueError(f"stage_steps must be positive ints, one per stage, got {stage_steps!r}")
         self.expert, self.config = expert, config
+        self.stall_limits = None if stage_steps is None else tuple(
+            max(config.stall_steps, math.ceil(config.stall_factor * n)) for n in stage_steps)
         self.progress_key, self.position_key, self.position_slice = progress_key, position_key, position_slice
         self.tool_index, self.action_key = tool_index, action_key
         self._box = None if config.workspace_low is None else (torch.tensor(config.workspace_low),
@@ -318,9 +338,17 @@ class ScriptedIntervener(Intervener):
             self._tool_disagreements = self._tool_disagreements + 1 if tool > self.config.tool_tolerance else 0
             if self._tool_disagreements >= self.config.tool_patience:
                 return "tool"
-        if self._since_progress >= self.config.stall_steps:
+        if self._since_progress >= self._stall_limit():
             return "stall"
         return None
+
+    def _stall_limit(self) -> int:
+        if self.stall_limits is None:
+            return self.config.stall_steps
+        stage = self._best_progress
+        if stage != int(stage) or stage < 0:
+            raise ValueError(f"with stage_steps the progress {self.progress_key!r} must be a stage index, got {stage}")
+        return self.stall_limits[min(int(stage), len(self.stall_limits) - 1)]
 
     def _expert_action(self, proposed: torch.Tensor) -> torch.Tensor:
         action = torch.as_tensor(self.expert(), dtype=proposed.dtype, device=proposed.device)

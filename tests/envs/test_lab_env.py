@@ -176,3 +176,15 @@ def test_commanded_pose_stays_in_the_workspace():
     workspace = kf_lab.Workspace()
     np.testing.assert_array_less(obs["proprio"][:3], np.asarray(workspace.high) + 0.005)
     assert np.all(np.abs(obs["proprio"][3:5]) <= workspace.max_tilt + 0.02)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_expert_stage_steps_bound_every_stage_of_the_experts_episodes(task):
+    steps = kf_lab.expert_stage_steps(task, episodes=3)
+    assert len(steps) == len(kf_lab.TASKS[task].stages) and min(steps) >= 1
+    env = gym.make(kf_lab.ENV_IDS[task], obs_mode="state")
+    counts = []  # steps spent in each stage, per episode
+    for seed in range(3):
+        stages = kf_lab.run_expert_episode(env, kf_lab.ScriptedExpert(env, "expert"), seed).stages[:-1]
+        counts.append([stages.count(stage) for stage in range(len(steps))])
+    assert tuple(np.max(counts, axis=0)) == steps

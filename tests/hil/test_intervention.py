@@ -170,6 +170,23 @@ def test_stall_triggers_after_exactly_stall_steps_without_progress():
     assert intervener(make_step()).tolist() == EXPERT
 
 
+def test_stall_limit_of_each_stage_scales_with_the_experts_steps_in_it():
+    # stage 0: the expert needs 10 steps, 1.5 x 10 = 15; stage 1: 2 steps, below the floor of stall_steps = 4
+    intervener = ScriptedIntervener(lambda: EXPERT, InterventionConfig(stall_steps=4, stall_factor=1.5,
+                                                                       tool_tolerance=None), seed=0, stage_steps=(10, 2))
+    assert intervener.stall_limits == (15, 4)
+    assert pattern(intervener, [make_step(0)] * 16) == [False] * 15 + [True]
+    intervener.reset()
+    assert pattern(intervener, [make_step(0)] + [make_step(1)] * 5) == [False] * 5 + [True]
+    intervener.reset()  # stages past the last use the last limit
+    assert pattern(intervener, [make_step(0)] + [make_step(5)] * 5) == [False] * 5 + [True]
+    with pytest.raises(ValueError, match="stage index"):
+        ScriptedIntervener(lambda: EXPERT, seed=0, stage_steps=(3,))(make_step(0.5))
+    for bad in [(), (0, 3), (2.5,)]:
+        with pytest.raises(ValueError, match="stage_steps"):
+            ScriptedIntervener(lambda: EXPERT, seed=0, stage_steps=bad)
+
+
 def test_takeover_length_is_bounded_and_the_stall_count_restarts_after_it():
     intervener = scripted(stall_steps=2, takeover_steps=3)
     assert pattern(intervener, [make_step()] * 8) == [False, False, True, True, True, False, False, True]
@@ -195,7 +212,7 @@ def test_workspace_exit_triggers_an_unsafe_takeover():
 
 def test_tool_disagreement_triggers_and_can_be_disabled():
     holding = [0.0] * 6 + [1.0]
-    intervener = ScriptedIntervener(lambda: holding, seed=0)
+    intervener = ScriptedIntervener(lambda: holding, InterventionConfig(tool_patience=1), seed=0)
     assert pattern(intervener, [make_step(tool=0.5), make_step(tool=-1.0)]) == [False, True]
     assert intervener.reasons == {"tool": 1}
     assert pattern(scripted(expert=holding), [make_step(tool=-1.0)]) == [False]
@@ -244,7 +261,8 @@ def test_a_declined_trigger_gives_the_policy_another_stall_steps():
 
 def test_reasons_count_every_rule_over_the_lifetime():
     intervener = ScriptedIntervener(lambda: [0.0] * 6 + [1.0], InterventionConfig(
-        stall_steps=2, takeover_steps=1, workspace_low=(-1, -1, -1), workspace_high=(1, 1, 1)), seed=0)
+        stall_steps=2, takeover_steps=1, tool_patience=1, workspace_low=(-1, -1, -1), workspace_high=(1, 1, 1)),
+        seed=0)
     intervener(make_step(position=(2.0, 0.0, 0.0)))
     intervener.reset()
     intervener(make_step(tool=-1.0))
@@ -254,7 +272,7 @@ def test_reasons_count_every_rule_over_the_lifetime():
 
 
 @pytest.mark.parametrize("bad", [
-    {"stall_steps": 0}, {"takeover_steps": 2.5}, {"tool_patience": 0}, {"max_takeovers": True}, {"intervention_probability": -0.1},
+    {"stall_steps": 0}, {"takeover_steps": 2.5}, {"tool_patience": 0}, {"stall_factor": 0.0}, {"max_takeovers": True}, {"intervention_probability": -0.1},
     {"intervention_probability": float("nan")}, {"tool_tolerance": 0.0}, {"tool_tolerance": float("inf")},
     {"workspace_low": (0, 0, 0)}, {"workspace_low": (0, 0, 1), "workspace_high": (1, 1, 1)},
     {"workspace_low": (0, 0), "workspace_high": (1, 1, 1)},
