@@ -105,7 +105,7 @@ def test_a_resumed_run_must_keep_its_settings_but_may_change_its_budget(recipe, 
         online.check_resumable(online.Config(run_dir=tmp_path / "run", reward="sparse"), saved)
     with pytest.raises(ValueError, match="intervention"):  # nested settings count too
         online.check_resumable(online.Config(run_dir=tmp_path / "run", intervention=online.InterventionConfig(
-            tool_patience=3)), saved)
+            tool_patience=2)), saved)
 
 
 def test_interveners_by_name(recipe):
