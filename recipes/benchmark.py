@@ -26,6 +26,7 @@ import json
 import os
 import time
 import traceback
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -133,6 +134,8 @@ def finished(config: train_online.Config) -> bool:
     if settings.exists():  # every setting, as a resumed run checks them
         train_online.check_resumable(config, json.loads(settings.read_text()))
     else:  # runs made before settings.json: only what the summary records (older ones lack q_weight)
+        warnings.warn(f"{config.output_dir} has no settings.json: only {SUMMARY_SETTINGS} can be checked against "
+                      "this sweep's settings", stacklevel=2)
         different = {key: value for key, value in summary.items()
                      if key in SUMMARY_SETTINGS and value != getattr(config, key)}
         if different:

@@ -70,13 +70,15 @@ def test_table_gives_the_spread_over_seeds_of_the_mean_over_tasks(benchmark, tmp
     assert "| **mean over tasks** | **0.45 ± 0.07** |" in text
 
 
+@pytest.mark.filterwarnings("ignore:.*has no settings.json")  # checked once below
 def test_a_finished_run_made_with_other_settings_is_an_error_not_a_result(benchmark, tmp_path):
     config = benchmark.run_config(benchmark.Config(workers=1, output_dir=tmp_path, q_weight=0.1), TASK, "ours", 0)
     assert not benchmark.finished(config)
     config.output_dir.mkdir(parents=True)
     summary = {"task": TASK, "reward": "keyframe", "seed": 0, "frames": config.frames, "q_weight": 0.1}
     (config.output_dir / "summary.json").write_text(json.dumps(summary))
-    assert benchmark.finished(config)
+    with pytest.warns(UserWarning, match="no settings.json"):
+        assert benchmark.finished(config)
     (config.output_dir / "summary.json").write_text(json.dumps({**summary, "frames": config.frames - 1}))
     assert not benchmark.finished(config)  # interrupted: resumed from its checkpoint
     (config.output_dir / "summary.json").write_text(json.dumps({**summary, "q_weight": 1.0}))
