@@ -369,8 +369,15 @@ def plot_curves(history: list[dict], path: Path, title: str) -> None:
     figure, axes = plt.subplots(1, 3, figsize=(12, 3.2))
     for axis, (key, label) in zip(axes, panels):
         points = [(row["frames"], row[key]) for row in history if key in row]
-        if points:
-            axis.plot(*zip(*points), marker="o" if key.startswith("eval") else None)
+        if points and key.startswith("eval"):
+            axis.plot(*zip(*points), marker="o")
+        elif points:  # per collector batch, faint, under its running mean over ten batches
+            frames, values = map(np.asarray, zip(*points))
+            axis.plot(frames, values, alpha=0.3, label="per batch")
+            window = min(10, len(values))
+            axis.plot(frames[window - 1:], np.convolve(values, np.ones(window) / window, mode="valid"),
+                      label=f"mean of {window}")
+            axis.legend(fontsize=8)
         axis.set_xlabel("env steps")
         axis.set_title(label)
         axis.grid(alpha=0.3)

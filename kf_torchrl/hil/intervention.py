@@ -150,9 +150,8 @@ class InterventionConfig:
             over in ordinary long stages, and the intervention rate could not fall). With the expert's steps per
             stage given to the intervener, a stage's limit is the larger of this and ``stall_factor`` times them.
         stall_factor: a stage's stall limit in multiples of the expert's own steps in it (with ``stage_steps``).
-            Without it the lab expert itself, 33 steps carrying the petri dish's lid aside, was taken over at 30 in
-            every episode (about one stall takeover per episode, 0.07-0.08 of all steps, after 24k steps at 0.98
-            success).
+            Without it the lab expert itself, 33 steps carrying the petri dish's lid aside, would be taken over at 30:
+            a 24k-step run at 0.98 success had 336 stall takeovers in 321 episodes, 57 with the factor 1.5.
         takeover_steps: the longest a takeover lasts (it ends earlier when progress increases).
         max_takeovers: takeovers allowed per episode.
         intervention_probability: chance that a triggered rule actually starts a takeover.
