@@ -310,7 +310,8 @@ def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, max_steps: in
 def make_intervener(cfg: Config, env: TransformedEnv) -> Intervener:
     """The scripted expert (reads the simulator's state), a person at a keyboard or a gamepad, or nobody."""
     if cfg.intervener == "scripted":
-        return ScriptedIntervener(kf_lab.ScriptedExpert(env.base_env._env, "expert").act, cfg.intervention,
+        # TorchRL's env wrappers forward unknown attributes to the Gymnasium env: unwrapped is the LabEnv
+        return ScriptedIntervener(kf_lab.ScriptedExpert(env.base_env.unwrapped, "expert").act, cfg.intervention,
                                   seed=cfg.seed, stage_steps=kf_lab.expert_stage_steps(cfg.task))
     return {"keyboard": KeyboardIntervener, "gamepad": GamepadIntervener, "none": NoIntervention}[cfg.intervener]()
 

@@ -103,17 +103,16 @@ def make_env(task: str, encoder: LatentEncoder, reward: KeyframeProgressReward, 
 
 
 def rollout(env: TransformedEnv, seed: int, off_course: bool, task: str) -> dict:
-    gym_env = env.base_env._env
-    expert = OffCourseExpert(gym_env, task, seed) if off_course else kf_lab.ScriptedExpert(gym_env, "non_expert",
-                                                                                               seed=seed)
+    lab = env.base_env.unwrapped  # the LabEnv: TorchRL's wrappers forward unknown attributes to the Gymnasium env
+    expert = OffCourseExpert(lab, task, seed) if off_course else kf_lab.ScriptedExpert(lab, "non_expert", seed=seed)
     env.set_seed(seed)
-    data = env.rollout(gym_env.unwrapped.task.max_episode_steps,
+    data = env.rollout(lab.task.max_episode_steps,
                        policy=lambda td: td.set("action", torch.as_tensor(expert.act())),
                        break_when_any_done=True)
     progress = data["next", "keyframe_stage"].squeeze(-1).numpy()
     truth = data["next", "stage"].numpy()
     correlation = spearmanr(progress, truth).statistic if progress.std() > 0 and truth.std() > 0 else 0.0
-    return {"success": bool(gym_env.unwrapped.task.is_success()), "return": float(data["next", "reward"].sum()),
+    return {"success": bool(lab.task.is_success()), "return": float(data["next", "reward"].sum()),
             "length": int(data.batch_size[0]), "spearman": float(correlation),
             "stages": int(progress[-1])}
 
