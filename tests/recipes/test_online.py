@@ -142,12 +142,12 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     assert rates and all(0.0 <= r <= 1.0 for r in rates)
 
     # A second invocation with a larger budget resumes: it continues from 200 steps and stores every new step.
-    resumed = online.main(online.Config(**{**small, "frames": 300}, run_dir=tmp_path / "run", output_dir=out,
-                                         resume=True))
+    resumed = online.main(online.Config(**{**small, "frames": 300}, calql_weight=1.0, run_dir=tmp_path / "run",
+                                        output_dir=out, resume=True))
     assert resumed["frames"] == 300
     with pytest.raises(ValueError, match="other settings"):  # resuming it as another method is refused
-        online.main(online.Config(**{**small, "frames": 400}, run_dir=tmp_path / "run", output_dir=out, resume=True,
-                                  reward="sparse"))
+        online.main(online.Config(**{**small, "frames": 400}, calql_weight=1.0, run_dir=tmp_path / "run",
+                                  output_dir=out, resume=True, reward="sparse"))
     replay = DemoOnlineReplay(demo_capacity=1, online_capacity=1)
     progress = json.loads((out / "progress.json").read_text())
     assert progress["frames"] == 300
