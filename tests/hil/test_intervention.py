@@ -172,8 +172,8 @@ def test_stall_triggers_after_exactly_stall_steps_without_progress():
 
 def test_stall_limit_of_each_stage_scales_with_the_experts_steps_in_it():
     # stage 0: the expert needs 10 steps, 1.5 x 10 = 15; stage 1: 2 steps, below the floor of stall_steps = 4
-    intervener = ScriptedIntervener(lambda: EXPERT, InterventionConfig(stall_steps=4, stall_factor=1.5,
-                                                                       tool_tolerance=None), seed=0, stage_steps=(10, 2))
+    config = InterventionConfig(stall_steps=4, stall_factor=1.5, tool_tolerance=None)
+    intervener = ScriptedIntervener(lambda: EXPERT, config, seed=0, stage_steps=(10, 2))
     assert intervener.stall_limits == (15, 4)
     assert pattern(intervener, [make_step(0)] * 16) == [False] * 15 + [True]
     intervener.reset()
@@ -272,7 +272,8 @@ def test_reasons_count_every_rule_over_the_lifetime():
 
 
 @pytest.mark.parametrize("bad", [
-    {"stall_steps": 0}, {"takeover_steps": 2.5}, {"tool_patience": 0}, {"stall_factor": 0.0}, {"max_takeovers": True}, {"intervention_probability": -0.1},
+    {"stall_steps": 0}, {"takeover_steps": 2.5}, {"tool_patience": 0}, {"stall_factor": 0.0},
+    {"max_takeovers": True}, {"intervention_probability": -0.1},
     {"intervention_probability": float("nan")}, {"tool_tolerance": 0.0}, {"tool_tolerance": float("inf")},
     {"workspace_low": (0, 0, 0)}, {"workspace_low": (0, 0, 1), "workspace_high": (1, 1, 1)},
     {"workspace_low": (0, 0), "workspace_high": (1, 1, 1)},
