@@ -262,9 +262,11 @@ class ScriptedIntervener(Intervener):
             raise TypeError(f"expert must be a callable returning an action, got {type(expert)}")
         if not isinstance(config, InterventionConfig):
             raise TypeError(f"config must be an InterventionConfig, got {type(config)}")
-        if stage_steps is not None and (not len(stage_steps) or any(
-                isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in stage_steps)):
-            raise ValueError(f"stage_steps must be positive ints, one per stage, got {stage_steps!r}")
+        if stage_steps is not None:
+            if not len(stage_steps):
+                raise ValueError("stage_steps needs one entry per stage, got none")
+            for n in stage_steps:
+                _positive_int(n, "every entry of stage_steps")
         self.expert, self.config = expert, config
         self.stall_limits = None if stage_steps is None else tuple(
             max(config.stall_steps, math.ceil(config.stall_factor * n)) for n in stage_steps)
@@ -294,14 +296,14 @@ class ScriptedIntervener(Intervener):
             if self.config.tool_tolerance is not None:
                 expert = self._expert_action(proposed)
             reason = self._fired_rule(tensordict, proposed, expert)
-            if reason is not None and self._rng.random() < self.config.intervention_probability:
-                self._remaining = self.config.takeover_steps
-                self.takeovers += 1
-                self.reasons[reason] += 1
-            elif reason is not None:
-                self._since_progress = 0  # declined: the policy gets another stall_steps before the next look
             if reason is not None:
                 self._tool_disagreements = 0
+                if self._rng.random() < self.config.intervention_probability:
+                    self._remaining = self.config.takeover_steps
+                    self.takeovers += 1
+                    self.reasons[reason] += 1
+                else:
+                    self._since_progress = 0  # declined: the policy gets another stall_steps before the next look
         if not self._remaining:
             self._since_progress += 1
             return None
