@@ -6,7 +6,7 @@ from tensordict import TensorDict
 
 from kf_torchrl.encoders import (
     EMAVectorQuantizer, LatentEncoder, VQAutoencoder, VQConfig, load_checkpoint, make_latent_encoder,
-    save_checkpoint, train_vq, usage_from_indices,
+    prepare_frames, save_checkpoint, train_vq, usage_from_indices,
 )
 
 TINY = dict(image_size=32, hidden_channels=(16, 32), latent_channels=4, codebook_size=32)
@@ -111,6 +111,16 @@ def test_checkpoint_round_trip_gives_identical_latents(tmp_path, quantizer):
         load_checkpoint(tmp_path / "other.pt")
     with pytest.raises(FileNotFoundError):
         load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_inference_sees_the_pixels_training_was_given():
+    # train_vq learns from prepare_frames' stored uint8 frames; encoding raw frames must resize them identically.
+    model = VQAutoencoder(VQConfig(**TINY))
+    raw = [torch.randint(0, 256, (4, 96, 96, 3), dtype=torch.uint8), torch.randint(0, 256, (3, 48, 48, 3),
+                                                                                    dtype=torch.uint8)]
+    stored = prepare_frames(model, raw)
+    assert stored.dtype == torch.uint8 and stored.shape == (7, 3, 32, 32)
+    assert torch.equal(torch.cat([model.preprocess(x) for x in raw]), stored.float() / 255)
 
 
 def test_latent_encoder_writes_both_views_for_any_batch_shape():
