@@ -6,6 +6,9 @@ preset view weights and threshold, and the scripted non-expert is rolled out on 
 
 - successful rollouts: Spearman rank correlation between the reward's progress index and the simulator's
   ground-truth stage, and the episode return next to its ceiling (the full bonus budget minus the step penalties);
+  beside it, as a reference, the correlation of a progress index that knows nothing but the time (it passes the
+  H targets evenly over the episode): the truth has only 3-4 stages against H = 8 targets, so even a perfect
+  reward advances within a stage, and this column shows how much of the metric that structure alone gives;
 - failing rollouts, made by taking the expert off course in one of the paper's failure modes (premature release,
   dropping early, dispensing early, skipping the insertion): their return, which should be clearly lower.
 
@@ -102,7 +105,7 @@ def make_env(task: str, encoder: LatentEncoder, reward: KeyframeProgressReward, 
     return TransformedEnv(env, Compose(LatentEncoding(encoder, latent_dims=(encoder.latent_dim,) * 2), reward))
 
 
-def rollout(env: TransformedEnv, seed: int, off_course: bool, task: str) -> dict:
+def rollout(env: TransformedEnv, seed: int, off_course: bool, task: str, horizon: int) -> dict:
     lab = env.base_env.unwrapped  # the LabEnv: TorchRL's wrappers forward unknown attributes to the Gymnasium env
     expert = OffCourseExpert(lab, task, seed) if off_course else kf_lab.ScriptedExpert(lab, "non_expert", seed=seed)
     env.set_seed(seed)
@@ -111,10 +114,21 @@ def rollout(env: TransformedEnv, seed: int, off_course: bool, task: str) -> dict
                        break_when_any_done=True)
     progress = data["next", "keyframe_stage"].squeeze(-1).numpy()
     truth = data["next", "stage"].numpy()
-    correlation = spearmanr(progress, truth).statistic if progress.std() > 0 and truth.std() > 0 else 0.0
+    steps = len(progress)
+    time_linear = np.floor(horizon * np.arange(1, steps + 1) / steps)
     return {"success": bool(lab.task.is_success()), "return": float(data["next", "reward"].sum()),
-            "length": int(data.batch_size[0]), "spearman": float(correlation),
-            "stages": int(progress[-1])}
+            "length": steps, "ceiling": 10.0 - 0.05 * steps, "spearman": rank_correlation(progress, truth),
+            "spearman_time_linear": rank_correlation(time_linear, truth), "stages": int(progress[-1])}
+
+
+def mean(runs: list[dict], key: str) -> float:
+    """The mean of one measure over rollouts; NaN where there are none (say, no held-out rollout succeeded)."""
+    return float(np.mean([r[key] for r in runs])) if runs else float("nan")
+
+
+def rank_correlation(progress: np.ndarray, truth: np.ndarray) -> float:
+    """Spearman's rho; 0 where either side never changes (a progress index stuck at one stage tracks nothing)."""
+    return float(spearmanr(progress, truth).statistic) if progress.std() > 0 and truth.std() > 0 else 0.0
 
 
 def main(cfg: Config) -> dict:
@@ -131,27 +145,26 @@ def main(cfg: Config) -> dict:
             cfg.task, GeneratorTargets(generator, extra["instruction"], seed=cfg.seed), horizon=generator.config.horizon,
             centre=extra["latent_centre"], **overrides)
         env = make_env(cfg.task, encoder, reward, sizes)
-        runs = {kind: [rollout(env, cfg.seed + i, kind == "failing", cfg.task)
+        runs = {kind: [rollout(env, cfg.seed + i, kind == "failing", cfg.task, reward.horizon)
                        for i in tqdm(range(cfg.episodes), desc=f"{name} {kind}")]
                 for kind in ("successful", "failing")}
         env.close()
         good = [r for r in runs["successful"] if r["success"]]
         bad = [r for r in runs["failing"] if not r["success"]]
         results[name] = {
-            "spearman": float(np.mean([r["spearman"] for r in good])) if good else float("nan"),
-            "return_successful": float(np.mean([r["return"] for r in good])) if good else float("nan"),
-            "ceiling": float(np.mean([10.0 - 0.05 * r["length"] for r in good])) if good else float("nan"),
-            "stages_successful": float(np.mean([r["stages"] for r in good])) if good else float("nan"),
-            "return_failing": float(np.mean([r["return"] for r in bad])) if bad else float("nan"),
-            "stages_failing": float(np.mean([r["stages"] for r in bad])) if bad else float("nan"),
+            "spearman": mean(good, "spearman"), "spearman_time_linear": mean(good, "spearman_time_linear"),
+            "return_successful": mean(good, "return"), "ceiling": mean(good, "ceiling"),
+            "stages_successful": mean(good, "stages"),
+            "return_failing": mean(bad, "return"), "stages_failing": mean(bad, "stages"),
             "episodes": {kind: len(v) for kind, v in (("successful", good), ("failing", bad))},
         }
     failure = FAILURES[cfg.task][0]
     table = markdown_table(
-        ["targets", "Spearman (progress vs truth)", "return, successful", "ceiling (10 - 0.05 T)", "stages reached",
-         f"return, {failure}", f"stages reached, {failure}"],
-        [[name, r["spearman"], r["return_successful"], r["ceiling"], r["stages_successful"], r["return_failing"],
-          r["stages_failing"]] for name, r in results.items()])
+        ["targets", "Spearman (progress vs truth)", "Spearman, time-linear progress (reference)",
+         "return, successful", "ceiling (10 - 0.05 T)", "stages reached", f"return, {failure}",
+         f"stages reached, {failure}"],
+        [[name, r["spearman"], r["spearman_time_linear"], r["return_successful"], r["ceiling"],
+          r["stages_successful"], r["return_failing"], r["stages_failing"]] for name, r in results.items()])
     save_results(cfg.output_dir, "validation", table, results)
     print(f"\n{cfg.task}: keyframe reward on held-out rollouts (theta "
           f"{reward.threshold}, {cfg.episodes} of each kind):\n{table}")

@@ -65,4 +65,5 @@ def test_keyframe_pipeline_end_to_end(tmp_path, recipe):
                                                episodes=1, output_dir=tmp_path / "reward"))
     row = validation["keyframes"]
     assert row["episodes"]["successful"] == 1 and row["return_successful"] <= 10.0
+    assert 0 < row["spearman_time_linear"] <= 1  # time and the true stage both only grow along a success
     assert (tmp_path / "reward" / "validation.md").read_text().startswith("| targets |")
