@@ -394,9 +394,13 @@ def main(cfg: Config) -> dict:
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
     checkpoint_path, settings_path = cfg.output_dir / "checkpoint", cfg.output_dir / "settings.json"
     resuming = cfg.resume and checkpoint_path.exists()
-    if resuming and settings_path.exists():  # runs saved before settings.json existed cannot be checked
+    if resuming and not settings_path.exists():
+        raise ValueError(f"{cfg.output_dir} holds a checkpoint but no settings.json (it was saved before runs recorded "
+                         "their settings), so nothing shows it was made with these settings: delete it to start "
+                         "afresh or pick another --output-dir")
+    if resuming:
         check_resumable(cfg, json.loads(settings_path.read_text()))
-    elif not resuming:
+    else:
         settings_path.write_text(json.dumps(settings(cfg), indent=1))
     encoder, generator, extra, demos, task_vector = load_inputs(cfg)
     sizes = (demos.metadata["image_size"], demos.metadata["wrist_image_size"])

@@ -106,6 +106,9 @@ def test_a_resumed_run_must_keep_its_settings_but_may_change_its_budget(recipe, 
     with pytest.raises(ValueError, match="intervention"):  # nested settings count too
         online.check_resumable(online.Config(run_dir=tmp_path / "run", intervention=online.InterventionConfig(
             tool_patience=2)), saved)
+    (tmp_path / "old" / "checkpoint").mkdir(parents=True)  # a run from before settings.json: not resumed blindly
+    with pytest.raises(ValueError, match="no settings.json"):
+        online.main(online.Config(run_dir=tmp_path / "run", output_dir=tmp_path / "old", resume=True, wandb=False))
 
 
 def test_interveners_by_name(recipe):
