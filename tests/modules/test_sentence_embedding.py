@@ -1,3 +1,5 @@
+import os
+
 import pytest
 import torch
 
@@ -33,3 +35,9 @@ def test_a_generator_conditioned_on_sentences_trains_saves_and_loads(embedding, 
                                generator.sample(initial, texts[:2], generator=noise()))
     # a free-form instruction the generator never saw still conditions it
     assert loaded.sample(initial, ["Please open the dish", "x"]).shape == (2, 2, 3)
+
+
+def test_loading_leaves_the_process_environment_alone(monkeypatch):
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    SentenceEmbedding()  # the shipped weights load without the hub, and without switching the hub off for the user
+    assert "HF_HUB_OFFLINE" not in os.environ
