@@ -53,6 +53,8 @@ class Config:
     """batches, weight polls, in-flight cap, the robot's backlog bound, retries"""
     updates_per_publish: int = 50
     """learner updates between two weight publications"""
+    keep_update_ratio: bool = True
+    """hold the learner to train_online's updates_per_frame per robot step received (false: as fast as it can)"""
     min_transitions: int = 0
     """online transitions the learner waits for before its online updates (it pre-trains on demos first)"""
     learner_cpus: float = 1
@@ -124,7 +126,8 @@ def main(cfg: Config) -> dict:
         started = time.perf_counter()
         offline_updates = ray.get(learner.update.remote(online.offline_updates))
         print(f"learner: {offline_updates} offline updates on demos in {time.perf_counter() - started:.0f} s")
-        training = learner.run.remote(updates_per_publish=cfg.updates_per_publish)
+        training = learner.run.remote(updates_per_publish=cfg.updates_per_publish, max_updates_per_transition=(
+            online.updates_per_frame if cfg.keep_update_ratio else None))
 
         # -- robot: act, send, poll; log per batch
         env, actor, policy, intervener, eval_env = make_robot(online)
@@ -158,7 +161,8 @@ def main(cfg: Config) -> dict:
         else:
             stats = {}
         eval_seed = 200_000 + 1000 * online.seed  # held out, as in train_online
-        result = train_online.evaluate(eval_env, actor, online.final_eval_episodes, eval_seed + 500)
+        result = train_online.evaluate(eval_env, actor, online.final_eval_episodes, eval_seed + 500,
+                                       kf_lab.TASKS[online.task].max_episode_steps)
         eval_env.close()
     finally:
         ray.shutdown()

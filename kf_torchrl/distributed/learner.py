@@ -204,22 +204,30 @@ class Learner:
         self.last_losses = {key: value.item() for key, value in out.items() if value.numel() == 1}
 
     def run(self, total_updates: int | None = None, *, updates_per_publish: int = 10,
-            idle_sleep_s: float = 0.01) -> int:
+            max_updates_per_transition: float | None = None, idle_sleep_s: float = 0.01) -> int:
         """The learner's own loop: updates while data is there, publishing every ``updates_per_publish``.
 
-        Waits (``idle_sleep_s`` at a time) while :meth:`ready` is false. Returns after ``total_updates`` updates
-        (``None``: never) or once :meth:`stop` is called from another thread or Ray call; returns how many
-        updates it made.
+        Waits (``idle_sleep_s`` at a time) while :meth:`ready` is false, and, with ``max_updates_per_transition``
+        set, while its updates have reached that many per online transition received since it started: a fast
+        learner beside a 10 Hz robot would otherwise make hundreds of updates per step on the first few
+        transitions (the update-to-data ratio a single-process run fixes with ``updates_per_frame``). Returns after
+        ``total_updates`` updates (``None``: never) or once :meth:`stop` is called from another thread or Ray
+        call; returns how many updates it made.
         """
         if total_updates is not None:
             _non_negative_int(total_updates, "total_updates")
         if _non_negative_int(updates_per_publish, "updates_per_publish") < 1:
             raise ValueError("updates_per_publish must be >= 1")
+        if max_updates_per_transition is not None and not max_updates_per_transition >= 0:
+            raise ValueError(f"max_updates_per_transition must be >= 0 or None, got {max_updates_per_transition}")
         self._stop.clear()
-        done = 0
+        done, received_before = 0, self.counters["transitions_received"]
         while not self._stop.is_set() and (total_updates is None or done < total_updates):
             chunk = updates_per_publish if total_updates is None else min(updates_per_publish, total_updates - done)
-            made = self.update(chunk)
+            if max_updates_per_transition is not None:
+                received = self.counters["transitions_received"] - received_before
+                chunk = min(chunk, int(max_updates_per_transition * received) - done)
+            made = self.update(chunk) if chunk > 0 else 0
             done += made
             if not made:
                 time.sleep(idle_sleep_s)

@@ -3,6 +3,8 @@ over Ray on loopback, and a learner that stalls and dies under a robot that keep
 
 import logging
 import os
+import threading
+import time
 from functools import partial
 from pathlib import Path
 
@@ -120,6 +122,27 @@ def test_no_update_on_an_empty_replay_but_demos_alone_allow_pre_training():
     learner.components.replay.add_demos(transitions(8, intervened=True))
     assert learner.run(total_updates=7, updates_per_publish=3) == 7  # publishes after 3, 6 and 7 updates
     assert learner.weights_version == 7 and learner.stats()["transitions_received"] == 0
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_run_keeps_to_its_update_to_data_ratio():
+    learner = Learner(make_components)
+    learner.add_transitions(transitions(8))  # received before the run: not counted against its ratio
+    updates = []
+    thread = threading.Thread(target=lambda: updates.append(learner.run(
+        total_updates=6, updates_per_publish=4, max_updates_per_transition=0.5)))
+    thread.start()
+    learner.add_transitions(transitions(6))  # allows 3 updates
+    deadline = time.monotonic() + 10
+    while learner.stats()["updates_done"] < 3 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.1)  # room for a 4th update, which the ratio must refuse
+    assert learner.stats()["updates_done"] == 3 and thread.is_alive()
+    learner.add_transitions(transitions(10))  # allows 5 more, of which the run's budget takes 3
+    thread.join(timeout=10)
+    assert updates == [6] and learner.stats()["updates_done"] == 6
+    with pytest.raises(ValueError, match="max_updates_per_transition"):
+        learner.run(total_updates=1, max_updates_per_transition=-1.0)
 
 
 @pytest.mark.usefixtures("one_thread")

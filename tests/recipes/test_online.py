@@ -196,3 +196,12 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     sac = online.main(online.Config(**{**small, "frames": 100}, loss="sac", reward="sparse",
                                     run_dir=tmp_path / "run", output_dir=tmp_path / "sac"))
     assert sac["loss"] == "sac" and sac["frames"] == 100
+
+    # The actor/learner split of the recipe (the learner in a Ray process) on the same inputs: the learner keeps
+    # to the recipe's update-to-data ratio however fast it is.
+    split = recipe("train_actor_learner")
+    result = split.main(split.Config(online=online.Config(**small, run_dir=tmp_path / "run"), frames=100,
+                                     output_dir=tmp_path / "split"))
+    assert result["frames"] == result["delivered"] == 100
+    assert small["offline_updates"] <= result["learner_updates"] <= small["offline_updates"] + 100
+    assert 0.0 <= result["final_success_rate"] <= 1.0
