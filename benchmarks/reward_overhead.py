@@ -41,25 +41,22 @@ class Config:
     """wrist camera side"""
     steps: int = 200
     """env steps per measurement"""
-    repeats: int = 3
-    """measurements; the best is reported"""
+    repeats: int = 5
+    """measurements of each env, alternated; the best of each is reported"""
     relabel_batch: int = 10_000
     """transitions per relabelling call"""
     threads: int = 1
     """torch CPU threads"""
 
 
-def seconds_per_step(env, actions: torch.Tensor, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        env.set_seed(0)
-        td = env.reset()
-        start = time.perf_counter()
-        for action in actions:
-            td = env.step(td.set("action", action))
-            td = env.step_mdp(td) if not td["next", "done"].any() else env.reset()
-        best = min(best, (time.perf_counter() - start) / len(actions))
-    return best
+def seconds_per_step(env, actions: torch.Tensor) -> float:
+    env.set_seed(0)
+    td = env.reset()
+    start = time.perf_counter()
+    for action in actions:
+        td = env.step(td.set("action", action))
+        td = env.step_mdp(td) if not td["next", "done"].any() else env.reset()
+    return (time.perf_counter() - start) / len(actions)
 
 
 def main(cfg: Config) -> None:
@@ -74,8 +71,11 @@ def main(cfg: Config) -> None:
     plain = make()
     keyframe = TransformedEnv(make(), Compose(LatentEncoding(encoder, latent_dims=(dim, dim)), reward))
     actions = torch.rand(cfg.steps, 7) * 2 - 1
-    base = seconds_per_step(plain, actions, cfg.repeats)
-    full = seconds_per_step(keyframe, actions, cfg.repeats)
+    # Alternated, best of each: the host's speed drifts, and both envs should see the same moments of it.
+    base, full = float("inf"), float("inf")
+    for _ in range(cfg.repeats):
+        base = min(base, seconds_per_step(plain, actions))
+        full = min(full, seconds_per_step(keyframe, actions))
 
     generator = KeyframeGenerator(GeneratorConfig(latent_dims=(dim, dim)), TaskEmbedding(["task"]))
     source = GeneratorTargets(generator, "task", seed=0)
