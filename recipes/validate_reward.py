@@ -142,8 +142,8 @@ def main(cfg: Config) -> dict:
         sizes = (demos.metadata["image_size"], demos.metadata["wrist_image_size"])
         overrides = {} if cfg.threshold is None else {"threshold": cfg.threshold}
         reward = KeyframeProgressReward.from_preset(
-            cfg.task, GeneratorTargets(generator, extra["instruction"], seed=cfg.seed), horizon=generator.config.horizon,
-            centre=extra["latent_centre"], **overrides)
+            cfg.task, GeneratorTargets(generator, extra["instruction"], seed=cfg.seed),
+            horizon=generator.config.horizon, centre=extra["latent_centre"], **overrides)
         env = make_env(cfg.task, encoder, reward, sizes)
         runs = {kind: [rollout(env, cfg.seed + i, kind == "failing", cfg.task, reward.horizon)
                        for i in tqdm(range(cfg.episodes), desc=f"{name} {kind}")]
