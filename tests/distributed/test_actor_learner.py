@@ -129,8 +129,8 @@ def test_run_keeps_to_its_update_to_data_ratio():
     learner = Learner(make_components)
     learner.add_transitions(transitions(8))  # received before the run: not counted against its ratio
     updates = []
-    thread = threading.Thread(target=lambda: updates.append(learner.run(
-        total_updates=6, updates_per_publish=4, max_updates_per_transition=0.5)))
+    thread = threading.Thread(target=lambda: updates.append(learner.run(  # daemon: a failed test must not hang
+        total_updates=6, updates_per_publish=4, max_updates_per_transition=0.5)), daemon=True)
     thread.start()
     learner.add_transitions(transitions(6))  # allows 3 updates
     deadline = time.monotonic() + 10
