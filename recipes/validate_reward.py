@@ -105,7 +105,7 @@ def make_env(task: str, encoder: LatentEncoder, reward: KeyframeProgressReward, 
     return TransformedEnv(env, Compose(LatentEncoding(encoder, latent_dims=(encoder.latent_dim,) * 2), reward))
 
 
-def rollout(env: TransformedEnv, seed: int, off_course: bool, task: str, horizon: int) -> dict:
+def rollout(env: TransformedEnv, seed: int, off_course: bool, task: str, reward: KeyframeProgressReward) -> dict:
     lab = env.base_env.unwrapped  # the LabEnv: TorchRL's wrappers forward unknown attributes to the Gymnasium env
     expert = OffCourseExpert(lab, task, seed) if off_course else kf_lab.ScriptedExpert(lab, "non_expert", seed=seed)
     env.set_seed(seed)
@@ -115,9 +115,10 @@ def rollout(env: TransformedEnv, seed: int, off_course: bool, task: str, horizon
     progress = data["next", "keyframe_stage"].squeeze(-1).numpy()
     truth = data["next", "stage"].numpy()
     steps = len(progress)
-    time_linear = np.floor(horizon * np.arange(1, steps + 1) / steps)
+    time_linear = np.floor(reward.horizon * np.arange(1, steps + 1) / steps)
+    ceiling = float(reward.bonuses.sum()) + reward.step_penalty * steps  # every bonus, every step's penalty
     return {"success": bool(lab.task.is_success()), "return": float(data["next", "reward"].sum()),
-            "length": steps, "ceiling": 10.0 - 0.05 * steps, "spearman": rank_correlation(progress, truth),
+            "length": steps, "ceiling": ceiling, "spearman": rank_correlation(progress, truth),
             "spearman_time_linear": rank_correlation(time_linear, truth), "stages": int(progress[-1])}
 
 
@@ -145,7 +146,7 @@ def main(cfg: Config) -> dict:
             cfg.task, GeneratorTargets(generator, extra["instruction"], seed=cfg.seed),
             horizon=generator.config.horizon, centre=extra["latent_centre"], **overrides)
         env = make_env(cfg.task, encoder, reward, sizes)
-        runs = {kind: [rollout(env, cfg.seed + i, kind == "failing", cfg.task, reward.horizon)
+        runs = {kind: [rollout(env, cfg.seed + i, kind == "failing", cfg.task, reward)
                        for i in tqdm(range(cfg.episodes), desc=f"{name} {kind}")]
                 for kind in ("successful", "failing")}
         env.close()
@@ -161,7 +162,7 @@ def main(cfg: Config) -> dict:
     failure = FAILURES[cfg.task][0]
     table = markdown_table(
         ["targets", "Spearman (progress vs truth)", "Spearman, time-linear progress (reference)",
-         "return, successful", "ceiling (10 - 0.05 T)", "stages reached", f"return, {failure}",
+         "return, successful", "ceiling (all bonuses less step penalties)", "stages reached", f"return, {failure}",
          f"stages reached, {failure}"],
         [[name, r["spearman"], r["spearman_time_linear"], r["return_successful"], r["ceiling"],
           r["stages_successful"], r["return_failing"], r["stages_failing"]] for name, r in results.items()])
