@@ -54,12 +54,13 @@ METHODS = {
     "hg_dagger": ("HG-DAgger", {"loss": "bc", "demo_fraction": 1.0, "reward": "sparse"}),
 }
 # name -> train_online.Config fields. "default": one seed of the 4 x 5 sweep in about two hours on a 2-core CPU;
-# "paper": the paper's 40-60 minutes of interaction at 10 Hz (30k env steps) and Cal-ConRFT's ~20k offline updates;
+# "paper": the paper's lower bound of 40 minutes of interaction at 10 Hz (24k env steps; about 20 minutes per run
+# here, two at a time), with the same offline stage as "default" so that only the online budget differs;
 # "smoke": checks the machinery in seconds (CI), its figures mean nothing.
 BUDGETS = {
     "default": {"frames": 2000, "offline_updates": 3000, "eval_every": 1000, "eval_episodes": 10,
                 "final_eval_episodes": 30},
-    "paper": {"frames": 30_000, "offline_updates": 20_000, "eval_every": 3000, "eval_episodes": 20,
+    "paper": {"frames": 24_000, "offline_updates": 3000, "eval_every": 3000, "eval_episodes": 10,
               "final_eval_episodes": 50},
     "smoke": {"frames": 80, "frames_per_batch": 40, "offline_updates": 2, "eval_every": 80, "eval_episodes": 1,
               "final_eval_episodes": 1, "batch_size": 16, "checkpoint_every": 40, "hidden": (32,)},
@@ -76,7 +77,7 @@ class Config:
     methods: tuple[str, ...] = tuple(METHODS)
     seeds: tuple[int, ...] = (0,)
     budget: str = "default"
-    """default (about two hours for one seed of 4 x 5 here), paper (30k env steps per run) or smoke"""
+    """default (about two hours for one seed of 4 x 5 here), paper (24k env steps per run) or smoke"""
     workers: int = 2
     """Ray worker processes on this machine (1: every run in this process, no Ray)"""
     ray_address: str | None = None
