@@ -3,8 +3,8 @@
 Every method is a configuration of ``train_online`` (``METHODS``): the same encoder, demos, observations,
 intervention rules, budget and seeds, only the method differs. The sweep
 
-1. prepares each task's demos, encoder and generators with ``pipeline.prepare`` (shared with the main job;
-   skipped when on disk),
+1. prepares the demos, encoder and generators of each task with unfinished runs, with ``pipeline.prepare`` (shared
+   with the main job; skipped when on disk),
 2. runs every (task, method, seed) not finished yet: a finished run has its ``summary.json``; an interrupted one
    resumes from its checkpoint, so a sweep stopped at any point continues in a later invocation,
 3. writes Table I (final deterministic success per task and method, mean and spread over seeds; steps to 80%
@@ -16,7 +16,8 @@ running Ray cluster with ``--ray-address`` (every node needs this repository and
 Ray rather than a home-made scheduler: it places, retries and reports the runs, on one machine or many.
 
 Run: ``.venv/bin/python recipes/benchmark.py`` (the full 4 x 5 sweep, one seed, default budget, 2 workers);
-``--tasks``, ``--methods``, ``--seeds`` select a subset; ``--budget paper`` gives the paper's interaction budget.
+``--tasks``, ``--methods``, ``--seeds`` select a subset; ``--budget paper`` gives the paper's interaction budget;
+``--report-only`` writes the table and figure from the selected runs that have finished, starting none.
 """
 
 from __future__ import annotations
@@ -94,6 +95,8 @@ class Config:
     artefacts_dir: Path = Path("outputs/pipeline")
     """per-task demos, encoder and generators (shared with recipes/pipeline.py)"""
     output_dir: Path = Path("outputs/benchmark")
+    report_only: bool = False
+    """start no run: write the table and figure from the selected runs already finished in output_dir"""
 
     def __post_init__(self):
         for name, chosen, known in (("task", self.tasks, kf_lab.TASK_NAMES), ("method", self.methods, METHODS),
@@ -156,6 +159,8 @@ def execute(cfg: Config, jobs: list[tuple[str, callable, tuple]]) -> list[str]:
     """Runs ``(name, function, args)`` jobs here or on Ray workers; returns the names of those that failed (their
     errors are printed; the others still run)."""
     failed = []
+    if not jobs:  # nothing to start Ray for
+        return failed
     if cfg.workers == 1 and cfg.ray_address is None:
         for name, function, args in jobs:
             print(f"\n== {name}")
@@ -218,12 +223,12 @@ def load_run(config: train_online.Config) -> dict:
             "episodes": read("episodes")}
 
 
-def spread(values: list[float]) -> str:
+def spread(values: list[float], seeds: int) -> str:
+    """Mean ± std of ``values``, and how many of the ``seeds`` they are where some are missing."""
     if not values:
         return "-"
-    if len(values) == 1:
-        return f"{values[0]:.2f}"
-    return f"{np.mean(values):.2f} ± {np.std(values, ddof=1):.2f}"
+    text = f"{values[0]:.2f}" if len(values) == 1 else f"{np.mean(values):.2f} ± {np.std(values, ddof=1):.2f}"
+    return text + (f" ({len(values)} of {seeds} seeds)" if len(values) < seeds else "")
 
 
 def write_table(cfg: Config, results: dict) -> Path:
@@ -238,7 +243,7 @@ def write_table(cfg: Config, results: dict) -> Path:
         for method in cfg.methods:
             runs = [results[task, method, seed] for seed in cfg.seeds if (task, method, seed) in results]
             rates = [run["final_success_rate"] for run in runs]
-            success_row.append(spread(rates))
+            success_row.append(spread(rates, len(cfg.seeds)))
             curves = [[rate for _, rate in run["evaluations"]] for run in runs]
             length = min(map(len, curves), default=0)
             curve_row.append(" / ".join(f"{np.mean([c[i] for c in curves]):.1f}" for i in range(length)) or "-")
@@ -251,7 +256,7 @@ def write_table(cfg: Config, results: dict) -> Path:
     task_means = {method: [np.mean([results[task, method, seed]["final_success_rate"] for task in cfg.tasks])
                            for seed in cfg.seeds if all((task, method, seed) in results for task in cfg.tasks)]
                   for method in cfg.methods}
-    success_rows.append(["**mean over tasks**", *(f"**{spread(task_means[m])}**" if task_means[m] else "-"
+    success_rows.append(["**mean over tasks**", *(f"**{spread(task_means[m], len(cfg.seeds))}**" if task_means[m] else "-"
                                                   for m in cfg.methods)])
     budget = BUDGETS[cfg.budget]
     text = (f"Final success rate, deterministic evaluation of {budget['final_eval_episodes']} held-out episodes "
@@ -302,13 +307,15 @@ def plot_learning_curves(cfg: Config, results: dict) -> Path:
 def main(cfg: Config) -> dict:
     started = time.perf_counter()
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
-    failed = execute(cfg, [(f"prepare {task}", prepare_task, (cfg, task)) for task in cfg.tasks])
-    if failed:
-        raise RuntimeError(f"preparation failed for {failed}; no run started")
     configs = {(task, method, seed): run_config(cfg, task, method, seed)
                for task in cfg.tasks for method in cfg.methods for seed in cfg.seeds}
-    todo = [key for key, config in configs.items() if not finished(config)]
-    print(f"{len(configs) - len(todo)} of {len(configs)} runs already finished; running {len(todo)}")
+    unfinished = [key for key, config in configs.items() if not finished(config)]
+    todo = [] if cfg.report_only else unfinished
+    print(f"{len(configs) - len(unfinished)} of {len(configs)} runs already finished; running {len(todo)}")
+    tasks = [task for task in cfg.tasks if any(key[0] == task for key in todo)]
+    failed = execute(cfg, [(f"prepare {task}", prepare_task, (cfg, task)) for task in tasks])
+    if failed:
+        raise RuntimeError(f"preparation failed for {failed}; no run started")
     failed = execute(cfg, [("/".join(map(str, key)), train_online.main, (configs[key],)) for key in todo])
     results = {key: load_run(config) for key, config in configs.items() if finished(config)}
     table, figure = write_table(cfg, results), plot_learning_curves(cfg, results)

@@ -66,8 +66,30 @@ def test_table_gives_the_spread_over_seeds_of_the_mean_over_tasks(benchmark, tmp
                for (task, seed), rate in rates.items()}
     text = benchmark.write_table(cfg, results).read_text()
     assert f"| {tasks[0]} | 0.83 ± 0.21 |" in text  # seeds 0, 1, 2
+    assert f"| {tasks[1]} | 0.10 ± 0.14 (2 of 3 seeds) |" in text
     # seed 2 has not finished tip attachment: the mean over tasks is over seeds 0 and 1 (0.5 and 0.4)
-    assert "| **mean over tasks** | **0.45 ± 0.07** |" in text
+    assert "| **mean over tasks** | **0.45 ± 0.07 (2 of 3 seeds)** |" in text
+
+
+def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_path, monkeypatch):
+    cfg = benchmark.Config(methods=("ours", "hil_conrft"), seeds=(0, 1), workers=2, output_dir=tmp_path,
+                           report_only=True)
+    config = benchmark.run_config(cfg, TASK, "ours", 1)
+    config.output_dir.mkdir(parents=True)
+    (config.output_dir / "settings.json").write_text(json.dumps(benchmark.train_online.settings(config)))
+    (config.output_dir / "summary.json").write_text(json.dumps({"frames": config.frames, "final_success_rate": 0.7}))
+    (config.output_dir / "history.json").write_text(json.dumps([{"frames": 0, "eval/success_rate": 0.5},
+                                                                {"frames": config.frames, "eval/success_rate": 0.7}]))
+    (config.output_dir / "episodes.json").write_text(json.dumps(
+        [{"seconds": 1.0, "success": 1, "intervention_rate": 0.1, "length": 50}]))
+    started = []
+    monkeypatch.setattr(benchmark, "execute", lambda cfg, jobs: started.extend(jobs) or [])
+    results = benchmark.main(cfg)
+    assert not started  # neither a preparation nor a run
+    assert list(results) == [(TASK, "ours", 1)]
+    table = (tmp_path / "table.md").read_text()
+    assert f"| {TASK} | 0.70 (1 of 2 seeds) | - |" in table
+    assert (tmp_path / "learning_curves.png").exists()
 
 
 @pytest.mark.filterwarnings("ignore:.*has no settings.json")  # checked once below
