@@ -274,30 +274,44 @@ def write_table(cfg: Config, results: dict) -> Path:
     return save_results(cfg.output_dir, "table", text, payload)
 
 
+def seed_band(curves: list[tuple[np.ndarray, np.ndarray]], points: int = 200):
+    """(x, mean, low, high) of (x, y) curves over the x range they all cover: the seeds of one method, whose runs
+    log their episodes at different times."""
+    end = min(x[-1] for x, _ in curves)
+    grid = np.linspace(max(x[0] for x, _ in curves), end, points) if len(curves) > 1 else curves[0][0]
+    values = np.stack([np.interp(grid, x, y) for x, y in curves])
+    return grid, values.mean(0), values.min(0), values.max(0)
+
+
 def plot_learning_curves(cfg: Config, results: dict) -> Path:
-    """Training episodes' success, intervention rate and length against training minutes, one row per task."""
+    """Training episodes' success, intervention rate and length against training minutes, one row per task; with
+    several seeds, their mean and (shaded) their range."""
     panels = [("success", "success rate"), ("intervention_rate", "intervention rate"), ("length", "episode length")]
     figure, axes = plt.subplots(len(cfg.tasks), 3, figsize=(13, 2.8 * len(cfg.tasks)), squeeze=False)
     colours = dict(zip(METHODS, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
     for row, task in zip(axes, cfg.tasks):
         for method in cfg.methods:
-            for index, seed in enumerate(cfg.seeds):
-                episodes = results.get((task, method, seed), {}).get("episodes", [])
-                if not episodes:
-                    continue
-                minutes = [episode["seconds"] / 60 for episode in episodes]
-                for axis, (key, _) in zip(row, panels):
-                    axis.plot(minutes, running_average([float(episode[key]) for episode in episodes]),
-                              color=colours[method], alpha=0.9 if len(cfg.seeds) == 1 else 0.6,
-                              label=METHODS[method][0] if index == 0 else None)
+            runs = [episodes for seed in cfg.seeds if (episodes := results.get((task, method, seed), {}).get("episodes"))]
+            if not runs:
+                continue
+            for axis, (key, _) in zip(row, panels):
+                curves = [(np.array([episode["seconds"] / 60 for episode in episodes]),
+                           running_average([float(episode[key]) for episode in episodes])) for episodes in runs]
+                minutes, mean, low, high = seed_band(curves)
+                axis.plot(minutes, mean, color=colours[method], label=METHODS[method][0])
+                if len(runs) > 1:
+                    axis.fill_between(minutes, low, high, color=colours[method], alpha=0.15, linewidth=0)
         for axis, (_, label) in zip(row, panels):
             axis.set_title(f"{task}: {label}", fontsize=9)
             axis.set_xlabel("training time (min)")
             axis.grid(alpha=0.3)
-    if axes[0, 0].get_legend_handles_labels()[0]:  # no finished episode yet: nothing to name
-        axes[0, 0].legend(fontsize=7)
-    figure.suptitle(f"training episodes, running average over {CURVE_WINDOW} episodes ({cfg.budget} budget)")
-    figure.tight_layout()
+    handles = {label: handle for axis in axes.flat for handle, label in zip(*axis.get_legend_handles_labels())}
+    if handles:  # no finished episode yet: nothing to name
+        figure.legend(handles.values(), handles.keys(), loc="upper center", ncol=len(handles), fontsize=8,
+                      bbox_to_anchor=(0.5, 0.975), frameon=False)
+    figure.suptitle(f"training episodes, running average over {CURVE_WINDOW} episodes ({cfg.budget} budget); "
+                    "over several seeds: mean and range (the table says how many)")
+    figure.tight_layout(rect=(0, 0, 1, 0.955))
     path = cfg.output_dir / "learning_curves.png"
     figure.savefig(path, dpi=100)
     plt.close(figure)

@@ -57,6 +57,14 @@ def test_running_average_and_steps_to_goal(benchmark):
     assert benchmark.steps_to_goal(evaluations) == 200
     assert benchmark.steps_to_goal(evaluations[:1]) is None
 
+    # two seeds logged at other times: their mean and range on the minutes both cover
+    minutes, mean, low, high = benchmark.seed_band([(np.array([0.0, 2.0, 4.0]), np.array([0.0, 1.0, 1.0])),
+                                                    (np.array([1.0, 3.0]), np.array([0.0, 0.0]))], points=3)
+    np.testing.assert_allclose(minutes, [1, 2, 3])
+    np.testing.assert_allclose(mean, [0.25, 0.5, 0.5])
+    np.testing.assert_allclose(low, [0, 0, 0])
+    np.testing.assert_allclose(high, [0.5, 1, 1])
+
 
 def test_table_gives_the_spread_over_seeds_of_the_mean_over_tasks(benchmark, tmp_path):
     tasks = ("petri_dish_delidding", "tip_attachment")
