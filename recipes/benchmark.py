@@ -256,8 +256,8 @@ def write_table(cfg: Config, results: dict) -> Path:
     task_means = {method: [np.mean([results[task, method, seed]["final_success_rate"] for task in cfg.tasks])
                            for seed in cfg.seeds if all((task, method, seed) in results for task in cfg.tasks)]
                   for method in cfg.methods}
-    success_rows.append(["**mean over tasks**", *(f"**{spread(task_means[m], len(cfg.seeds))}**" if task_means[m] else "-"
-                                                  for m in cfg.methods)])
+    success_rows.append(["**mean over tasks**", *(f"**{spread(task_means[m], len(cfg.seeds))}**" if task_means[m]
+                                                  else "-" for m in cfg.methods)])
     budget = BUDGETS[cfg.budget]
     text = (f"Final success rate, deterministic evaluation of {budget['final_eval_episodes']} held-out episodes "
             f"after {budget['frames']} online env steps (mean ± std over seeds {list(cfg.seeds)}):\n\n"
@@ -291,7 +291,8 @@ def plot_learning_curves(cfg: Config, results: dict) -> Path:
     colours = dict(zip(METHODS, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
     for row, task in zip(axes, cfg.tasks):
         for method in cfg.methods:
-            runs = [episodes for seed in cfg.seeds if (episodes := results.get((task, method, seed), {}).get("episodes"))]
+            runs = [results[task, method, seed]["episodes"] for seed in cfg.seeds if (task, method, seed) in results]
+            runs = [episodes for episodes in runs if episodes]
             if not runs:
                 continue
             for axis, (key, _) in zip(row, panels):
@@ -331,7 +332,9 @@ def main(cfg: Config) -> dict:
     if failed:
         raise RuntimeError(f"preparation failed for {failed}; no run started")
     failed = execute(cfg, [("/".join(map(str, key)), train_online.main, (configs[key],)) for key in todo])
-    results = {key: load_run(config) for key, config in configs.items() if finished(config)}
+    # finished now: those that were (checked above, not again), and those of this invocation that ran to the end
+    results = {key: load_run(config) for key, config in configs.items()
+               if key not in unfinished or (key in todo and finished(config))}
     table, figure = write_table(cfg, results), plot_learning_curves(cfg, results)
     minutes = (time.perf_counter() - started) / 60
     print(f"\n{table.read_text()}\n\ntable {table} (and .json), figure {figure}; this invocation took {minutes:.1f} "
