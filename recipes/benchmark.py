@@ -149,8 +149,9 @@ def finished(config: train_online.Config) -> bool:
 
 
 def prepare_task(cfg: Config, task: str) -> Path:
-    """Demos, encoder and the generators this sweep's methods read, for one task."""
-    targets = sorted({METHODS[method][1].get("targets", "keyframes") for method in cfg.methods})
+    """Demos, encoder and the generators this sweep's methods read, for one task (the keyframe one always: every
+    actor's task vector comes from it)."""
+    targets = sorted({"keyframes"} | {METHODS[method][1].get("targets", "keyframes") for method in cfg.methods})
     return pipeline.prepare(dataclasses.replace(cfg.pipeline, task=task, output_dir=cfg.artefacts_dir / task),
                             targets=tuple(targets))
 

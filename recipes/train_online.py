@@ -207,12 +207,19 @@ def generator_path(run_dir: Path, targets: str) -> Path:
 
 
 def load_inputs(cfg: Config):
-    """The frozen encoder, the generator (its instruction's task vector, the reward's targets) and the demos."""
+    """The frozen encoder, the generator of the reward's targets, its checkpoint's extra, the demos and the actor's
+    task vector.
+
+    The task vector is always the keyframe generator's instruction embedding, also when the reward reads the uniform
+    generator (w/o KE): the ablation must differ from Ours in the reward's targets only, and each generator learns
+    its own task embedding.
+    """
     encoder = LatentEncoder(load_checkpoint(cfg.run_dir / "encoder" / "encoder.pt"))
     generator, extra = load_generator(generator_path(cfg.run_dir, cfg.targets), return_extra=True)
     demos = load_demos(cfg.run_dir / "demos")
+    instructed = generator if cfg.targets == "keyframes" else load_generator(generator_path(cfg.run_dir, "keyframes"))
     with torch.no_grad():
-        task_vector = generator.instruction_encoder([extra["instruction"]])[0]
+        task_vector = instructed.instruction_encoder([extra["instruction"]])[0]
     return encoder, generator, extra, demos, task_vector
 
 

@@ -7,6 +7,7 @@ import json
 import matplotlib.image
 import numpy as np
 import pytest
+import torch
 
 TASK = "tip_attachment"  # the shortest episodes
 
@@ -152,6 +153,14 @@ def test_sweep_runs_every_method_writes_table_and_figure_and_resumes_only_what_i
     for (task, method, seed), run in results.items():
         assert run["frames"] == benchmark.BUDGETS["smoke"]["frames"] and 0 <= run["final_success_rate"] <= 1
         assert run["loss"] == {"hil_serl": "sac", "hg_dagger": "bc"}.get(method, "conrft")
+    # Ours w/o KE differs from Ours in the reward's targets only: its actor reads the keyframe generator's task
+    # vector, not the uniform generator's own (different) embedding of the same instruction.
+    inputs = {method: online.load_inputs(benchmark.run_config(cfg, TASK, method, 0))
+              for method in ("ours", "ours_wo_ke")}
+    (_, _, extra, _, task_vector), (_, uniform, _, _, ablation_vector) = inputs["ours"], inputs["ours_wo_ke"]
+    assert torch.equal(task_vector, ablation_vector)
+    with torch.no_grad():
+        assert not torch.equal(uniform.instruction_encoder([extra["instruction"]])[0], task_vector)
 
     text = (cfg.output_dir / "table.md").read_text()
     for label, _ in benchmark.METHODS.values():
