@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import time
 import traceback
@@ -232,11 +233,26 @@ def spread(values: list[float], seeds: int) -> str:
     return text + (f" ({len(values)} of {seeds} seeds)" if len(values) < seeds else "")
 
 
+def paired_comparison(results: dict, method: str, reference: str = "ours") -> tuple[int, int, int, float, float]:
+    """``reference`` against ``method`` over the (task, seed) pairs both finished, which share their held-out
+    evaluation states: (ahead, level, behind, mean difference of final success, one-sided sign-test p of being
+    ahead that often by chance, ties dropped)."""
+    pairs = [(run["final_success_rate"], results[task, method, seed]["final_success_rate"])
+             for (task, name, seed), run in results.items() if name == reference and (task, method, seed) in results]
+    if not pairs:
+        raise ValueError(f"no (task, seed) has finished runs of both {reference!r} and {method!r}")
+    differences = np.array([ours - other for ours, other in pairs])
+    ahead, behind = int((differences > 1e-9).sum()), int((differences < -1e-9).sum())
+    untied = ahead + behind
+    p_value = sum(math.comb(untied, k) for k in range(ahead, untied + 1)) / 2 ** untied
+    return ahead, len(pairs) - untied, behind, float(differences.mean()), p_value
+
+
 def write_table(cfg: Config, results: dict) -> Path:
     """Table I: final success per task and method (mean ± std over seeds) and the mean over tasks (mean ± std
     over the seeds that finished every task, of each seed's mean over tasks); the periodic
     evaluations along the run (mean over seeds); the env steps to the first periodic evaluation at >= 80% success
-    (mean over the seeds that got there, and how many did)."""
+    (mean over the seeds that got there, and how many did); Ours paired against each other method."""
     labels = [METHODS[method][0] for method in cfg.methods]
     success_rows, curve_rows, steps_rows = [], [], []
     for task in cfg.tasks:
@@ -269,6 +285,18 @@ def write_table(cfg: Config, results: dict) -> Path:
             + f"\n\nEnv steps to the first periodic evaluation with success >= {SUCCESS_GOAL:.0%} (0: already after "
               "the offline stage):\n\n"
             + markdown_table(["task", *labels], steps_rows))
+    paired = [method for method in cfg.methods if method != "ours"
+              and any(name == "ours" and (task, method, seed) in results for task, name, seed in results)]
+    rows = []
+    for method in paired:
+        ahead, level, behind, difference, p_value = paired_comparison(results, method)
+        rows.append([METHODS[method][0], ahead + level + behind, f"{ahead} / {level} / {behind}",
+                     f"{difference:+.3f}", f"{p_value:.3f}"])
+    if rows:
+        text += ("\n\nOurs against each method, paired by task and seed (the same held-out evaluation states): "
+                 "final success ahead / level / behind, the mean difference, and the one-sided sign-test p of "
+                 "being ahead that often by chance (ties dropped):\n\n"
+                 + markdown_table(["method", "pairs", "Ours ahead / level / behind", "mean difference", "p"], rows))
     payload = {"budget": cfg.budget, "budget_settings": budget, "seeds": list(cfg.seeds), "runs": [
         {key: value for key, value in run.items() if key != "episodes"} | {"method": method}
         for (task, method, seed), run in sorted(results.items())]}

@@ -80,6 +80,28 @@ def test_table_gives_the_spread_over_seeds_of_the_mean_over_tasks(benchmark, tmp
     assert "| **mean over tasks** | **0.45 ± 0.07 (2 of 3 seeds)** |" in text
 
 
+def test_ours_is_paired_with_each_method_by_task_and_seed(benchmark, tmp_path):
+    tasks = ("petri_dish_delidding", "tip_attachment")
+    cfg = benchmark.Config(tasks=tasks, methods=("ours", "hil_conrft", "hg_dagger"), seeds=(0, 1), workers=1,
+                           output_dir=tmp_path)
+    ours = {(tasks[0], 0): 0.9, (tasks[1], 0): 0.1, (tasks[0], 1): 0.5, (tasks[1], 1): 0.2}
+    sparse = {(tasks[0], 0): 0.7, (tasks[1], 0): 0.1, (tasks[0], 1): 0.6}  # seed 1 of tip attachment unfinished
+    results = {(task, method, seed): {"final_success_rate": rate, "evaluations": [[0, rate]], "steps_to_goal": None}
+               for method, rates in (("ours", ours), ("hil_conrft", sparse)) for (task, seed), rate in rates.items()}
+    # three pairs: ahead (0.9 vs 0.7), level (0.1 vs 0.1), behind (0.5 vs 0.6); one untied pair of two ahead: p 3/4
+    assert benchmark.paired_comparison(results, "hil_conrft") == pytest.approx((1, 1, 1, (0.2 - 0.1) / 3, 0.75))
+    text = benchmark.write_table(cfg, results).read_text()
+    assert "| HIL-ConRFT (sparse) | 3 | 1 / 1 / 1 | +0.033 | 0.750 |" in text
+    assert "| HG-DAgger |" not in text.split("Ours against each method")[1]  # no run to pair with
+    with pytest.raises(ValueError, match="no \\(task, seed\\)"):
+        benchmark.paired_comparison(results, "hg_dagger")
+    # the sign test's tail: 8 ahead and 3 behind by chance has p = (165 + 55 + 11 + 1) / 2 ** 11
+    rates = {("t", "ours", seed): {"final_success_rate": float(seed < 8)} for seed in range(12)}
+    rates |= {("t", "x", seed): {"final_success_rate": 0.5 if seed < 11 else 0.0} for seed in range(12)}
+    ahead, level, behind, _, p_value = benchmark.paired_comparison(rates, "x")
+    assert (ahead, level, behind) == (8, 1, 3) and p_value == pytest.approx(232 / 2048)
+
+
 def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_path, monkeypatch):
     cfg = benchmark.Config(methods=("ours", "hil_conrft"), seeds=(0, 1), workers=2, output_dir=tmp_path,
                            report_only=True)
