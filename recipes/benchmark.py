@@ -136,8 +136,8 @@ def finished(config: train_online.Config) -> bool:
         return False
     summary = json.loads(path.read_text())
     settings = config.output_dir / "settings.json"
-    if settings.exists():  # every setting, as a resumed run checks them
-        train_online.check_resumable(config, json.loads(settings.read_text()))
+    if settings.exists():  # every setting, as a resumed run checks them; the inputs are compared in main
+        train_online.check_resumable(config, json.loads(settings.read_text()), check_inputs=False)
     else:  # runs made before settings.json: only what the summary records (older ones lack q_weight)
         warnings.warn(f"{config.output_dir} has no settings.json: only {SUMMARY_SETTINGS} can be checked against "
                       "this sweep's settings", stacklevel=2)
@@ -147,6 +147,26 @@ def finished(config: train_online.Config) -> bool:
             raise ValueError(f"{config.output_dir} holds a run with {different}, not this sweep's "
                              f"{ {key: getattr(config, key) for key in different} }: pick another --output-dir")
     return summary["frames"] >= config.frames
+
+
+def recorded_inputs(config: train_online.Config) -> dict:
+    """The input fingerprints a run's ``settings.json`` records (none for runs made before they were recorded)."""
+    path = config.output_dir / "settings.json"
+    return json.loads(path.read_text()).get("inputs", {}) if path.exists() else {}
+
+
+def check_same_inputs(inputs: dict[tuple, dict]) -> None:
+    """Raises ``ValueError`` if two runs of one task read different demos, encoders or generators (``inputs``:
+    (task, method, seed) -> fingerprints): one table compares the methods on the same inputs, and artefacts made
+    again, on another machine or with other library versions, need not be the same."""
+    first = {}
+    for key, fingerprints in sorted(inputs.items()):
+        for name, digest in fingerprints.items():
+            other, other_digest = first.setdefault((key[0], name), (key, digest))
+            if digest != other_digest:
+                raise ValueError(f"{'/'.join(map(str, key))} read another {name} than {'/'.join(map(str, other))} "
+                                 f"({str(digest)[:12]} against {str(other_digest)[:12]}): runs of one task in one "
+                                 "table must share their inputs; pick another --output-dir or --artefacts-dir")
 
 
 def prepare_task(cfg: Config, task: str) -> Path:
@@ -360,6 +380,9 @@ def main(cfg: Config) -> dict:
     failed = execute(cfg, [(f"prepare {task}", prepare_task, (cfg, task)) for task in tasks])
     if failed:
         raise RuntimeError(f"preparation failed for {failed}; no run started")
+    # the finished runs' recorded inputs, and the artefacts the runs about to start will read
+    check_same_inputs({key: recorded_inputs(config) if key not in todo else train_online.input_fingerprints(config)
+                       for key, config in configs.items() if key not in unfinished or key in todo})
     failed = execute(cfg, [("/".join(map(str, key)), train_online.main, (configs[key],)) for key in todo])
     # finished now: those that were (checked above, not again), and those of this invocation that ran to the end
     results = {key: load_run(config) for key, config in configs.items()

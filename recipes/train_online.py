@@ -16,6 +16,7 @@ Run: ``.venv/bin/python recipes/train_online.py --task petri_dish_delidding [--r
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import time
@@ -179,22 +180,40 @@ class Config:
 
 # What a resumed run may change: its budget and how it reports. Anything else (the reward, the loss, the rules...)
 # would continue a run made one way as if it had been made another.
-RESUMABLE_CHANGES = ("frames", "resume", "output_dir", "threads", "wandb", "video", "eval_every", "eval_episodes",
-                     "final_eval_episodes", "checkpoint_every")
+# run_dir may move: the inputs' fingerprints, not their place, say whether a run reads what it read before.
+RESUMABLE_CHANGES = ("frames", "resume", "output_dir", "run_dir", "threads", "wandb", "video", "eval_every",
+                     "eval_episodes", "final_eval_episodes", "checkpoint_every")
+
+
+def input_files(cfg: Config) -> dict[str, Path]:
+    """What the run reads under ``run_dir``, by name: the demos' manifest (it holds every array's CRC), the encoder,
+    the generator of the reward's targets and the keyframe one (the actor's task vector)."""
+    files = {"demos": cfg.run_dir / "demos" / "manifest.json", "encoder": cfg.run_dir / "encoder" / "encoder.pt"}
+    return files | {f"generator_{kind}": generator_path(cfg.run_dir, kind) for kind in {"keyframes", cfg.targets}}
+
+
+def input_fingerprints(cfg: Config) -> dict[str, str | None]:
+    """SHA-256 of each of ``input_files`` (None where missing): the content, not the place, shows that two runs
+    read the same inputs; artefacts made again (another machine, another library version) may differ."""
+    return {name: hashlib.sha256(path.read_bytes()).hexdigest() if path.exists() else None
+            for name, path in sorted(input_files(cfg).items())}
 
 
 def settings(cfg: Config) -> dict:
-    """The config as JSON values (paths resolved), as saved in a run's ``settings.json``."""
+    """The config as JSON values (paths resolved) and the fingerprints of its inputs, as saved in a run's
+    ``settings.json``."""
     values = asdict(cfg)
     values["run_dir"] = cfg.run_dir.resolve()
-    return json.loads(json.dumps(values, default=str))
+    return json.loads(json.dumps(values | {"inputs": input_fingerprints(cfg)}, default=str))
 
 
-def check_resumable(cfg: Config, saved: dict) -> None:
-    """Raises ``ValueError`` if ``cfg`` differs from a checkpoint's saved settings beyond ``RESUMABLE_CHANGES``."""
+def check_resumable(cfg: Config, saved: dict, check_inputs: bool = True) -> None:
+    """Raises ``ValueError`` if ``cfg`` differs from a checkpoint's saved settings beyond ``RESUMABLE_CHANGES``,
+    or (with ``check_inputs``) read other inputs than those ``run_dir`` holds now."""
     current = settings(cfg)
+    allowed = RESUMABLE_CHANGES + (() if check_inputs else ("inputs",))
     different = sorted(key for key in saved.keys() | current.keys()
-                       if key not in RESUMABLE_CHANGES and saved.get(key) != current.get(key))
+                       if key not in allowed and saved.get(key) != current.get(key))
     if different:
         raise ValueError(f"{cfg.output_dir} holds a run made with other settings ("
                          + ", ".join(f"{key}: {saved.get(key)!r} there, {current.get(key)!r} now" for key in different)

@@ -123,6 +123,24 @@ def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_
     assert (tmp_path / "learning_curves.png").exists()
 
 
+def test_runs_of_one_task_that_read_other_inputs_are_an_error_not_a_table(benchmark, tmp_path):
+    same = {"demos": "d1", "encoder": "e1", "generator_keyframes": "g1"}
+    benchmark.check_same_inputs({(TASK, "ours", 0): same, (TASK, "ours_wo_ke", 0): {**same, "generator_uniform": "u1"},
+                                 ("other_task", "ours", 0): {**same, "encoder": "e2"}})  # other tasks, own artefacts
+    with pytest.raises(ValueError, match=f"{TASK}/ours/1 read another encoder than {TASK}/ours/0"):
+        benchmark.check_same_inputs({(TASK, "ours", 0): same, (TASK, "ours", 1): {**same, "encoder": "e2"}})
+    # and the sweep checks the runs it tabulates: two finished runs whose encoders differ
+    cfg = benchmark.Config(methods=("ours",), seeds=(0, 1), workers=1, output_dir=tmp_path, report_only=True)
+    for seed, encoder in ((0, "e1"), (1, "e2")):
+        config = benchmark.run_config(cfg, TASK, "ours", seed)
+        config.output_dir.mkdir(parents=True)
+        recorded = benchmark.train_online.settings(config) | {"inputs": {**same, "encoder": encoder}}
+        (config.output_dir / "settings.json").write_text(json.dumps(recorded))
+        (config.output_dir / "summary.json").write_text(json.dumps({"frames": config.frames}))
+    with pytest.raises(ValueError, match="read another encoder"):
+        benchmark.main(cfg)
+
+
 @pytest.mark.filterwarnings("ignore:.*has no settings.json")  # checked once below
 def test_a_finished_run_made_with_other_settings_is_an_error_not_a_result(benchmark, tmp_path):
     config = benchmark.run_config(benchmark.Config(workers=1, output_dir=tmp_path, q_weight=0.1), TASK, "ours", 0)

@@ -106,6 +106,18 @@ def test_a_resumed_run_must_keep_its_settings_but_may_change_its_budget(recipe, 
     with pytest.raises(ValueError, match="intervention"):  # nested settings count too
         online.check_resumable(online.Config(run_dir=tmp_path / "run", intervention=online.InterventionConfig(
             tool_patience=2)), saved)
+    # what the run reads is checked by content: moved artefacts resume, other ones do not
+    encoder = tmp_path / "run" / "encoder" / "encoder.pt"
+    encoder.parent.mkdir(parents=True)
+    encoder.write_bytes(b"weights")
+    saved = online.settings(cfg)
+    (tmp_path / "moved_run" / "encoder").mkdir(parents=True)
+    (tmp_path / "moved_run" / "encoder" / "encoder.pt").write_bytes(b"weights")
+    online.check_resumable(online.Config(run_dir=tmp_path / "moved_run"), saved)
+    encoder.write_bytes(b"weights made again")
+    with pytest.raises(ValueError, match="inputs"):
+        online.check_resumable(cfg, saved)
+    online.check_resumable(cfg, saved, check_inputs=False)
     (tmp_path / "old" / "checkpoint").mkdir(parents=True)  # a run from before settings.json: not resumed blindly
     with pytest.raises(ValueError, match="no settings.json"):
         online.main(online.Config(run_dir=tmp_path / "run", output_dir=tmp_path / "old", resume=True, wandb=False))
