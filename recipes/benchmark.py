@@ -6,7 +6,8 @@ intervention rules, budget and seeds, only the method differs. The sweep
 1. prepares the demos, encoder and generators of each task with unfinished runs, with ``pipeline.prepare`` (shared
    with the main job; skipped when on disk),
 2. runs every (task, method, seed) not finished yet: a finished run has its ``summary.json``; an interrupted one
-   resumes from its checkpoint, so a sweep stopped at any point continues in a later invocation,
+   resumes from its checkpoint, so a sweep stopped at any point continues in a later invocation; every run of a
+   task must have read the same demos, encoder and generators (their fingerprints, in each ``settings.json``),
 3. writes Table I (final deterministic success per task and method, mean and spread over seeds; steps to 80%
    success) as Markdown and JSON, and the learning-curve figure (success, intervention rate and episode length of
    the training episodes against training time, running average over 10 episodes, one row per task).
@@ -17,7 +18,9 @@ Ray rather than a home-made scheduler: it places, retries and reports the runs, 
 
 Run: ``.venv/bin/python recipes/benchmark.py`` (the full 4 x 5 sweep, one seed, default budget, 2 workers);
 ``--tasks``, ``--methods``, ``--seeds`` select a subset; ``--budget paper`` gives the paper's interaction budget;
-``--report-only`` writes the table and figure from the selected runs that have finished, starting none.
+``--report-only`` writes the table and figure from the selected runs that have finished, starting none;
+``--keep-dir`` copies the table, figure and the runs' small records (no checkpoints) to a folder kept in the
+repository (``results/``), from which ``--report-only`` rebuilds the table on any machine.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import time
 import traceback
 import warnings
@@ -98,6 +102,10 @@ class Config:
     output_dir: Path = Path("outputs/benchmark")
     report_only: bool = False
     """start no run: write the table and figure from the selected runs already finished in output_dir"""
+    keep_dir: Path | None = None
+    """also copy the table, the figure and each finished run's records (RUN_RECORDS, no checkpoints) here, e.g.
+    into the repository: a later --report-only --output-dir there rebuilds the table on any machine, and a sweep
+    there continues it"""
 
     def __post_init__(self):
         for name, chosen, known in (("task", self.tasks, kf_lab.TASK_NAMES), ("method", self.methods, METHODS),
@@ -112,20 +120,23 @@ class Config:
         self.threads = self.threads or max(1, (os.cpu_count() or 1) // self.workers)
         # absolute: Ray workers need not start in this directory
         self.artefacts_dir, self.output_dir = self.artefacts_dir.resolve(), self.output_dir.resolve()
+        self.keep_dir = self.keep_dir and self.keep_dir.resolve()
+        if self.keep_dir == self.output_dir:
+            raise ValueError("keep_dir must differ from output_dir (it is where the records are copied)")
 
 
 # train_online.Config fields that a run's summary.json records: what can be checked of a run without settings.json
 SUMMARY_SETTINGS = ("task", "reward", "targets", "loss", "bc_loss", "calql_weight", "q_weight", "seed")
 
 
-def run_dir(cfg: Config, task: str, method: str, seed: int) -> Path:
-    return cfg.output_dir / "runs" / task / method / f"seed{seed}"
+def run_dir(sweep_dir: Path, task: str, method: str, seed: int) -> Path:
+    return sweep_dir / "runs" / task / method / f"seed{seed}"
 
 
 def run_config(cfg: Config, task: str, method: str, seed: int) -> train_online.Config:
     """The one online recipe, configured for this method and budget."""
     return train_online.Config(task=task, seed=seed, run_dir=cfg.artefacts_dir / task, resume=True,
-                               output_dir=run_dir(cfg, task, method, seed), wandb=cfg.wandb, threads=cfg.threads,
+                               output_dir=run_dir(cfg.output_dir, task, method, seed), wandb=cfg.wandb, threads=cfg.threads,
                                q_weight=cfg.q_weight, **{**BUDGETS[cfg.budget], **METHODS[method][1]})
 
 
@@ -236,6 +247,10 @@ def periodic_evaluations(history: list[dict]) -> list[tuple[int, float]]:
 def steps_to_goal(evaluations: list[tuple[int, float]], goal: float = SUCCESS_GOAL) -> int | None:
     """Env steps at the first periodic evaluation with success >= goal."""
     return next((frames for frames, rate in evaluations if rate >= goal), None)
+
+
+# What a finished run's table row and curves are made of (and its settings, checked), without its checkpoint.
+RUN_RECORDS = ("settings.json", "summary.json", "history.json", "episodes.json")
 
 
 def load_run(config: train_online.Config) -> dict:
@@ -388,6 +403,15 @@ def main(cfg: Config) -> dict:
     results = {key: load_run(config) for key, config in configs.items()
                if key not in unfinished or (key in todo and finished(config))}
     table, figure = write_table(cfg, results), plot_learning_curves(cfg, results)
+    if cfg.keep_dir is not None:
+        for task, method, seed in results:
+            kept = run_dir(cfg.keep_dir, task, method, seed)
+            kept.mkdir(parents=True, exist_ok=True)
+            for record in (configs[task, method, seed].output_dir / name for name in RUN_RECORDS):
+                if record.exists():  # runs made before settings.json lack it (and are tabulated with a warning)
+                    shutil.copy2(record, kept / record.name)
+        for path in (table, table.with_suffix(".json"), figure):
+            shutil.copy2(path, cfg.keep_dir / path.name)
     minutes = (time.perf_counter() - started) / 60
     print(f"\n{table.read_text()}\n\ntable {table} (and .json), figure {figure}; this invocation took {minutes:.1f} "
           f"min for {len(todo)} runs")

@@ -121,6 +121,15 @@ def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_
     table = (tmp_path / "table.md").read_text()
     assert f"| {TASK} | 0.70 (1 of 2 seeds) | - |" in table
     assert (tmp_path / "learning_curves.png").exists()
+    # kept elsewhere (e.g. in the repository), the records alone rebuild the same table
+    kept = tmp_path / "kept"
+    benchmark.main(dataclasses.replace(cfg, keep_dir=kept))
+    assert sorted(path.name for path in kept.rglob("*") if path.is_file()) == sorted(
+        ["table.md", "table.json", "learning_curves.png", *benchmark.RUN_RECORDS])
+    benchmark.main(dataclasses.replace(cfg, output_dir=kept))
+    assert (kept / "table.md").read_text() == table
+    with pytest.raises(ValueError, match="keep_dir must differ"):
+        dataclasses.replace(cfg, keep_dir=tmp_path)
 
 
 def test_runs_of_one_task_that_read_other_inputs_are_an_error_not_a_table(benchmark, tmp_path):
