@@ -125,7 +125,7 @@ def main(cfg: Config) -> dict:
 
     checkpoint = save_checkpoint(model, cfg.output_dir / "encoder.pt", extra={
         "task": cfg.task, "demos_path": str(cfg.demos_path), "steps": cfg.steps, "seed": cfg.seed,
-        "train_seconds": history.seconds, "eval": metrics})
+        "eval": metrics})  # no timings (they are in summary.json): the same training writes the same bytes
     picture = cfg.output_dir / "reconstructions.png"
     iio.imwrite(picture, reconstruction_picture(model, frames, cfg.picture_frames))
     summary = {"config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},

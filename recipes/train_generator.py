@@ -126,7 +126,7 @@ def main(cfg: Config) -> dict:
         seconds = history.seconds
         save_generator(generator, checkpoint, extra={
             "task": cfg.task, "targets": cfg.targets, "demos": str(cfg.demos_path), "encoder": str(cfg.encoder_path),
-            "instruction": instruction, "train_seconds": seconds,
+            "instruction": instruction,  # no timings: the same training writes the same bytes (runs fingerprint it)
             "latent_centre": {view: c.tolist() for view, c in zip(VIEWS, centre.split(dims))}})
 
     holdout_path = cfg.output_dir.parent / "holdout_demos"
@@ -151,7 +151,7 @@ def main(cfg: Config) -> dict:
 
     text = markdown_table(["predictor", *(f"stage {h + 1}" for h in range(cfg.keyframes.horizon)), "mean"],
                           [[name, *values, float(np.mean(values))] for name, values in table.items()])
-    save_results(cfg.output_dir, "evaluation", text, table)
+    save_results(cfg.output_dir, "evaluation", text, {"similarity": table, "train_seconds": seconds})
     trained = f"trained {cfg.steps} steps in {seconds:.0f} s" if seconds is not None else "re-evaluated"
     print(f"\n{cfg.task}, {cfg.targets} targets, {trained}, {len(initial)} training demos; fused centred cosine to "
           f"the real sequence of {len(held_initial)} held-out demos:"
