@@ -320,11 +320,12 @@ def write_table(cfg: Config, results: dict) -> Path:
             + f"\n\nEnv steps to the first periodic evaluation with success >= {SUCCESS_GOAL:.0%} (0: already after "
               "the offline stage):\n\n"
             + markdown_table(["task", *labels], steps_rows))
-    paired = [method for method in cfg.methods if method != "ours"
-              and any(name == "ours" and (task, method, seed) in results for task, name, seed in results)]
     rows = []
-    for method in paired:
-        ahead, level, behind, difference, p_value = paired_comparison(results, method)
+    for method in (method for method in cfg.methods if method != "ours"):
+        try:
+            ahead, level, behind, difference, p_value = paired_comparison(results, method)
+        except ValueError:  # no (task, seed) where both finished: nothing to pair
+            continue
         rows.append([METHODS[method][0], ahead + level + behind, f"{ahead} / {level} / {behind}",
                      f"{difference:+.3f}", f"{p_value:.3f}"])
     if rows:
