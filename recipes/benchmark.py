@@ -20,7 +20,8 @@ Run: ``.venv/bin/python recipes/benchmark.py`` (the full 4 x 5 sweep, one seed, 
 ``--tasks``, ``--methods``, ``--seeds`` select a subset; ``--budget paper`` gives the paper's interaction budget;
 ``--report-only`` writes the table and figure from the selected runs that have finished, starting none;
 ``--keep-dir`` copies the table, figure and the runs' small records (no checkpoints) to a folder kept in the
-repository (``results/``), from which ``--report-only`` rebuilds the table on any machine.
+repository (``results/``), from which ``--report-only`` rebuilds the table on any machine, and whose runs a sweep
+given the same ``--keep-dir`` on another machine counts as finished.
 """
 
 from __future__ import annotations
@@ -103,9 +104,9 @@ class Config:
     report_only: bool = False
     """start no run: write the table and figure from the selected runs already finished in output_dir"""
     keep_dir: Path | None = None
-    """also copy the table, the figure and each finished run's records (RUN_RECORDS, no checkpoints) here, e.g.
-    into the repository: a later --report-only --output-dir there rebuilds the table on any machine, and a sweep
-    there continues it"""
+    """a folder of kept results, e.g. in the repository: its runs count as finished (their records are copied into
+    output_dir first), and the table, the figure and every finished run's records (RUN_RECORDS, no checkpoints) are
+    copied back at the end; --report-only --output-dir there rebuilds the table on any machine"""
 
     def __post_init__(self):
         for name, chosen, known in (("task", self.tasks, kf_lab.TASK_NAMES), ("method", self.methods, METHODS),
@@ -253,6 +254,16 @@ def steps_to_goal(evaluations: list[tuple[int, float]], goal: float = SUCCESS_GO
 RUN_RECORDS = ("settings.json", "summary.json", "history.json", "episodes.json")
 
 
+def copy_records(source: Path, target: Path, keys) -> None:
+    """Copies the ``RUN_RECORDS`` of the runs ``keys`` ((task, method, seed)) from one sweep directory to another."""
+    for key in keys:
+        origin, copy = run_dir(source, *key), run_dir(target, *key)
+        copy.mkdir(parents=True, exist_ok=True)
+        for name in RUN_RECORDS:
+            if (origin / name).exists():  # runs made before settings.json lack it (and are tabulated with a warning)
+                shutil.copy2(origin / name, copy / name)
+
+
 def load_run(config: train_online.Config) -> dict:
     read = lambda name: json.loads((config.output_dir / f"{name}.json").read_text())  # noqa: E731
     evaluations = periodic_evaluations(read("history"))
@@ -389,6 +400,9 @@ def main(cfg: Config) -> dict:
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
     configs = {(task, method, seed): run_config(cfg, task, method, seed)
                for task in cfg.tasks for method in cfg.methods for seed in cfg.seeds}
+    if cfg.keep_dir is not None:  # runs kept by earlier sweeps (e.g. on another machine) are finished here too
+        copy_records(cfg.keep_dir, cfg.output_dir, [key for key in configs if not run_dir(cfg.output_dir, *key).exists()
+                                                    and (run_dir(cfg.keep_dir, *key) / "summary.json").exists()])
     unfinished = [key for key, config in configs.items() if not finished(config)]
     todo = [] if cfg.report_only else unfinished
     print(f"{len(configs) - len(unfinished)} of {len(configs)} runs already finished; running {len(todo)}")
@@ -405,12 +419,7 @@ def main(cfg: Config) -> dict:
                if key not in unfinished or (key in todo and finished(config))}
     table, figure = write_table(cfg, results), plot_learning_curves(cfg, results)
     if cfg.keep_dir is not None:
-        for task, method, seed in results:
-            kept = run_dir(cfg.keep_dir, task, method, seed)
-            kept.mkdir(parents=True, exist_ok=True)
-            for record in (configs[task, method, seed].output_dir / name for name in RUN_RECORDS):
-                if record.exists():  # runs made before settings.json lack it (and are tabulated with a warning)
-                    shutil.copy2(record, kept / record.name)
+        copy_records(cfg.output_dir, cfg.keep_dir, results)
         for path in (table, table.with_suffix(".json"), figure):
             shutil.copy2(path, cfg.keep_dir / path.name)
     minutes = (time.perf_counter() - started) / 60

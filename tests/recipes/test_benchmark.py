@@ -128,8 +128,13 @@ def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_
         ["table.md", "table.json", "learning_curves.png", *benchmark.RUN_RECORDS])
     benchmark.main(dataclasses.replace(cfg, output_dir=kept))
     assert (kept / "table.md").read_text() == table
+    # and a sweep on a new machine (an empty output_dir) counts the kept run as finished: nothing is run again
+    cfg = dataclasses.replace(cfg, tasks=(TASK,), methods=("ours",), seeds=(1,), output_dir=tmp_path / "new_machine",
+                              keep_dir=kept, report_only=False)
+    assert list(benchmark.main(cfg)) == [(TASK, "ours", 1)] and not started
+    assert f"| {TASK} | 0.70 |" in (tmp_path / "new_machine" / "table.md").read_text()
     with pytest.raises(ValueError, match="keep_dir must differ"):
-        dataclasses.replace(cfg, keep_dir=tmp_path)
+        dataclasses.replace(cfg, keep_dir=cfg.output_dir)
 
 
 def test_runs_of_one_task_that_read_other_inputs_are_an_error_not_a_table(benchmark, tmp_path):
