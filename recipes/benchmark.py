@@ -137,8 +137,9 @@ def run_dir(sweep_dir: Path, task: str, method: str, seed: int) -> Path:
 def run_config(cfg: Config, task: str, method: str, seed: int) -> train_online.Config:
     """The one online recipe, configured for this method and budget."""
     return train_online.Config(task=task, seed=seed, run_dir=cfg.artefacts_dir / task, resume=True,
-                               output_dir=run_dir(cfg.output_dir, task, method, seed), wandb=cfg.wandb, threads=cfg.threads,
-                               q_weight=cfg.q_weight, **{**BUDGETS[cfg.budget], **METHODS[method][1]})
+                               output_dir=run_dir(cfg.output_dir, task, method, seed), wandb=cfg.wandb,
+                               threads=cfg.threads, q_weight=cfg.q_weight,
+                               **{**BUDGETS[cfg.budget], **METHODS[method][1]})
 
 
 def finished(config: train_online.Config) -> bool:
