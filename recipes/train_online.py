@@ -199,18 +199,18 @@ def input_fingerprints(cfg: Config) -> dict[str, str | None]:
             for name, path in sorted(input_files(cfg).items())}
 
 
-def settings(cfg: Config) -> dict:
-    """The config as JSON values (paths resolved) and the fingerprints of its inputs, as saved in a run's
-    ``settings.json``."""
-    values = asdict(cfg)
+def settings(cfg: Config, inputs: bool = True) -> dict:
+    """The config as JSON values (paths resolved) and (with ``inputs``) the fingerprints of its inputs, as saved in
+    a run's ``settings.json``."""
+    values = asdict(cfg) | ({"inputs": input_fingerprints(cfg)} if inputs else {})
     values["run_dir"] = cfg.run_dir.resolve()
-    return json.loads(json.dumps(values | {"inputs": input_fingerprints(cfg)}, default=str))
+    return json.loads(json.dumps(values, default=str))
 
 
 def check_resumable(cfg: Config, saved: dict, check_inputs: bool = True) -> None:
     """Raises ``ValueError`` if ``cfg`` differs from a checkpoint's saved settings beyond ``RESUMABLE_CHANGES``,
     or (with ``check_inputs``) read other inputs than those ``run_dir`` holds now."""
-    current = settings(cfg)
+    current = settings(cfg, inputs=check_inputs)  # unchecked inputs are not read (hashing them costs I/O)
     allowed = RESUMABLE_CHANGES + (() if check_inputs else ("inputs",))
     different = sorted(key for key in saved.keys() | current.keys()
                        if key not in allowed and saved.get(key) != current.get(key))
