@@ -262,7 +262,7 @@ def make_env(cfg: Config, encoder: LatentEncoder, reward, sizes: tuple[int, int]
         env = GymEnv(kf_robot.ROBOT_ENV_ID, host=cfg.robot_host, port=cfg.robot_port, task=cfg.task,
                      secret=os.environ.get("KF_ROBOT_SECRET"), image_size=sizes[0], wrist_image_size=sizes[1])
     env.set_info_dict_reader(default_info_dict_reader(["stage", "is_success"], spec={
-        "stage": Unbounded(shape=(), dtype=torch.int64), "is_success": Unbounded(shape=(1,), dtype=torch.bool)}))
+        "stage": Unbounded(shape=(), dtype=torch.int64), "is_success": Unbounded(shape=(), dtype=torch.bool)}))
     pooling = make_pooling(cfg, encoder)
     return TransformedEnv(env, Compose(
         InitTracker(), StepCounter(), LatentEncoding(encoder, latent_dims=(encoder.latent_dim,) * 2),

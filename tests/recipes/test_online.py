@@ -8,11 +8,13 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.checkpoint import Checkpoint, GlobalRNGState
+from torchrl.envs.utils import check_env_specs
 from torchrl.objectives import SoftUpdate
 
 from kf_robot import RobotError, RobotServer, ServerConfig, SimulatedRobotBackend
 
 from kf_torchrl.data import DemoOnlineReplay
+from kf_torchrl.encoders import LatentEncoder, VQAutoencoder, VQConfig
 from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
 from kf_torchrl.objectives import ConRFTLoss
 
@@ -135,6 +137,20 @@ def test_interveners_by_name(recipe):
             online.make_intervener(online.Config(intervener="keyboard"), env=None)
 
 
+def test_the_recipe_env_declares_every_key_it_writes(recipe):
+    """``check_env_specs`` on the online env (lab task, latents, pooled latents, reward): the info keys the
+    intervener and the evaluation read keep their declared shapes inside a collector's preallocated batch."""
+    online = recipe("train_online")
+    encoder = LatentEncoder(VQAutoencoder(VQConfig(image_size=16, hidden_channels=(8, 8), latent_channels=4)))
+    cfg = online.Config(reward="sparse")
+    env = online.make_env(cfg, encoder, online.make_reward(cfg, None, {}, seed=0), sizes=(16, 16))
+    try:
+        check_env_specs(env, seed=0)
+        assert env.rollout(3)["next", "is_success"].shape == (3, *env.observation_spec["is_success"].shape)
+    finally:
+        env.close()
+
+
 @pytest.mark.slow
 def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     """Demos -> encoder -> generator -> online HIL-ConRFT -> evaluation, at toy sizes, then a resumed run."""
@@ -173,12 +189,16 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     assert meta["counts"]["online"] == 300
 
     # The same recipe on a robot: RobotEnv over the protocol to a server whose arm is the simulated task.
-    server = RobotServer(SimulatedRobotBackend(image_size=48, wrist_image_size=32), ServerConfig(port=0)).start()
+    # The server never closes its backend (whoever made it does): a backend left to the garbage collector closes
+    # its renderer off the thread that made it (EGL_BAD_ACCESS).
+    backend = SimulatedRobotBackend(image_size=48, wrist_image_size=32)
+    server = RobotServer(backend, ServerConfig(port=0)).start()
     try:
         robot = online.main(online.Config(**{**small, "frames": 100}, robot_port=server.port, intervener="none",
                                           run_dir=tmp_path / "run", output_dir=tmp_path / "robot"))
     finally:
         server.close()
+        backend.close()
     assert robot["frames"] == 100 and 0.0 <= robot["final_success_rate"] <= 1.0
     with pytest.raises(ValueError, match="scripted intervener needs the simulator"):
         online.Config(robot_port=1234)
@@ -193,13 +213,15 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
                 raise RuntimeError("the arm's controller crashed")
             return super().apply(*args, **kwargs)
 
-    server = RobotServer(DyingArm(image_size=48, wrist_image_size=32), ServerConfig(port=0)).start()
+    backend = DyingArm(image_size=48, wrist_image_size=32)
+    server = RobotServer(backend, ServerConfig(port=0)).start()
     try:
         with pytest.raises(RobotError):
             online.main(online.Config(**{**small, "frames": 1000, "eval_every": 1000}, robot_port=server.port,
                                       intervener="none", run_dir=tmp_path / "run", output_dir=tmp_path / "dying"))
     finally:
         server.close()
+        backend.close()
     progress = json.loads((tmp_path / "dying" / "progress.json").read_text())
     meta = json.loads(next((tmp_path / "dying" / "checkpoint").rglob("demo_online_replay.json")).read_text())
     assert progress["frames"] >= 250 and meta["counts"]["online"] == progress["frames"]
