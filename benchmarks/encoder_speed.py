@@ -4,6 +4,9 @@ A frame is one front and one wrist image at the camera sizes of the demos (256 a
 resize to the model's resolution is part of the measured cost, as it is in use. Each setting is timed ``repeats``
 times after a warm-up; the best (least disturbed) time is reported, with the median beside it.
 
+The runtimes (torch, ONNX Runtime) are timed side by side, one batch size at a time, so both see the same moments
+of a drifting host.
+
 Run: ``.venv/bin/python benchmarks/encoder_speed.py [--checkpoint outputs/encoder/<task>/encoder.pt] [--threads 1]``
 """
 
@@ -40,6 +43,8 @@ class Config:
     """timed calls per setting"""
     min_seconds: float = 0.5
     """each timed measurement loops calls until it lasts at least this long"""
+    runtimes: tuple[str, ...] = ("torch", "onnxruntime")
+    """LatentEncoder runtimes to time, side by side"""
     threads: int = 0
     """torch CPU threads (0: leave torch's default)"""
 
@@ -78,16 +83,19 @@ def main(cfg: Config) -> list[dict]:
         models = {quantizer: VQAutoencoder(VQConfig(quantizer=quantizer)) for quantizer in cfg.quantizers}
     rows = []
     for name, model in models.items():
-        encoder = LatentEncoder(model)
+        encoders = {runtime: LatentEncoder(model, runtime=runtime) for runtime in cfg.runtimes}
         for batch in cfg.batch_sizes:
-            best, median = frames_per_second(encoder, batch, cfg)
-            rows.append({"encoder": name, "S": model.config.image_size, "D": model.latent_dim, "batch": batch,
-                         "best": best, "median": median})
+            for runtime, encoder in encoders.items():
+                best, median = frames_per_second(encoder, batch, cfg)
+                rows.append({"encoder": name, "runtime": runtime, "S": model.config.image_size, "D": model.latent_dim,
+                             "batch": batch, "best": best, "median": median})
     print(f"\nLatentEncoder frames/s (front {cfg.image_size} px + wrist {cfg.wrist_image_size} px per frame), "
           f"torch {torch.__version__}, {torch.get_num_threads()} threads:")
-    print("| encoder | model px | D per view | batch | frames/s (best) | frames/s (median) |\n|---|---|---|---|---|---|")
+    print("| encoder | runtime | model px | D per view | batch | frames/s (best) | frames/s (median) |\n"
+          "|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['encoder']} | {r['S']} | {r['D']} | {r['batch']} | {r['best']:.0f} | {r['median']:.0f} |")
+        print(f"| {r['encoder']} | {r['runtime']} | {r['S']} | {r['D']} | {r['batch']} | {r['best']:.0f} | "
+              f"{r['median']:.0f} |")
     return rows
 
 

@@ -47,6 +47,8 @@ class Config:
     """transitions per relabelling call"""
     threads: int = 1
     """torch CPU threads"""
+    runtimes: tuple[str, ...] = ("torch", "onnxruntime")
+    """LatentEncoder runtimes, each in a transformed env of its own"""
 
 
 def seconds_per_step(env, actions: torch.Tensor) -> float:
@@ -62,20 +64,23 @@ def seconds_per_step(env, actions: torch.Tensor) -> float:
 def main(cfg: Config) -> None:
     torch.set_num_threads(cfg.threads)
     autoencoder = load_checkpoint(cfg.encoder_path) if cfg.encoder_path else VQAutoencoder()
-    encoder = LatentEncoder(autoencoder)
-    dim = encoder.latent_dim
+    encoders = {runtime: LatentEncoder(autoencoder, runtime=runtime) for runtime in cfg.runtimes}
+    dim = autoencoder.latent_dim
     targets = TensorDict({key: torch.randn(8, dim) for key in KEYS})
     reward = KeyframeProgressReward.from_preset(cfg.task, FixedTargets(targets))
     make = lambda: GymEnv(kf_lab.ENV_IDS[cfg.task], image_size=cfg.image_size,  # noqa: E731
                           wrist_image_size=cfg.wrist_image_size)
     plain = make()
-    keyframe = TransformedEnv(make(), Compose(LatentEncoding(encoder, latent_dims=(dim, dim)), reward))
+    transformed = {runtime: TransformedEnv(make(), Compose(LatentEncoding(encoder, latent_dims=(dim, dim)),
+                                                           reward.clone()))
+                   for runtime, encoder in encoders.items()}
     actions = torch.rand(cfg.steps, 7) * 2 - 1
-    # Alternated, best of each: the host's speed drifts, and both envs should see the same moments of it.
-    base, full = float("inf"), float("inf")
+    # Alternated, best of each: the host's speed drifts, and every env should see the same moments of it.
+    base, full = float("inf"), dict.fromkeys(transformed, float("inf"))
     for _ in range(cfg.repeats):
         base = min(base, seconds_per_step(plain, actions))
-        full = min(full, seconds_per_step(keyframe, actions))
+        for runtime, env in transformed.items():
+            full[runtime] = min(full[runtime], seconds_per_step(env, actions))
 
     generator = KeyframeGenerator(GeneratorConfig(latent_dims=(dim, dim)), TaskEmbedding(["task"]))
     source = GeneratorTargets(generator, "task", seed=0)
@@ -101,12 +106,14 @@ def main(cfg: Config) -> None:
           f"torch threads {torch.get_num_threads()}")
     print("| measure | value |\n|---|---|")
     print(f"| rendered env step (plain GymEnv) | {base * 1e3:.2f} ms |")
-    print(f"| with LatentEncoding + KeyframeProgressReward | {full * 1e3:.2f} ms |")
-    print(f"| overhead of encoding + reward | {full / base - 1:+.1%} of a rendered step |")
+    for runtime, seconds in full.items():
+        print(f"| with LatentEncoding ({runtime}) + KeyframeProgressReward | {seconds * 1e3:.2f} ms |")
+        print(f"| overhead of encoding ({runtime}) + reward | {seconds / base - 1:+.1%} of a rendered step |")
     print(f"| generator sampling at reset (8 Euler steps) | {sample * 1e3:.1f} ms |")
     print(f"| offline relabelling | {relabel:,.0f} transitions/s |")
     plain.close()
-    keyframe.close()
+    for env in transformed.values():
+        env.close()
 
 
 if __name__ == "__main__":

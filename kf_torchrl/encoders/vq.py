@@ -24,9 +24,13 @@ a model on uint8 frames; ``save_checkpoint`` / ``load_checkpoint`` store and res
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import io
+import logging
 import math
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -348,10 +352,14 @@ class VQAutoencoder(nn.Module):
     def quantize(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Preprocessed input, quantised grid ``[B, C, g, g]``, code indices ``[B, g, g]`` and commitment loss."""
         x = self.preprocess(images)
-        z = self.encoder(x * 2 - 1)
+        return (x, *self.quantize_features(self.encoder(x * 2 - 1)))
+
+    def quantize_features(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Quantised grid ``[B, C, g, g]``, code indices ``[B, g, g]`` and commitment loss of the convolutional
+        encoder's output ``z = encoder(2x - 1)``, ``[B, C, g, g]``."""
         b, c, g, _ = z.shape
         quantized, indices, commitment = self.quantizer(z.permute(0, 2, 3, 1).reshape(-1, c))
-        return x, quantized.view(b, g, g, c).permute(0, 3, 1, 2), indices.view(b, g, g), commitment
+        return quantized.view(b, g, g, c).permute(0, 3, 1, 2), indices.view(b, g, g), commitment
 
     def encode(self, images: torch.Tensor) -> torch.Tensor:
         """The latent ``E(o)``: the quantised grid flattened to ``float32 [B, D]``."""
@@ -413,18 +421,37 @@ def usage_from_indices(indices: torch.Tensor, num_codes: int) -> dict[str, float
     return {"usage": float((counts > 0).float().mean()), "perplexity": round(float(entropy.exp()), 4)}
 
 
-class _FrozenViews(nn.Module):
-    """Runs a frozen auto-encoder's ``encode`` on each view, flattening any leading batch dimensions."""
+RUNTIMES = ("torch", "onnxruntime")
 
-    def __init__(self, autoencoder: VQAutoencoder):
+
+class _FrozenViews(nn.Module):
+    """Runs a frozen auto-encoder's ``encode`` on each view, flattening any leading batch dimensions; the
+    convolutions in torch or, exported once to ONNX, in ONNX Runtime (``runtime``)."""
+
+    def __init__(self, autoencoder: VQAutoencoder, runtime: str = "torch"):
         super().__init__()
+        if runtime not in RUNTIMES:
+            raise ValueError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
         # Channels-last weights match the channels-last images that ``resize`` makes from [H, W, 3] frames: the
         # same latents, about 10% less time per step.
         self.autoencoder = copy.deepcopy(autoencoder).eval().requires_grad_(False).to(memory_format=torch.channels_last)
+        self.runtime = runtime
+        self._onnx, self._session = (_export_onnx(self.autoencoder) if runtime == "onnxruntime" else None), None
 
     def train(self, mode: bool = True):
         # Frozen means frozen: a training-mode forward would move the EMA codebook and restart codes.
         return super().train(False)
+
+    def __getstate__(self):
+        # An ONNX Runtime session neither pickles nor deep-copies; the exported model does, and makes it again.
+        return {**super().__getstate__(), "_session": None}
+
+    def _features(self, x: torch.Tensor) -> torch.Tensor:
+        if self._onnx is None:
+            return self.autoencoder.encoder(x)
+        if self._session is None:
+            self._session = _onnx_session(self._onnx)
+        return torch.from_numpy(self._session.run(None, {"x": x.contiguous().numpy()})[0])
 
     def forward(self, *views: torch.Tensor) -> tuple[torch.Tensor, ...]:
         # All views go through the network as one batch: at batch 1 a second call costs nearly as much as the
@@ -432,8 +459,45 @@ class _FrozenViews(nn.Module):
         with torch.no_grad():
             leading = [images.shape[:-3] for images in views]
             inputs = [self.autoencoder.preprocess(images.reshape(-1, *images.shape[-3:])) for images in views]
-            latents = self.autoencoder.encode(torch.cat(inputs)).split([x.shape[0] for x in inputs])
+            grid = self.autoencoder.quantize_features(self._features(torch.cat(inputs) * 2 - 1))[0]
+            latents = grid.flatten(1).split([x.shape[0] for x in inputs])
         return tuple(latent.reshape(*shape, -1) for latent, shape in zip(latents, leading))
+
+
+def _export_onnx(autoencoder: VQAutoencoder) -> bytes:
+    """The convolutional encoder as an ONNX model with a dynamic batch dimension (input ``x``)."""
+    try:
+        import onnxruntime  # noqa: F401
+        import onnxscript  # noqa: F401  (torch's ONNX exporter needs it)
+    except ImportError as error:
+        raise ImportError("runtime='onnxruntime' needs onnxruntime and onnxscript: pip install 'kf_torchrl[onnx]'"
+                          ) from error
+    if any(p.device.type != "cpu" for p in autoencoder.parameters()):
+        raise ValueError("runtime='onnxruntime' runs on the CPU: give it an auto-encoder on the CPU")
+    size = autoencoder.config.image_size
+    example = torch.zeros(2, 3, size, size)
+    # The exporter prints its steps and logs ops it skips (torchvision's, not used here): keep the caller's
+    # output clean.
+    exporter_log = logging.getLogger("torch.onnx")
+    level, exporter_log.level = exporter_log.level, logging.ERROR
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            program = torch.onnx.export(autoencoder.encoder, (example,), input_names=["x"], dynamo=True,
+                                        dynamic_shapes=({0: torch.export.Dim.DYNAMIC},))
+    finally:
+        exporter_log.setLevel(level)
+    return program.model_proto.SerializeToString()
+
+
+def _onnx_session(model: bytes):
+    import onnxruntime
+
+    options = onnxruntime.SessionOptions()
+    # As many threads as torch has, and none left spinning between calls: rendering shares these cores.
+    options.intra_op_num_threads, options.inter_op_num_threads = torch.get_num_threads(), 1
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return onnxruntime.InferenceSession(model, options, providers=["CPUExecutionProvider"])
 
 
 class LatentEncoder(TensorDictModule):
@@ -448,6 +512,14 @@ class LatentEncoder(TensorDictModule):
         autoencoder: the trained ``VQAutoencoder``.
         in_keys: image keys, ``uint8 [..., H, W, 3]`` (each view may have its own size).
         out_keys: latent keys, one per in_key.
+        runtime: ``"torch"``, or ``"onnxruntime"`` to run the convolutions in ONNX Runtime (CPU only; exported
+            once here, a few seconds; needs the ``onnx`` extra). On small batches it is about twice as fast as
+            torch on a CPU (``benchmarks/encoder_speed.py``), and its latents match torch's to float rounding, so
+            a cell whose features lie exactly between two codes may take the other one.
+
+    Raises:
+        ValueError: for an unknown ``runtime``, or ``"onnxruntime"`` with an auto-encoder off the CPU.
+        ImportError: for ``"onnxruntime"`` without onnxruntime and onnxscript installed.
 
     Examples:
         >>> model = VQAutoencoder(VQConfig(image_size=16, hidden_channels=(8, 8), latent_channels=4))
@@ -457,14 +529,17 @@ class LatentEncoder(TensorDictModule):
         >>> out = encoder(td)
         >>> out["image_latent"].shape, out["wrist_image_latent"].shape, out["image_latent"].requires_grad
         (torch.Size([2, 3, 64]), torch.Size([2, 3, 64]), False)
+        >>> fast = LatentEncoder(model, runtime="onnxruntime")
+        >>> torch.allclose(fast(td.clone())["image_latent"], out["image_latent"], atol=1e-6)
+        True
     """
 
     def __init__(self, autoencoder: VQAutoencoder, in_keys: Sequence = ("image", "wrist_image"),
-                 out_keys: Sequence = ("image_latent", "wrist_image_latent")):
+                 out_keys: Sequence = ("image_latent", "wrist_image_latent"), runtime: str = "torch"):
         in_keys, out_keys = list(in_keys), list(out_keys)
         if not in_keys or len(in_keys) != len(out_keys):
             raise ValueError(f"need one out_key per in_key, got in_keys={in_keys} and out_keys={out_keys}")
-        super().__init__(_FrozenViews(autoencoder), in_keys=in_keys, out_keys=out_keys)
+        super().__init__(_FrozenViews(autoencoder, runtime), in_keys=in_keys, out_keys=out_keys)
 
     @property
     def autoencoder(self) -> VQAutoencoder:

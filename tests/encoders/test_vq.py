@@ -1,5 +1,8 @@
 """Tests of the VQ / FSQ visual encoder: shapes, gradients, learning, dead-code restarts, checkpoints, the module."""
 
+import copy
+import pickle
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -146,6 +149,26 @@ def test_latent_encoder_writes_both_views_for_any_batch_shape():
     assert custom.out_keys == [("observation", "z")]
     with pytest.raises(ValueError, match="one out_key per in_key"):
         LatentEncoder(model, in_keys=["image"], out_keys=["a", "b"])
+
+
+@pytest.mark.parametrize("quantizer", ["vq", "fsq"])
+def test_onnx_runtime_gives_torchs_codes_and_survives_copies(quantizer):
+    images = squares(16, size=48)
+    model, _ = train_vq(images, VQConfig(**TINY, quantizer=quantizer), steps=20, batch_size=8, progress=False)
+    reference, fast = LatentEncoder(model), LatentEncoder(model, runtime="onnxruntime")
+    codes = lambda encoder, x: encoder.autoencoder.quantize_features(encoder.module._features(  # noqa: E731
+        encoder.autoencoder.preprocess(x) * 2 - 1))[1]
+    for batch in (1, 16):  # batch 1 too: the exported model's batch dimension is dynamic
+        assert torch.equal(codes(fast, images[:batch]), codes(reference, images[:batch]))
+    views = images[:12].reshape(2, 2, 3, 48, 48, 3)
+    td = TensorDict({"image": views[0], "wrist_image": views[1]}, batch_size=[2, 3])
+    expected = reference(td.clone())
+    for encoder in (fast, copy.deepcopy(fast), pickle.loads(pickle.dumps(fast))):  # Ray and ParallelEnv pickle
+        out = encoder(td.clone())
+        for key in ("image_latent", "wrist_image_latent"):
+            torch.testing.assert_close(out[key], expected[key], rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="runtime must be one of"):
+        LatentEncoder(model, runtime="tensorrt")
 
 
 @pytest.mark.parametrize("kwargs, match", [
