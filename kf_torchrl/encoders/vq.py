@@ -435,7 +435,6 @@ class _FrozenViews(nn.Module):
         # Channels-last weights match the channels-last images that ``resize`` makes from [H, W, 3] frames: the
         # same latents, about 10% less time per step.
         self.autoencoder = copy.deepcopy(autoencoder).eval().requires_grad_(False).to(memory_format=torch.channels_last)
-        self.runtime = runtime
         self._onnx, self._session = (_export_onnx(self.autoencoder) if runtime == "onnxruntime" else None), None
 
     def train(self, mode: bool = True):
@@ -479,7 +478,8 @@ def _export_onnx(autoencoder: VQAutoencoder) -> bytes:
     # The exporter prints its steps and logs ops it skips (torchvision's, not used here): keep the caller's
     # output clean.
     exporter_log = logging.getLogger("torch.onnx")
-    level, exporter_log.level = exporter_log.level, logging.ERROR
+    level = exporter_log.level
+    exporter_log.setLevel(logging.ERROR)
     try:
         with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -513,9 +513,9 @@ class LatentEncoder(TensorDictModule):
         in_keys: image keys, ``uint8 [..., H, W, 3]`` (each view may have its own size).
         out_keys: latent keys, one per in_key.
         runtime: ``"torch"``, or ``"onnxruntime"`` to run the convolutions in ONNX Runtime (CPU only; exported
-            once here, a few seconds; needs the ``onnx`` extra). On small batches it is about twice as fast as
-            torch on a CPU (``benchmarks/encoder_speed.py``), and its latents match torch's to float rounding, so
-            a cell whose features lie exactly between two codes may take the other one.
+            once here, a few seconds; needs the ``onnx`` extra). On a 2-core CPU it encoded 1.4-2x the frames
+            per second of torch (``benchmarks/encoder_speed.py``); its latents match torch's to float rounding,
+            so a cell whose features lie exactly between two codes may take the other one.
 
     Raises:
         ValueError: for an unknown ``runtime``, or ``"onnxruntime"`` with an auto-encoder off the CPU.
