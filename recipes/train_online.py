@@ -42,7 +42,7 @@ from torchrl.record.loggers import CSVLogger, WandbLogger
 from tqdm import tqdm
 
 from kf_torchrl.data import DemoOnlineReplay, episode_transitions, load_demos, monte_carlo_returns, relabel_rewards
-from kf_torchrl.encoders import LatentEncoder, load_checkpoint
+from kf_torchrl.encoders import RUNTIMES, LatentEncoder, load_checkpoint
 from kf_torchrl.hil import (
     GamepadIntervener, InterventionConfig, InterventionPolicy, Intervener, KeyboardIntervener, ScriptedIntervener,
 )
@@ -118,6 +118,9 @@ class Config:
     """std of the exploration noise added to the policy's action while collecting"""
     hidden: tuple[int, ...] = (256, 256)
     """actor head and critic widths"""
+    encoder_runtime: str = "torch"
+    """where the frozen encoder's convolutions run: torch, or onnxruntime (exported once at start; 1.4-2x the
+    encoder's speed on a CPU, README: reward cost). Latents agree to float rounding, not bit for bit"""
     pool: int = 2
     """VQ grid cells average-pooled on a side for the actor and critic inputs (2: 512-d latents become 128-d)"""
     intervener: str = "scripted"
@@ -159,6 +162,8 @@ class Config:
             raise ValueError(f"targets must be one of {tuple(GENERATOR_DIRS)}, got {self.targets!r}")
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.encoder_runtime not in RUNTIMES:
+            raise ValueError(f"encoder_runtime must be one of {RUNTIMES}, got {self.encoder_runtime!r}")
         if self.bc_loss not in BC_LOSSES:
             raise ValueError(f"bc_loss must be one of {BC_LOSSES}, got {self.bc_loss!r}")
         if min(self.frames, self.frames_per_batch, self.batch_size, self.eval_every, self.eval_episodes,
@@ -178,11 +183,12 @@ class Config:
         self.output_dir = self.output_dir or Path("outputs/online") / self.task / f"{self.reward}_seed{self.seed}"
 
 
-# What a resumed run may change: its budget and how it reports. Anything else (the reward, the loss, the rules...)
-# would continue a run made one way as if it had been made another.
+# What a resumed run may change: its budget, how it reports and how it computes (threads and the encoder's runtime
+# change float rounding only). Anything else (the reward, the loss, the rules...) would continue a run made one way
+# as if it had been made another.
 # run_dir may move: the inputs' fingerprints, not their place, say whether a run reads what it read before.
-RESUMABLE_CHANGES = ("frames", "resume", "output_dir", "run_dir", "threads", "wandb", "video", "eval_every",
-                     "eval_episodes", "final_eval_episodes", "checkpoint_every")
+RESUMABLE_CHANGES = ("frames", "resume", "output_dir", "run_dir", "threads", "encoder_runtime", "wandb", "video",
+                     "eval_every", "eval_episodes", "final_eval_episodes", "checkpoint_every")
 
 
 def input_files(cfg: Config) -> dict[str, Path]:
@@ -233,7 +239,7 @@ def load_inputs(cfg: Config):
     generator (w/o KE): the ablation must differ from Ours in the reward's targets only, and each generator learns
     its own task embedding.
     """
-    encoder = LatentEncoder(load_checkpoint(cfg.run_dir / "encoder" / "encoder.pt"))
+    encoder = LatentEncoder(load_checkpoint(cfg.run_dir / "encoder" / "encoder.pt"), runtime=cfg.encoder_runtime)
     generator, extra = load_generator(generator_path(cfg.run_dir, cfg.targets), return_extra=True)
     demos = load_demos(cfg.run_dir / "demos")
     instructed = generator if cfg.targets == "keyframes" else load_generator(generator_path(cfg.run_dir, "keyframes"))

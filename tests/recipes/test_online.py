@@ -102,7 +102,9 @@ def test_a_resumed_run_must_keep_its_settings_but_may_change_its_budget(recipe, 
     cfg = online.Config(run_dir=tmp_path / "run", output_dir=tmp_path / "out")
     saved = online.settings(cfg)
     online.check_resumable(online.Config(run_dir=tmp_path / "run" / ".." / "run", output_dir=tmp_path / "moved",
-                                         frames=24_000, threads=1, resume=True), saved)
+                                         frames=24_000, threads=1, encoder_runtime="onnxruntime", resume=True), saved)
+    with pytest.raises(ValueError, match="encoder_runtime must be one of"):
+        online.Config(encoder_runtime="tensorrt")
     with pytest.raises(ValueError, match=r"reward: 'keyframe' there, 'sparse' now"):
         online.check_resumable(online.Config(run_dir=tmp_path / "run", reward="sparse"), saved)
     with pytest.raises(ValueError, match="intervention"):  # nested settings count too
@@ -172,9 +174,10 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     rates = [row["train/intervention_rate"] for row in history if "train/intervention_rate" in row]
     assert rates and all(0.0 <= r <= 1.0 for r in rates)
 
-    # A second invocation with a larger budget resumes: it continues from 200 steps and stores every new step.
+    # A second invocation with a larger budget resumes: it continues from 200 steps and stores every new step,
+    # here with the encoder in ONNX Runtime (a change of how, not what, it computes).
     resumed = online.main(online.Config(**{**small, "frames": 300}, calql_weight=1.0, run_dir=tmp_path / "run",
-                                        output_dir=out, resume=True))
+                                        output_dir=out, resume=True, encoder_runtime="onnxruntime"))
     assert resumed["frames"] == 300
     with pytest.raises(ValueError, match="other settings"):  # resuming it as another method is refused
         online.main(online.Config(**{**small, "frames": 400}, calql_weight=1.0, run_dir=tmp_path / "run",
