@@ -162,10 +162,10 @@ class Config:
             raise ValueError(f"targets must be one of {tuple(GENERATOR_DIRS)}, got {self.targets!r}")
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
-        if self.encoder_runtime not in RUNTIMES:
-            raise ValueError(f"encoder_runtime must be one of {RUNTIMES}, got {self.encoder_runtime!r}")
         if self.bc_loss not in BC_LOSSES:
             raise ValueError(f"bc_loss must be one of {BC_LOSSES}, got {self.bc_loss!r}")
+        if self.encoder_runtime not in RUNTIMES:
+            raise ValueError(f"encoder_runtime must be one of {RUNTIMES}, got {self.encoder_runtime!r}")
         if min(self.frames, self.frames_per_batch, self.batch_size, self.eval_every, self.eval_episodes,
                self.final_eval_episodes, self.checkpoint_every, self.threads, self.online_capacity) < 1:
             raise ValueError("frames, frames_per_batch, batch_size, eval/checkpoint periods, episode counts and "

@@ -6,6 +6,7 @@ from .vq import (
 )
 
 __all__ = [
-    "RUNTIMES", "EMAVectorQuantizer", "FiniteScalarQuantizer", "LatentEncoder", "TrainHistory", "VQAutoencoder", "VQConfig",
-    "load_checkpoint", "make_latent_encoder", "prepare_frames", "save_checkpoint", "train_vq", "usage_from_indices",
+    "RUNTIMES", "EMAVectorQuantizer", "FiniteScalarQuantizer", "LatentEncoder", "TrainHistory", "VQAutoencoder",
+    "VQConfig", "load_checkpoint", "make_latent_encoder", "prepare_frames", "save_checkpoint", "train_vq",
+    "usage_from_indices",
 ]
