@@ -34,6 +34,7 @@ import shutil
 import time
 import traceback
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -272,12 +273,16 @@ def load_run(config: train_online.Config) -> dict:
             "episodes": read("episodes")}
 
 
-def spread(values: list[float], seeds: int) -> str:
-    """Mean ± std of ``values``, and how many of the ``seeds`` they are where some are missing."""
+def spread(values: dict[int, float], seeds: Sequence[int]) -> str:
+    """Mean ± std of ``values`` (by seed), and which seeds they are where some of the table's ``seeds`` are
+    missing."""
     if not values:
         return "-"
-    text = f"{values[0]:.2f}" if len(values) == 1 else f"{np.mean(values):.2f} ± {np.std(values, ddof=1):.2f}"
-    return text + (f" ({len(values)} of {seeds} seeds)" if len(values) < seeds else "")
+    rates = list(values.values())
+    text = f"{rates[0]:.2f}" if len(rates) == 1 else f"{np.mean(rates):.2f} ± {np.std(rates, ddof=1):.2f}"
+    if len(values) == len(seeds):
+        return text
+    return text + f" (seed{'s' if len(values) > 1 else ''} {', '.join(map(str, sorted(values)))})"
 
 
 def paired_comparison(results: dict, method: str, reference: str = "ours") -> tuple[int, int, int, float, float]:
@@ -305,9 +310,9 @@ def write_table(cfg: Config, results: dict) -> Path:
     for task in cfg.tasks:
         success_row, curve_row, steps_row = [task], [task], [task]
         for method in cfg.methods:
-            runs = [results[task, method, seed] for seed in cfg.seeds if (task, method, seed) in results]
-            rates = [run["final_success_rate"] for run in runs]
-            success_row.append(spread(rates, len(cfg.seeds)))
+            runs = {seed: results[task, method, seed] for seed in cfg.seeds if (task, method, seed) in results}
+            success_row.append(spread({seed: run["final_success_rate"] for seed, run in runs.items()}, cfg.seeds))
+            runs = list(runs.values())
             curves = [[rate for _, rate in run["evaluations"]] for run in runs]
             length = min(map(len, curves), default=0)
             curve_row.append(" / ".join(f"{np.mean([c[i] for c in curves]):.1f}" for i in range(length)) or "-")
@@ -317,14 +322,15 @@ def write_table(cfg: Config, results: dict) -> Path:
         success_rows.append(success_row)
         curve_rows.append(curve_row)
         steps_rows.append(steps_row)
-    task_means = {method: [np.mean([results[task, method, seed]["final_success_rate"] for task in cfg.tasks])
-                           for seed in cfg.seeds if all((task, method, seed) in results for task in cfg.tasks)]
+    task_means = {method: {seed: np.mean([results[task, method, seed]["final_success_rate"] for task in cfg.tasks])
+                           for seed in cfg.seeds if all((task, method, seed) in results for task in cfg.tasks)}
                   for method in cfg.methods}
-    success_rows.append(["**mean over tasks**", *(f"**{spread(task_means[m], len(cfg.seeds))}**" if task_means[m]
+    success_rows.append(["**mean over tasks**", *(f"**{spread(task_means[m], cfg.seeds)}**" if task_means[m]
                                                   else "-" for m in cfg.methods)])
     budget = BUDGETS[cfg.budget]
     text = (f"Final success rate, deterministic evaluation of {budget['final_eval_episodes']} held-out episodes "
-            f"after {budget['frames']} online env steps (mean ± std over seeds {list(cfg.seeds)}):\n\n"
+            f"after {budget['frames']} online env steps (mean ± std over seeds {list(cfg.seeds)}; a cell that "
+            "names seeds averages only those):\n\n"
             + markdown_table(["task", *labels], success_rows)
             + f"\n\nPeriodic evaluations ({budget['eval_episodes']} episodes every {budget['eval_every']} env steps; "
               "the first is after the offline stage, where a method has one):\n\n"

@@ -75,9 +75,9 @@ def test_table_gives_the_spread_over_seeds_of_the_mean_over_tasks(benchmark, tmp
                for (task, seed), rate in rates.items()}
     text = benchmark.write_table(cfg, results).read_text()
     assert f"| {tasks[0]} | 0.83 ± 0.21 |" in text  # seeds 0, 1, 2
-    assert f"| {tasks[1]} | 0.10 ± 0.14 (2 of 3 seeds) |" in text
+    assert f"| {tasks[1]} | 0.10 ± 0.14 (seeds 0, 1) |" in text
     # seed 2 has not finished tip attachment: the mean over tasks is over seeds 0 and 1 (0.5 and 0.4)
-    assert "| **mean over tasks** | **0.45 ± 0.07 (2 of 3 seeds)** |" in text
+    assert "| **mean over tasks** | **0.45 ± 0.07 (seeds 0, 1)** |" in text
 
 
 def test_ours_is_paired_with_each_method_by_task_and_seed(benchmark, tmp_path):
@@ -119,7 +119,7 @@ def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_
     assert not started  # neither a preparation nor a run
     assert list(results) == [(TASK, "ours", 1)]
     table = (tmp_path / "table.md").read_text()
-    assert f"| {TASK} | 0.70 (1 of 2 seeds) | - |" in table
+    assert f"| {TASK} | 0.70 (seed 1) | - |" in table
     assert (tmp_path / "learning_curves.png").exists()
     # kept elsewhere (e.g. in the repository), the records alone rebuild the same table
     kept = tmp_path / "kept"
