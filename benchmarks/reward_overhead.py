@@ -3,7 +3,7 @@
 Both envs are the same rendered lab task stepped with the same random actions in the same run: the plain TorchRL
 ``GymEnv`` and the same env with ``LatentEncoding`` (the VQ encoder, both views) and ``KeyframeProgressReward``.
 Targets are fixed, so the per-step figure leaves out the reset-time generator call, which is timed on its own.
-Relabelling throughput is ``KeyframeProgressReward.forward`` on a batch of stored transitions.
+Relabelling throughput is ``KeyframeProgressReward.forward`` on a batch of stored transitions (best of the repeats).
 
 Run: ``.venv/bin/python benchmarks/reward_overhead.py [--encoder-path outputs/.../encoder.pt] [--threads 1]``
 """
@@ -98,9 +98,11 @@ def main(cfg: Config) -> None:
                             "done": torch.zeros(n, 1, dtype=torch.bool),
                             "terminated": torch.zeros(n, 1, dtype=torch.bool)}, [n]),
     }, [n])
-    start = time.perf_counter()
-    reward.clone()(batch)
-    relabel = n / (time.perf_counter() - start)
+    relabeller, relabel = reward.clone(), 0.0
+    for _ in range(cfg.repeats):  # best of the repeats: the first call also pays for allocating the outputs
+        start = time.perf_counter()
+        relabeller(batch)
+        relabel = max(relabel, n / (time.perf_counter() - start))
 
     print(f"{cfg.task}, front {cfg.image_size}px + wrist {cfg.wrist_image_size}px, latent D = {dim} per view, "
           f"torch threads {torch.get_num_threads()}")
