@@ -300,15 +300,26 @@ def paired_comparison(results: dict, method: str, reference: str = "ours") -> tu
     return ahead, len(pairs) - untied, behind, float(differences.mean()), p_value
 
 
+def returns_by_outcome(runs: list[dict]) -> str:
+    """Mean return of the successful / the failed training episodes of ``runs``, pooled (``-`` where none, or
+    where the runs predate episodes logging their return)."""
+    episodes = [episode for run in runs for episode in run["episodes"] if "return" in episode]
+    if not episodes:
+        return "-"
+    means = [[episode["return"] for episode in episodes if episode["success"] == outcome] for outcome in (True, False)]
+    return " / ".join(f"{np.mean(values):.2f}" if values else "-" for values in means)
+
+
 def write_table(cfg: Config, results: dict) -> Path:
     """Table I: final success per task and method (mean ± std over seeds) and the mean over tasks (mean ± std
     over the seeds that finished every task, of each seed's mean over tasks); the periodic
     evaluations along the run (mean over seeds); the env steps to the first periodic evaluation at >= 80% success
-    (mean over the seeds that got there, and how many did); Ours paired against each other method."""
+    (mean over the seeds that got there, and how many did); the training episodes' return, successful / failed;
+    Ours paired against each other method."""
     labels = [METHODS[method][0] for method in cfg.methods]
-    success_rows, curve_rows, steps_rows = [], [], []
+    success_rows, curve_rows, steps_rows, return_rows = [], [], [], []
     for task in cfg.tasks:
-        success_row, curve_row, steps_row = [task], [task], [task]
+        success_row, curve_row, steps_row, return_row = [task], [task], [task], [task]
         for method in cfg.methods:
             runs = {seed: results[task, method, seed] for seed in cfg.seeds if (task, method, seed) in results}
             success_row.append(spread({seed: run["final_success_rate"] for seed, run in runs.items()}, cfg.seeds))
@@ -319,9 +330,11 @@ def write_table(cfg: Config, results: dict) -> Path:
             reached = [run["steps_to_goal"] for run in runs if run["steps_to_goal"] is not None]
             steps_row.append(f"{np.mean(reached):.0f} ({len(reached)}/{len(runs)})" if reached else
                              f"not reached (0/{len(runs)})" if runs else "-")
+            return_row.append(returns_by_outcome(runs))
         success_rows.append(success_row)
         curve_rows.append(curve_row)
         steps_rows.append(steps_row)
+        return_rows.append(return_row)
     task_means = {method: {seed: np.mean([results[task, method, seed]["final_success_rate"] for task in cfg.tasks])
                            for seed in cfg.seeds if all((task, method, seed) in results for task in cfg.tasks)}
                   for method in cfg.methods}
@@ -338,6 +351,10 @@ def write_table(cfg: Config, results: dict) -> Path:
             + f"\n\nEnv steps to the first periodic evaluation with success >= {SUCCESS_GOAL:.0%} (0: already after "
               "the offline stage):\n\n"
             + markdown_table(["task", *labels], steps_rows))
+    if any(cell != "-" for row in return_rows for cell in row[1:]):
+        text += ("\n\nReturn of the training episodes under each method's own reward, successful / failed (mean "
+                 "over the episodes of all seeds; how far the reward agrees with success; - for runs made before "
+                 "episodes logged their return):\n\n" + markdown_table(["task", *labels], return_rows))
     rows = []
     for method in (method for method in cfg.methods if method != "ours"):
         try:

@@ -376,23 +376,27 @@ class Loggers:
 
 
 class EpisodeLog:
-    """One row per finished training episode (success, length, share of intervened steps, env steps and seconds
-    at its end), for curves averaged over episodes; an episode may span collector batches."""
+    """One row per finished training episode (success, length, share of intervened steps, return, env steps and
+    seconds at its end), for curves averaged over episodes; an episode may span collector batches. The return
+    shows how far the reward agrees with success: what it pays the failed episodes against the successful ones."""
 
     def __init__(self, rows: list[dict] | None = None):
-        self.rows, self._steps, self._intervened = rows or [], 0, 0
+        self.rows, self._steps, self._intervened, self._return = rows or [], 0, 0, 0.0
 
     def add(self, batch: TensorDict, frames_before: int, seconds: float) -> None:
         done, success = batch["next", "done"].reshape(-1), batch["next", "is_success"].reshape(-1)
-        intervened, start = batch["intervened"].reshape(-1), 0
+        intervened, reward, start = batch["intervened"].reshape(-1), batch["next", "reward"].reshape(-1), 0
         for end in (done.nonzero().flatten() + 1).tolist():
             self._steps += end - start
             self._intervened += int(intervened[start:end].sum())
+            self._return += float(reward[start:end].sum())
             self.rows.append({"frames": frames_before + end, "seconds": seconds, "success": bool(success[end - 1]),
-                              "length": self._steps, "intervention_rate": self._intervened / self._steps})
-            self._steps, self._intervened, start = 0, 0, end
+                              "length": self._steps, "intervention_rate": self._intervened / self._steps,
+                              "return": self._return})
+            self._steps, self._intervened, self._return, start = 0, 0, 0.0, end
         self._steps += len(done) - start
         self._intervened += int(intervened[start:].sum())
+        self._return += float(reward[start:].sum())
 
 
 def plot_curves(history: list[dict], path: Path, title: str) -> None:

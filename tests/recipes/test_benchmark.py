@@ -71,13 +71,28 @@ def test_table_gives_the_spread_over_seeds_of_the_mean_over_tasks(benchmark, tmp
     tasks = ("petri_dish_delidding", "tip_attachment")
     cfg = benchmark.Config(tasks=tasks, methods=("ours",), seeds=(0, 1, 2), workers=1, output_dir=tmp_path)
     rates = {(tasks[0], 0): 1.0, (tasks[1], 0): 0.0, (tasks[0], 1): 0.6, (tasks[1], 1): 0.2, (tasks[0], 2): 0.9}
-    results = {(task, "ours", seed): {"final_success_rate": rate, "evaluations": [[0, rate]], "steps_to_goal": None}
-               for (task, seed), rate in rates.items()}
+    results = {(task, "ours", seed): {"final_success_rate": rate, "evaluations": [[0, rate]], "steps_to_goal": None,
+                                      "episodes": []} for (task, seed), rate in rates.items()}
     text = benchmark.write_table(cfg, results).read_text()
     assert f"| {tasks[0]} | 0.83 ± 0.21 |" in text  # seeds 0, 1, 2
+    assert "Return of the training episodes" not in text  # no run logged its episodes' returns
     assert f"| {tasks[1]} | 0.10 ± 0.14 (seeds 0, 1) |" in text
     # seed 2 has not finished tip attachment: the mean over tasks is over seeds 0 and 1 (0.5 and 0.4)
     assert "| **mean over tasks** | **0.45 ± 0.07 (seeds 0, 1)** |" in text
+
+
+def test_table_gives_the_return_of_successful_and_failed_training_episodes(benchmark, tmp_path):
+    cfg = benchmark.Config(tasks=(TASK,), methods=("ours", "hil_conrft", "hg_dagger"), seeds=(0, 1), workers=1,
+                           output_dir=tmp_path)
+    episodes = {("ours", 0): [(True, 8.0), (False, 5.0)], ("ours", 1): [(True, 6.0), (False, 2.0), (False, 2.0)],
+                ("hil_conrft", 0): [(False, -6.0)]}
+    results = {(TASK, method, seed): {"final_success_rate": 0.5, "evaluations": [[0, 0.5]], "steps_to_goal": None,
+                                      "episodes": [{"success": success, "return": value} for success, value in rows]}
+               for (method, seed), rows in episodes.items()}
+    results[TASK, "hg_dagger", 0] = results[TASK, "ours", 0] | {"episodes": [{"success": True}]}  # logged no return
+    text = benchmark.write_table(cfg, results).read_text().split("Return of the training episodes")[1]
+    # pooled over seeds: successes 8 and 6, failures 5, 2 and 2; no successful episode of the sparse reward
+    assert f"| {TASK} | 7.00 / 3.00 | - / -6.00 | - |" in text
 
 
 def test_ours_is_paired_with_each_method_by_task_and_seed(benchmark, tmp_path):
@@ -86,8 +101,8 @@ def test_ours_is_paired_with_each_method_by_task_and_seed(benchmark, tmp_path):
                            output_dir=tmp_path)
     ours = {(tasks[0], 0): 0.9, (tasks[1], 0): 0.1, (tasks[0], 1): 0.5, (tasks[1], 1): 0.2}
     sparse = {(tasks[0], 0): 0.7, (tasks[1], 0): 0.1, (tasks[0], 1): 0.6}  # seed 1 of tip attachment unfinished
-    results = {(task, method, seed): {"final_success_rate": rate, "evaluations": [[0, rate]], "steps_to_goal": None}
-               for method, rates in (("ours", ours), ("hil_conrft", sparse)) for (task, seed), rate in rates.items()}
+    results = {(task, method, seed): {"final_success_rate": rate, "evaluations": [[0, rate]], "steps_to_goal": None,
+                                      "episodes": []} for method, rates in (("ours", ours), ("hil_conrft", sparse)) for (task, seed), rate in rates.items()}
     # three pairs: ahead (0.9 vs 0.7), level (0.1 vs 0.1), behind (0.5 vs 0.6); one untied pair of two ahead: p 3/4
     assert benchmark.paired_comparison(results, "hil_conrft") == pytest.approx((1, 1, 1, (0.2 - 0.1) / 3, 0.75))
     text = benchmark.write_table(cfg, results).read_text()

@@ -75,17 +75,18 @@ def test_episode_log_keeps_episodes_that_span_collector_batches(recipe):
     online = recipe("train_online")
     log = online.EpisodeLog()
 
-    def batch(done, success, intervened):
+    def batch(done, success, intervened, reward):
         n = len(done)
         return TensorDict({"intervened": torch.tensor(intervened).reshape(n, 1), "next": {
-            "done": torch.tensor(done).reshape(n, 1), "is_success": torch.tensor(success).reshape(n, 1)}}, [n])
+            "done": torch.tensor(done).reshape(n, 1), "is_success": torch.tensor(success).reshape(n, 1),
+            "reward": torch.tensor(reward).reshape(n, 1)}}, [n])
 
     # episode 1: 3 steps (2 intervened) ending in the first batch; episode 2: 5 steps over both batches, a success
-    log.add(batch([0, 0, 1, 0], [0, 0, 0, 0], [1, 1, 0, 1]), frames_before=0, seconds=1.0)
-    log.add(batch([0, 0, 0, 1], [0, 0, 0, 1], [0, 0, 1, 1]), frames_before=4, seconds=2.0)
+    log.add(batch([0, 0, 1, 0], [0, 0, 0, 0], [1, 1, 0, 1], [-0.5, 1.0, -0.5, 2.0]), frames_before=0, seconds=1.0)
+    log.add(batch([0, 0, 0, 1], [0, 0, 0, 1], [0, 0, 1, 1], [-0.5, -0.5, 0.5, 4.0]), frames_before=4, seconds=2.0)
     assert log.rows == [
-        {"frames": 3, "seconds": 1.0, "success": False, "length": 3, "intervention_rate": 2 / 3},
-        {"frames": 8, "seconds": 2.0, "success": True, "length": 5, "intervention_rate": 3 / 5}]
+        {"frames": 3, "seconds": 1.0, "success": False, "length": 3, "intervention_rate": 2 / 3, "return": 0.0},
+        {"frames": 8, "seconds": 2.0, "success": True, "length": 5, "intervention_rate": 3 / 5, "return": 5.5}]
 
 
 def test_q_weight_warms_up_linearly_then_stays(recipe):
