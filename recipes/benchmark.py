@@ -273,6 +273,13 @@ def load_run(config: train_online.Config) -> dict:
             "episodes": read("episodes")}
 
 
+def seeds_note(seeds: Sequence[int], of: Sequence[int]) -> str:
+    """`` (seed 0)``, `` (seeds 0, 2)``: which seeds a cell holds where it lacks some of the table's ``of``."""
+    if len(seeds) == len(of):
+        return ""
+    return f" (seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, sorted(seeds)))})"
+
+
 def spread(values: dict[int, float], seeds: Sequence[int]) -> str:
     """Mean ± std of ``values`` (by seed), and which seeds they are where some of the table's ``seeds`` are
     missing."""
@@ -280,9 +287,7 @@ def spread(values: dict[int, float], seeds: Sequence[int]) -> str:
         return "-"
     rates = list(values.values())
     text = f"{rates[0]:.2f}" if len(rates) == 1 else f"{np.mean(rates):.2f} ± {np.std(rates, ddof=1):.2f}"
-    if len(values) == len(seeds):
-        return text
-    return text + f" (seed{'s' if len(values) > 1 else ''} {', '.join(map(str, sorted(values)))})"
+    return text + seeds_note(list(values), seeds)
 
 
 def paired_comparison(results: dict, method: str, reference: str = "ours") -> tuple[int, int, int, float, float]:
@@ -300,14 +305,17 @@ def paired_comparison(results: dict, method: str, reference: str = "ours") -> tu
     return ahead, len(pairs) - untied, behind, float(differences.mean()), p_value
 
 
-def returns_by_outcome(runs: list[dict]) -> str:
-    """Mean return of the successful / the failed training episodes of ``runs``, pooled (``-`` where none, or
-    where the runs predate episodes logging their return)."""
-    episodes = [episode for run in runs for episode in run["episodes"] if "return" in episode]
-    if not episodes:
+def returns_by_outcome(runs: dict[int, dict], seeds: Sequence[int]) -> str:
+    """Mean return of the successful / the failed training episodes of ``runs`` (by seed), pooled over the runs
+    whose every episode logged its return (not those made, or begun, before episodes logged it), and which seeds
+    they are where some of the table's ``seeds`` are missing."""
+    logged = {seed: run["episodes"] for seed, run in runs.items()
+              if run["episodes"] and all("return" in episode for episode in run["episodes"])}
+    if not logged:
         return "-"
+    episodes = [episode for run_episodes in logged.values() for episode in run_episodes]
     means = [[episode["return"] for episode in episodes if episode["success"] == outcome] for outcome in (True, False)]
-    return " / ".join(f"{np.mean(values):.2f}" if values else "-" for values in means)
+    return " / ".join(f"{np.mean(values):.2f}" if values else "-" for values in means) + seeds_note(list(logged), seeds)
 
 
 def write_table(cfg: Config, results: dict) -> Path:
@@ -323,6 +331,7 @@ def write_table(cfg: Config, results: dict) -> Path:
         for method in cfg.methods:
             runs = {seed: results[task, method, seed] for seed in cfg.seeds if (task, method, seed) in results}
             success_row.append(spread({seed: run["final_success_rate"] for seed, run in runs.items()}, cfg.seeds))
+            return_row.append(returns_by_outcome(runs, cfg.seeds))
             runs = list(runs.values())
             curves = [[rate for _, rate in run["evaluations"]] for run in runs]
             length = min(map(len, curves), default=0)
@@ -330,7 +339,6 @@ def write_table(cfg: Config, results: dict) -> Path:
             reached = [run["steps_to_goal"] for run in runs if run["steps_to_goal"] is not None]
             steps_row.append(f"{np.mean(reached):.0f} ({len(reached)}/{len(runs)})" if reached else
                              f"not reached (0/{len(runs)})" if runs else "-")
-            return_row.append(returns_by_outcome(runs))
         success_rows.append(success_row)
         curve_rows.append(curve_row)
         steps_rows.append(steps_row)

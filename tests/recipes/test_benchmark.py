@@ -89,10 +89,14 @@ def test_table_gives_the_return_of_successful_and_failed_training_episodes(bench
     results = {(TASK, method, seed): {"final_success_rate": 0.5, "evaluations": [[0, 0.5]], "steps_to_goal": None,
                                       "episodes": [{"success": success, "return": value} for success, value in rows]}
                for (method, seed), rows in episodes.items()}
-    results[TASK, "hg_dagger", 0] = results[TASK, "ours", 0] | {"episodes": [{"success": True}]}  # logged no return
+    # HG-DAgger's seed 0 predates episodes logging their return; its seed 1 was resumed from such a run
+    results[TASK, "hg_dagger", 0] = results[TASK, "ours", 0] | {"episodes": [{"success": True}]}
+    resumed = [{"success": True}, *results[TASK, "ours", 0]["episodes"]]
+    results[TASK, "hg_dagger", 1] = results[TASK, "ours", 0] | {"episodes": resumed}
     text = benchmark.write_table(cfg, results).read_text().split("Return of the training episodes")[1]
-    # pooled over seeds: successes 8 and 6, failures 5, 2 and 2; no successful episode of the sparse reward
-    assert f"| {TASK} | 7.00 / 3.00 | - / -6.00 | - |" in text
+    # pooled over seeds: successes 8 and 6, failures 5, 2 and 2; no successful episode of the sparse reward, which
+    # has seed 0 only
+    assert f"| {TASK} | 7.00 / 3.00 | - / -6.00 (seed 0) | - |" in text
 
 
 def test_ours_is_paired_with_each_method_by_task_and_seed(benchmark, tmp_path):
@@ -102,7 +106,8 @@ def test_ours_is_paired_with_each_method_by_task_and_seed(benchmark, tmp_path):
     ours = {(tasks[0], 0): 0.9, (tasks[1], 0): 0.1, (tasks[0], 1): 0.5, (tasks[1], 1): 0.2}
     sparse = {(tasks[0], 0): 0.7, (tasks[1], 0): 0.1, (tasks[0], 1): 0.6}  # seed 1 of tip attachment unfinished
     results = {(task, method, seed): {"final_success_rate": rate, "evaluations": [[0, rate]], "steps_to_goal": None,
-                                      "episodes": []} for method, rates in (("ours", ours), ("hil_conrft", sparse)) for (task, seed), rate in rates.items()}
+                                      "episodes": []}
+               for method, rates in (("ours", ours), ("hil_conrft", sparse)) for (task, seed), rate in rates.items()}
     # three pairs: ahead (0.9 vs 0.7), level (0.1 vs 0.1), behind (0.5 vs 0.6); one untied pair of two ahead: p 3/4
     assert benchmark.paired_comparison(results, "hil_conrft") == pytest.approx((1, 1, 1, (0.2 - 0.1) / 3, 0.75))
     text = benchmark.write_table(cfg, results).read_text()
