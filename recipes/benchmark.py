@@ -60,7 +60,11 @@ METHODS = {
     "hil_serl": ("HIL-SERL", {"reward": "sparse", "loss": "sac"}),
     # BC of the same actor on demos and corrections only; it reads no reward (sparse is the cheaper to compute).
     "hg_dagger": ("HG-DAgger", {"loss": "bc", "demo_fraction": 1.0, "reward": "sparse"}),
+    # Not the paper's: the keyframe reward with the env's success completing the stages not yet reached, so that
+    # success always earns the whole bonus (README: why Ours trails the sparse reward). Run only when asked for.
+    "ours_verified": ("Ours + verified success", {"reward": "keyframe_verified"}),
 }
+PAPER_METHODS = ("ours", "ours_wo_ke", "hil_conrft", "hil_serl", "hg_dagger")  # Table I's, the default sweep
 # name -> train_online.Config fields. "default": one seed of the 4 x 5 sweep in about two hours on a 2-core CPU;
 # "paper": the paper's lower bound of 40 minutes of interaction at 10 Hz (24k env steps; about 20 minutes per run
 # here, two at a time), with the same offline stage as "default" so that only the online budget differs;
@@ -82,7 +86,7 @@ class Config:
     """Tasks x methods x seeds of train_online, with Table I and the learning-curve figure."""
 
     tasks: tuple[str, ...] = kf_lab.TASK_NAMES
-    methods: tuple[str, ...] = tuple(METHODS)
+    methods: tuple[str, ...] = PAPER_METHODS
     seeds: tuple[int, ...] = (0,)
     budget: str = "default"
     """default (about two hours for one seed of 4 x 5 here), paper (24k env steps per run) or smoke"""

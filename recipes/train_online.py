@@ -60,6 +60,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 VIEWS = ("image_latent", "wrist_image_latent")  # what the keyframe reward reads
 POOLED = ("image_latent_pooled", "wrist_image_latent_pooled")  # what the actor and critic read, and the replay keeps
 OBSERVATION = (*POOLED, "proprio")
+REWARDS = ("keyframe", "keyframe_verified", "sparse")
 LOSSES = ("conrft", "bc", "sac")
 INTERVENERS = ("scripted", "keyboard", "gamepad", "none")
 GENERATOR_DIRS = {"keyframes": "generator", "uniform": "generator_uniform"}  # under run_dir, by target kind
@@ -76,7 +77,9 @@ class Config:
     run_dir: Path | None = None
     """where pipeline.py put the demos, encoder and generator (default outputs/pipeline/<task>)"""
     reward: str = "keyframe"
-    """keyframe (KeyframeProgressReward with generated targets) or sparse (-0.05 per step, +10 on success)"""
+    """keyframe (KeyframeProgressReward with generated targets), keyframe_verified (the same, with the env's success
+    completing the stages not yet reached: every success earns the whole bonus; not the paper's reward) or sparse
+    (-0.05 per step, +10 on success)"""
     targets: str = "keyframes"
     """what the keyframe reward's generator was trained on: keyframes (w/ KE) or uniform (w/o KE, the ablation)"""
     loss: str = "conrft"
@@ -156,8 +159,8 @@ class Config:
     def __post_init__(self):
         if self.task not in kf_lab.TASK_NAMES:
             raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
-        if self.reward not in ("keyframe", "sparse"):
-            raise ValueError(f"reward must be 'keyframe' or 'sparse', got {self.reward!r}")
+        if self.reward not in REWARDS:
+            raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
         if self.targets not in GENERATOR_DIRS:
             raise ValueError(f"targets must be one of {tuple(GENERATOR_DIRS)}, got {self.targets!r}")
         if self.loss not in LOSSES:
@@ -252,7 +255,8 @@ def make_reward(cfg: Config, generator, extra: dict, seed: int):
     if cfg.reward == "sparse":
         return SparseSuccessReward(success_key="is_success")
     return KeyframeProgressReward.from_preset(cfg.task, GeneratorTargets(generator, extra["instruction"], seed=seed),
-                                              horizon=generator.config.horizon, centre=extra["latent_centre"])
+                                              horizon=generator.config.horizon, centre=extra["latent_centre"],
+                                              verified_key="is_success" if cfg.reward == "keyframe_verified" else None)
 
 
 def make_pooling(cfg: Config, encoder: LatentEncoder) -> TensorDictModule:
@@ -315,7 +319,7 @@ def demo_buffer_rows(demos, encoder: LatentEncoder, reward, cfg: Config) -> Tens
         episode = episode.to_tensordict()
         episode.update(pooling(encoder(episode.select("image", "wrist_image"))).select(*VIEWS, *POOLED))
         transitions = episode_transitions(episode, (*OBSERVATION, *VIEWS))
-        if cfg.reward == "sparse":  # demos are successful episodes: success is where they terminate
+        if cfg.reward != "keyframe":  # the reward reads success; demos succeed where they terminate
             transitions["next", "is_success"] = transitions["next", "terminated"].clone()
         rows.append(monte_carlo_returns(relabel_rewards(transitions, reward, VIEWS).select(*STORED), cfg.gamma))
     return torch.cat(rows)

@@ -133,6 +133,11 @@ class KeyframeProgressReward(Transform):
             between ``z - centre`` and ``target - centre``. Latents whose static background dominates (as the VQ
             encoder's L2-normalised cells do) all have cosines near 1 to each other, which no threshold in the
             paper's range can separate; centring restores the contrast.
+        verified_key: optional boolean entry of the step's tensordict that marks a success verified outside the
+            reward (the env's ``is_success``, or a person's verdict on a robot, as the paper's ``human_verified``).
+            On such a step the stages not yet reached are completed and their bonuses paid, so every verified
+            success earns the full budget; without it, an episode that succeeds before matching its last targets
+            forgoes their bonuses, and the reward pays it less than a failure that matched them all.
         reward_key: where the reward is written (it replaces the env's reward).
         targets_key, stage_key, similarity_key, success_key: where the episode state is kept.
 
@@ -154,7 +159,8 @@ class KeyframeProgressReward(Transform):
                  latent_keys: Sequence[NestedKey] = ("image_latent", "wrist_image_latent"),
                  view_weights: Sequence[float] = (0.5, 0.5), threshold: float = 0.7, step_penalty: float = -0.05,
                  total_bonus: float = 10.0, ratio: float = 1.3, terminate_on_success: bool = False,
-                 centre: TensorDictBase | dict | None = None, reward_key: NestedKey = "reward", targets_key: NestedKey = "keyframe_targets",
+                 centre: TensorDictBase | dict | None = None, verified_key: NestedKey | None = None,
+                 reward_key: NestedKey = "reward", targets_key: NestedKey = "keyframe_targets",
                  stage_key: NestedKey = "keyframe_stage", similarity_key: NestedKey = "keyframe_similarity",
                  success_key: NestedKey = "keyframe_success"):
         latent_keys = list(latent_keys)
@@ -172,7 +178,7 @@ class KeyframeProgressReward(Transform):
                                                          success_key])
         self.target_source = target_source
         self.horizon, self.threshold, self.step_penalty = horizon, float(threshold), float(step_penalty)
-        self.terminate_on_success = terminate_on_success
+        self.terminate_on_success, self.verified_key = terminate_on_success, verified_key
         self.reward_key, self.targets_key, self.stage_key = reward_key, targets_key, stage_key
         self.similarity_key, self.success_key = similarity_key, success_key
         self.register_buffer("view_weights", torch.tensor(view_weights, dtype=torch.float32))
@@ -215,11 +221,20 @@ class KeyframeProgressReward(Transform):
             if key not in next_tensordict.keys(include_nested=True):
                 raise KeyError(f"KeyframeProgressReward needs the latent {key!r}: put the encoding transform before "
                                f"it, or relabel transitions that carry ('next', {key!r})")
+        if self.verified_key is not None and self.verified_key not in next_tensordict.keys(include_nested=True):
+            raise KeyError(f"KeyframeProgressReward(verified_key={self.verified_key!r}) needs that entry in the step's "
+                           f"tensordict (for the lab tasks, read is_success from info)")
         targets, stage = tensordict.get(self.targets_key), tensordict.get(self.stage_key)
         similarity = self.similarity(next_tensordict, targets, stage)
         advance = (similarity >= self.threshold) & (stage < self.horizon)
         new_stage = stage + advance.long()
         bonus = torch.where(advance, self.bonuses[(new_stage - 1).clamp(min=0)], torch.zeros_like(similarity))
+        if self.verified_key is not None:
+            verified = next_tensordict.get(self.verified_key).reshape(stage.shape).bool() & (new_stage < self.horizon)
+            # remaining[n]: the bonuses still unpaid once n stages are done, n = 0..H
+            remaining = torch.cat([self.bonuses.flip(0).cumsum(0).flip(0), self.bonuses.new_zeros(1)])
+            bonus = torch.where(verified, bonus + remaining[new_stage], bonus)
+            new_stage = torch.where(verified, torch.full_like(new_stage, self.horizon), new_stage)
         success = new_stage >= self.horizon
         next_tensordict.set(self.reward_key, (self.step_penalty + bonus).to(torch.float32))
         next_tensordict.set(self.targets_key, targets)

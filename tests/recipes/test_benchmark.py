@@ -31,7 +31,9 @@ def test_each_method_is_a_config_of_the_one_online_recipe(benchmark, tmp_path):
     configs = {method: benchmark.run_config(cfg, TASK, method, 3) for method in benchmark.METHODS}
     assert {(c.reward, c.loss, c.targets, c.demo_fraction) for c in configs.values()} == {
         ("keyframe", "conrft", "keyframes", 0.5), ("keyframe", "conrft", "uniform", 0.5),
-        ("sparse", "conrft", "keyframes", 0.5), ("sparse", "sac", "keyframes", 0.5), ("sparse", "bc", "keyframes", 1.0)}
+        ("sparse", "conrft", "keyframes", 0.5), ("sparse", "sac", "keyframes", 0.5), ("sparse", "bc", "keyframes", 1.0),
+        ("keyframe_verified", "conrft", "keyframes", 0.5)}
+    assert set(cfg.methods) == set(benchmark.METHODS) - {"ours_verified"}  # the default sweep: Table I's methods
     shared = {"frames", "offline_updates", "seed", "intervener", "intervention", "batch_size", "hidden", "pool",
               "final_eval_episodes", "run_dir"}
     for config in configs.values():  # same budget, seeds, interventions, networks and demos for every method
@@ -208,22 +210,22 @@ def test_sweep_runs_every_method_writes_table_and_figure_and_resumes_only_what_i
 
     def interrupted_main(config):  # the HG-DAgger run is "interrupted" (it raises) in the first invocation
         calls.append(config.output_dir)
-        if "hg_dagger" in str(config.output_dir) and len(calls) <= len(benchmark.METHODS):
+        if "hg_dagger" in str(config.output_dir) and len(calls) <= len(cfg.methods):
             raise RuntimeError("interrupted")
         return real_main(config)
 
     monkeypatch.setattr(online, "main", interrupted_main)
     with pytest.raises(RuntimeError, match="1 runs failed"):
         benchmark.main(cfg)
-    assert len(calls) == len(benchmark.METHODS)
+    assert len(calls) == len(cfg.methods)
     table = json.loads((cfg.output_dir / "table.json").read_text())
-    assert sorted(run["method"] for run in table["runs"]) == sorted(set(benchmark.METHODS) - {"hg_dagger"})
+    assert sorted(run["method"] for run in table["runs"]) == sorted(set(cfg.methods) - {"hg_dagger"})
     finished = {path: (path / "summary.json").stat().st_mtime_ns for path in calls if "hg_dagger" not in str(path)}
 
     results = benchmark.main(cfg)  # the second invocation runs the interrupted one only
-    assert len(calls) == len(benchmark.METHODS) + 1 and "hg_dagger" in str(calls[-1])
+    assert len(calls) == len(cfg.methods) + 1 and "hg_dagger" in str(calls[-1])
     assert all((path / "summary.json").stat().st_mtime_ns == mtime for path, mtime in finished.items())
-    assert {key[1] for key in results} == set(benchmark.METHODS)
+    assert {key[1] for key in results} == set(cfg.methods)
     for (task, method, seed), run in results.items():
         assert run["frames"] == benchmark.BUDGETS["smoke"]["frames"] and 0 <= run["final_success_rate"] <= 1
         assert run["loss"] == {"hil_serl": "sac", "hg_dagger": "bc"}.get(method, "conrft")
@@ -237,11 +239,11 @@ def test_sweep_runs_every_method_writes_table_and_figure_and_resumes_only_what_i
         assert not torch.equal(uniform.instruction_encoder([extra["instruction"]])[0], task_vector)
 
     text = (cfg.output_dir / "table.md").read_text()
-    for label, _ in benchmark.METHODS.values():
+    for label, _ in map(benchmark.METHODS.get, cfg.methods):
         assert label in text
     assert f"| {TASK} |" in text and "**mean over tasks**" in text and "Periodic evaluations" in text
     table = json.loads((cfg.output_dir / "table.json").read_text())
-    assert len(table["runs"]) == len(benchmark.METHODS) and table["budget"] == "smoke"
+    assert len(table["runs"]) == len(cfg.methods) and table["budget"] == "smoke"
     image = matplotlib.image.imread(cfg.output_dir / "learning_curves.png")
     assert image.ndim == 3 and image.shape[0] > 100 and image.std() > 0
 

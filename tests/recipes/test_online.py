@@ -235,6 +235,19 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
                                     run_dir=tmp_path / "run", output_dir=tmp_path / "sac"))
     assert sac["loss"] == "sac" and sac["frames"] == 100
 
+    # The keyframe reward with the env's success completing the stages (not the paper's): a demo that succeeds
+    # earns the whole bonus, however many of its targets it matched.
+    verified = online.Config(**small, reward="keyframe_verified", run_dir=tmp_path / "run")
+    encoder, generator, extra, demos, _ = online.load_inputs(verified)
+    rows = online.demo_buffer_rows(demos, encoder, online.make_reward(verified, generator, extra, seed=0), verified)
+    ends = (rows["next", "done"].reshape(-1).nonzero().flatten() + 1).tolist()
+    episodes = [(rows[start:end]["next", "reward"].sum().item(), end - start,
+                 rows[end - 1]["next", "terminated"].item()) for start, end in zip([0, *ends[:-1]], ends)]
+    assert len(episodes) == 2 and any(terminated for *_, terminated in episodes)
+    for total, length, terminated in episodes:
+        if terminated:
+            assert total == pytest.approx(10.0 - 0.05 * length, abs=1e-4)
+
     # The actor/learner split of the recipe (the learner in a Ray process) on the same inputs: the learner keeps
     # to the recipe's update-to-data ratio however fast it is.
     split = recipe("train_actor_learner")

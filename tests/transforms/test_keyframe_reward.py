@@ -126,6 +126,30 @@ def test_reward_sums_to_budget_minus_penalties_when_every_target_is_hit():
     assert total == pytest.approx(10.0 - 0.05 * steps, abs=1e-5)
 
 
+def test_a_verified_success_completes_the_remaining_stages():
+    targets = random_targets()
+    transform = KeyframeProgressReward(FixedTargets(targets), horizon=H, threshold=0.999, verified_key="is_success")
+    bonuses = geometric_bonuses(H)
+    away = {key: torch.full((DIM,), 0.5) - targets[key][0] for key in targets.keys()}
+    # two envs: env 0 reaches target 0, then succeeds (verified) at a frame far from every later target; env 1
+    # reaches target 0, then stays away unverified
+    state = transform._reset(TensorDict(), TensorDict({key: value.expand(2, DIM) for key, value in away.items()}, [2]))
+    rewards = []
+    for latents, verified in (({key: targets[key][0].expand(2, DIM) for key in targets.keys()}, [False, False]),
+                              ({key: value.expand(2, DIM) for key, value in away.items()}, [True, False])):
+        step = TensorDict({**latents, "is_success": torch.tensor(verified), "reward": torch.zeros(2, 1)}, [2])
+        state = transform._step(state, step)
+        rewards.append(state["reward"].squeeze(-1))
+    assert state["keyframe_stage"].squeeze(-1).tolist() == [H, 1]
+    assert state["keyframe_success"].squeeze(-1).tolist() == [True, False]
+    torch.testing.assert_close(rewards[0], torch.full((2,), bonuses[0].item() - 0.05))
+    torch.testing.assert_close(rewards[1], torch.tensor([bonuses[1:].sum().item() - 0.05, -0.05]))
+    # in all, a verified success earns the whole budget
+    assert rewards[0][0] + rewards[1][0] == pytest.approx(10.0 - 0.1, abs=1e-5)
+    with pytest.raises(KeyError, match="verified_key"):
+        transform._step(state, TensorDict({**away, "reward": torch.zeros(1)}))
+
+
 def test_geometric_bonuses_and_bad_inputs():
     bonuses = geometric_bonuses(8, 10.0, 1.3)
     torch.testing.assert_close(bonuses[1:] / bonuses[:-1], torch.full((7,), 1.3))
