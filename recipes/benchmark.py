@@ -333,10 +333,10 @@ def write_table(cfg: Config, results: dict) -> Path:
     for task in cfg.tasks:
         success_row, curve_row, steps_row, return_row = [task], [task], [task], [task]
         for method in cfg.methods:
-            runs = {seed: results[task, method, seed] for seed in cfg.seeds if (task, method, seed) in results}
-            success_row.append(spread({seed: run["final_success_rate"] for seed, run in runs.items()}, cfg.seeds))
-            return_row.append(returns_by_outcome(runs, cfg.seeds))
-            runs = list(runs.values())
+            by_seed = {seed: results[task, method, seed] for seed in cfg.seeds if (task, method, seed) in results}
+            success_row.append(spread({seed: run["final_success_rate"] for seed, run in by_seed.items()}, cfg.seeds))
+            return_row.append(returns_by_outcome(by_seed, cfg.seeds))
+            runs = list(by_seed.values())
             curves = [[rate for _, rate in run["evaluations"]] for run in runs]
             length = min(map(len, curves), default=0)
             curve_row.append(" / ".join(f"{np.mean([c[i] for c in curves]):.1f}" for i in range(length)) or "-")
