@@ -4,7 +4,7 @@ At reset a target source gives H targets per camera view. At every step the mult
 ``S_t(h) = sum_v w_v cos(z_t^v, target_h^v)`` of the new observation to the current target ``M_t`` is compared
 with ``theta``; the stage advances by one when it is reached, and the reward is the step penalty plus the bonus
 ``G(n) = r_1 q^(n-1)`` of the stage just completed (the bonuses sum to ``total_bonus``). Completing all H stages is
-success.
+success; optionally (``verified_key``, not the paper's rule) a success verified outside the reward completes them too.
 
 The episode state (targets, stage, last similarity, success) lives in the tensordict and is declared in the specs,
 as TorchRL's stateful transforms do, so it survives partial resets of batched envs, is carried by collectors into
