@@ -57,6 +57,9 @@ class Config:
     """generator runs to compare (<generator_root>/<task>/<name>/generator.pt)"""
     generator_root: Path = field(default_factory=lambda: Path("outputs/generator"))
     """where train_generator.py put its runs"""
+    demos_path: Path | None = None
+    """the demos the generators were trained on, read for the camera sizes (default: the path each generator's
+    checkpoint records; pass this when those demos have moved since)"""
     episodes: int = 10
     """held-out rollouts of each kind (successful, failing)"""
     threshold: float | None = None
@@ -139,7 +142,11 @@ def main(cfg: Config) -> dict:
     for name in cfg.generators:
         path = cfg.generator_root / cfg.task / name / "generator.pt"
         generator, extra = load_generator(path, return_extra=True)
-        demos = load_demos(extra["demos"], verify="size")
+        demos_path = cfg.demos_path or Path(extra["demos"])
+        if not demos_path.exists():
+            raise FileNotFoundError(f"{path} was trained on the demos at {demos_path}, which do not exist (moved "
+                                    "since?); pass --demos-path with where they are now")
+        demos = load_demos(demos_path, verify="size")
         sizes = (demos.metadata["image_size"], demos.metadata["wrist_image_size"])
         overrides = {} if cfg.threshold is None else {"threshold": cfg.threshold}
         reward = KeyframeProgressReward.from_preset(

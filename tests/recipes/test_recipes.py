@@ -67,3 +67,6 @@ def test_keyframe_pipeline_end_to_end(tmp_path, recipe):
     assert row["episodes"]["successful"] == 1 and row["return_successful"] <= 10.0
     assert 0 < row["spearman_time_linear"] <= 1  # time and the true stage both only grow along a success
     assert (tmp_path / "reward" / "validation.md").read_text().startswith("| targets |")
+    with pytest.raises(FileNotFoundError, match="--demos-path"):  # demos moved since the generator was trained
+        validate.main(validate.Config(encoder_path=run / "encoder" / "encoder.pt", generators=("keyframes",),
+                                      generator_root=tmp_path / "generator", demos_path=tmp_path / "moved"))
