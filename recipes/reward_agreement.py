@@ -81,15 +81,17 @@ class Config:
     """torch CPU threads"""
 
     def __post_init__(self):
+        if self.task not in kf_lab.TASK_NAMES:
+            raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
         if self.method not in benchmark.METHODS:
             raise ValueError(f"unknown method {self.method!r}; expected one of {tuple(benchmark.METHODS)}")
         if self.episodes < 1 or not self.thresholds:
             raise ValueError("episodes must be >= 1 and thresholds not empty")
         if any(not -1 < theta <= 1 for theta in self.thresholds):
             raise ValueError(f"thresholds must be in (-1, 1], got {self.thresholds}")
-        preset = TASK_PRESETS[self.task]["threshold"] if self.task in TASK_PRESETS else None
-        self.thresholds = tuple(sorted({*self.thresholds, *(() if preset is None else (preset,))}))
-        self.output_dir = self.output_dir or Path("outputs/reward_agreement") / self.task / f"{self.method}_seed{self.seed}"
+        self.thresholds = tuple(sorted({*self.thresholds, TASK_PRESETS[self.task]["threshold"]}))
+        default = Path("outputs/reward_agreement", self.task, f"{self.method}_seed{self.seed}")
+        self.output_dir = self.output_dir or default
 
 
 def load_run(cfg: Config):
@@ -149,32 +151,34 @@ def auc(successes: list[float], failures: list[float]) -> float:
     return float(mannwhitneyu(successes, failures).statistic / (len(successes) * len(failures)))
 
 
+def mean_of(episodes: list[dict], measure) -> float:
+    """The mean of ``measure`` over scored episodes; NaN where there are none (say, no success)."""
+    return float(np.mean([measure(episode) for episode in episodes])) if episodes else float("nan")
+
+
 def agreement(cfg: Config, episodes: list, centre) -> dict:
     """Per theta, with and without the verified success: the bonus of successes and failures and how they split."""
     success = [bool(episode["next", "is_success"].any()) for episode in episodes]
-    rows = {}
+    by_theta = {}
     for theta in cfg.thresholds:
-        rows[theta] = {}
+        by_theta[theta] = {}
         for variant, verified in (("keyframe", False), ("verified", True)):
             scored = [score(episode, cfg.task, theta, centre, verified) for episode in episodes]
             won = [row for row, ok in zip(scored, success) if ok]
             lost = [row for row, ok in zip(scored, success) if not ok]
-
-            def share(rows, test):
-                return float(np.mean([test(row) for row in rows])) if rows else float("nan")
-
-            rows[theta][variant] = {
-                "bonus_successful": share(won, lambda row: row["bonus"]),
-                "bonus_failed": share(lost, lambda row: row["bonus"]),
+            by_theta[theta][variant] = {
+                "bonus_successful": mean_of(won, lambda row: row["bonus"]),
+                "bonus_failed": mean_of(lost, lambda row: row["bonus"]),
                 # every stage reached is the whole bonus paid
-                "failed_paid_in_full": share(lost, lambda row: row["stages"] == row["horizon"]),
-                "successful_all_stages": share(won, lambda row: row["stages"] == row["horizon"]),
+                "failed_paid_in_full": mean_of(lost, lambda row: row["stages"] == row["horizon"]),
+                "successful_all_stages": mean_of(won, lambda row: row["stages"] == row["horizon"]),
                 "auc": auc([row["bonus"] for row in won], [row["bonus"] for row in lost]),
                 "episodes": scored}
-    return {"success": success, "thresholds": rows}
+    return {"success": success, "thresholds": by_theta}
 
 
 def plot(cfg: Config, results: dict, path: Path) -> None:
+    """Mean bonus of successes and failures, and the AUC with and without the verified success, against theta."""
     thetas = list(results["thresholds"])
     rows = [results["thresholds"][theta] for theta in thetas]
     figure, (bonus_axis, auc_axis) = plt.subplots(1, 2, figsize=(10, 3.6))

@@ -46,6 +46,8 @@ def test_scores_a_finished_runs_episodes_at_every_threshold(recipe, tmp_path):
 
 def test_rejects_bad_settings(recipe):
     agreement = recipe("reward_agreement")
+    with pytest.raises(ValueError, match="unknown task"):
+        agreement.Config(task="pipetting")
     with pytest.raises(ValueError, match="unknown method"):
         agreement.Config(method="ours_best")
     with pytest.raises(ValueError, match="thresholds"):
