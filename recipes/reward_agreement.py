@@ -34,6 +34,7 @@ import numpy as np
 import torch
 import train_online
 import tyro
+import validate_reward
 from scipy.stats import mannwhitneyu
 from torchrl.checkpoint import Checkpoint
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -132,7 +133,8 @@ def roll_out(cfg: Config, config, inputs, actor, weights) -> list:
 
 
 def score(episode, task: str, theta: float, centre, verified: bool) -> dict:
-    """An episode relabelled at ``theta`` on its own targets: its return, stage bonus and stages reached (of H)."""
+    """An episode relabelled at ``theta`` on its own targets: its return, stage bonus, stages reached and whether
+    it reached all H (every stage reached is the whole bonus paid)."""
     targets = {key: episode[0][TARGETS][key] for key in VIEWS}
     horizon = targets[VIEWS[0]].shape[0]
     reward = KeyframeProgressReward.from_preset(task, FixedTargets(targets), horizon=horizon, threshold=theta,
@@ -140,8 +142,9 @@ def score(episode, task: str, theta: float, centre, verified: bool) -> dict:
     keys = (*VIEWS, *(("next", key) for key in (*VIEWS, "is_success")))
     out = relabel_rewards(episode.select(*keys), reward, VIEWS)
     rewards = out["next", "reward"]
-    return {"return": float(rewards.sum()), "bonus": float((rewards - reward.step_penalty).sum()),
-            "stages": int(out["next", reward.stage_key][-1]), "horizon": horizon}
+    stages = int(out["next", reward.stage_key][-1])
+    return {"return": float(rewards.sum()), "bonus": float((rewards - reward.step_penalty).sum()), "stages": stages,
+            "complete": stages == horizon}
 
 
 def auc(successes: list[float], failures: list[float]) -> float:
@@ -149,11 +152,6 @@ def auc(successes: list[float], failures: list[float]) -> float:
     if not successes or not failures:
         return float("nan")
     return float(mannwhitneyu(successes, failures).statistic / (len(successes) * len(failures)))
-
-
-def mean_of(episodes: list[dict], measure) -> float:
-    """The mean of ``measure`` over scored episodes; NaN where there are none (say, no success)."""
-    return float(np.mean([measure(episode) for episode in episodes])) if episodes else float("nan")
 
 
 def agreement(cfg: Config, episodes: list, centre) -> dict:
@@ -166,12 +164,11 @@ def agreement(cfg: Config, episodes: list, centre) -> dict:
             scored = [score(episode, cfg.task, theta, centre, verified) for episode in episodes]
             won = [row for row, ok in zip(scored, success) if ok]
             lost = [row for row, ok in zip(scored, success) if not ok]
-            by_theta[theta][variant] = {
-                "bonus_successful": mean_of(won, lambda row: row["bonus"]),
-                "bonus_failed": mean_of(lost, lambda row: row["bonus"]),
-                # every stage reached is the whole bonus paid
-                "failed_paid_in_full": mean_of(lost, lambda row: row["stages"] == row["horizon"]),
-                "successful_all_stages": mean_of(won, lambda row: row["stages"] == row["horizon"]),
+            by_theta[theta][variant] = {  # means NaN where there are none (say, no success)
+                "bonus_successful": validate_reward.mean(won, "bonus"),
+                "bonus_failed": validate_reward.mean(lost, "bonus"),
+                "failed_paid_in_full": validate_reward.mean(lost, "complete"),
+                "successful_all_stages": validate_reward.mean(won, "complete"),
                 "auc": auc([row["bonus"] for row in won], [row["bonus"] for row in lost]),
                 "episodes": scored}
     return {"success": success, "thresholds": by_theta}
