@@ -121,6 +121,7 @@ def roll_out(cfg: Config, config, inputs, actor, weights) -> list:
     scoring = dataclasses.replace(config, reward="keyframe")  # the paper's reward, whatever the run trained with
     env = train_online.make_env(scoring, encoder, train_online.make_reward(scoring, generator, extra, cfg.episode_seed),
                                 (demos.metadata["image_size"], demos.metadata["wrist_image_size"]))
+    torch.manual_seed(cfg.episode_seed)  # the exploration noise: the same rollouts, so the same table, every time
     mode = ExplorationType.RANDOM if cfg.exploration else ExplorationType.DETERMINISTIC
     max_steps, episodes = kf_lab.TASKS[cfg.task].max_episode_steps, []
     swap = weights.to_module(actor) if weights is not None else contextlib.nullcontext()

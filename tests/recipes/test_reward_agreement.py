@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 TASK = "tip_attachment"  # the shortest episodes
 
@@ -36,6 +37,9 @@ def test_scores_a_finished_runs_episodes_at_every_threshold(recipe, tmp_path):
         assert all(0 <= row["bonus"] <= 10 + 1e-4 for row in rows[theta]["keyframe"]["episodes"])
 
     assert (cfg.output_dir / "agreement.md").read_text().startswith("| theta |")
+    # Seeded: the same rollouts, exploration noise included, so the same table every time.
+    first, second = (agreement.roll_out(cfg, *agreement.load_run(cfg)) for _ in range(2))
+    assert all(torch.equal(a["action"], b["action"]) for a, b in zip(first, second))
     assert set(json.loads((cfg.output_dir / "agreement.json").read_text())["thresholds"]) == {"0.3", "0.8", "0.95"}
     assert (cfg.output_dir / "agreement.png").stat().st_size > 0
 
