@@ -49,16 +49,17 @@ class Config:
     """steps between logged rows"""
     picture_frames: int = 8
     """frames per view in the reconstruction picture"""
-    threads: int = 0
-    """torch CPU threads (0: leave torch's default)"""
+    threads: int = 2
+    """torch CPU threads; fixed rather than the machine's cores because the trained weights depend on it (1 and 2
+    threads gave different encoders here), and with 2 another machine rebuilt every kept artefact byte for byte"""
 
     def __post_init__(self):
         if self.task not in kf_lab.TASK_NAMES:
             raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
         if self.steps < 1 or self.batch_size < 1 or self.log_every < 1 or self.picture_frames < 1:
             raise ValueError("steps, batch_size, log_every and picture_frames must be >= 1")
-        if self.threads < 0:
-            raise ValueError(f"threads must be >= 0, got {self.threads}")
+        if self.threads < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads}")
         self.demos_path = self.demos_path or Path("outputs/demos") / self.task
         self.output_dir = self.output_dir or Path("outputs/encoder") / self.task
 
@@ -101,8 +102,7 @@ def evaluate(model: VQAutoencoder, frames: dict[str, torch.Tensor], chunk: int =
 
 
 def main(cfg: Config) -> dict:
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    torch.set_num_threads(cfg.threads)
     demos = load_demos(cfg.demos_path)
     frames = gather_frames(demos)
     print(f"{len(demos)} demos from {cfg.demos_path}: " + ", ".join(

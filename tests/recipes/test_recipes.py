@@ -3,8 +3,10 @@
 import json
 
 import pytest
+import torch
 
 from kf_torchrl.data import load_demos
+from kf_torchrl.encoders import load_checkpoint
 
 
 @pytest.mark.slow
@@ -29,6 +31,21 @@ def test_collect_demos_stores_loadable_labelled_demos(tmp_path, recipe):
     assert episode["stage"][0] == 0 and episode["stage"][-1] == 4 and episode["is_terminal"][-1]
     with pytest.raises(FileExistsError):
         collect.main(collect.Config(demos=1, output=tmp_path / "demos"))
+
+
+@pytest.mark.slow
+def test_train_encoder_gives_the_same_weights_again(tmp_path, recipe):
+    """The same demos and threads give the same weights: what lets another machine rebuild a kept artefact."""
+    collect, train = recipe("collect_demos"), recipe("train_encoder")
+    demos = collect.main(collect.Config(demos=2, image_size=32, wrist_image_size=24, output=tmp_path / "demos"))
+    weights = []
+    for run in ("first", "second"):
+        train.main(train.Config(demos_path=demos, output_dir=tmp_path / run, steps=5, log_every=5, picture_frames=2))
+        weights.append(load_checkpoint(tmp_path / run / "encoder.pt").state_dict())
+    assert weights[0].keys() == weights[1].keys()
+    assert all(torch.equal(weights[0][name], weights[1][name]) for name in weights[0])
+    with pytest.raises(ValueError, match="threads"):
+        train.Config(threads=0)
 
 
 @pytest.mark.slow
