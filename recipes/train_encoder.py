@@ -51,7 +51,7 @@ class Config:
     """frames per view in the reconstruction picture"""
     threads: int = 2
     """torch CPU threads; fixed rather than the machine's cores because the trained weights depend on it (1 and 2
-    threads gave different encoders here), and with 2 another machine rebuilt every kept artefact byte for byte"""
+    threads gave different encoders here), and with 2 another machine rebuilt the kept encoders' weights exactly"""
 
     def __post_init__(self):
         if self.task not in kf_lab.TASK_NAMES:
