@@ -1,11 +1,12 @@
 """Per-step cost of encoding + keyframe reward, as a fraction of a rendered env step, and offline relabelling speed.
 
-Both envs are the same rendered lab task stepped with the same random actions in the same run: the plain TorchRL
-``GymEnv`` and the same env with ``LatentEncoding`` (the VQ encoder, both views) and ``KeyframeProgressReward``.
+All envs are the same rendered lab task stepped with the same random actions in the same run: the plain TorchRL
+``GymEnv``, and the same env with ``LatentEncoding`` (a VQ encoder, both views) and ``KeyframeProgressReward``, once
+per encoder and runtime (several encoders, e.g. of other sizes, are measured side by side).
 Targets are fixed, so the per-step figure leaves out the reset-time generator call, which is timed on its own.
 Relabelling throughput is ``KeyframeProgressReward.forward`` on a batch of stored transitions (best of the repeats).
 
-Run: ``.venv/bin/python benchmarks/reward_overhead.py [--encoder-path outputs/.../encoder.pt] [--threads 1]``
+Run: ``.venv/bin/python benchmarks/reward_overhead.py [--encoder-paths outputs/.../encoder.pt ...] [--threads 1]``
 """
 
 from __future__ import annotations
@@ -33,8 +34,9 @@ class Config:
 
     task: str = "petri_dish_delidding"
     """lab task"""
-    encoder_path: Path | None = None
-    """trained encoder checkpoint; an untrained one of the default architecture costs the same"""
+    encoder_paths: tuple[Path, ...] = ()
+    """trained encoder checkpoints, each measured (with each runtime) in a transformed env of its own; none: an
+    untrained one of the default architecture, which costs the same as a trained one"""
     image_size: int = 256
     """front camera side"""
     wrist_image_size: int = 128
@@ -63,24 +65,31 @@ def seconds_per_step(env, actions: torch.Tensor) -> float:
 
 def main(cfg: Config) -> None:
     torch.set_num_threads(cfg.threads)
-    autoencoder = load_checkpoint(cfg.encoder_path) if cfg.encoder_path else VQAutoencoder()
-    encoders = {runtime: LatentEncoder(autoencoder, runtime=runtime) for runtime in cfg.runtimes}
-    dim = autoencoder.latent_dim
+    models = [load_checkpoint(path) for path in cfg.encoder_paths] or [VQAutoencoder()]
+    # named by their channels: the cost depends on the architecture, not on the weights
+    autoencoders = {"-".join(map(str, model.config.hidden_channels)) + " channels": model for model in models}
+    dims = {model.latent_dim for model in models}
+    if len(autoencoders) != len(models) or len(dims) != 1:
+        raise ValueError("give encoders of different channels (the cost does not depend on the weights) and one "
+                         f"latent size (the reward's targets); got {list(autoencoders)}, sizes {sorted(dims)}")
+    dim = dims.pop()
+    encoders = {f"{name}, {runtime}": LatentEncoder(model, runtime=runtime)
+                for name, model in autoencoders.items() for runtime in cfg.runtimes}
     targets = TensorDict({key: torch.randn(8, dim) for key in KEYS})
     reward = KeyframeProgressReward.from_preset(cfg.task, FixedTargets(targets))
     make = lambda: GymEnv(kf_lab.ENV_IDS[cfg.task], image_size=cfg.image_size,  # noqa: E731
                           wrist_image_size=cfg.wrist_image_size)
     plain = make()
-    transformed = {runtime: TransformedEnv(make(), Compose(LatentEncoding(encoder, latent_dims=(dim, dim)),
-                                                           reward.clone()))
-                   for runtime, encoder in encoders.items()}
+    transformed = {name: TransformedEnv(make(), Compose(LatentEncoding(encoder, latent_dims=(dim, dim)),
+                                                        reward.clone()))
+                   for name, encoder in encoders.items()}
     actions = torch.rand(cfg.steps, 7) * 2 - 1
     # Alternated, best of each: the host's speed drifts, and every env should see the same moments of it.
     base, full = float("inf"), dict.fromkeys(transformed, float("inf"))
     for _ in range(cfg.repeats):
         base = min(base, seconds_per_step(plain, actions))
-        for runtime, env in transformed.items():
-            full[runtime] = min(full[runtime], seconds_per_step(env, actions))
+        for name, env in transformed.items():
+            full[name] = min(full[name], seconds_per_step(env, actions))
 
     generator = KeyframeGenerator(GeneratorConfig(latent_dims=(dim, dim)), TaskEmbedding(["task"]))
     source = GeneratorTargets(generator, "task", seed=0)
@@ -108,9 +117,9 @@ def main(cfg: Config) -> None:
           f"torch threads {torch.get_num_threads()}")
     print("| measure | value |\n|---|---|")
     print(f"| rendered env step (plain GymEnv) | {base * 1e3:.2f} ms |")
-    for runtime, seconds in full.items():
-        print(f"| with LatentEncoding ({runtime}) + KeyframeProgressReward | {seconds * 1e3:.2f} ms |")
-        print(f"| overhead of encoding ({runtime}) + reward | {seconds / base - 1:+.1%} of a rendered step |")
+    for name, seconds in full.items():
+        print(f"| with LatentEncoding ({name}) + KeyframeProgressReward | {seconds * 1e3:.2f} ms |")
+        print(f"| overhead of encoding ({name}) + reward | {seconds / base - 1:+.1%} of a rendered step |")
     print(f"| generator sampling at reset (8 Euler steps) | {sample * 1e3:.1f} ms |")
     print(f"| offline relabelling | {relabel:,.0f} transitions/s |")
     plain.close()
