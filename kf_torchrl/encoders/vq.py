@@ -426,7 +426,7 @@ RUNTIMES = ("torch", "onnxruntime")
 
 class _FrozenViews(nn.Module):
     """Runs a frozen auto-encoder's ``encode`` on each view, flattening any leading batch dimensions; the
-    convolutions in torch or, exported once to ONNX, in ONNX Runtime (``runtime``)."""
+    convolutions and the quantiser in torch or, exported once to ONNX, in ONNX Runtime (``runtime``)."""
 
     def __init__(self, autoencoder: VQAutoencoder, runtime: str = "torch"):
         super().__init__()
@@ -445,9 +445,10 @@ class _FrozenViews(nn.Module):
         # An ONNX Runtime session neither pickles nor deep-copies; the exported model does, and makes it again.
         return {**super().__getstate__(), "_session": None}
 
-    def _features(self, x: torch.Tensor) -> torch.Tensor:
+    def grid(self, x: torch.Tensor) -> torch.Tensor:
+        """The quantised grid ``[B, C, g, g]`` of preprocessed images ``x = 2 * preprocess(images) - 1``."""
         if self._onnx is None:
-            return self.autoencoder.encoder(x)
+            return self.autoencoder.quantize_features(self.autoencoder.encoder(x))[0]
         if self._session is None:
             self._session = _onnx_session(self._onnx)
         return torch.from_numpy(self._session.run(None, {"x": x.contiguous().numpy()})[0])
@@ -458,13 +459,25 @@ class _FrozenViews(nn.Module):
         with torch.no_grad():
             leading = [images.shape[:-3] for images in views]
             inputs = [self.autoencoder.preprocess(images.reshape(-1, *images.shape[-3:])) for images in views]
-            grid = self.autoencoder.quantize_features(self._features(torch.cat(inputs) * 2 - 1))[0]
-            latents = grid.flatten(1).split([x.shape[0] for x in inputs])
+            latents = self.grid(torch.cat(inputs) * 2 - 1).flatten(1).split([x.shape[0] for x in inputs])
         return tuple(latent.reshape(*shape, -1) for latent, shape in zip(latents, leading))
 
 
+class _EncodeAndQuantize(nn.Module):
+    """What ONNX Runtime runs: the convolutions and the quantiser, eval mode (in one call: at batch 1 the
+    quantiser's dozen small torch ops cost a good part of what the convolutions do)."""
+
+    def __init__(self, autoencoder: VQAutoencoder):
+        super().__init__()
+        self.autoencoder = autoencoder
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.autoencoder.quantize_features(self.autoencoder.encoder(x))[0]
+
+
 def _export_onnx(autoencoder: VQAutoencoder) -> bytes:
-    """The convolutional encoder as an ONNX model with a dynamic batch dimension (input ``x``)."""
+    """The encoder's convolutions and quantiser as an ONNX model with a dynamic batch dimension (input ``x``,
+    output the quantised grid)."""
     try:
         import onnxruntime  # noqa: F401
         import onnxscript  # noqa: F401  (torch's ONNX exporter needs it)
@@ -483,8 +496,8 @@ def _export_onnx(autoencoder: VQAutoencoder) -> bytes:
     try:
         with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            program = torch.onnx.export(autoencoder.encoder, (example,), input_names=["x"], dynamo=True,
-                                        dynamic_shapes=({0: torch.export.Dim.DYNAMIC},))
+            program = torch.onnx.export(_EncodeAndQuantize(autoencoder).eval(), (example,), input_names=["x"],
+                                        dynamo=True, dynamic_shapes=({0: torch.export.Dim.DYNAMIC},))
     finally:
         exporter_log.setLevel(level)
     return program.model_proto.SerializeToString()
@@ -512,8 +525,8 @@ class LatentEncoder(TensorDictModule):
         autoencoder: the trained ``VQAutoencoder``.
         in_keys: image keys, ``uint8 [..., H, W, 3]`` (each view may have its own size).
         out_keys: latent keys, one per in_key.
-        runtime: ``"torch"``, or ``"onnxruntime"`` to run the convolutions in ONNX Runtime (CPU only; exported
-            once here, a few seconds; needs the ``onnx`` extra). On a 2-core CPU it encoded 1.4-2x the frames
+        runtime: ``"torch"``, or ``"onnxruntime"`` to run the convolutions and the quantiser in ONNX Runtime (CPU
+            only; exported once here, a few seconds; needs the ``onnx`` extra). On a 2-core CPU it encoded 1.4-2x the frames
             per second of torch (``benchmarks/encoder_speed.py``); its latents match torch's to float rounding,
             so a cell whose features lie exactly between two codes may take the other one.
 

@@ -152,14 +152,14 @@ def test_latent_encoder_writes_both_views_for_any_batch_shape():
 
 
 @pytest.mark.parametrize("quantizer", ["vq", "fsq"])
-def test_onnx_runtime_gives_torchs_codes_and_survives_copies(quantizer):
+def test_onnx_runtime_gives_torchs_latents_and_survives_copies(quantizer):
     images = squares(16, size=48)
     model, _ = train_vq(images, VQConfig(**TINY, quantizer=quantizer), steps=20, batch_size=8, progress=False)
     reference, fast = LatentEncoder(model), LatentEncoder(model, runtime="onnxruntime")
-    codes = lambda encoder, x: encoder.autoencoder.quantize_features(encoder.module._features(  # noqa: E731
-        encoder.autoencoder.preprocess(x) * 2 - 1))[1]
+    grid = lambda encoder, x: encoder.module.grid(encoder.autoencoder.preprocess(x) * 2 - 1)  # noqa: E731
     for batch in (1, 16):  # batch 1 too: the exported model's batch dimension is dynamic
-        assert torch.equal(codes(fast, images[:batch]), codes(reference, images[:batch]))
+        # the same codes: another code would move a cell by far more than rounding
+        torch.testing.assert_close(grid(fast, images[:batch]), grid(reference, images[:batch]), rtol=0, atol=1e-6)
     views = images[:12].reshape(2, 2, 3, 48, 48, 3)
     td = TensorDict({"image": views[0], "wrist_image": views[1]}, batch_size=[2, 3])
     expected = reference(td.clone())
