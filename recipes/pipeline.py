@@ -11,7 +11,9 @@ disk (so an interrupted run picks up where it stopped; ``train_online`` resumes 
    scripted intervener, evaluated in deterministic mode; prints the success rate and where the figures are.
 
 Run (the README's main command): ``.venv/bin/python recipes/pipeline.py`` (petri dish de-lidding: 10-20 minutes
-on a 2-core CPU, measured); ``--task``, ``--demos``, ``--encoder-steps``, ``--generator-steps``, ``--online.frames`` size it.
+on a 2-core CPU, measured); ``--task``, ``--demos``, ``--encoder-steps``, ``--generator-steps``, ``--online.frames`` size it;
+``--encoder.hidden-channels 16 32 32`` trains a lighter encoder (a quarter of the multiply-adds, for the reward's
+per-step cost; README, Reward cost).
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ import train_generator
 import train_online
 import tyro
 
+from kf_torchrl.encoders import VQConfig, load_checkpoint
+
 
 @dataclass
 class Config:
@@ -39,6 +43,8 @@ class Config:
     image_size: int = 256
     wrist_image_size: int = 128
     encoder_steps: int = 600
+    encoder: VQConfig = field(default_factory=VQConfig)
+    """the encoder's architecture and quantiser"""
     generator_steps: int = 1000
     holdout_demos: int = 5
     """held-out demos for the generator's evaluation"""
@@ -66,7 +72,12 @@ def prepare(cfg: Config, targets: tuple[str, ...] = ("keyframes",)) -> Path:
                                                 image_size=cfg.image_size, wrist_image_size=cfg.wrist_image_size))
     if not encoder.exists():
         train_encoder.main(train_encoder.Config(task=cfg.task, demos_path=demos, output_dir=encoder.parent,
-                                                steps=cfg.encoder_steps))
+                                                model=cfg.encoder, steps=cfg.encoder_steps))
+    trained, extra = load_checkpoint(encoder, return_extra=True)
+    if trained.config != cfg.encoder or extra.get("steps") != cfg.encoder_steps:
+        # a skipped stage must not hand the next ones an encoder other than the one asked for
+        raise ValueError(f"{encoder} was trained with {trained.config}, {extra.get('steps')} steps, not the "
+                         f"{cfg.encoder}, {cfg.encoder_steps} steps asked for: pick another --output-dir")
     for kind in targets:
         generator = train_online.generator_path(run, kind)
         if not generator.exists():

@@ -183,6 +183,9 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     with pytest.raises(ValueError, match="other settings"):  # resuming it as another method is refused
         online.main(online.Config(**{**small, "frames": 400}, calql_weight=1.0, run_dir=tmp_path / "run",
                                   output_dir=out, resume=True, reward="sparse"))
+    with pytest.raises(ValueError, match="pick another --output-dir"):  # nor an encoder other than the one there
+        pipeline.prepare(pipeline.Config(demos=2, image_size=48, wrist_image_size=32, encoder_steps=20,
+                                         encoder=VQConfig(hidden_channels=(16, 32, 32)), output_dir=tmp_path / "run"))
     replay = DemoOnlineReplay(demo_capacity=1, online_capacity=1)
     progress = json.loads((out / "progress.json").read_text())
     assert progress["frames"] == 300
