@@ -11,9 +11,9 @@ disk (so an interrupted run picks up where it stopped; ``train_online`` resumes 
    scripted intervener, evaluated in deterministic mode; prints the success rate and where the figures are.
 
 Run (the README's main command): ``.venv/bin/python recipes/pipeline.py`` (petri dish de-lidding: 10-20 minutes
-on a 2-core CPU, measured); ``--task``, ``--demos``, ``--encoder-steps``, ``--generator-steps``, ``--online.frames`` size it;
-``--encoder.hidden-channels 16 32 32`` trains a lighter encoder (a quarter of the multiply-adds, for the reward's
-per-step cost; README, Reward cost).
+on a 2-core CPU, measured); ``--task``, ``--demos``, ``--encoder-steps``, ``--generator-steps``, ``--online.frames``
+size it; ``--encoder.hidden-channels 16 32 32`` trains a lighter encoder (about a quarter of the multiply-adds, for
+the reward's per-step cost; README, Reward cost).
 """
 
 from __future__ import annotations

@@ -526,9 +526,9 @@ class LatentEncoder(TensorDictModule):
         in_keys: image keys, ``uint8 [..., H, W, 3]`` (each view may have its own size).
         out_keys: latent keys, one per in_key.
         runtime: ``"torch"``, or ``"onnxruntime"`` to run the convolutions and the quantiser in ONNX Runtime (CPU
-            only; exported once here, a few seconds; needs the ``onnx`` extra). On a 2-core CPU it encoded 1.4-2x the frames
-            per second of torch (``benchmarks/encoder_speed.py``); its latents match torch's to float rounding,
-            so a cell whose features lie exactly between two codes may take the other one.
+            only; exported once here, a few seconds; needs the ``onnx`` extra). On a 2-core CPU it encoded 1.4-2x
+            the frames per second of torch (``benchmarks/encoder_speed.py``); its latents match torch's to float
+            rounding, so a cell whose features lie exactly between two codes may take the other one.
 
     Raises:
         ValueError: for an unknown ``runtime``, or ``"onnxruntime"`` with an auto-encoder off the CPU.
