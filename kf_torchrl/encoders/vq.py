@@ -448,7 +448,7 @@ class _FrozenViews(nn.Module):
     def grid(self, x: torch.Tensor) -> torch.Tensor:
         """The quantised grid ``[B, C, g, g]`` of preprocessed images ``x = 2 * preprocess(images) - 1``."""
         if self._onnx is None:
-            return self.autoencoder.quantize_features(self.autoencoder.encoder(x))[0]
+            return _EncodeAndQuantize.grid(self.autoencoder, x)
         if self._session is None:
             self._session = _onnx_session(self._onnx)
         return torch.from_numpy(self._session.run(None, {"x": x.contiguous().numpy()})[0])
@@ -471,8 +471,13 @@ class _EncodeAndQuantize(nn.Module):
         super().__init__()
         self.autoencoder = autoencoder
 
+    @staticmethod
+    def grid(autoencoder: VQAutoencoder, x: torch.Tensor) -> torch.Tensor:
+        """The quantised grid, as both runtimes compute it."""
+        return autoencoder.quantize_features(autoencoder.encoder(x))[0]
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.autoencoder.quantize_features(self.autoencoder.encoder(x))[0]
+        return self.grid(self.autoencoder, x)
 
 
 def _export_onnx(autoencoder: VQAutoencoder) -> bytes:
