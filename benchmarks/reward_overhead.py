@@ -4,6 +4,12 @@ All envs are the same rendered lab task stepped with the same random actions in 
 ``GymEnv``, and the same env with ``LatentEncoding`` (a VQ encoder, both views) and ``KeyframeProgressReward``, once
 per encoder and runtime (several encoders, e.g. of other sizes, are measured side by side).
 Targets are fixed, so the per-step figure leaves out the reset-time generator call, which is timed on its own.
+The overhead is measured twice: as the difference of the envs' best whole-step times, and on the very same steps, as
+the time a transformed env spends outside its Gym env's own ``_step`` less what the plain env spends there (median
+of the repeats; this one leaves out the host's drift between runs). That one is then taken apart: the encoder on
+each step's frames right after the plain env rendered them, and on the same frames again back to back (rendering
+leaves the core's caches cold, so the two differ), the reward's own cost on one transition with warm caches, and
+the rest: the transforms' bookkeeping, and what the cold caches add to the reward.
 Relabelling throughput is ``KeyframeProgressReward.forward`` on a batch of stored transitions (best of the repeats).
 
 Run: ``.venv/bin/python benchmarks/reward_overhead.py [--encoder-paths outputs/.../encoder.pt ...] [--threads 1]``
@@ -11,6 +17,7 @@ Run: ``.venv/bin/python benchmarks/reward_overhead.py [--encoder-paths outputs/.
 
 from __future__ import annotations
 
+import statistics
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,14 +60,50 @@ class Config:
     """LatentEncoder runtimes, each in a transformed env of its own"""
 
 
-def seconds_per_step(env, actions: torch.Tensor) -> float:
+def seconds_per_step(env, actions: torch.Tensor) -> tuple[float, float]:
+    """Per step: the whole ``env.step``, and the part of it spent inside the rendered Gym env's own ``_step``."""
+    gym_env = env.base_env if isinstance(env, TransformedEnv) else env
+    gym_step, inside = gym_env._step, 0.0
+
+    def timed_gym_step(tensordict):
+        nonlocal inside
+        start = time.perf_counter()
+        out = gym_step(tensordict)
+        inside += time.perf_counter() - start
+        return out
+
+    # Timed on this instance only, so the transforms' cost is measured on the very steps it is added to: two runs
+    # a minute apart differ by more than the changes this benchmark has to judge.
+    gym_env._step = timed_gym_step
+    try:
+        env.set_seed(0)
+        td = env.reset()
+        inside, start = 0.0, time.perf_counter()
+        for action in actions:
+            td = env.step(td.set("action", action))
+            td = env.step_mdp(td) if not td["next", "done"].any() else env.reset()
+        total = time.perf_counter() - start
+    finally:
+        del gym_env._step
+    return total / len(actions), inside / len(actions)
+
+
+def seconds_per_encoding(env, encoder: LatentEncoder, actions: torch.Tensor) -> tuple[float, float]:
+    """Per call: ``encoder`` on each step's frames right after ``env`` rendered them, and on the last step's frames
+    encoded again as many times back to back."""
     env.set_seed(0)
-    td = env.reset()
-    start = time.perf_counter()
+    td, after_step = env.reset(), 0.0
     for action in actions:
         td = env.step(td.set("action", action))
+        frames = td["next"].select(*encoder.in_keys)
+        start = time.perf_counter()
+        encoder(frames)
+        after_step += time.perf_counter() - start
         td = env.step_mdp(td) if not td["next", "done"].any() else env.reset()
-    return (time.perf_counter() - start) / len(actions)
+    start = time.perf_counter()
+    for _ in actions:
+        encoder(frames)
+    return after_step / len(actions), (time.perf_counter() - start) / len(actions)
 
 
 def main(cfg: Config) -> None:
@@ -86,10 +129,18 @@ def main(cfg: Config) -> None:
     actions = torch.rand(cfg.steps, 7) * 2 - 1
     # Alternated, best of each: the host's speed drifts, and every env should see the same moments of it.
     base, full = float("inf"), dict.fromkeys(transformed, float("inf"))
+    same_steps = {name: [] for name in transformed}  # per repeat: time outside the Gym step, less the plain env's
+    after_step, alone = {name: [] for name in encoders}, {name: [] for name in encoders}
     for _ in range(cfg.repeats):
-        base = min(base, seconds_per_step(plain, actions))
+        plain_total, plain_inside = seconds_per_step(plain, actions)
+        base = min(base, plain_total)
         for name, env in transformed.items():
-            full[name] = min(full[name], seconds_per_step(env, actions))
+            total, inside = seconds_per_step(env, actions)
+            full[name] = min(full[name], total)
+            same_steps[name].append((total - inside) - (plain_total - plain_inside))
+            cold, warm = seconds_per_encoding(plain, encoders[name], actions)
+            after_step[name].append(cold)
+            alone[name].append(warm)
 
     generator = KeyframeGenerator(GeneratorConfig(latent_dims=(dim, dim)), TaskEmbedding(["task"]))
     source = GeneratorTargets(generator, "task", seed=0)
@@ -112,14 +163,29 @@ def main(cfg: Config) -> None:
         start = time.perf_counter()
         relabeller(batch)
         relabel = max(relabel, n / (time.perf_counter() - start))
+    # The reward's own cost per env step: the same rule on one transition at a time.
+    one, reward_step = batch[:1], float("inf")
+    for _ in range(cfg.repeats):
+        start = time.perf_counter()
+        for _ in actions:
+            relabeller(one)
+        reward_step = min(reward_step, (time.perf_counter() - start) / len(actions))
 
     print(f"{cfg.task}, front {cfg.image_size}px + wrist {cfg.wrist_image_size}px, latent D = {dim} per view, "
           f"torch threads {torch.get_num_threads()}")
     print("| measure | value |\n|---|---|")
     print(f"| rendered env step (plain GymEnv) | {base * 1e3:.2f} ms |")
+    print(f"| reward alone, per step (one transition, caches warm) | {reward_step * 1e3:.2f} ms |")
     for name, seconds in full.items():
         print(f"| with LatentEncoding ({name}) + KeyframeProgressReward | {seconds * 1e3:.2f} ms |")
         print(f"| overhead of encoding ({name}) + reward | {seconds / base - 1:+.1%} of a rendered step |")
+        added, cold, warm = (statistics.median(values[name]) for values in (same_steps, after_step, alone))
+        print(f"| the same, timed on the same steps ({name}; median) | {added * 1e3:.2f} ms, "
+              f"{added / base:+.1%} of a rendered step |")
+        print(f"| of which: encoding ({name}) right after a step / the same frames back to back (median) | "
+              f"{cold * 1e3:.2f} / {warm * 1e3:.2f} ms |")
+        print(f"| of which: the rest, bookkeeping and the reward's cost beyond its warm-cache figure ({name}) | "
+              f"{(added - cold - reward_step) * 1e3:.2f} ms |")
     print(f"| generator sampling at reset (8 Euler steps) | {sample * 1e3:.1f} ms |")
     print(f"| offline relabelling | {relabel:,.0f} transitions/s |")
     plain.close()
