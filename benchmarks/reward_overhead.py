@@ -51,7 +51,7 @@ class Config:
     steps: int = 200
     """env steps per measurement"""
     repeats: int = 5
-    """measurements of each env, alternated; the best of each is reported"""
+    """measurements of each env, alternated; the best of each is reported (the median for the same-step figures)"""
     relabel_batch: int = 10_000
     """transitions per relabelling call"""
     threads: int = 1
@@ -63,7 +63,7 @@ class Config:
 def seconds_per_step(env, actions: torch.Tensor) -> tuple[float, float]:
     """Per step: the whole ``env.step``, and the part of it spent inside the rendered Gym env's own ``_step``."""
     gym_env = env.base_env if isinstance(env, TransformedEnv) else env
-    gym_step, inside = gym_env._step, 0.0
+    gym_step, inside = gym_env._step, 0.0  # the time inside the Gym env's _step, summed over the steps
 
     def timed_gym_step(tensordict):
         nonlocal inside
@@ -78,7 +78,7 @@ def seconds_per_step(env, actions: torch.Tensor) -> tuple[float, float]:
     try:
         env.set_seed(0)
         td = env.reset()
-        inside, start = 0.0, time.perf_counter()
+        start = time.perf_counter()
         for action in actions:
             td = env.step(td.set("action", action))
             td = env.step_mdp(td) if not td["next", "done"].any() else env.reset()
