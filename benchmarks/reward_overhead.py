@@ -7,8 +7,8 @@ Targets are fixed, so the per-step figure leaves out the reset-time generator ca
 The overhead is measured twice: as the difference of the envs' best whole-step times, and on the very same steps, as
 the time a transformed env spends outside its Gym env's own ``_step`` less what the plain env spends there (median
 of the repeats; this one leaves out the host's drift between runs). That one is then taken apart: the encoder on
-each step's frames right after the plain env rendered them, and on the same frames again back to back (rendering
-leaves the core's caches cold, so the two differ), the reward's own cost on one transition with warm caches, and
+each step's frames right after the plain env rendered them, and on the same frames again back to back (the render
+leaves the core cold for it, so the two differ), the reward's own cost on one transition with warm caches, and
 the rest: the transforms' bookkeeping, and what the cold caches add to the reward.
 Relabelling throughput is ``KeyframeProgressReward.forward`` on a batch of stored transitions (best of the repeats).
 
