@@ -115,6 +115,9 @@ def main(cfg: Config) -> dict:
         generator, seconds = load_generator(checkpoint), None
         print(f"re-evaluating the generator already trained at {checkpoint} (--retrain to train it again)")
     else:
+        # torch seeds its global RNG afresh in every process, and the weights are drawn from it here: without this
+        # seed the same demos gave another generator (and another fingerprint) in every process
+        torch.manual_seed(cfg.seed)
         generator = KeyframeGenerator(GeneratorConfig(horizon=cfg.keyframes.horizon, latent_dims=tuple(dims),
                                                       width=cfg.width, layers=cfg.layers),
                                       TaskEmbedding([instruction]))
