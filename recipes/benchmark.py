@@ -399,7 +399,9 @@ def plot_learning_curves(cfg: Config, results: dict) -> Path:
     """Training episodes' success, intervention rate and length against training minutes, one row per task; with
     several seeds, their mean and (shaded) their range."""
     panels = [("success", "success rate"), ("intervention_rate", "intervention rate"), ("length", "episode length")]
-    figure, axes = plt.subplots(len(cfg.tasks), 3, figsize=(13, 2.8 * len(cfg.tasks)), squeeze=False)
+    # the title and the legend above the panels keep a fixed height in inches, whatever the number of rows
+    height = 2.8 * len(cfg.tasks) + 0.4
+    figure, axes = plt.subplots(len(cfg.tasks), 3, figsize=(13, height), squeeze=False)
     colours = dict(zip(METHODS, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
     for row, task in zip(axes, cfg.tasks):
         for method in cfg.methods:
@@ -421,10 +423,10 @@ def plot_learning_curves(cfg: Config, results: dict) -> Path:
     handles = {label: handle for axis in axes.flat for handle, label in zip(*axis.get_legend_handles_labels())}
     if handles:  # no finished episode yet: nothing to name
         figure.legend(handles.values(), handles.keys(), loc="upper center", ncol=len(handles), fontsize=8,
-                      bbox_to_anchor=(0.5, 0.975), frameon=False)
+                      bbox_to_anchor=(0.5, 1 - 0.3 / height), frameon=False)
     figure.suptitle(f"training episodes, running average over {CURVE_WINDOW} episodes ({cfg.budget} budget); "
-                    "over several seeds: mean and range (the table says how many)")
-    figure.tight_layout(rect=(0, 0, 1, 0.955))
+                    "over several seeds: mean and range (the table says how many)", y=1 - 0.05 / height)
+    figure.tight_layout(rect=(0, 0, 1, 1 - 0.4 / height))
     path = cfg.output_dir / "learning_curves.png"
     figure.savefig(path, dpi=100)
     plt.close(figure)
