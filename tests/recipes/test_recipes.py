@@ -7,6 +7,7 @@ import torch
 
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import load_checkpoint
+from kf_torchrl.modules import load_generator
 
 
 @pytest.mark.slow
@@ -75,13 +76,15 @@ def test_keyframe_pipeline_end_to_end(tmp_path, recipe):
         holdout_demos=2, output_dir=tmp_path / "generator" / "petri_dish_delidding" / "keyframes"))
     assert set(evaluation["table"]) == {"generator", "nearest demo", "mean sequence"}
     assert all(len(values) == 8 for values in evaluation["table"].values())
-    # trained again in a process whose global RNG is elsewhere: the same weights (what lets a kept one be rebuilt)
+    # trained again in a process whose global RNG is elsewhere: the same weights (what lets a kept one be rebuilt);
+    # a sibling folder, so the held-out demos collected above are reused
     _ = torch.manual_seed(12345)
+    trained = tmp_path / "generator" / "petri_dish_delidding"
     generator.main(generator.Config(
         demos_path=run / "demos", encoder_path=run / "encoder" / "encoder.pt", steps=20, width=32, layers=1,
-        holdout_demos=2, output_dir=tmp_path / "generator_again", retrain=True))
-    first, again = (torch.load(tmp_path / folder / "generator.pt", weights_only=False)["state_dict"]
-                    for folder in ("generator/petri_dish_delidding/keyframes", "generator_again"))
+        holdout_demos=2, output_dir=trained / "keyframes_again"))
+    first, again = (load_generator(trained / folder / "generator.pt").state_dict()
+                    for folder in ("keyframes", "keyframes_again"))
     assert first.keys() == again.keys() and all(torch.equal(first[name], again[name]) for name in first)
 
     validate = recipe("validate_reward")
