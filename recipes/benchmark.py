@@ -190,9 +190,9 @@ def check_same_inputs(inputs: dict[tuple, dict]) -> None:
 def prepare_task(cfg: Config, task: str) -> Path:
     """Demos, encoder and the generators this sweep's methods read, for one task (the keyframe one always: every
     actor's task vector comes from it)."""
-    targets = sorted({"keyframes"} | {METHODS[method][1].get("targets", "keyframes") for method in cfg.methods})
-    return pipeline.prepare(dataclasses.replace(cfg.pipeline, task=task, output_dir=cfg.artefacts_dir / task),
-                            targets=tuple(targets))
+    generators = sorted({"keyframes"} | {METHODS[method][1].get("targets", "keyframes") for method in cfg.methods})
+    return pipeline.prepare(dataclasses.replace(cfg.pipeline, task=task, output_dir=cfg.artefacts_dir / task,
+                                                generators=tuple(generators)))
 
 
 def execute(cfg: Config, jobs: list[tuple[str, callable, tuple]]) -> list[str]:

@@ -229,6 +229,15 @@ def test_sweep_runs_every_method_writes_table_and_figure_and_resumes_only_what_i
     for (task, method, seed), run in results.items():
         assert run["frames"] == benchmark.BUDGETS["smoke"]["frames"] and 0 <= run["final_success_rate"] <= 1
         assert run["loss"] == {"hil_serl": "sac", "hg_dagger": "bc"}.get(method, "conrft")
+    # pipeline --prepare-only on the sweep's artefacts skips every stage (all on disk) and returns what the runs
+    # recorded: how artefacts made again are compared with a kept sweep's before it is continued
+    pipeline = recipe("pipeline")
+    fingerprints = pipeline.main(dataclasses.replace(cfg.pipeline, task=TASK, output_dir=cfg.artefacts_dir / TASK,
+                                                     generators=("keyframes", "uniform"), prepare_only=True))
+    assert not (cfg.artefacts_dir / TASK / "online").exists()
+    for method in ("ours", "ours_wo_ke"):
+        settings = benchmark.run_config(cfg, TASK, method, 0).output_dir / "settings.json"
+        assert json.loads(settings.read_text())["inputs"].items() <= fingerprints.items()
     # Ours w/o KE differs from Ours in the reward's targets only: its actor reads the keyframe generator's task
     # vector, not the uniform generator's own (different) embedding of the same instruction.
     inputs = {method: online.load_inputs(benchmark.run_config(cfg, TASK, method, 0))

@@ -154,6 +154,13 @@ def test_the_recipe_env_declares_every_key_it_writes(recipe):
         env.close()
 
 
+@pytest.mark.parametrize("kwargs", [{"generators": ("uniform",)}, {"generators": ("keyframes", "random")},
+                                    {"encoder_threads": 0}])
+def test_pipeline_rejects_bad_settings(recipe, kwargs):
+    with pytest.raises(ValueError):
+        recipe("pipeline").Config(**kwargs)
+
+
 @pytest.mark.slow
 def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     """Demos -> encoder -> generator -> online HIL-ConRFT -> evaluation, at toy sizes, then a resumed run."""
