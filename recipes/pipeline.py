@@ -14,8 +14,9 @@ Run (the README's main command): ``.venv/bin/python recipes/pipeline.py`` (petri
 on a 2-core CPU, measured); ``--task``, ``--demos``, ``--encoder-steps``, ``--generator-steps``, ``--online.frames``
 size it; ``--encoder.hidden-channels 16 32 32`` trains a lighter encoder (about a quarter of the multiply-adds, for
 the reward's per-step cost; README, Reward cost). ``--prepare-only --generators keyframes uniform`` stops after
-stage 3 and prints the SHA-256 of what it made: the artefacts a benchmark sweep reads (``--artefacts-dir``), which
-its runs record and compare.
+stage 3 and prints the fingerprints of what it made (``train_online.content_fingerprint``: the content, not the
+paths the checkpoints record): the artefacts a benchmark sweep reads (``--artefacts-dir``), which its runs record and
+compare.
 """
 
 from __future__ import annotations
@@ -107,7 +108,7 @@ def main(cfg: Config) -> dict:
         fingerprints = {}
         for kind in cfg.generators:
             fingerprints |= train_online.input_fingerprints(dataclasses.replace(cfg.online, run_dir=run, targets=kind))
-        print(f"\nartefacts in {run}, SHA-256: " + ", ".join(f"{k} {v[:8]}" for k, v in fingerprints.items()))
+        print(f"\nartefacts in {run}, fingerprints: " + ", ".join(f"{k} {v[:8]}" for k, v in fingerprints.items()))
         return fingerprints
     encoder, generator = run / "encoder", train_online.generator_path(run, "keyframes").parent
     online = dataclasses.replace(cfg.online, task=cfg.task, run_dir=run, output_dir=run / "online", resume=True)

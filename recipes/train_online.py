@@ -201,10 +201,58 @@ def input_files(cfg: Config) -> dict[str, Path]:
     return files | {f"generator_{kind}": generator_path(cfg.run_dir, kind) for kind in {"keyframes", cfg.targets}}
 
 
+# Where a checkpoint's own inputs lay, as its recipe was given them (absolute paths from the benchmark, relative ones
+# from pipeline.py): a place, not content, so not fingerprinted (those inputs are fingerprinted themselves).
+RECORDED_PLACES = ("demos_path", "demos", "encoder")
+
+
+def _hash_value(digest, value) -> None:
+    """Feeds ``value`` (a checkpoint's tensors, containers and scalars) to ``digest`` in a fixed order."""
+    if isinstance(value, torch.Tensor):
+        flat = value.detach().cpu().contiguous().reshape(-1)
+        digest.update(f"tensor {value.dtype} {tuple(value.shape)};".encode())
+        digest.update(flat.view(torch.uint8).numpy().tobytes())
+    elif isinstance(value, dict):
+        digest.update(f"dict {len(value)};".encode())
+        for key in sorted(value, key=str):
+            _hash_value(digest, key)
+            _hash_value(digest, value[key])
+    elif isinstance(value, (list, tuple)):
+        digest.update(f"{type(value).__name__} {len(value)};".encode())
+        for item in value:
+            _hash_value(digest, item)
+    else:  # str, int, float, bool, None
+        digest.update(f"{type(value).__name__} {value!r};".encode())
+
+
+def content_fingerprint(path: Path) -> str:
+    """SHA-256 of what an input holds: a JSON file's bytes (the demos' manifest holds every array's CRC); for a
+    checkpoint, its tensors, config and metadata less ``RECORDED_PLACES``, so the same weights trained in another
+    folder (or saved under another file name, or by another torch version) give the same fingerprint.
+
+    Examples:
+        >>> import tempfile
+        >>> from kf_torchrl.encoders import VQAutoencoder, VQConfig, save_checkpoint
+        >>> model, folder = VQAutoencoder(VQConfig(image_size=16, hidden_channels=(8,))), Path(tempfile.mkdtemp())
+        >>> here = save_checkpoint(model, folder / "a.pt", extra={"demos_path": "outputs/demos"})
+        >>> there = save_checkpoint(model, folder / "b.pt", extra={"demos_path": "/elsewhere/demos"})
+        >>> content_fingerprint(here) == content_fingerprint(there)
+        True
+    """
+    if path.suffix != ".pt":
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(blob.get("extra"), dict):
+        blob["extra"] = {key: value for key, value in blob["extra"].items() if key not in RECORDED_PLACES}
+    digest = hashlib.sha256()
+    _hash_value(digest, blob)
+    return digest.hexdigest()
+
+
 def input_fingerprints(cfg: Config) -> dict[str, str | None]:
-    """SHA-256 of each of ``input_files`` (None where missing): the content, not the place, shows that two runs
-    read the same inputs; artefacts made again (another machine, another library version) may differ."""
-    return {name: hashlib.sha256(path.read_bytes()).hexdigest() if path.exists() else None
+    """``content_fingerprint`` of each of ``input_files`` (None where missing): the content, not the place, shows
+    that two runs read the same inputs; artefacts made again (another machine, another library version) may differ."""
+    return {name: content_fingerprint(path) if path.exists() else None
             for name, path in sorted(input_files(cfg).items())}
 
 

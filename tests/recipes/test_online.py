@@ -14,7 +14,7 @@ from torchrl.objectives import SoftUpdate
 from kf_robot import RobotError, RobotServer, ServerConfig, SimulatedRobotBackend
 
 from kf_torchrl.data import DemoOnlineReplay
-from kf_torchrl.encoders import LatentEncoder, VQAutoencoder, VQConfig
+from kf_torchrl.encoders import LatentEncoder, VQAutoencoder, VQConfig, save_checkpoint
 from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
 from kf_torchrl.objectives import ConRFTLoss
 
@@ -111,15 +111,21 @@ def test_a_resumed_run_must_keep_its_settings_but_may_change_its_budget(recipe, 
     with pytest.raises(ValueError, match="intervention"):  # nested settings count too
         online.check_resumable(online.Config(run_dir=tmp_path / "run", intervention=online.InterventionConfig(
             tool_patience=2)), saved)
-    # what the run reads is checked by content: moved artefacts resume, other ones do not
-    encoder = tmp_path / "run" / "encoder" / "encoder.pt"
-    encoder.parent.mkdir(parents=True)
-    encoder.write_bytes(b"weights")
+    # what the run reads is checked by content: artefacts moved, or made again where their checkpoints record other
+    # paths, resume; other weights or other metadata do not
+    model = VQAutoencoder(VQConfig(image_size=16, hidden_channels=(8,)))
+    encoder = save_checkpoint(model, tmp_path / "run" / "encoder" / "encoder.pt", extra={"demos_path": "run/demos"})
     saved = online.settings(cfg)
-    (tmp_path / "moved_run" / "encoder").mkdir(parents=True)
-    (tmp_path / "moved_run" / "encoder" / "encoder.pt").write_bytes(b"weights")
+    moved = save_checkpoint(model, tmp_path / "moved_run" / "encoder" / "encoder.pt",
+                            extra={"demos_path": "/elsewhere/demos"})
+    assert moved.read_bytes() != encoder.read_bytes()
     online.check_resumable(online.Config(run_dir=tmp_path / "moved_run"), saved)
-    encoder.write_bytes(b"weights made again")
+    save_checkpoint(model, moved, extra={"demos_path": "run/demos", "seed": 1})
+    with pytest.raises(ValueError, match="inputs"):
+        online.check_resumable(online.Config(run_dir=tmp_path / "moved_run"), saved)
+    with torch.no_grad():
+        next(model.parameters()).add_(1.0)
+    save_checkpoint(model, encoder, extra={"demos_path": "run/demos"})
     with pytest.raises(ValueError, match="inputs"):
         online.check_resumable(cfg, saved)
     online.check_resumable(cfg, saved, check_inputs=False)
