@@ -34,6 +34,7 @@ import shutil
 import time
 import traceback
 import warnings
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -322,20 +323,41 @@ def returns_by_outcome(runs: dict[int, dict], seeds: Sequence[int]) -> str:
     return " / ".join(f"{np.mean(values):.2f}" if values else "-" for values in means) + seeds_note(list(logged), seeds)
 
 
+def failures_by_stage(runs: dict[int, dict], seeds: Sequence[int]) -> str:
+    """The failed final-evaluation episodes of ``runs`` (by seed), pooled: how many stopped in each stage, then how
+    many the simulator flagged with each failure mode, over the runs that recorded them (not those made before
+    the evaluation did), and which seeds they are where some of the table's ``seeds`` are missing."""
+    recorded = {seed: run["final_failed_episodes"] for seed, run in runs.items() if "final_failed_episodes" in run}
+    if not recorded:
+        return "-"
+    failed = [episode for episodes in recorded.values() for episode in episodes]
+    if not failed:
+        return "none failed" + seeds_note(list(recorded), seeds)
+    stages = counts(episode["stage"] for episode in failed)
+    modes = counts(mode for episode in failed for mode in episode["failure_modes"]) or "no failure mode flagged"
+    return f"{stages}; {modes}" + seeds_note(list(recorded), seeds)
+
+
+def counts(names) -> str:
+    """``Lift 3, Grasp 1``: how often each name occurs, most frequent first."""
+    return ", ".join(f"{name} {n}" for name, n in Counter(names).most_common())
+
+
 def write_table(cfg: Config, results: dict) -> Path:
     """Table I: final success per task and method (mean ± std over seeds) and the mean over tasks (mean ± std
     over the seeds that finished every task, of each seed's mean over tasks); the periodic
     evaluations along the run (mean over seeds); the env steps to the first periodic evaluation at >= 80% success
     (mean over the seeds that got there, and how many did); the training episodes' return, successful / failed;
-    Ours paired against each other method."""
+    where the final evaluation's failed episodes stopped; Ours paired against each other method."""
     labels = [METHODS[method][0] for method in cfg.methods]
-    success_rows, curve_rows, steps_rows, return_rows = [], [], [], []
+    success_rows, curve_rows, steps_rows, return_rows, failure_rows = [], [], [], [], []
     for task in cfg.tasks:
-        success_row, curve_row, steps_row, return_row = [task], [task], [task], [task]
+        success_row, curve_row, steps_row, return_row, failure_row = [task], [task], [task], [task], [task]
         for method in cfg.methods:
             by_seed = {seed: results[task, method, seed] for seed in cfg.seeds if (task, method, seed) in results}
             success_row.append(spread({seed: run["final_success_rate"] for seed, run in by_seed.items()}, cfg.seeds))
             return_row.append(returns_by_outcome(by_seed, cfg.seeds))
+            failure_row.append(failures_by_stage(by_seed, cfg.seeds))
             runs = list(by_seed.values())
             curves = [[rate for _, rate in run["evaluations"]] for run in runs]
             length = min(map(len, curves), default=0)
@@ -347,6 +369,7 @@ def write_table(cfg: Config, results: dict) -> Path:
         curve_rows.append(curve_row)
         steps_rows.append(steps_row)
         return_rows.append(return_row)
+        failure_rows.append(failure_row)
     task_means = {method: {seed: np.mean([results[task, method, seed]["final_success_rate"] for task in cfg.tasks])
                            for seed in cfg.seeds if all((task, method, seed) in results for task in cfg.tasks)}
                   for method in cfg.methods}
@@ -367,6 +390,10 @@ def write_table(cfg: Config, results: dict) -> Path:
         text += ("\n\nReturn of the training episodes under each method's own reward, successful / failed (mean "
                  "over the episodes of all seeds; how far the reward agrees with success; - for runs made before "
                  "episodes logged their return):\n\n" + markdown_table(["task", *labels], return_rows))
+    if any(cell != "-" for row in failure_rows for cell in row[1:]):
+        text += ("\n\nWhere the failed episodes of the final evaluation stopped: the stage they were in, then the "
+                 "failure modes the simulator flagged (summed over seeds; - for runs made before the evaluation "
+                 "recorded them):\n\n" + markdown_table(["task", *labels], failure_rows))
     rows = []
     for method in (method for method in cfg.methods if method != "ours"):
         try:

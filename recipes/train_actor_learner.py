@@ -171,7 +171,8 @@ def main(cfg: Config) -> dict:
                "delivered": report.delivered, "kept": report.kept, "dropped": report.dropped,
                "weights_version": report.weights_version, "learner_updates": stats.get("updates_done"),
                "final_success_rate": result["success_rate"], "final_episode_length": result["episode_length"],
-               "final_eval_episodes": online.final_eval_episodes, "intervention_reasons": dict(intervener.reasons),
+               "final_eval_episodes": online.final_eval_episodes, "final_failed_episodes": result["failed_episodes"],
+               "intervention_reasons": dict(intervener.reasons),
                "robot_minutes": robot_minutes}
     table = markdown_table(["task", "env steps", "learner updates", f"success ({online.final_eval_episodes} eval)",
                             "episode length"],

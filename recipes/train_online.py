@@ -376,8 +376,12 @@ def demo_buffer_rows(demos, encoder: LatentEncoder, reward, cfg: Config) -> Tens
 def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, max_steps: int, weights=None,
              video: Path | None = None) -> dict:
     """Deterministic-mode rollouts on held-out seeds, no interventions; ``weights`` (e.g. the EMA actor's) are
-    swapped into the actor for the evaluation; ``video``: where to save the first episode (both cameras, GIF)."""
-    successes, lengths = [], []
+    swapped into the actor for the evaluation; ``video``: where to save the first episode (both cameras, GIF).
+
+    Returns the success rate, the mean episode length and ``failed_episodes``: for each failed episode the stage it
+    stopped in and the failure modes the simulator latched (none from a robot, which has no such ground truth)."""
+    successes, lengths, failed = [], [], []
+    task = getattr(env.base_env.unwrapped, "task", None)  # the simulated task's ground truth; None on a robot
     swap = weights.to_module(actor) if weights is not None else contextlib.nullcontext()
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad(), swap:
         for episode in range(episodes):
@@ -385,10 +389,17 @@ def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, max_steps: in
             data = env.rollout(max_steps, actor, break_when_any_done=True)
             successes.append(bool(data["next", "is_success"].any()))
             lengths.append(data.batch_size[0])
+            if not successes[-1]:
+                stage = int(data["next", "stage"][-1])
+                failed.append({"stage": task.stages[stage] if task is not None and stage < len(task.stages)
+                               else str(stage),
+                               "failure_modes": sorted(mode for mode, flagged in getattr(task, "failures", {}).items()
+                                                       if flagged)})
             if video is not None and episode == 0:
                 views = [torch.cat([data[key], data["next", key][-1:]]).numpy() for key in ("image", "wrist_image")]
                 save_video(list(zip(*views)), video)
-    return {"success_rate": float(np.mean(successes)), "episode_length": float(np.mean(lengths))}
+    return {"success_rate": float(np.mean(successes)), "episode_length": float(np.mean(lengths)),
+            "failed_episodes": failed}
 
 
 def make_intervener(cfg: Config, env: TransformedEnv) -> Intervener:
@@ -629,7 +640,7 @@ def main(cfg: Config) -> dict:
                "bc_loss": cfg.bc_loss, "calql_weight": cfg.calql_weight, "q_weight": cfg.q_weight, "seed": cfg.seed,
                "frames": progress["frames"], "updates": progress["updates"], "minutes": minutes,
                "final_success_rate": result["success_rate"], "final_episode_length": result["episode_length"],
-               "final_eval_episodes": cfg.final_eval_episodes,
+               "final_eval_episodes": cfg.final_eval_episodes, "final_failed_episodes": result["failed_episodes"],
                "intervention_reasons": dict(getattr(intervener, "reasons", {}))}
     table = markdown_table(["task", "reward", "env steps", "minutes", f"success ({cfg.final_eval_episodes} eval)",
                             "episode length"],

@@ -101,6 +101,26 @@ def test_table_gives_the_return_of_successful_and_failed_training_episodes(bench
     assert f"| {TASK} | 7.00 / 3.00 | - / -6.00 (seed 0) | - |" in text
 
 
+def test_table_gives_where_the_failed_final_episodes_stopped(benchmark, tmp_path):
+    cfg = benchmark.Config(tasks=(TASK,), methods=("ours", "hil_conrft", "hg_dagger"), seeds=(0, 1), workers=1,
+                           output_dir=tmp_path)
+    lift, grasp = {"stage": "Lift", "failure_modes": []}, {"stage": "Grasp", "failure_modes": ["missed_grasp"]}
+    failed = {("ours", 0): [lift, grasp], ("ours", 1): [lift], ("hil_conrft", 0): [], ("hil_conrft", 1): [lift]}
+    results = {(TASK, method, seed): {"final_success_rate": 0.5, "evaluations": [[0, 0.5]], "steps_to_goal": None,
+                                      "episodes": [], "final_failed_episodes": episodes}
+               for (method, seed), episodes in failed.items()}
+    results[TASK, "hg_dagger", 0] = results[TASK, "ours", 0] | {"final_failed_episodes": []}
+    results[TASK, "hg_dagger", 1] = {key: value for key, value in results[TASK, "ours", 1].items()
+                                     if key != "final_failed_episodes"}  # made before evaluations recorded them
+    text = benchmark.write_table(cfg, results).read_text().split("Where the failed episodes")[1]
+    assert (f"| {TASK} | Lift 2, Grasp 1; missed_grasp 1 | Lift 1; no failure mode flagged | none failed (seed 0) |"
+            in text)
+    # and runs that recorded none leave the table out
+    for run in results.values():
+        run.pop("final_failed_episodes", None)
+    assert "Where the failed episodes" not in benchmark.write_table(cfg, results).read_text()
+
+
 def test_ours_is_paired_with_each_method_by_task_and_seed(benchmark, tmp_path):
     tasks = ("petri_dish_delidding", "tip_attachment")
     cfg = benchmark.Config(tasks=tasks, methods=("ours", "hil_conrft", "hg_dagger"), seeds=(0, 1), workers=1,

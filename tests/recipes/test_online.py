@@ -3,6 +3,7 @@
 import json
 
 import imageio.v3 as iio
+import kf_lab
 import numpy as np
 import pytest
 import torch
@@ -177,6 +178,10 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
         demos=2, image_size=48, wrist_image_size=32, encoder_steps=20, generator_steps=10, holdout_demos=1,
         online=online.Config(**small, calql_weight=1.0), output_dir=tmp_path / "run"))
     assert summary["frames"] == 200 and 0.0 <= summary["final_success_rate"] <= 1.0
+    task = kf_lab.TASKS["petri_dish_delidding"]  # each failed evaluation episode: its stage and latched failures
+    failed = summary["final_failed_episodes"]
+    assert len(failed) == round((1 - summary["final_success_rate"]) * summary["final_eval_episodes"])
+    assert all(row["stage"] in task.stages and set(row["failure_modes"]) <= set(task.failure_modes) for row in failed)
     out = tmp_path / "run" / "online"
     assert (out / "curves.png").stat().st_size > 0
     video = iio.imread(out / "eval_episode.gif")  # the first final-evaluation episode, front above wrist view
@@ -220,6 +225,7 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
         server.close()
         backend.close()
     assert robot["frames"] == 100 and 0.0 <= robot["final_success_rate"] <= 1.0
+    assert all(row["failure_modes"] == [] for row in robot["final_failed_episodes"])  # no ground truth on a robot
     with pytest.raises(ValueError, match="scripted intervener needs the simulator"):
         online.Config(robot_port=1234)
 
