@@ -391,8 +391,9 @@ def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, max_steps: in
             lengths.append(data.batch_size[0])
             if not successes[-1]:
                 stage = int(data["next", "stage"][-1])
-                failed.append({"stage": task.stages[stage] if task is not None and stage < len(task.stages)
-                               else str(stage),
+                if task is not None:  # by name, as the env's stage_name (len(task.stages) once all are done)
+                    stage = task.stages[stage] if stage < len(task.stages) else "done"
+                failed.append({"stage": str(stage),
                                "failure_modes": sorted(mode for mode, flagged in getattr(task, "failures", {}).items()
                                                        if flagged)})
             if video is not None and episode == 0:

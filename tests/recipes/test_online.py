@@ -181,7 +181,8 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     task = kf_lab.TASKS["petri_dish_delidding"]  # each failed evaluation episode: its stage and latched failures
     failed = summary["final_failed_episodes"]
     assert len(failed) == round((1 - summary["final_success_rate"]) * summary["final_eval_episodes"])
-    assert all(row["stage"] in task.stages and set(row["failure_modes"]) <= set(task.failure_modes) for row in failed)
+    assert all(row["stage"] in (*task.stages, "done") and set(row["failure_modes"]) <= set(task.failure_modes)
+               for row in failed)
     out = tmp_path / "run" / "online"
     assert (out / "curves.png").stat().st_size > 0
     video = iio.imread(out / "eval_episode.gif")  # the first final-evaluation episode, front above wrist view
