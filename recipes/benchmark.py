@@ -45,6 +45,7 @@ import numpy as np
 import pipeline
 import train_online
 import tyro
+from torchrl.checkpoint import Checkpoint
 from tqdm import tqdm
 
 from kf_torchrl.record import markdown_table, save_results
@@ -166,6 +167,28 @@ def finished(config: train_online.Config) -> bool:
             raise ValueError(f"{config.output_dir} holds a run with {different}, not this sweep's "
                              f"{ {key: getattr(config, key) for key in different} }: pick another --output-dir")
     return summary["frames"] >= config.frames
+
+
+def final_actor(cfg: Config, task: str, method: str, seed: int):
+    """A finished run's config, its inputs, its final actor (from its checkpoint) and the weights it evaluates with
+    (``train_online.evaluation_weights``); raises if the run is not there, or the artefacts there now are not the
+    inputs it read."""
+    config = run_config(cfg, task, method, seed)
+    if not finished(config):  # also raises if the run there was made with other settings
+        raise FileNotFoundError(f"no finished run at {config.output_dir} (its summary.json): run the benchmark first")
+    if not (config.output_dir / "checkpoint").exists():
+        raise FileNotFoundError(f"the run at {config.output_dir} has no checkpoint (runs kept in results/ keep their "
+                                "records only): use it where it ran")
+    if recorded_inputs(config):  # its actor's encoder and task vector must be the ones it trained with
+        train_online.check_resumable(config, json.loads((config.output_dir / "settings.json").read_text()))
+    inputs = train_online.load_inputs(config)
+    encoder, _, _, _, task_vector = inputs
+    actor, loss = train_online.make_learner(config, encoder, task_vector)
+    Checkpoint(loss=loss).load(config.output_dir / "checkpoint", components=["loss"])
+    with warnings.catch_warnings():  # "no target network updater": none is needed, nothing is trained here
+        warnings.filterwarnings("ignore", message="No target network updater")
+        weights = train_online.evaluation_weights(config, loss)
+    return config, inputs, actor, weights
 
 
 def recorded_inputs(config: train_online.Config) -> dict:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,7 +35,6 @@ import train_online
 import tyro
 import validate_reward
 from scipy.stats import mannwhitneyu
-from torchrl.checkpoint import Checkpoint
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
@@ -99,20 +97,7 @@ def load_run(cfg: Config):
     """The run's config, its inputs and its final actor (with the weights it is evaluated with)."""
     sweep = benchmark.Config(tasks=(cfg.task,), methods=(cfg.method,), seeds=(cfg.seed,), budget=cfg.budget,
                              workers=1, threads=cfg.threads, output_dir=cfg.sweep_dir, artefacts_dir=cfg.artefacts_dir)
-    config = benchmark.run_config(sweep, cfg.task, cfg.method, cfg.seed)
-    if not benchmark.finished(config):  # also raises if the run there was made with other settings
-        raise FileNotFoundError(f"no finished run at {config.output_dir} (its summary.json): run the benchmark first")
-    if not (config.output_dir / "checkpoint").exists():
-        raise FileNotFoundError(f"the run at {config.output_dir} has no checkpoint (runs kept in results/ keep their "
-                                "records only): score it where it ran")
-    inputs = train_online.load_inputs(config)
-    encoder, _, _, _, task_vector = inputs
-    actor, loss = train_online.make_learner(config, encoder, task_vector)
-    Checkpoint(loss=loss).load(config.output_dir / "checkpoint", components=["loss"])
-    with warnings.catch_warnings():  # "no target network updater": none is needed, nothing is trained here
-        warnings.filterwarnings("ignore", message="No target network updater")
-        weights = loss.target_actor_network_params if config.eval_ema and config.loss != "sac" else None
-    return config, inputs, actor, weights
+    return benchmark.final_actor(sweep, cfg.task, cfg.method, cfg.seed)
 
 
 def roll_out(cfg: Config, config, inputs, actor, weights) -> list:

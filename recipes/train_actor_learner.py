@@ -160,9 +160,7 @@ def main(cfg: Config) -> dict:
             stats = ray.get(learner.stats.remote())
         else:
             stats = {}
-        eval_seed = 200_000 + 1000 * online.seed  # held out, as in train_online
-        result = train_online.evaluate(eval_env, actor, online.final_eval_episodes, eval_seed + 500,
-                                       kf_lab.TASKS[online.task].max_episode_steps)
+        result = train_online.final_evaluation(online, eval_env, actor)  # the robot's last weights
         eval_env.close()
     finally:
         ray.shutdown()

@@ -19,6 +19,8 @@ import contextlib
 import hashlib
 import json
 import os
+import signal
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -373,6 +375,26 @@ def demo_buffer_rows(demos, encoder: LatentEncoder, reward, cfg: Config) -> Tens
     return torch.cat(rows)
 
 
+def evaluation_seeds(seed: int) -> tuple[int, int]:
+    """The first env seeds of a run's periodic and of its final evaluations: held out (demos use seeds from 0, the
+    generator's evaluation 50000, collection 10000 + 1000 * seed onwards)."""
+    first = 200_000 + 1000 * seed
+    return first, first + 500
+
+
+def evaluation_weights(cfg: Config, loss):
+    """The weights a run evaluates with: the EMA (target) actor's with ``eval_ema``, else the actor's own (None).
+    SACLoss keeps no target actor: HIL-SERL's runs evaluate the latest weights."""
+    return loss.target_actor_network_params if cfg.eval_ema and cfg.loss != "sac" else None
+
+
+def final_evaluation(cfg: Config, env: TransformedEnv, actor, weights=None, video: Path | None = None) -> dict:
+    """A run's final evaluation (``evaluate`` on its final seeds): the one call that the online recipes and the
+    re-evaluation of a finished run (``evaluate_runs.py``) share, so that the latter reproduces the former."""
+    return evaluate(env, actor, cfg.final_eval_episodes, evaluation_seeds(cfg.seed)[1],
+                    kf_lab.TASKS[cfg.task].max_episode_steps, weights, video)
+
+
 def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, max_steps: int, weights=None,
              video: Path | None = None) -> dict:
     """Deterministic-mode rollouts on held-out seeds, no interventions; ``weights`` (e.g. the EMA actor's) are
@@ -488,6 +510,27 @@ def plot_curves(history: list[dict], path: Path, title: str) -> None:
     plt.close(figure)
 
 
+@contextlib.contextmanager
+def sigterm_raises():
+    """Within it, SIGTERM (how ``kill``, a scheduler or a closing session stops a process) raises ``SystemExit`` in
+    the main thread, as Ctrl-C raises ``KeyboardInterrupt``, so that a stopped run saves its checkpoint on the way
+    out instead of losing what it did since the last one; a second SIGTERM is ignored so that it cannot cut the
+    saving short. Outside the main thread, where Python sets no signal handlers, it changes nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(cfg: Config) -> dict:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -538,8 +581,7 @@ def main(cfg: Config) -> dict:
         progress["updates"] += 1
         return out
 
-    # SACLoss keeps no target actor: its runs evaluate the latest weights.
-    eval_weights = loss.target_actor_network_params if cfg.eval_ema and cfg.loss != "sac" else None
+    eval_weights = evaluation_weights(cfg, loss)
     name = f"{cfg.task}__{cfg.reward}__{cfg.targets}__{cfg.loss}__{cfg.seed}"
     loggers, episodes = Loggers(cfg, name), EpisodeLog()
     if progress["frames"] or progress["offline_done"]:  # resumed: the figure covers the whole run
@@ -549,8 +591,7 @@ def main(cfg: Config) -> dict:
     # One robot serves one client: its evaluations run on the training env, between collector batches.
     eval_env = env if cfg.robot_port is not None else make_env(
         cfg, encoder, make_reward(cfg, generator, extra, seed=cfg.seed + 1), sizes)
-    max_steps = kf_lab.TASKS[cfg.task].max_episode_steps
-    eval_seed = 200_000 + 1000 * cfg.seed  # held out: demos use seeds from 0, the generator's evaluation 50000
+    max_steps, eval_seed = kf_lab.TASKS[cfg.task].max_episode_steps, evaluation_seeds(cfg.seed)[0]
     started = time.perf_counter() - progress["seconds"]
 
     # -- optional offline stage: imitation and a critic warm-up on demos only
@@ -582,55 +623,56 @@ def main(cfg: Config) -> dict:
     next_checkpoint = (progress["frames"] // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     bar = tqdm(total=cfg.frames, initial=progress["frames"], desc=f"online ({cfg.reward} reward)")
     takeovers_before = progress["takeovers"]  # the intervener counts from zero in each invocation
-    try:
-        for batch in collector if remaining > 0 else []:
-            batch = batch.reshape(-1)
-            replay.extend(batch.select(*STORED))
-            progress["frames"] += batch.numel()
-            bar.update(batch.numel())
-            episodes.add(batch, progress["frames"] - batch.numel(), time.perf_counter() - started)
-            done = batch["next", "done"].squeeze(-1)
-            row = {"train/intervention_rate": batch["intervened"].float().mean().item(),
-                   "time/seconds": time.perf_counter() - started}
-            if done.any():
-                row["train/episode_length"] = batch["next", "step_count"][done].float().mean().item()
-                row["train/success"] = batch["next", "is_success"][done].float().mean().item()
-                progress["episodes"] += int(done.sum())
-            progress["takeovers"] = takeovers_before + sum(getattr(intervener, "reasons", {}).values())
-            row["train/takeovers"] = progress["takeovers"]
-            if cfg.loss == "conrft":
-                loss.q_weight = q_weight_at(progress["frames"], cfg)
-            for _ in range(int(round(cfg.updates_per_frame * batch.numel()))):
-                out = update(replay.sample())
-            row.update({f"train/{key}": out[key].item() for key in ("loss_qvalue", "bc_loss", "q_policy")
-                        if key in out})
-            row["train/updates"] = progress["updates"]
-            if progress["frames"] >= next_eval:
-                result = evaluate(eval_env, actor, cfg.eval_episodes, eval_seed, max_steps, eval_weights)
-                if eval_env is env:  # the evaluation moved the robot: the collector starts a new episode
-                    collector.reset()
-                row.update({"eval/success_rate": result["success_rate"],
-                            "eval/episode_length": result["episode_length"]})
-                bar.set_postfix(success=result["success_rate"], interventions=row["train/intervention_rate"])
-                next_eval += cfg.eval_every
-            loggers.log(row, progress["frames"])
-            progress["seconds"] = time.perf_counter() - started
-            if progress["frames"] >= next_checkpoint:
-                save()
-                next_checkpoint += cfg.checkpoint_every
-            if progress["frames"] >= cfg.frames:
-                break
-    except BaseException:  # a robot that stops answering, Ctrl-C...: keep every transition the buffers hold
-        save()
-        raise
-    finally:
-        collector.shutdown()
+    with sigterm_raises():  # a stopped run saves too
+        try:
+            for batch in collector if remaining > 0 else []:
+                batch = batch.reshape(-1)
+                replay.extend(batch.select(*STORED))
+                progress["frames"] += batch.numel()
+                bar.update(batch.numel())
+                episodes.add(batch, progress["frames"] - batch.numel(), time.perf_counter() - started)
+                done = batch["next", "done"].squeeze(-1)
+                row = {"train/intervention_rate": batch["intervened"].float().mean().item(),
+                       "time/seconds": time.perf_counter() - started}
+                if done.any():
+                    row["train/episode_length"] = batch["next", "step_count"][done].float().mean().item()
+                    row["train/success"] = batch["next", "is_success"][done].float().mean().item()
+                    progress["episodes"] += int(done.sum())
+                progress["takeovers"] = takeovers_before + sum(getattr(intervener, "reasons", {}).values())
+                row["train/takeovers"] = progress["takeovers"]
+                if cfg.loss == "conrft":
+                    loss.q_weight = q_weight_at(progress["frames"], cfg)
+                for _ in range(int(round(cfg.updates_per_frame * batch.numel()))):
+                    out = update(replay.sample())
+                row.update({f"train/{key}": out[key].item() for key in ("loss_qvalue", "bc_loss", "q_policy")
+                            if key in out})
+                row["train/updates"] = progress["updates"]
+                if progress["frames"] >= next_eval:
+                    result = evaluate(eval_env, actor, cfg.eval_episodes, eval_seed, max_steps, eval_weights)
+                    if eval_env is env:  # the evaluation moved the robot: the collector starts a new episode
+                        collector.reset()
+                    row.update({"eval/success_rate": result["success_rate"],
+                                "eval/episode_length": result["episode_length"]})
+                    bar.set_postfix(success=result["success_rate"], interventions=row["train/intervention_rate"])
+                    next_eval += cfg.eval_every
+                loggers.log(row, progress["frames"])
+                progress["seconds"] = time.perf_counter() - started
+                if progress["frames"] >= next_checkpoint:
+                    save()
+                    next_checkpoint += cfg.checkpoint_every
+                if progress["frames"] >= cfg.frames:
+                    break
+        except BaseException:  # a robot that stops answering, Ctrl-C, SIGTERM: keep every transition the buffers hold
+            save()
+            raise
+        finally:
+            collector.shutdown()
     bar.close()
     save()
 
     # -- final evaluation, table, figure
     video = cfg.output_dir / "eval_episode.gif" if cfg.video else None
-    result = evaluate(eval_env, actor, cfg.final_eval_episodes, eval_seed + 500, max_steps, eval_weights, video)
+    result = final_evaluation(cfg, eval_env, actor, eval_weights, video)
     minutes = (time.perf_counter() - started) / 60
     loggers.log({"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"]},
                 progress["frames"])

@@ -1,6 +1,8 @@
 """The online recipe and the whole pipeline at toy sizes; checkpoints restore the learner exactly."""
 
 import json
+import os
+import signal
 
 import imageio.v3 as iio
 import kf_lab
@@ -169,7 +171,7 @@ def test_pipeline_rejects_bad_settings(recipe, kwargs):
 
 
 @pytest.mark.slow
-def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
+def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, monkeypatch):
     """Demos -> encoder -> generator -> online HIL-ConRFT -> evaluation, at toy sizes, then a resumed run."""
     pipeline, online = recipe("pipeline"), recipe("train_online")
     small = dict(frames=200, frames_per_batch=50, offline_updates=5, batch_size=32, hidden=(32, 32), eval_every=100,
@@ -252,6 +254,24 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe):
     progress = json.loads((tmp_path / "dying" / "progress.json").read_text())
     meta = json.loads(next((tmp_path / "dying" / "checkpoint").rglob("demo_online_replay.json")).read_text())
     assert progress["frames"] >= 250 and meta["counts"]["online"] == progress["frames"]
+
+    # A run stopped with SIGTERM (kill, a scheduler) saves on the way out as well: here the signal comes after the
+    # second collector batch, and the handler is the caller's again afterwards.
+    def stopped_at(frames, cfg):  # the recipe calls it once per batch, after counting the batch
+        if frames >= 100:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return q_weight_at(frames, cfg)
+
+    q_weight_at, handler = online.q_weight_at, signal.getsignal(signal.SIGTERM)
+    monkeypatch.setattr(online, "q_weight_at", stopped_at)
+    with pytest.raises(SystemExit):
+        online.main(online.Config(**{**small, "frames": 1000, "eval_every": 1000}, run_dir=tmp_path / "run",
+                                  output_dir=tmp_path / "stopped"))
+    monkeypatch.setattr(online, "q_weight_at", q_weight_at)
+    assert signal.getsignal(signal.SIGTERM) is handler
+    progress = json.loads((tmp_path / "stopped" / "progress.json").read_text())
+    meta = json.loads(next((tmp_path / "stopped" / "checkpoint").rglob("demo_online_replay.json")).read_text())
+    assert progress["frames"] == meta["counts"]["online"] == 100
 
     # Swapping the loss is one config change: HIL-SERL's SAC on the same observations, with the sparse reward.
     sac = online.main(online.Config(**{**small, "frames": 100}, loss="sac", reward="sparse",

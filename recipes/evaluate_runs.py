@@ -1,0 +1,104 @@
+"""Evaluate finished benchmark runs again: where the failed episodes of their final evaluation stopped.
+
+Runs finished before the online recipe recorded ``final_failed_episodes`` (the stage each failed final-evaluation
+episode stopped in, and the failure modes the simulator latched) lack the benchmark table's part on where the
+failed episodes stopped. This recipe loads each such run's final actor from its checkpoint and repeats its final
+evaluation (``train_online.final_evaluation``: the same seeds, weights and deterministic policy), checks that it
+gives the success rate and episode length the run recorded, and only then adds the failed episodes to the run's
+``summary.json``; nothing else of the run is touched. A run that does not reproduce is an error, not a record
+(another machine's float rounding can change an episode: evaluate a run where it was made). Runs that already have
+the record, and runs not finished, are skipped.
+
+Run: ``.venv/bin/python recipes/evaluate_runs.py --budget paper --output-dir outputs/benchmark_paper``, then the
+benchmark with ``--report-only`` (and its ``--keep-dir``, which copies the summaries there) for the table.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import benchmark
+import kf_lab
+import torch
+import train_online
+import tyro
+from tqdm import tqdm
+
+
+@dataclass
+class Config:
+    """The sweep's selection and folders, as given to ``benchmark.py``."""
+
+    tasks: tuple[str, ...] = kf_lab.TASK_NAMES
+    methods: tuple[str, ...] = tuple(benchmark.METHODS)
+    seeds: tuple[int, ...] = (0,)
+    budget: str = "default"
+    """the sweep's budget (benchmark.BUDGETS): with task, method and seed it names each run and its settings"""
+    artefacts_dir: Path = Path("outputs/pipeline")
+    """the benchmark's --artefacts-dir: each task's demos, encoder and generators"""
+    output_dir: Path = Path("outputs/benchmark")
+    """the benchmark's --output-dir, where the runs and their checkpoints are"""
+    threads: int = 1
+    """torch CPU threads (the runs' own evaluations used the sweep's --threads)"""
+
+    def __post_init__(self):
+        self.sweep = benchmark.Config(tasks=self.tasks, methods=self.methods, seeds=self.seeds, budget=self.budget,
+                                      workers=1, threads=self.threads, artefacts_dir=self.artefacts_dir,
+                                      output_dir=self.output_dir)  # validates the selection
+
+
+def evaluate_again(cfg: Config, task: str, method: str, seed: int) -> list[dict]:
+    """Repeats a finished run's final evaluation; returns its failed episodes, or raises ``RuntimeError`` if it does
+    not give the success rate and mean episode length the run's summary records."""
+    config, (encoder, generator, extra, demos, _), actor, weights = benchmark.final_actor(cfg.sweep, task, method,
+                                                                                          seed)
+    summary = json.loads((config.output_dir / "summary.json").read_text())
+    sizes = demos.metadata["image_size"], demos.metadata["wrist_image_size"]
+    # as the run's evaluation env: its reward's targets are drawn with seed + 1 (they change no action)
+    env = train_online.make_env(config, encoder, train_online.make_reward(config, generator, extra, config.seed + 1),
+                                sizes)
+    try:
+        result = train_online.final_evaluation(config, env, actor, weights)
+    finally:
+        env.close()
+    again = result["success_rate"], result["episode_length"]
+    recorded = summary["final_success_rate"], summary["final_episode_length"]
+    if summary["final_eval_episodes"] != config.final_eval_episodes or again != recorded:
+        raise RuntimeError(f"{config.output_dir}: the final evaluation again gives success {again[0]}, episode length "
+                           f"{again[1]} over {config.final_eval_episodes} episodes, not the recorded {recorded[0]}, "
+                           f"{recorded[1]} over {summary['final_eval_episodes']}: nothing recorded")
+    return result["failed_episodes"]
+
+
+def main(cfg: Config) -> dict[tuple[str, str, int], list[dict]]:
+    """Returns the failed episodes recorded, by (task, method, seed) of the runs evaluated again."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    recorded = {}
+    try:
+        runs = tqdm(list(itertools.product(cfg.tasks, cfg.methods, cfg.seeds)), desc="runs evaluated again")
+        for task, method, seed in runs:
+            config = benchmark.run_config(cfg.sweep, task, method, seed)
+            path = config.output_dir / "summary.json"
+            if not benchmark.finished(config):
+                runs.write(f"{task} {method} seed {seed}: not finished in {cfg.output_dir}, skipped")
+                continue
+            summary = json.loads(path.read_text())
+            if "final_failed_episodes" in summary:
+                runs.write(f"{task} {method} seed {seed}: already recorded, skipped")
+                continue
+            failed = evaluate_again(cfg, task, method, seed)
+            path.write_text(json.dumps(summary | {"final_failed_episodes": failed}, indent=2))
+            recorded[task, method, seed] = failed
+            runs.write(f"{task} {method} seed {seed}: reproduced (success {summary['final_success_rate']}); "
+                       f"{len(failed)} failed episodes recorded, stopped in {sorted({row['stage'] for row in failed})}")
+    finally:
+        torch.set_num_threads(threads)  # a caller's (a notebook's) thread count is its own
+    return recorded
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))

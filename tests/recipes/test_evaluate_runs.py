@@ -1,0 +1,50 @@
+"""Evaluating finished runs again: a run's final evaluation is reproduced from its checkpoint before the failed
+episodes are added to its summary; one that does not reproduce records nothing."""
+
+import json
+
+import pytest
+import torch
+
+TASK = "tip_attachment"  # the shortest episodes
+
+
+@pytest.mark.slow
+def test_a_run_without_the_record_gets_the_failed_episodes_its_final_evaluation_had(recipe, tmp_path):
+    benchmark, pipeline, evaluate_runs = recipe("benchmark"), recipe("pipeline"), recipe("evaluate_runs")
+    methods = ("ours", "hil_serl")  # EMA weights, and SAC's own
+    sweep = benchmark.Config(tasks=(TASK,), methods=methods, budget="smoke", workers=1,
+                             artefacts_dir=tmp_path / "artefacts", output_dir=tmp_path / "benchmark",
+                             pipeline=pipeline.Config(demos=2, image_size=48, wrist_image_size=32, encoder_steps=5,
+                                                      generator_steps=5, holdout_demos=1))
+    benchmark.main(sweep)
+    paths = {method: benchmark.run_config(sweep, TASK, method, 0).output_dir / "summary.json" for method in methods}
+    made = {method: json.loads(path.read_text()) for method, path in paths.items()}
+    assert any(summary["final_failed_episodes"] for summary in made.values())  # toy policies fail
+    for method, path in paths.items():  # as the runs made before the record was kept
+        path.write_text(json.dumps({key: value for key, value in made[method].items()
+                                    if key != "final_failed_episodes"}))
+
+    cfg = evaluate_runs.Config(tasks=(TASK,), methods=(*methods, "hg_dagger"), budget="smoke",
+                               artefacts_dir=sweep.artefacts_dir, output_dir=sweep.output_dir)
+    threads = torch.get_num_threads()
+    recorded = evaluate_runs.main(cfg)  # HG-DAgger never ran here: skipped
+    assert recorded == {(TASK, method, 0): made[method]["final_failed_episodes"] for method in methods}
+    assert {method: json.loads(path.read_text()) for method, path in paths.items()} == made
+    assert torch.get_num_threads() == threads
+    assert evaluate_runs.main(cfg) == {}  # recorded already: nothing evaluated again
+
+    # A run whose evaluation does not give what it recorded (other weights, another machine) gets no record.
+    broken = {key: value for key, value in made["ours"].items() if key != "final_failed_episodes"}
+    paths["ours"].write_text(json.dumps(broken | {"final_episode_length": broken["final_episode_length"] + 1}))
+    with pytest.raises(RuntimeError, match="nothing recorded"):
+        evaluate_runs.main(cfg)
+    assert "final_failed_episodes" not in json.loads(paths["ours"].read_text())
+
+
+def test_rejects_bad_selections(recipe):
+    evaluate_runs = recipe("evaluate_runs")
+    with pytest.raises(ValueError, match="unknown or no method"):
+        evaluate_runs.Config(methods=("ours_best",))
+    with pytest.raises(ValueError, match="unknown or no budget"):
+        evaluate_runs.Config(budget="huge")
