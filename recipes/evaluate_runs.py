@@ -5,9 +5,11 @@ episode stopped in, and the failure modes the simulator latched) lack the benchm
 failed episodes stopped. This recipe loads each such run's final actor from its checkpoint and repeats its final
 evaluation (``train_online.final_evaluation``: the same seeds, weights and deterministic policy), checks that it
 gives the success rate and episode length the run recorded, and only then adds the failed episodes to the run's
-``summary.json``; nothing else of the run is touched. A run that does not reproduce is an error, not a record
-(another machine's float rounding can change an episode: evaluate a run where it was made). Runs that already have
-the record, and runs not finished, are skipped.
+``summary.json``; nothing else of the run is touched. Each run is evaluated with the torch thread count it was
+made with, as its settings record it: floats are summed in another order with another, and over a closed loop the
+rounding changes episodes. A run that does not reproduce is an error, not a record (another machine's rounding can
+change an episode too: evaluate a run where it was made). Runs that already have the record, and runs not finished,
+are skipped.
 
 Run: ``.venv/bin/python recipes/evaluate_runs.py --budget paper --output-dir outputs/benchmark_paper``, then the
 benchmark with ``--report-only`` (and its ``--keep-dir``, which copies the summaries there) for the table.
@@ -42,7 +44,8 @@ class Config:
     output_dir: Path = Path("outputs/benchmark")
     """the benchmark's --output-dir, where the runs and their checkpoints are"""
     threads: int = 1
-    """torch CPU threads (the runs' own evaluations used the sweep's --threads)"""
+    """torch CPU threads for a run that records none (made before settings.json); every other run is evaluated
+    with its own"""
 
     def __post_init__(self):
         self.sweep = benchmark.Config(tasks=self.tasks, methods=self.methods, seeds=self.seeds, budget=self.budget,
@@ -57,46 +60,49 @@ def evaluate_again(cfg: Config, task: str, method: str, seed: int) -> list[dict]
                                                                                           seed)
     summary = json.loads((config.output_dir / "summary.json").read_text())
     sizes = demos.metadata["image_size"], demos.metadata["wrist_image_size"]
+    # With the run's own thread count: another one sums in another order, and over a closed loop of 60-160 steps
+    # the rounding becomes other episodes (centrifuge tube loading's Ours, seed 0: 0.68 with 2 threads, 0.70 with 1).
+    settings = config.output_dir / "settings.json"
+    threads = json.loads(settings.read_text())["threads"] if settings.exists() else cfg.threads
+    before = torch.get_num_threads()
     # as the run's evaluation env: its reward's targets are drawn with seed + 1 (they change no action)
     env = train_online.make_env(config, encoder, train_online.make_reward(config, generator, extra, config.seed + 1),
                                 sizes)
+    torch.set_num_threads(threads)
     try:
         result = train_online.final_evaluation(config, env, actor, weights)
     finally:
         env.close()
+        torch.set_num_threads(before)  # a caller's (a notebook's) thread count is its own
     again = result["success_rate"], result["episode_length"]
     recorded = summary["final_success_rate"], summary["final_episode_length"]
     if summary["final_eval_episodes"] != config.final_eval_episodes or again != recorded:
         raise RuntimeError(f"{config.output_dir}: the final evaluation again gives success {again[0]}, episode length "
                            f"{again[1]} over {config.final_eval_episodes} episodes, not the recorded {recorded[0]}, "
-                           f"{recorded[1]} over {summary['final_eval_episodes']}: nothing recorded")
+                           f"{recorded[1]} over {summary['final_eval_episodes']} (with {threads} torch threads): "
+                           "nothing recorded; evaluate a run on the machine that made it")
     return result["failed_episodes"]
 
 
 def main(cfg: Config) -> dict[tuple[str, str, int], list[dict]]:
     """Returns the failed episodes recorded, by (task, method, seed) of the runs evaluated again."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(cfg.threads)
     recorded = {}
-    try:
-        runs = tqdm(list(itertools.product(cfg.tasks, cfg.methods, cfg.seeds)), desc="runs evaluated again")
-        for task, method, seed in runs:
-            config = benchmark.run_config(cfg.sweep, task, method, seed)
-            path = config.output_dir / "summary.json"
-            if not benchmark.finished(config):
-                runs.write(f"{task} {method} seed {seed}: not finished in {cfg.output_dir}, skipped")
-                continue
-            summary = json.loads(path.read_text())
-            if "final_failed_episodes" in summary:
-                runs.write(f"{task} {method} seed {seed}: already recorded, skipped")
-                continue
-            failed = evaluate_again(cfg, task, method, seed)
-            path.write_text(json.dumps(summary | {"final_failed_episodes": failed}, indent=2))
-            recorded[task, method, seed] = failed
-            runs.write(f"{task} {method} seed {seed}: reproduced (success {summary['final_success_rate']}); "
-                       f"{len(failed)} failed episodes recorded, stopped in {sorted({row['stage'] for row in failed})}")
-    finally:
-        torch.set_num_threads(threads)  # a caller's (a notebook's) thread count is its own
+    runs = tqdm(list(itertools.product(cfg.tasks, cfg.methods, cfg.seeds)), desc="runs evaluated again")
+    for task, method, seed in runs:
+        config = benchmark.run_config(cfg.sweep, task, method, seed)
+        path = config.output_dir / "summary.json"
+        if not benchmark.finished(config):
+            runs.write(f"{task} {method} seed {seed}: not finished in {cfg.output_dir}, skipped")
+            continue
+        summary = json.loads(path.read_text())
+        if "final_failed_episodes" in summary:
+            runs.write(f"{task} {method} seed {seed}: already recorded, skipped")
+            continue
+        failed = evaluate_again(cfg, task, method, seed)
+        path.write_text(json.dumps(summary | {"final_failed_episodes": failed}, indent=2))
+        recorded[task, method, seed] = failed
+        runs.write(f"{task} {method} seed {seed}: reproduced (success {summary['final_success_rate']}); "
+                   f"{len(failed)} failed episodes recorded, stopped in {sorted({row['stage'] for row in failed})}")
     return recorded
 
 

@@ -411,10 +411,8 @@ def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, max_steps: in
             data = env.rollout(max_steps, actor, break_when_any_done=True)
             successes.append(bool(data["next", "is_success"].any()))
             lengths.append(data.batch_size[0])
-            if not successes[-1]:
-                stage = int(data["next", "stage"][-1])
-                if task is not None:  # by name, as the env's stage_name (len(task.stages) once all are done)
-                    stage = task.stages[stage] if stage < len(task.stages) else "done"
+            if not successes[-1]:  # the task is still in the episode's last state (rollout does not reset)
+                stage = task.info()["stage_name"] if task is not None else int(data["next", "stage"][-1])
                 failed.append({"stage": str(stage),
                                "failure_modes": sorted(mode for mode, flagged in getattr(task, "failures", {}).items()
                                                        if flagged)})

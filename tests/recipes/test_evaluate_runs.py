@@ -10,10 +10,11 @@ TASK = "tip_attachment"  # the shortest episodes
 
 
 @pytest.mark.slow
-def test_a_run_without_the_record_gets_the_failed_episodes_its_final_evaluation_had(recipe, tmp_path):
+def test_a_run_without_the_record_gets_the_failed_episodes_its_final_evaluation_had(recipe, tmp_path,
+                                                                                    monkeypatch):
     benchmark, pipeline, evaluate_runs = recipe("benchmark"), recipe("pipeline"), recipe("evaluate_runs")
     methods = ("ours", "hil_serl")  # EMA weights, and SAC's own
-    sweep = benchmark.Config(tasks=(TASK,), methods=methods, budget="smoke", workers=1,
+    sweep = benchmark.Config(tasks=(TASK,), methods=methods, budget="smoke", workers=1, threads=2,
                              artefacts_dir=tmp_path / "artefacts", output_dir=tmp_path / "benchmark",
                              pipeline=pipeline.Config(demos=2, image_size=48, wrist_image_size=32, encoder_steps=5,
                                                       generator_steps=5, holdout_demos=1))
@@ -27,8 +28,16 @@ def test_a_run_without_the_record_gets_the_failed_episodes_its_final_evaluation_
 
     cfg = evaluate_runs.Config(tasks=(TASK,), methods=(*methods, "hg_dagger"), budget="smoke",
                                artefacts_dir=sweep.artefacts_dir, output_dir=sweep.output_dir)
-    threads = torch.get_num_threads()
+    threads, evaluated_with = torch.get_num_threads(), []
+    final_evaluation = evaluate_runs.train_online.final_evaluation
+
+    def recording_threads(*args, **kwargs):
+        evaluated_with.append(torch.get_num_threads())
+        return final_evaluation(*args, **kwargs)
+
+    monkeypatch.setattr(evaluate_runs.train_online, "final_evaluation", recording_threads)
     recorded = evaluate_runs.main(cfg)  # HG-DAgger never ran here: skipped
+    assert evaluated_with == [2, 2] and cfg.threads == 1  # each run with its own thread count, not --threads
     assert recorded == {(TASK, method, 0): made[method]["final_failed_episodes"] for method in methods}
     assert {method: json.loads(path.read_text()) for method, path in paths.items()} == made
     assert torch.get_num_threads() == threads
