@@ -403,7 +403,8 @@ def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, max_steps: in
     Returns the success rate, the mean episode length and ``failed_episodes``: for each failed episode the stage it
     stopped in and the failure modes the simulator latched (none from a robot, which has no such ground truth)."""
     successes, lengths, failed = [], [], []
-    task = getattr(env.base_env.unwrapped, "task", None)  # the simulated task's ground truth; None on a robot
+    # The simulated task, with its latched failures; on a robot the task's class: stage names, no failures.
+    task = getattr(env.base_env.unwrapped, "task", None)
     swap = weights.to_module(actor) if weights is not None else contextlib.nullcontext()
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad(), swap:
         for episode in range(episodes):
@@ -411,8 +412,10 @@ def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, max_steps: in
             data = env.rollout(max_steps, actor, break_when_any_done=True)
             successes.append(bool(data["next", "is_success"].any()))
             lengths.append(data.batch_size[0])
-            if not successes[-1]:  # the task is still in the episode's last state (rollout does not reset)
-                stage = task.info()["stage_name"] if task is not None else int(data["next", "stage"][-1])
+            if not successes[-1]:
+                stage = int(data["next", "stage"][-1])
+                if task is not None:  # by name, as the env's stage_name (len(task.stages) once all are done)
+                    stage = task.stages[stage] if stage < len(task.stages) else "done"
                 failed.append({"stage": str(stage),
                                "failure_modes": sorted(mode for mode, flagged in getattr(task, "failures", {}).items()
                                                        if flagged)})
