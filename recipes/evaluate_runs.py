@@ -65,9 +65,7 @@ def evaluate_again(cfg: Config, task: str, method: str, seed: int) -> list[dict]
     settings = config.output_dir / "settings.json"
     threads = json.loads(settings.read_text())["threads"] if settings.exists() else cfg.threads
     before = torch.get_num_threads()
-    # as the run's evaluation env: its reward's targets are drawn with seed + 1 (they change no action)
-    env = train_online.make_env(config, encoder, train_online.make_reward(config, generator, extra, config.seed + 1),
-                                sizes)
+    env = train_online.make_evaluation_env(config, encoder, generator, extra, sizes)
     torch.set_num_threads(threads)
     try:
         result = train_online.final_evaluation(config, env, actor, weights)

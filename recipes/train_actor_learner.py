@@ -102,8 +102,7 @@ def make_robot(cfg: train_online.Config):
     intervener = train_online.make_intervener(cfg, env)
     bound = torch.ones(kf_lab.conventions.ACTION_DIM)
     policy = InterventionPolicy(actor, intervener, low=-bound, high=bound)
-    eval_env = train_online.make_env(cfg, encoder, train_online.make_reward(cfg, generator, extra, seed=cfg.seed + 1),
-                                     sizes)
+    eval_env = train_online.make_evaluation_env(cfg, encoder, generator, extra, sizes)
     return env, actor, policy, intervener, eval_env
 
 

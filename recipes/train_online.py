@@ -329,6 +329,13 @@ def make_env(cfg: Config, encoder: LatentEncoder, reward, sizes: tuple[int, int]
         LatentEncoding(pooling, latent_dims=(pooling.module.out_dim,) * 2), reward))
 
 
+def make_evaluation_env(cfg: Config, encoder: LatentEncoder, generator, extra: dict,
+                        sizes: tuple[int, int]) -> TransformedEnv:
+    """The env a run evaluates on: the training env's, with the reward's targets drawn from their own stream (seed
+    + 1; they change no action). The online recipes and ``evaluate_runs.py`` share it."""
+    return make_env(cfg, encoder, make_reward(cfg, generator, extra, seed=cfg.seed + 1), sizes)
+
+
 def make_learner(cfg: Config, encoder: LatentEncoder, task_vector: torch.Tensor):
     """The actor and its loss (``ConRFTLoss``, with or without a critic, or ``HILSERLLoss``) on the same backbone
     and widths."""
@@ -590,8 +597,7 @@ def main(cfg: Config) -> dict:
         episodes.rows = json.loads((cfg.output_dir / "episodes.json").read_text())
     env = make_env(cfg, encoder, reward, sizes)
     # One robot serves one client: its evaluations run on the training env, between collector batches.
-    eval_env = env if cfg.robot_port is not None else make_env(
-        cfg, encoder, make_reward(cfg, generator, extra, seed=cfg.seed + 1), sizes)
+    eval_env = env if cfg.robot_port is not None else make_evaluation_env(cfg, encoder, generator, extra, sizes)
     max_steps, eval_seed = kf_lab.TASKS[cfg.task].max_episode_steps, evaluation_seeds(cfg.seed)[0]
     started = time.perf_counter() - progress["seconds"]
 
