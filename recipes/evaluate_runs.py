@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import benchmark
+import collect_demos
 import kf_lab
 import torch
 import train_online
@@ -59,7 +60,7 @@ def evaluate_again(cfg: Config, task: str, method: str, seed: int) -> list[dict]
     config, (encoder, generator, extra, demos, _), actor, weights = benchmark.final_actor(cfg.sweep, task, method,
                                                                                           seed)
     summary = json.loads((config.output_dir / "summary.json").read_text())
-    sizes = demos.metadata["image_size"], demos.metadata["wrist_image_size"]
+    sizes = collect_demos.camera_sizes(demos)
     # With the run's own thread count: another one sums in another order, and over a closed loop of 60-160 steps
     # the rounding becomes other episodes (centrifuge tube loading's Ours, seed 0: 0.68 with 2 threads, 0.70 with 1).
     settings = config.output_dir / "settings.json"

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import benchmark
+import collect_demos
 import kf_lab
 import matplotlib
 import numpy as np
@@ -105,7 +106,7 @@ def roll_out(cfg: Config, config, inputs, actor, weights) -> list:
     encoder, generator, extra, demos, _ = inputs
     scoring = dataclasses.replace(config, reward="keyframe")  # the paper's reward, whatever the run trained with
     env = train_online.make_env(scoring, encoder, train_online.make_reward(scoring, generator, extra, cfg.episode_seed),
-                                (demos.metadata["image_size"], demos.metadata["wrist_image_size"]))
+                                collect_demos.camera_sizes(demos))
     torch.manual_seed(cfg.episode_seed)  # the exploration noise: the same rollouts, so the same table, every time
     mode = ExplorationType.RANDOM if cfg.exploration else ExplorationType.DETERMINISTIC
     max_steps, episodes = kf_lab.TASKS[cfg.task].max_episode_steps, []

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 
+import collect_demos
 import kf_lab
 import torch
 import train_online
@@ -95,7 +96,7 @@ def make_robot(cfg: train_online.Config):
     """This process's side: the env (encoder and reward transforms run on the robot), the actor, the policy the
     env runs (the actor behind the scripted intervener), the intervener and an evaluation env."""
     encoder, generator, extra, demos, task_vector = train_online.load_inputs(cfg)
-    sizes = (demos.metadata["image_size"], demos.metadata["wrist_image_size"])
+    sizes = collect_demos.camera_sizes(demos)
     env = train_online.make_env(cfg, encoder, train_online.make_reward(cfg, generator, extra, seed=cfg.seed), sizes)
     env.set_seed(10_000 + 1000 * cfg.seed)
     actor, _ = train_online.make_learner(cfg, encoder, task_vector)  # its weights come from the learner

@@ -134,9 +134,10 @@ def main(cfg: Config) -> dict:
 
     holdout_path = cfg.output_dir.parent / "holdout_demos"
     if not (holdout_path / "manifest.json").exists():
+        image_size, wrist_image_size = collect_demos.camera_sizes(demos)
         collect_demos.main(collect_demos.Config(
             task=cfg.task, demos=cfg.holdout_demos, seed=50_000, output=holdout_path,
-            image_size=demos.metadata["image_size"], wrist_image_size=demos.metadata["wrist_image_size"]))
+            image_size=image_size, wrist_image_size=wrist_image_size))
     held_initial, held_targets = demo_examples(load_demos(holdout_path), encoder, cfg)
     # The same call the reward makes at every reset, averaged samples included.
     generated = GeneratorTargets(generator, instruction, seed=cfg.seed)(

@@ -25,6 +25,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import collect_demos
 import kf_lab
 import kf_robot
 import matplotlib
@@ -421,8 +422,8 @@ def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, max_steps: in
             lengths.append(data.batch_size[0])
             if not successes[-1]:
                 stage = int(data["next", "stage"][-1])
-                if task is not None:  # by name, as the env's stage_name (len(task.stages) once all are done)
-                    stage = task.stages[stage] if stage < len(task.stages) else "done"
+                if task is not None:
+                    stage = task.stage_name(stage)
                 failed.append({"stage": str(stage),
                                "failure_modes": sorted(mode for mode, flagged in getattr(task, "failures", {}).items()
                                                        if flagged)})
@@ -554,7 +555,7 @@ def main(cfg: Config) -> dict:
     else:
         settings_path.write_text(json.dumps(settings(cfg), indent=1))
     encoder, generator, extra, demos, task_vector = load_inputs(cfg)
-    sizes = (demos.metadata["image_size"], demos.metadata["wrist_image_size"])
+    sizes = collect_demos.camera_sizes(demos)
 
     # -- networks, loss, optimiser, replay
     actor, loss = make_learner(cfg, encoder, task_vector)

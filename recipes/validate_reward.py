@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import collect_demos
 import kf_lab
 import numpy as np
 import torch
@@ -147,7 +148,7 @@ def main(cfg: Config) -> dict:
             raise FileNotFoundError(f"{path} was trained on the demos at {demos_path}, which do not exist (moved "
                                     "since?); pass --demos-path with where they are now")
         demos = load_demos(demos_path, verify="size")
-        sizes = (demos.metadata["image_size"], demos.metadata["wrist_image_size"])
+        sizes = collect_demos.camera_sizes(demos)
         overrides = {} if cfg.threshold is None else {"threshold": cfg.threshold}
         reward = KeyframeProgressReward.from_preset(
             cfg.task, GeneratorTargets(generator, extra["instruction"], seed=cfg.seed),

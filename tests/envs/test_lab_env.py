@@ -68,6 +68,18 @@ def test_stages_advance_in_order_on_a_successful_rollout(task):
     assert stages[0] == 0 and stages[-1] == len(kf_lab.TASKS[task].stages)
     assert np.all(np.diff(stages) >= 0), "the ground-truth stage never goes back"
     assert set(stages) == set(range(len(kf_lab.TASKS[task].stages) + 1)), "every stage is visited"
+    assert info["stage_name"] == "done" == kf_lab.TASKS[task].stage_name(stages[-1])
+
+
+def test_stage_name_is_the_same_on_the_class_and_an_instance():
+    """A robot env holds the task's class, the lab env an instance: both name a stage the way info() does."""
+    env = gym.make(kf_lab.ENV_IDS["petri_dish_delidding"], obs_mode="state")
+    _, info = env.reset(seed=0)
+    task_class = kf_lab.TASKS["petri_dish_delidding"]
+    assert info["stage_name"] == env.unwrapped.task.stage_name(0) == task_class.stage_name(0) == "Reach"
+    assert [task_class.stage_name(i) for i in range(5)] == ["Reach", "Grasp", "Lift", "Relocate", "done"]
+    with pytest.raises(IndexError, match="not 5"):
+        task_class.stage_name(5)
 
 
 @pytest.mark.parametrize("task", TASKS)

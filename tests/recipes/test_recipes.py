@@ -2,10 +2,11 @@
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
-from kf_torchrl.data import load_demos
+from kf_torchrl.data import DemoWriter, load_demos, make_episode
 from kf_torchrl.encoders import load_checkpoint
 from kf_torchrl.modules import load_generator
 
@@ -32,6 +33,16 @@ def test_collect_demos_stores_loadable_labelled_demos(tmp_path, recipe):
     assert episode["stage"][0] == 0 and episode["stage"][-1] == 4 and episode["is_terminal"][-1]
     with pytest.raises(FileExistsError):
         collect.main(collect.Config(demos=1, output=tmp_path / "demos"))
+    assert collect.camera_sizes(demos) == (32, 24)  # what every later recipe builds its env at
+
+
+def test_camera_sizes_names_what_the_demos_lack(tmp_path, recipe):
+    collect = recipe("collect_demos")
+    with DemoWriter(tmp_path / "demos", metadata={"task": "toy", "image_size": 32}) as writer:
+        writer.add_episode(make_episode([{"proprio": np.zeros(7, np.float32)}] * 3, np.zeros((2, 7)), np.zeros(2),
+                                        terminated=True))
+    with pytest.raises(KeyError, match="wrist_image_size"):
+        collect.camera_sizes(load_demos(tmp_path / "demos"))
 
 
 @pytest.mark.slow

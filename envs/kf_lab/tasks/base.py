@@ -176,14 +176,23 @@ class LabTask(abc.ABC):
 
         Numbers are numpy scalars so that TorchRL's ``default_info_dict_reader`` can copy them into a tensordict.
         """
-        done = self.stage >= len(self.stages)
         info = {
             "stage": np.int64(self.stage),
-            "stage_name": "done" if done else self.stages[self.stage],
+            "stage_name": self.stage_name(self.stage),
             "is_success": np.bool_(self.is_success()),
         }
         info.update({f"failure_{mode}": np.bool_(flagged) for mode, flagged in self.failures.items()})
         return info
+
+    @classmethod
+    def stage_name(cls, stage: int) -> str:
+        """The name of stage index ``stage``; ``"done"`` once every stage is (index ``len(stages)``).
+
+        A classmethod: a robot env holds the task's class, not an instance, and names its stages the same way.
+        """
+        if not 0 <= stage <= len(cls.stages):
+            raise IndexError(f"{cls.__name__} has stages 0..{len(cls.stages)} (the last is done), not {stage}")
+        return cls.stages[stage] if stage < len(cls.stages) else "done"
 
     @classmethod
     def random_offset(cls, rng: np.random.Generator, size: float) -> np.ndarray:
