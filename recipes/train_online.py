@@ -422,9 +422,7 @@ def evaluate(env: TransformedEnv, actor, episodes: int, seed: int, max_steps: in
             lengths.append(data.batch_size[0])
             if not successes[-1]:
                 stage = int(data["next", "stage"][-1])
-                if task is not None:
-                    stage = task.stage_name(stage)
-                failed.append({"stage": str(stage),
+                failed.append({"stage": task.stage_name(stage) if task is not None else str(stage),
                                "failure_modes": sorted(mode for mode, flagged in getattr(task, "failures", {}).items()
                                                        if flagged)})
             if video is not None and episode == 0:
