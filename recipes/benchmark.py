@@ -3,7 +3,7 @@
 Every method is a configuration of ``train_online`` (``METHODS``): the same encoder, demos, observations,
 intervention rules, budget and seeds, only the method differs. The sweep
 
-1. prepares the demos, encoder and generators of each task with unfinished runs, with ``pipeline.prepare`` (shared
+1. prepares the demos, encoder and generators of each task with unfinished runs, with ``artefacts.prepare`` (shared
    with the main job; skipped when on disk),
 2. runs every (task, method, seed) not finished yet: a finished run has its ``summary.json``; an interrupted one
    resumes from its checkpoint, so a sweep stopped at any point continues in a later invocation; every run of a
@@ -16,7 +16,7 @@ Runs go one after another in this process, or over ``--workers`` Ray worker proc
 running Ray cluster with ``--ray-address`` (every node needs this repository and its environment at the same path).
 Ray rather than a home-made scheduler: it places, retries and reports the runs, on one machine or many.
 
-Run: ``.venv/bin/python recipes/benchmark.py`` (the full 4 x 5 sweep, one seed, default budget, 2 workers);
+Run: ``kf-benchmark`` (or ``.venv/bin/python recipes/benchmark.py``) (the full 4 x 5 sweep, one seed, default budget, 2 workers);
 ``--tasks``, ``--methods``, ``--seeds`` select a subset; ``--budget paper`` gives the paper's interaction budget;
 ``--report-only`` writes the table and figure from the selected runs that have finished, starting none;
 ``--keep-dir`` copies the table, figure and the runs' small records (no checkpoints) to a folder kept in the
@@ -33,7 +33,6 @@ import os
 import shutil
 import time
 import traceback
-import warnings
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -42,43 +41,18 @@ from pathlib import Path
 import kf_lab
 import matplotlib
 import numpy as np
-import pipeline
-import train_online
-import tyro
-from torchrl.checkpoint import Checkpoint
 from tqdm import tqdm
 
+from kf_recipes import factories, sweep
+from kf_recipes.artefacts import ArtefactsConfig, prepare
+from kf_recipes.commands import config_to_json, recipe_cli, run_recipe
+from kf_recipes.factories import OnlineConfig
+from kf_recipes.sweep import BUDGETS, METHODS, PAPER_METHODS, check_selection, finished, recorded_inputs, run_dir
 from kf_torchrl.record import markdown_table, save_results
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-# name -> (label, train_online.Config fields). Settings each method's authors recommend; see the README.
-METHODS = {
-    "ours": ("Ours", {}),  # keyframe reward with generated targets, consistency actor, ConRFTLoss
-    "ours_wo_ke": ("Ours w/o KE", {"targets": "uniform"}),  # generator trained on uniform time-split targets
-    "hil_conrft": ("HIL-ConRFT (sparse)", {"reward": "sparse"}),
-    # SAC from scratch (no offline stage) with demos in the buffer, HIL-SERL's critic target and entropy target.
-    "hil_serl": ("HIL-SERL", {"reward": "sparse", "loss": "sac"}),
-    # BC of the same actor on demos and corrections only; it reads no reward (sparse is the cheaper to compute).
-    "hg_dagger": ("HG-DAgger", {"loss": "bc", "demo_fraction": 1.0, "reward": "sparse"}),
-    # Not the paper's: the keyframe reward with the env's success completing the stages not yet reached, so that
-    # success always earns the whole bonus (README: why Ours trails the sparse reward). Run only when asked for.
-    "ours_verified": ("Ours + verified success", {"reward": "keyframe_verified"}),
-}
-PAPER_METHODS = ("ours", "ours_wo_ke", "hil_conrft", "hil_serl", "hg_dagger")  # Table I's, the default sweep
-# name -> train_online.Config fields. "default": one seed of the 4 x 5 sweep in about two hours on a 2-core CPU;
-# "paper": the paper's lower bound of 40 minutes of interaction at 10 Hz (24k env steps; about 20 minutes per run
-# here, two at a time), with the same offline stage as "default" so that only the online budget differs;
-# "smoke": checks the machinery in seconds (CI), its figures mean nothing.
-BUDGETS = {
-    "default": {"frames": 2000, "offline_updates": 3000, "eval_every": 1000, "eval_episodes": 10,
-                "final_eval_episodes": 30},
-    "paper": {"frames": 24_000, "offline_updates": 3000, "eval_every": 3000, "eval_episodes": 10,
-              "final_eval_episodes": 50},
-    "smoke": {"frames": 80, "frames_per_batch": 40, "offline_updates": 2, "eval_every": 80, "eval_episodes": 1,
-              "final_eval_episodes": 1, "batch_size": 16, "checkpoint_every": 40, "hidden": (32,)},
-}
 SUCCESS_GOAL = 0.8
 CURVE_WINDOW = 10  # episodes in the learning curves' running average
 
@@ -98,12 +72,12 @@ class Config:
     """a running Ray cluster to send the runs to ("auto" or host:port) instead of local workers"""
     threads: int = 0
     """torch threads per run (0: this machine's cores divided by the workers)"""
-    q_weight: float = train_online.Config.q_weight
+    q_weight: float = OnlineConfig.q_weight
     """lambda_Q of the ConRFT-based methods (Ours, w/o KE, HIL-ConRFT); the online recipe's 0.1 (the paper's 1.0
     made them unlearn at this budget)"""
     wandb: bool = False
     """also log each run to wandb (offline)"""
-    pipeline: pipeline.Config = field(default_factory=pipeline.Config)
+    pipeline: ArtefactsConfig = field(default_factory=ArtefactsConfig)
     """demos, encoder and generator sizes (its task and online fields are not used here)"""
     artefacts_dir: Path = Path("outputs/pipeline")
     """per-task demos, encoder and generators (shared with recipes/pipeline.py)"""
@@ -116,11 +90,7 @@ class Config:
     copied back at the end; --report-only --output-dir there rebuilds the table on any machine"""
 
     def __post_init__(self):
-        for name, chosen, known in (("task", self.tasks, kf_lab.TASK_NAMES), ("method", self.methods, METHODS),
-                                    ("budget", (self.budget,), BUDGETS)):
-            unknown = [value for value in chosen if value not in known]
-            if unknown or not chosen:
-                raise ValueError(f"unknown or no {name} {unknown}; expected some of {tuple(known)}")
+        check_selection(self.tasks, self.methods, self.budget)
         if self.workers < 1 or self.threads < 0:
             raise ValueError(f"workers must be >= 1 and threads >= 0, got {self.workers}, {self.threads}")
         if len(set(self.seeds)) != len(self.seeds) or not self.seeds:
@@ -133,68 +103,10 @@ class Config:
             raise ValueError("keep_dir must differ from output_dir (it is where the records are copied)")
 
 
-# train_online.Config fields that a run's summary.json records: what can be checked of a run without settings.json
-SUMMARY_SETTINGS = ("task", "reward", "targets", "loss", "bc_loss", "calql_weight", "q_weight", "seed")
-
-
-def run_dir(sweep_dir: Path, task: str, method: str, seed: int) -> Path:
-    return sweep_dir / "runs" / task / method / f"seed{seed}"
-
-
-def run_config(cfg: Config, task: str, method: str, seed: int) -> train_online.Config:
-    """The one online recipe, configured for this method and budget."""
-    return train_online.Config(task=task, seed=seed, run_dir=cfg.artefacts_dir / task, resume=True,
-                               output_dir=run_dir(cfg.output_dir, task, method, seed), wandb=cfg.wandb,
-                               threads=cfg.threads, q_weight=cfg.q_weight,
-                               **{**BUDGETS[cfg.budget], **METHODS[method][1]})
-
-
-def finished(config: train_online.Config) -> bool:
-    """Whether the run's summary covers the budget; raises if the run there was made with other settings."""
-    path = config.output_dir / "summary.json"
-    if not path.exists():
-        return False
-    summary = json.loads(path.read_text())
-    settings = config.output_dir / "settings.json"
-    if settings.exists():  # every setting, as a resumed run checks them; the inputs are compared in main
-        train_online.check_resumable(config, json.loads(settings.read_text()), check_inputs=False)
-    else:  # runs made before settings.json: only what the summary records (older ones lack q_weight)
-        warnings.warn(f"{config.output_dir} has no settings.json: only {SUMMARY_SETTINGS} can be checked against "
-                      "this sweep's settings", stacklevel=2)
-        different = {key: value for key, value in summary.items()
-                     if key in SUMMARY_SETTINGS and value != getattr(config, key)}
-        if different:
-            raise ValueError(f"{config.output_dir} holds a run with {different}, not this sweep's "
-                             f"{ {key: getattr(config, key) for key in different} }: pick another --output-dir")
-    return summary["frames"] >= config.frames
-
-
-def final_actor(cfg: Config, task: str, method: str, seed: int):
-    """A finished run's config, its inputs, its final actor (from its checkpoint) and the weights it evaluates with
-    (``train_online.evaluation_weights``); raises if the run is not there, or the artefacts there now are not the
-    inputs it read."""
-    config = run_config(cfg, task, method, seed)
-    if not finished(config):  # also raises if the run there was made with other settings
-        raise FileNotFoundError(f"no finished run at {config.output_dir} (its summary.json): run the benchmark first")
-    if not (config.output_dir / "checkpoint").exists():
-        raise FileNotFoundError(f"the run at {config.output_dir} has no checkpoint (runs kept in results/ keep their "
-                                "records only): use it where it ran")
-    if recorded_inputs(config):  # its actor's encoder and task vector must be the ones it trained with
-        train_online.check_resumable(config, json.loads((config.output_dir / "settings.json").read_text()))
-    inputs = train_online.load_inputs(config)
-    encoder, _, _, _, task_vector = inputs
-    actor, loss = train_online.make_learner(config, encoder, task_vector)
-    Checkpoint(loss=loss).load(config.output_dir / "checkpoint", components=["loss"])
-    with warnings.catch_warnings():  # "no target network updater": none is needed, nothing is trained here
-        warnings.filterwarnings("ignore", message="No target network updater")
-        weights = train_online.evaluation_weights(config, loss)
-    return config, inputs, actor, weights
-
-
-def recorded_inputs(config: train_online.Config) -> dict:
-    """The input fingerprints a run's ``settings.json`` records (none for runs made before they were recorded)."""
-    path = config.output_dir / "settings.json"
-    return json.loads(path.read_text()).get("inputs", {}) if path.exists() else {}
+def run_config(cfg: Config, task: str, method: str, seed: int) -> OnlineConfig:
+    """The one online recipe, configured for this method and this sweep's budget and folders."""
+    return sweep.run_config(task, method, seed, budget=cfg.budget, artefacts_dir=cfg.artefacts_dir,
+                            sweep_dir=cfg.output_dir, threads=cfg.threads, q_weight=cfg.q_weight, wandb=cfg.wandb)
 
 
 def check_same_inputs(inputs: dict[tuple, dict]) -> None:
@@ -215,7 +127,7 @@ def prepare_task(cfg: Config, task: str) -> Path:
     """Demos, encoder and the generators this sweep's methods read, for one task (the keyframe one always: every
     actor's task vector comes from it)."""
     generators = sorted({"keyframes"} | {METHODS[method][1].get("targets", "keyframes") for method in cfg.methods})
-    return pipeline.prepare(dataclasses.replace(cfg.pipeline, task=task, output_dir=cfg.artefacts_dir / task,
+    return prepare(dataclasses.replace(cfg.pipeline, task=task, output_dir=cfg.artefacts_dir / task,
                                                 generators=tuple(generators)))
 
 
@@ -236,9 +148,7 @@ def execute(cfg: Config, jobs: list[tuple[str, callable, tuple]]) -> list[str]:
         return failed
     import ray  # the sweep extra: pip install -e ".[sweep]"
 
-    recipes = str(Path(__file__).resolve().parent)
-    environment = {"PYTHONPATH": os.pathsep.join(filter(None, [recipes, os.environ.get("PYTHONPATH")])),
-                   "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    environment = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     # Runs log to their own directories (CSV, summary); their progress bars would interleave on the driver.
     ray.init(address=cfg.ray_address, num_cpus=None if cfg.ray_address else cfg.workers, log_to_driver=False,
              runtime_env={"env_vars": environment}, include_dashboard=False,
@@ -294,7 +204,7 @@ def copy_records(source: Path, target: Path, keys) -> None:
                 shutil.copy2(origin / name, copy / name)
 
 
-def load_run(config: train_online.Config) -> dict:
+def load_run(config: OnlineConfig) -> dict:
     read = lambda name: json.loads((config.output_dir / f"{name}.json").read_text())  # noqa: E731
     evaluations = periodic_evaluations(read("history"))
     return {**read("summary"), "evaluations": evaluations, "steps_to_goal": steps_to_goal(evaluations),
@@ -499,9 +409,12 @@ def main(cfg: Config) -> dict:
     if failed:
         raise RuntimeError(f"preparation failed for {failed}; no run started")
     # the finished runs' recorded inputs, and the artefacts the runs about to start will read
-    check_same_inputs({key: recorded_inputs(config) if key not in todo else train_online.input_fingerprints(config)
+    check_same_inputs({key: recorded_inputs(config) if key not in todo else factories.input_fingerprints(config)
                        for key, config in configs.items() if key not in unfinished or key in todo})
-    failed = execute(cfg, [("/".join(map(str, key)), train_online.main, (configs[key],)) for key in todo])
+    commands = cfg.output_dir / "commands"  # the settings each run was started with
+    failed = execute(cfg, [("/".join(map(str, key)), run_recipe,
+                            ("train_online", config_to_json(configs[key]), commands / f"{'_'.join(map(str, key))}.json"))
+                           for key in todo])
     # finished now: those that were (checked above, not again), and those of this invocation that ran to the end
     results = {key: load_run(config) for key, config in configs.items()
                if key not in unfinished or (key in todo and finished(config))}
@@ -518,5 +431,9 @@ def main(cfg: Config) -> dict:
     return results
 
 
+def cli() -> None:
+    recipe_cli(main, Config)
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    cli()

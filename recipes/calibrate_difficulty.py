@@ -21,10 +21,10 @@ import gymnasium as gym
 import kf_lab
 import numpy as np
 import torch
-import tyro
 from torch import nn
 from tqdm import tqdm
 
+from kf_recipes.commands import recipe_cli
 from kf_torchrl.record import markdown_table, save_results
 
 
@@ -137,5 +137,9 @@ def main(cfg: Config) -> dict:
     return results
 
 
+def cli() -> None:
+    recipe_cli(main, Config)
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    cli()

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import gymnasium as gym
 import kf_lab
-import tyro
 from tqdm import tqdm
 
+from kf_recipes.commands import recipe_cli
 from kf_torchrl.data import DemoWriter, make_episode
 
 
@@ -56,19 +56,6 @@ class Config:
         self.output = self.output or Path("outputs/demos") / self.task
 
 
-def camera_sizes(demos) -> tuple:
-    """The (front, wrist) camera sizes a demo set was recorded at, as its metadata holds them.
-
-    Every recipe that builds an env for a trained encoder calls this: the env must render at the demos' sizes.
-    An int is a square camera, else [height, width] (record_demos.py writes both); the lab env takes either.
-    """
-    missing = [key for key in ("image_size", "wrist_image_size") if key not in demos.metadata]
-    if missing:
-        raise KeyError(f"the demos at {demos.path} do not record {missing} in their metadata; demo sets made by "
-                       "collect_demos.py or record_demos.py do")
-    return demos.metadata["image_size"], demos.metadata["wrist_image_size"]
-
-
 def main(cfg: Config) -> Path:
     env = gym.make(kf_lab.ENV_IDS[cfg.task], image_size=cfg.image_size, wrist_image_size=cfg.wrist_image_size)
     expert = kf_lab.ScriptedExpert(env, cfg.level)
@@ -101,5 +88,9 @@ def main(cfg: Config) -> Path:
     return cfg.output
 
 
+def cli() -> None:
+    recipe_cli(main, Config)
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    cli()

@@ -3,7 +3,7 @@
 Runs finished before the online recipe recorded ``final_failed_episodes`` (the stage each failed final-evaluation
 episode stopped in, and the failure modes the simulator latched) lack the benchmark table's part on where the
 failed episodes stopped. This recipe loads each such run's final actor from its checkpoint and repeats its final
-evaluation (``train_online.final_evaluation``: the same seeds, weights and deterministic policy), checks that it
+evaluation (``factories.final_evaluation``: the same seeds, weights and deterministic policy), checks that it
 gives the success rate and episode length the run recorded, and only then adds the failed episodes to the run's
 ``summary.json``; nothing else of the run is touched. Each run is evaluated with the torch thread count it was
 made with, as its settings record it: floats are summed in another order with another, and over a closed loop the
@@ -22,13 +22,12 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-import benchmark
-import collect_demos
 import kf_lab
 import torch
-import train_online
-import tyro
 from tqdm import tqdm
+
+from kf_recipes import factories, sweep
+from kf_recipes.commands import recipe_cli
 
 
 @dataclass
@@ -36,10 +35,10 @@ class Config:
     """The sweep's selection and folders, as given to ``benchmark.py``."""
 
     tasks: tuple[str, ...] = kf_lab.TASK_NAMES
-    methods: tuple[str, ...] = tuple(benchmark.METHODS)
+    methods: tuple[str, ...] = tuple(sweep.METHODS)
     seeds: tuple[int, ...] = (0,)
     budget: str = "default"
-    """the sweep's budget (benchmark.BUDGETS): with task, method and seed it names each run and its settings"""
+    """the sweep's budget (sweep.BUDGETS): with task, method and seed it names each run and its settings"""
     artefacts_dir: Path = Path("outputs/pipeline")
     """the benchmark's --artefacts-dir: each task's demos, encoder and generators"""
     output_dir: Path = Path("outputs/benchmark")
@@ -49,27 +48,28 @@ class Config:
     with its own"""
 
     def __post_init__(self):
-        self.sweep = benchmark.Config(tasks=self.tasks, methods=self.methods, seeds=self.seeds, budget=self.budget,
-                                      workers=1, threads=self.threads, artefacts_dir=self.artefacts_dir,
-                                      output_dir=self.output_dir)  # validates the selection
+        sweep.check_selection(self.tasks, self.methods, self.budget)
+
+    def run_config(self, task: str, method: str, seed: int):
+        return sweep.run_config(task, method, seed, budget=self.budget, artefacts_dir=self.artefacts_dir,
+                                sweep_dir=self.output_dir, threads=self.threads)
 
 
 def evaluate_again(cfg: Config, task: str, method: str, seed: int) -> list[dict]:
     """Repeats a finished run's final evaluation; returns its failed episodes, or raises ``RuntimeError`` if it does
     not give the success rate and mean episode length the run's summary records."""
-    config, (encoder, generator, extra, demos, _), actor, weights = benchmark.final_actor(cfg.sweep, task, method,
-                                                                                          seed)
+    config = cfg.run_config(task, method, seed)
+    (encoder, generator, extra, demos, _), actor, weights = sweep.final_actor(config)
     summary = json.loads((config.output_dir / "summary.json").read_text())
-    sizes = collect_demos.camera_sizes(demos)
     # With the run's own thread count: another one sums in another order, and over a closed loop of 60-160 steps
     # the rounding becomes other episodes (centrifuge tube loading's Ours, seed 0: 0.68 with 2 threads, 0.70 with 1).
     settings = config.output_dir / "settings.json"
     threads = json.loads(settings.read_text())["threads"] if settings.exists() else cfg.threads
     before = torch.get_num_threads()
-    env = train_online.make_evaluation_env(config, encoder, generator, extra, sizes)
+    env = factories.make_evaluation_env(config, encoder, generator, extra, demos.camera_sizes)
     torch.set_num_threads(threads)
     try:
-        result = train_online.final_evaluation(config, env, actor, weights)
+        result = factories.final_evaluation(config, env, actor, weights)
     finally:
         env.close()
         torch.set_num_threads(before)  # a caller's (a notebook's) thread count is its own
@@ -88,9 +88,9 @@ def main(cfg: Config) -> dict[tuple[str, str, int], list[dict]]:
     recorded = {}
     runs = tqdm(list(itertools.product(cfg.tasks, cfg.methods, cfg.seeds)), desc="runs evaluated again")
     for task, method, seed in runs:
-        config = benchmark.run_config(cfg.sweep, task, method, seed)
+        config = cfg.run_config(task, method, seed)
         path = config.output_dir / "summary.json"
-        if not benchmark.finished(config):
+        if not sweep.finished(config):
             runs.write(f"{task} {method} seed {seed}: not finished in {cfg.output_dir}, skipped")
             continue
         summary = json.loads(path.read_text())
@@ -105,5 +105,9 @@ def main(cfg: Config) -> dict[tuple[str, str, int], list[dict]]:
     return recorded
 
 
+def cli() -> None:
+    recipe_cli(main, Config)
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    cli()

@@ -18,14 +18,12 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import collect_demos
 import kf_lab
 import matplotlib
 import numpy as np
 import torch
-import train_encoder
-import tyro
 
+from kf_recipes.commands import recipe_cli, run_recipe
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.keyframes import (
@@ -78,11 +76,13 @@ def prepare(task: str, seed: int, cfg: Config) -> tuple[Path, Path]:
     run = cfg.output_dir / task / f"seed{seed}"
     demos, encoder = run / "demos", run / "encoder" / "encoder.pt"
     if not (demos / "manifest.json").exists():
-        collect_demos.main(collect_demos.Config(task=task, demos=cfg.demos, seed=1000 * seed, output=demos,
-                                                image_size=cfg.image_size, wrist_image_size=cfg.wrist_image_size))
+        run_recipe("collect_demos", {"task": task, "demos": cfg.demos, "seed": 1000 * seed, "output": str(demos),
+                                     "image_size": cfg.image_size, "wrist_image_size": cfg.wrist_image_size},
+                   run / "commands" / "collect_demos.json")
     if not encoder.exists():
-        train_encoder.main(train_encoder.Config(task=task, demos_path=demos, output_dir=encoder.parent,
-                                                steps=cfg.encoder_steps, seed=seed, threads=cfg.threads))
+        run_recipe("train_encoder", {"task": task, "demos_path": str(demos), "output_dir": str(encoder.parent),
+                                     "steps": cfg.encoder_steps, "seed": seed, "threads": cfg.threads},
+                   run / "commands" / "train_encoder.json")
     return demos, encoder
 
 
@@ -178,5 +178,9 @@ def main(cfg: Config) -> dict:
     return results
 
 
+def cli() -> None:
+    recipe_cli(main, Config)
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    cli()

@@ -26,9 +26,9 @@ import kf_lab
 import kf_robot
 import numpy as np
 import torch
-import tyro
 from tensordict import TensorDict
 
+from kf_recipes.commands import recipe_cli
 from kf_torchrl.data import DemoWriter, make_episode
 from kf_torchrl.hil import (
     EventSource, GamepadIntervener, KeyboardIntervener, PygameJoystickSource, PynputKeyboardSource, SpaceMouseSource,
@@ -220,5 +220,9 @@ def main(cfg: Config, source: EventSource | None = None, ask: Callable[[str], st
     return cfg.output
 
 
+def cli() -> None:
+    recipe_cli(main, Config)
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    cli()

@@ -26,19 +26,16 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
-import benchmark
-import collect_demos
 import kf_lab
 import matplotlib
 import numpy as np
 import torch
-import train_online
-import tyro
-import validate_reward
 from scipy.stats import mannwhitneyu
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
+from kf_recipes import factories, sweep
+from kf_recipes.commands import recipe_cli
 from kf_torchrl.data import relabel_rewards
 from kf_torchrl.record import markdown_table, save_results
 from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward
@@ -47,7 +44,7 @@ from kf_torchrl.transforms.keyframe_reward import TASK_PRESETS
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-VIEWS = train_online.VIEWS
+VIEWS = factories.VIEWS
 TARGETS = "keyframe_targets"
 
 
@@ -58,11 +55,11 @@ class Config:
     task: str = "centrifuge_tube_loading"
     """lab task"""
     method: str = "ours"
-    """the benchmark method whose run is scored (benchmark.METHODS)"""
+    """the benchmark method whose run is scored (sweep.METHODS)"""
     seed: int = 0
     """the run's seed"""
     budget: str = "paper"
-    """the sweep's budget (benchmark.BUDGETS): with method and seed it names the run and its settings"""
+    """the sweep's budget (sweep.BUDGETS): with method and seed it names the run and its settings"""
     sweep_dir: Path = Path("outputs/benchmark_paper")
     """the benchmark's --output-dir (the run's checkpoint is read from there)"""
     artefacts_dir: Path = Path("outputs/pipeline")
@@ -81,10 +78,7 @@ class Config:
     """torch CPU threads"""
 
     def __post_init__(self):
-        if self.task not in kf_lab.TASK_NAMES:
-            raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
-        if self.method not in benchmark.METHODS:
-            raise ValueError(f"unknown method {self.method!r}; expected one of {tuple(benchmark.METHODS)}")
+        sweep.check_selection((self.task,), (self.method,), self.budget)
         if self.episodes < 1 or not self.thresholds:
             raise ValueError("episodes must be >= 1 and thresholds not empty")
         if any(not -1 < theta <= 1 for theta in self.thresholds):
@@ -94,19 +88,24 @@ class Config:
         self.output_dir = self.output_dir or default
 
 
+def mean(rollouts: list[dict], key: str) -> float:
+    """The mean of one measure over rollouts; NaN where there are none."""
+    return float(np.mean([rollout[key] for rollout in rollouts])) if rollouts else float("nan")
+
+
 def load_run(cfg: Config):
     """The run's config, its inputs and its final actor (with the weights it is evaluated with)."""
-    sweep = benchmark.Config(tasks=(cfg.task,), methods=(cfg.method,), seeds=(cfg.seed,), budget=cfg.budget,
-                             workers=1, threads=cfg.threads, output_dir=cfg.sweep_dir, artefacts_dir=cfg.artefacts_dir)
-    return benchmark.final_actor(sweep, cfg.task, cfg.method, cfg.seed)
+    config = sweep.run_config(cfg.task, cfg.method, cfg.seed, budget=cfg.budget, artefacts_dir=cfg.artefacts_dir,
+                              sweep_dir=cfg.sweep_dir, threads=cfg.threads)
+    return (config, *sweep.final_actor(config))
 
 
 def roll_out(cfg: Config, config, inputs, actor, weights) -> list:
     """The actor's episodes through the lab env with the keyframe reward of the run's targets (at its preset)."""
     encoder, generator, extra, demos, _ = inputs
     scoring = dataclasses.replace(config, reward="keyframe")  # the paper's reward, whatever the run trained with
-    env = train_online.make_env(scoring, encoder, train_online.make_reward(scoring, generator, extra, cfg.episode_seed),
-                                collect_demos.camera_sizes(demos))
+    env = factories.make_env(scoring, encoder, factories.make_reward(scoring, generator, extra, cfg.episode_seed),
+                             demos.camera_sizes)
     torch.manual_seed(cfg.episode_seed)  # the exploration noise: the same rollouts, so the same table, every time
     mode = ExplorationType.RANDOM if cfg.exploration else ExplorationType.DETERMINISTIC
     max_steps, episodes = kf_lab.TASKS[cfg.task].max_episode_steps, []
@@ -152,10 +151,10 @@ def agreement(cfg: Config, episodes: list, centre) -> dict:
             won = [row for row, ok in zip(scored, success) if ok]
             lost = [row for row, ok in zip(scored, success) if not ok]
             by_theta[theta][variant] = {  # means NaN where there are none (say, no success)
-                "bonus_successful": validate_reward.mean(won, "bonus"),
-                "bonus_failed": validate_reward.mean(lost, "bonus"),
-                "failed_paid_in_full": validate_reward.mean(lost, "complete"),
-                "successful_all_stages": validate_reward.mean(won, "complete"),
+                "bonus_successful": mean(won, "bonus"),
+                "bonus_failed": mean(lost, "bonus"),
+                "failed_paid_in_full": mean(lost, "complete"),
+                "successful_all_stages": mean(won, "complete"),
                 "auc": auc([row["bonus"] for row in won], [row["bonus"] for row in lost]),
                 "episodes": scored}
     return {"success": success, "thresholds": by_theta}
@@ -214,5 +213,9 @@ def main(cfg: Config) -> dict:
     return results
 
 
+def cli() -> None:
+    recipe_cli(main, Config)
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    cli()

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import gymnasium as gym
 import kf_lab
-import tyro
 from tqdm import tqdm
 
+from kf_recipes.commands import recipe_cli
 from kf_torchrl.record import markdown_table, save_picture_strip, save_results, save_video
 
 
@@ -84,5 +84,9 @@ def main(cfg: Config) -> dict:
     return results
 
 
+def cli() -> None:
+    recipe_cli(main, Config)
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    cli()

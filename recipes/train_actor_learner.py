@@ -13,8 +13,8 @@ not its BC-only warm-up), there is no Q-weight ramp, and the final evaluation us
 (not the EMA actor's). Both processes run on this machine unless ``--ray-address`` names a cluster (every node
 then needs this repository and its environment at the same path).
 
-Run: ``.venv/bin/python recipes/train_actor_learner.py --online.task petri_dish_delidding --frames 2000``
-(demos, encoder and generator default to those made by ``pipeline.py``).
+Run: ``kf-train-actor-learner --online.task petri_dish_delidding --frames 2000``
+(demos, encoder and generator default to those ``kf-pipeline`` makes).
 """
 
 from __future__ import annotations
@@ -26,25 +26,25 @@ from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 
-import collect_demos
 import kf_lab
 import torch
-import train_online
-import tyro
 from torchrl.objectives import SoftUpdate
 
+from kf_recipes import factories
+from kf_recipes.commands import recipe_cli
+from kf_recipes.factories import OnlineConfig
 from kf_torchrl.data import DemoOnlineReplay
 from kf_torchrl.distributed import ActorConfig, ActorLoop, LearnerComponents, launch_learner
 from kf_torchrl.distributed.ray_learner import require_ray
 from kf_torchrl.hil import InterventionPolicy
-from kf_torchrl.record import markdown_table, save_results
+from kf_torchrl.record import EpisodeLog, Loggers, markdown_table, save_results
 
 
 @dataclass
 class Config:
     """HIL-ConRFT with the learner in its own (Ray) process."""
 
-    online: train_online.Config = field(default_factory=lambda: train_online.Config(
+    online: OnlineConfig = field(default_factory=lambda: OnlineConfig(
         offline_updates=1000, final_eval_episodes=10, wandb=False))
     """task, paths, networks, loss, replay, reward and evaluation, as train_online reads them"""
     frames: int = 2000
@@ -76,13 +76,13 @@ class Config:
                               run_dir=self.online.run_dir.absolute())
 
 
-def make_learner_components(cfg: train_online.Config, device: str) -> LearnerComponents:
+def make_learner_components(cfg: OnlineConfig, device: str) -> LearnerComponents:
     """Runs in the learner's process: train_online's networks, loss, optimiser and replay, with the demos."""
     torch.manual_seed(cfg.seed)
-    encoder, generator, extra, demos, task_vector = train_online.load_inputs(cfg)
-    actor, loss = train_online.make_learner(cfg, encoder, task_vector)
+    encoder, generator, extra, demos, task_vector = factories.load_inputs(cfg)
+    actor, loss = factories.make_learner(cfg, encoder, task_vector)
     loss = loss.to(device)
-    replay_rows = train_online.demo_buffer_rows(demos, encoder, train_online.make_reward(cfg, generator, extra,
+    replay_rows = factories.demo_buffer_rows(demos, encoder, factories.make_reward(cfg, generator, extra,
                                                                                         seed=cfg.seed), cfg)
     replay = DemoOnlineReplay(demo_capacity=len(replay_rows) + cfg.online_capacity,
                               online_capacity=cfg.online_capacity, demo_fraction=cfg.demo_fraction,
@@ -92,18 +92,18 @@ def make_learner_components(cfg: train_online.Config, device: str) -> LearnerCom
                              SoftUpdate(loss, tau=cfg.tau))
 
 
-def make_robot(cfg: train_online.Config):
+def make_robot(cfg: OnlineConfig):
     """This process's side: the env (encoder and reward transforms run on the robot), the actor, the policy the
     env runs (the actor behind the scripted intervener), the intervener and an evaluation env."""
-    encoder, generator, extra, demos, task_vector = train_online.load_inputs(cfg)
-    sizes = collect_demos.camera_sizes(demos)
-    env = train_online.make_env(cfg, encoder, train_online.make_reward(cfg, generator, extra, seed=cfg.seed), sizes)
+    encoder, generator, extra, demos, task_vector = factories.load_inputs(cfg)
+    sizes = demos.camera_sizes
+    env = factories.make_env(cfg, encoder, factories.make_reward(cfg, generator, extra, seed=cfg.seed), sizes)
     env.set_seed(10_000 + 1000 * cfg.seed)
-    actor, _ = train_online.make_learner(cfg, encoder, task_vector)  # its weights come from the learner
-    intervener = train_online.make_intervener(cfg, env)
+    actor, _ = factories.make_learner(cfg, encoder, task_vector)  # its weights come from the learner
+    intervener = factories.make_intervener(cfg, env)
     bound = torch.ones(kf_lab.conventions.ACTION_DIM)
     policy = InterventionPolicy(actor, intervener, low=-bound, high=bound)
-    eval_env = train_online.make_evaluation_env(cfg, encoder, generator, extra, sizes)
+    eval_env = factories.make_evaluation_env(cfg, encoder, generator, extra, sizes)
     return env, actor, policy, intervener, eval_env
 
 
@@ -113,9 +113,7 @@ def main(cfg: Config) -> dict:
     torch.set_num_threads(online.threads)
     torch.manual_seed(online.seed)
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
-    recipes = str(Path(__file__).resolve().parent)  # the learner's process imports train_online too
-    environment = {"PYTHONPATH": os.pathsep.join(filter(None, [recipes, os.environ.get("PYTHONPATH")])),
-                   "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    environment = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     ray.init(address=cfg.ray_address or "local", num_cpus=None if cfg.ray_address else 2, log_to_driver=False,
              include_dashboard=False, runtime_env={"env_vars": environment})
     try:
@@ -132,10 +130,10 @@ def main(cfg: Config) -> dict:
         # -- robot: act, send, poll; log per batch
         env, actor, policy, intervener, eval_env = make_robot(online)
         name = f"{online.task}__{online.reward}__actor_learner__{online.seed}"
-        loggers, episodes = train_online.Loggers(online, name), train_online.EpisodeLog()
+        loggers, episodes = Loggers(online.output_dir, name, factories.settings(online) if online.wandb else None), EpisodeLog()
         started = time.perf_counter()
         with ActorLoop(env, policy, learner, replace(cfg.actor, weights_submodule="policy"),
-                       send_keys=train_online.STORED) as loop:
+                       send_keys=factories.STORED) as loop:
             while loop.report.steps < cfg.frames:
                 batch = loop.step().reshape(-1)
                 report = loop.report
@@ -160,7 +158,7 @@ def main(cfg: Config) -> dict:
             stats = ray.get(learner.stats.remote())
         else:
             stats = {}
-        result = train_online.final_evaluation(online, eval_env, actor)  # the robot's last weights
+        result = factories.final_evaluation(online, eval_env, actor)  # the robot's last weights
         eval_env.close()
     finally:
         ray.shutdown()
@@ -182,5 +180,9 @@ def main(cfg: Config) -> dict:
     return summary
 
 
+def cli() -> None:
+    recipe_cli(main, Config)
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    cli()

@@ -18,9 +18,9 @@ import imageio.v3 as iio
 import kf_lab
 import numpy as np
 import torch
-import tyro
 from torchrl.record.loggers import CSVLogger
 
+from kf_recipes.commands import recipe_cli
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import VQConfig, VQAutoencoder, save_checkpoint, train_vq, usage_from_indices
 
@@ -145,5 +145,9 @@ def main(cfg: Config) -> dict:
     return summary
 
 
+def cli() -> None:
+    recipe_cli(main, Config)
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    cli()

@@ -16,14 +16,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import collect_demos
 import kf_lab
 import numpy as np
 import torch
-import tyro
 from tensordict import TensorDict
 from torchrl.record.loggers import CSVLogger
 
+from kf_recipes.commands import recipe_cli, run_recipe
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.keyframes import KeyframeConfig, extract_keyframes, uniform_sequence
@@ -134,10 +133,11 @@ def main(cfg: Config) -> dict:
 
     holdout_path = cfg.output_dir.parent / "holdout_demos"
     if not (holdout_path / "manifest.json").exists():
-        image_size, wrist_image_size = collect_demos.camera_sizes(demos)
-        collect_demos.main(collect_demos.Config(
-            task=cfg.task, demos=cfg.holdout_demos, seed=50_000, output=holdout_path,
-            image_size=image_size, wrist_image_size=wrist_image_size))
+        image_size, wrist_image_size = demos.camera_sizes
+        run_recipe("collect_demos", {"task": cfg.task, "demos": cfg.holdout_demos, "seed": 50_000,
+                                     "output": str(holdout_path), "image_size": image_size,
+                                     "wrist_image_size": wrist_image_size},
+                   cfg.output_dir.parent / "commands" / "collect_holdout_demos.json")
     held_initial, held_targets = demo_examples(load_demos(holdout_path), encoder, cfg)
     # The same call the reward makes at every reset, averaged samples included.
     generated = GeneratorTargets(generator, instruction, seed=cfg.seed)(
@@ -163,5 +163,9 @@ def main(cfg: Config) -> dict:
     return {"table": table, "checkpoint": str(checkpoint)}
 
 
+def cli() -> None:
+    recipe_cli(main, Config)
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    cli()

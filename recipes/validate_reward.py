@@ -20,17 +20,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import collect_demos
 import kf_lab
 import numpy as np
 import torch
-import tyro
 from scipy.stats import spearmanr
 from torchrl.data import Unbounded
 from torchrl.envs import Compose, GymEnv, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 from tqdm import tqdm
 
+from kf_recipes.commands import recipe_cli
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.modules import GeneratorTargets, load_generator
@@ -148,7 +147,7 @@ def main(cfg: Config) -> dict:
             raise FileNotFoundError(f"{path} was trained on the demos at {demos_path}, which do not exist (moved "
                                     "since?); pass --demos-path with where they are now")
         demos = load_demos(demos_path, verify="size")
-        sizes = collect_demos.camera_sizes(demos)
+        sizes = demos.camera_sizes
         overrides = {} if cfg.threshold is None else {"threshold": cfg.threshold}
         reward = KeyframeProgressReward.from_preset(
             cfg.task, GeneratorTargets(generator, extra["instruction"], seed=cfg.seed),
@@ -180,5 +179,9 @@ def main(cfg: Config) -> dict:
     return results
 
 
+def cli() -> None:
+    recipe_cli(main, Config)
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    cli()

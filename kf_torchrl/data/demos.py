@@ -228,6 +228,17 @@ class DemoSet:
         """Rows (``T + 1``) per episode."""
         return [int(episode.batch_size[0]) for episode in self._episodes]
 
+    @property
+    def camera_sizes(self) -> tuple:
+        """The (front, wrist) camera sizes the demos were recorded at, from the metadata's ``image_size`` and
+        ``wrist_image_size``: an int for a square camera, else [height, width]. An env that feeds an encoder
+        trained on these demos must render at these sizes; a ``KeyError`` names what the metadata lacks."""
+        missing = [key for key in ("image_size", "wrist_image_size") if key not in self.metadata]
+        if missing:
+            raise KeyError(f"the demos at {self.path} do not record {missing} in their metadata; demo sets made by "
+                           "the collect_demos and record_demos recipes do")
+        return self.metadata["image_size"], self.metadata["wrist_image_size"]
+
     def __len__(self) -> int:
         return len(self._episodes)
 

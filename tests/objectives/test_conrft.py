@@ -462,3 +462,147 @@ def test_calql_needs_the_return_key_and_a_critic():
     batch = make_batch()
     batch["return_to_go"] = torch.zeros(BATCH, 1)
     assert "calql_loss" in loss(batch).keys()
+
+
+# ---------------------------------------------------------------------------------------------- actor_loss, qvalue_loss
+
+
+ACTOR_KEYS = ("loss_actor", "bc_loss", "q_policy", "q_scale")
+QVALUE_KEYS = ("loss_qvalue", "pred_value", "target_value")
+
+
+def skip_next_action_draw(batch):
+    """``forward``'s first random draw, the next action's noise, which ``actor_loss`` does not make."""
+    torch.randn_like(batch["action"])
+
+
+@pytest.mark.parametrize("bc_loss", ["reconstruction", "consistency"])
+@pytest.mark.parametrize("sample_bc", [True, False])
+def test_forward_is_actor_loss_and_qvalue_loss_on_the_same_draws(bc_loss, sample_bc):
+    # forward draws: the next action, the BC term, the policy sample, then the critic pair (irrelevant with two
+    # critics); qvalue_loss makes the first of them and actor_loss the others, so seeding each call aligns them
+    loss, batch = make_loss(bc_loss=bc_loss, sample_bc=sample_bc, q_weight=0.3), make_batch()
+    with torch.no_grad():  # a target actor apart from the online one, for the consistency loss
+        for p in loss.target_actor_network_params.values(True, True):
+            p.add_(0.1)
+    torch.manual_seed(5)
+    joint = batch.clone()
+    out = loss(joint)
+    (out["loss_actor"] + out["loss_qvalue"]).backward()
+    parameters = trainable(loss.actor_network_params) + trainable(loss.qvalue_network_params)
+    joint_grads = [p.grad.clone() for p in parameters]
+    loss.zero_grad()
+    separate = batch.clone()
+    torch.manual_seed(5)
+    loss_qvalue, qvalue_info = loss.qvalue_loss(separate)
+    torch.manual_seed(5)
+    skip_next_action_draw(batch)
+    loss_actor, actor_info = loss.actor_loss(separate)
+    assert sorted(actor_info) == sorted(ACTOR_KEYS[1:]) and sorted(qvalue_info) == sorted(QVALUE_KEYS[1:])
+    separate_out = {"loss_actor": loss_actor, "loss_qvalue": loss_qvalue, **actor_info, **qvalue_info}
+    assert list(out.keys()) == list(separate_out)  # the same keys in the same order
+    for key in out.keys():
+        assert torch.equal(out[key], separate_out[key]), key
+        assert not separate_out[key].requires_grad or key.startswith("loss_")
+    assert torch.equal(joint["td_error"], separate["td_error"])
+    (loss_actor + loss_qvalue).backward()
+    assert all(torch.equal(p.grad, g) for p, g in zip(parameters, joint_grads, strict=True))
+
+
+def test_each_method_moves_its_own_network_only():
+    loss, batch = make_loss(), make_batch()
+    loss.actor_loss(batch)[0].backward()
+    assert grad_norm(loss.actor_network_params) > 0 and no_grads(loss.qvalue_network_params)
+    loss.zero_grad()
+    loss.qvalue_loss(batch)[0].backward()
+    assert grad_norm(loss.qvalue_network_params) > 0 and no_grads(loss.actor_network_params)
+
+
+def test_actor_loss_with_q_weight_zero_is_the_bc_term_alone_and_needs_no_critic_keys():
+    # the critic reads a key the batch lacks: with q_weight=0 it is neither needed nor evaluated
+    torch.manual_seed(0)
+    actor = ConsistencyActor(backbone(), ACTION, hidden=(16,))
+    critic = EnsembleCritic(LatentBackbone(("w",), (LATENT,), None, projection_dim=4), ACTION, hidden=(16,))
+    loss, batch = ConRFTLoss(actor, critic, bc_weight=0.5, q_weight=1.0), make_batch()
+    batch["w"], batch["next", "w"] = torch.randn(BATCH, LATENT), torch.randn(BATCH, LATENT)
+    torch.manual_seed(2)
+    expected = loss(batch.clone())["bc_loss"]
+    torch.manual_seed(2)
+    skip_next_action_draw(batch)
+    loss_actor, info = loss.actor_loss(batch.select("z", "action"), q_weight=0.0)
+    assert list(info) == ["bc_loss"]
+    assert torch.equal(info["bc_loss"], expected)
+    torch.testing.assert_close(loss_actor, 0.5 * expected)
+    loss_actor.backward()
+    assert grad_norm(loss.actor_network_params) > 0
+    with pytest.raises(KeyError, match="'w'"):  # with the Q term, the critic's observation is needed
+        loss.actor_loss(batch.select("z", "action"))
+    _, info = loss.actor_loss(batch.select("z", "w", "action"))  # and nothing under "next"
+    assert sorted(info) == ["bc_loss", "q_policy", "q_scale"]
+
+
+def test_actor_loss_q_weight_override_matches_a_loss_built_with_it():
+    batch = make_batch()
+    default, built = make_loss(q_weight=1.0), make_loss(q_weight=0.25)
+    results = []
+    for loss, kwargs in ((default, {"q_weight": 0.25}), (built, {})):
+        torch.manual_seed(3)
+        results.append(loss.actor_loss(batch.clone(), **kwargs))
+    (overridden, info), (reference, reference_info) = results
+    assert torch.equal(overridden, reference)
+    for key in reference_info:
+        assert torch.equal(info[key], reference_info[key])
+    expected = 0.5 * info["bc_loss"] - 0.25 * info["q_scale"] * info["q_policy"]
+    torch.testing.assert_close(overridden.detach(), expected)
+
+
+def test_qvalue_loss_calql_weight_override_matches_a_loss_built_with_it():
+    batch = with_returns(make_batch(), 0.0)
+    default, built = make_loss(), make_loss(calql_weight=0.5)
+    results = []
+    for loss, kwargs in ((default, {"calql_weight": 0.5}), (built, {})):
+        torch.manual_seed(6)
+        results.append((*loss.qvalue_loss(td := batch.clone(), **kwargs), td["td_error"]))
+    (overridden, info, priority), (reference, reference_info, reference_priority) = results
+    assert sorted(info) == ["calql_loss", "pred_value", "target_value"]
+    assert torch.equal(overridden, reference) and torch.equal(priority, reference_priority)
+    for key in reference_info:
+        assert torch.equal(info[key], reference_info[key])
+    # the Bellman part is the loss without Cal-QL (same next-action draw), and forward uses the attribute
+    torch.manual_seed(6)
+    bellman, plain_info = default.qvalue_loss(batch.clone())
+    assert "calql_loss" not in plain_info
+    torch.testing.assert_close(overridden, bellman + 0.5 * info["calql_loss"])
+    assert "calql_loss" in built(batch.clone()).keys() and "calql_loss" not in default(batch.clone()).keys()
+    with pytest.raises(KeyError, match="mc_return"):
+        default.qvalue_loss(make_batch(), calql_weight=0.5)
+
+
+def test_overrides_leave_the_attributes_unchanged():
+    loss, batch = make_loss(q_weight=0.7, calql_weight=0.2), with_returns(make_batch(), 0.0)
+    loss.actor_loss(batch, q_weight=0.0)
+    loss.actor_loss(batch, q_weight=3.0)
+    loss.qvalue_loss(batch, calql_weight=0.0)
+    loss.qvalue_loss(batch, calql_weight=5.0)
+    assert (loss.q_weight, loss.calql_weight) == (0.7, 0.2)
+    out = loss(batch)  # forward keeps the defaults
+    assert "calql_loss" in out.keys()
+    expected = 0.5 * out["bc_loss"] - 0.7 * out["q_scale"] * out["q_policy"]
+    torch.testing.assert_close(out["loss_actor"].detach(), expected)
+
+
+def test_bad_overrides_and_a_bc_only_qvalue_loss_raise():
+    loss, bc_only, batch = make_loss(), make_bc_loss(), make_batch()
+    with pytest.raises(RuntimeError, match="no critic"):
+        bc_only.qvalue_loss(batch)
+    with pytest.raises(ValueError, match="q_weight"):
+        bc_only.actor_loss(batch, q_weight=0.5)
+    with pytest.raises(ValueError, match="q_weight"):
+        loss.actor_loss(batch, q_weight=-1.0)
+    with pytest.raises(ValueError, match="calql_weight"):
+        loss.qvalue_loss(batch, calql_weight=-1.0)
+    with pytest.raises(KeyError, match="'next', 'reward'"):
+        loss.qvalue_loss(batch.exclude(("next", "reward")))
+    loss_actor, info = bc_only.actor_loss(batch.select("z", "action"))  # the BC-only loss's own actor loss
+    assert list(info) == ["bc_loss"]
+    torch.testing.assert_close(loss_actor, 0.5 * info["bc_loss"])

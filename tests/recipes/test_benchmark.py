@@ -3,6 +3,7 @@ valid files; an interrupted sweep resumes without redoing finished runs; Ray wor
 
 import dataclasses
 import json
+from pathlib import Path
 
 import matplotlib.image
 import numpy as np
@@ -149,7 +150,7 @@ def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_
                            report_only=True)
     config = benchmark.run_config(cfg, TASK, "ours", 1)
     config.output_dir.mkdir(parents=True)
-    (config.output_dir / "settings.json").write_text(json.dumps(benchmark.train_online.settings(config)))
+    (config.output_dir / "settings.json").write_text(json.dumps(benchmark.factories.settings(config)))
     (config.output_dir / "summary.json").write_text(json.dumps({"frames": config.frames, "final_success_rate": 0.7}))
     (config.output_dir / "history.json").write_text(json.dumps([{"frames": 0, "eval/success_rate": 0.5},
                                                                 {"frames": config.frames, "eval/success_rate": 0.7}]))
@@ -190,7 +191,7 @@ def test_runs_of_one_task_that_read_other_inputs_are_an_error_not_a_table(benchm
     for seed, encoder in ((0, "e1"), (1, "e2")):
         config = benchmark.run_config(cfg, TASK, "ours", seed)
         config.output_dir.mkdir(parents=True)
-        recorded = benchmark.train_online.settings(config) | {"inputs": {**same, "encoder": encoder}}
+        recorded = benchmark.factories.settings(config) | {"inputs": {**same, "encoder": encoder}}
         (config.output_dir / "settings.json").write_text(json.dumps(recorded))
         (config.output_dir / "summary.json").write_text(json.dumps({"frames": config.frames}))
     with pytest.raises(ValueError, match="read another encoder"):
@@ -213,11 +214,11 @@ def test_a_finished_run_made_with_other_settings_is_an_error_not_a_result(benchm
         benchmark.finished(config)
     # with the run's settings.json every setting is checked, the intervener's rules too
     (config.output_dir / "summary.json").write_text(json.dumps(summary))
-    other = dataclasses.replace(config, intervention=benchmark.train_online.InterventionConfig(tool_patience=2))
-    (config.output_dir / "settings.json").write_text(json.dumps(benchmark.train_online.settings(other)))
+    other = dataclasses.replace(config, intervention=benchmark.factories.InterventionConfig(tool_patience=2))
+    (config.output_dir / "settings.json").write_text(json.dumps(benchmark.factories.settings(other)))
     with pytest.raises(ValueError, match="intervention"):
         benchmark.finished(config)
-    (config.output_dir / "settings.json").write_text(json.dumps(benchmark.train_online.settings(config)))
+    (config.output_dir / "settings.json").write_text(json.dumps(benchmark.factories.settings(config)))
     assert benchmark.finished(config)
 
 
@@ -225,16 +226,15 @@ def test_a_finished_run_made_with_other_settings_is_an_error_not_a_result(benchm
 def test_sweep_runs_every_method_writes_table_and_figure_and_resumes_only_what_is_unfinished(
         benchmark, recipe, tmp_path, monkeypatch):
     cfg = tiny_sweep(benchmark, recipe, tmp_path)
-    online, calls = benchmark.train_online, []
-    real_main = online.main
+    calls, real_run = [], benchmark.run_recipe
 
-    def interrupted_main(config):  # the HG-DAgger run is "interrupted" (it raises) in the first invocation
-        calls.append(config.output_dir)
-        if "hg_dagger" in str(config.output_dir) and len(calls) <= len(cfg.methods):
-            raise RuntimeError("interrupted")
-        return real_main(config)
+    def interrupted_run(name, settings, config_file):  # the HG-DAgger run fails (its command exits non-zero) in
+        calls.append(Path(settings["output_dir"]))      # the first invocation
+        if "hg_dagger" in settings["output_dir"] and len(calls) <= len(cfg.methods):
+            raise RuntimeError("recipe train_online failed (exit code 1)")
+        return real_run(name, settings, config_file)
 
-    monkeypatch.setattr(online, "main", interrupted_main)
+    monkeypatch.setattr(benchmark, "run_recipe", interrupted_run)
     with pytest.raises(RuntimeError, match="1 runs failed"):
         benchmark.main(cfg)
     assert len(calls) == len(cfg.methods)
@@ -260,7 +260,7 @@ def test_sweep_runs_every_method_writes_table_and_figure_and_resumes_only_what_i
         assert json.loads(settings.read_text())["inputs"].items() <= fingerprints.items()
     # Ours w/o KE differs from Ours in the reward's targets only: its actor reads the keyframe generator's task
     # vector, not the uniform generator's own (different) embedding of the same instruction.
-    inputs = {method: online.load_inputs(benchmark.run_config(cfg, TASK, method, 0))
+    inputs = {method: benchmark.factories.load_inputs(benchmark.run_config(cfg, TASK, method, 0))
               for method in ("ours", "ours_wo_ke")}
     (_, _, extra, _, task_vector), (_, uniform, _, _, ablation_vector) = inputs["ours"], inputs["ours_wo_ke"]
     assert torch.equal(task_vector, ablation_vector)

@@ -29,13 +29,13 @@ def test_a_run_without_the_record_gets_the_failed_episodes_its_final_evaluation_
     cfg = evaluate_runs.Config(tasks=(TASK,), methods=(*methods, "hg_dagger"), budget="smoke",
                                artefacts_dir=sweep.artefacts_dir, output_dir=sweep.output_dir)
     threads, evaluated_with = torch.get_num_threads(), []
-    final_evaluation = evaluate_runs.train_online.final_evaluation
+    final_evaluation = evaluate_runs.factories.final_evaluation
 
     def recording_threads(*args, **kwargs):
         evaluated_with.append(torch.get_num_threads())
         return final_evaluation(*args, **kwargs)
 
-    monkeypatch.setattr(evaluate_runs.train_online, "final_evaluation", recording_threads)
+    monkeypatch.setattr(evaluate_runs.factories, "final_evaluation", recording_threads)
     recorded = evaluate_runs.main(cfg)  # HG-DAgger never ran here: skipped
     assert evaluated_with == [2, 2] and cfg.threads == 1  # each run with its own thread count, not --threads
     assert recorded == {(TASK, method, 0): made[method]["final_failed_episodes"] for method in methods}
@@ -53,7 +53,7 @@ def test_a_run_without_the_record_gets_the_failed_episodes_its_final_evaluation_
 
 def test_rejects_bad_selections(recipe):
     evaluate_runs = recipe("evaluate_runs")
-    with pytest.raises(ValueError, match="unknown or no method"):
+    with pytest.raises(ValueError, match="unknown method"):
         evaluate_runs.Config(methods=("ours_best",))
-    with pytest.raises(ValueError, match="unknown or no budget"):
+    with pytest.raises(ValueError, match="unknown budget"):
         evaluate_runs.Config(budget="huge")

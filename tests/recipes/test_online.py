@@ -16,10 +16,12 @@ from torchrl.objectives import SoftUpdate
 
 from kf_robot import RobotError, RobotServer, ServerConfig, SimulatedRobotBackend
 
+from kf_recipes import factories
 from kf_torchrl.data import DemoOnlineReplay
 from kf_torchrl.encoders import LatentEncoder, VQAutoencoder, VQConfig, save_checkpoint
 from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
 from kf_torchrl.objectives import ConRFTLoss
+from kf_torchrl.record import EpisodeLog
 
 
 def learner(seed):
@@ -76,7 +78,7 @@ def test_checkpoint_restores_networks_optimiser_buffers_and_rng_so_training_cont
 
 def test_episode_log_keeps_episodes_that_span_collector_batches(recipe):
     online = recipe("train_online")
-    log = online.EpisodeLog()
+    log = EpisodeLog()
 
     def batch(done, success, intervened, reward):
         n = len(done)
@@ -94,59 +96,59 @@ def test_episode_log_keeps_episodes_that_span_collector_batches(recipe):
 
 def test_q_weight_warms_up_linearly_then_stays(recipe):
     online = recipe("train_online")
-    cfg = online.Config(q_weight=1.0, q_warmup_frames=1000)
-    assert [online.q_weight_at(frames, cfg) for frames in (0, 250, 1000, 5000)] == [0.0, 0.25, 1.0, 1.0]
-    assert online.q_weight_at(0, online.Config(q_weight=0.5)) == 0.5  # no warm-up: full weight at once
+    cfg = factories.OnlineConfig(q_weight=1.0, q_warmup_frames=1000)
+    assert [factories.q_weight_at(frames, cfg) for frames in (0, 250, 1000, 5000)] == [0.0, 0.25, 1.0, 1.0]
+    assert factories.q_weight_at(0, factories.OnlineConfig(q_weight=0.5)) == 0.5  # no warm-up: full weight at once
     with pytest.raises(ValueError, match="q_warmup_frames"):
-        online.Config(q_warmup_frames=-1)
+        factories.OnlineConfig(q_warmup_frames=-1)
 
 
 def test_a_resumed_run_must_keep_its_settings_but_may_change_its_budget(recipe, tmp_path):
     online = recipe("train_online")
-    cfg = online.Config(run_dir=tmp_path / "run", output_dir=tmp_path / "out")
-    saved = online.settings(cfg)
-    online.check_resumable(online.Config(run_dir=tmp_path / "run" / ".." / "run", output_dir=tmp_path / "moved",
+    cfg = factories.OnlineConfig(run_dir=tmp_path / "run", output_dir=tmp_path / "out")
+    saved = factories.settings(cfg)
+    factories.check_resumable(factories.OnlineConfig(run_dir=tmp_path / "run" / ".." / "run", output_dir=tmp_path / "moved",
                                          frames=24_000, threads=1, encoder_runtime="onnxruntime", resume=True), saved)
     with pytest.raises(ValueError, match="encoder_runtime must be one of"):
-        online.Config(encoder_runtime="tensorrt")
+        factories.OnlineConfig(encoder_runtime="tensorrt")
     with pytest.raises(ValueError, match=r"reward: 'keyframe' there, 'sparse' now"):
-        online.check_resumable(online.Config(run_dir=tmp_path / "run", reward="sparse"), saved)
+        factories.check_resumable(factories.OnlineConfig(run_dir=tmp_path / "run", reward="sparse"), saved)
     with pytest.raises(ValueError, match="intervention"):  # nested settings count too
-        online.check_resumable(online.Config(run_dir=tmp_path / "run", intervention=online.InterventionConfig(
+        factories.check_resumable(factories.OnlineConfig(run_dir=tmp_path / "run", intervention=factories.InterventionConfig(
             tool_patience=2)), saved)
     # what the run reads is checked by content: artefacts moved, or made again where their checkpoints record other
     # paths, resume; other weights or other metadata do not
     model = VQAutoencoder(VQConfig(image_size=16, hidden_channels=(8,)))
     encoder = save_checkpoint(model, tmp_path / "run" / "encoder" / "encoder.pt", extra={"demos_path": "run/demos"})
-    saved = online.settings(cfg)
+    saved = factories.settings(cfg)
     moved = save_checkpoint(model, tmp_path / "moved_run" / "encoder" / "encoder.pt",
                             extra={"demos_path": "/elsewhere/demos"})
     assert moved.read_bytes() != encoder.read_bytes()
-    online.check_resumable(online.Config(run_dir=tmp_path / "moved_run"), saved)
+    factories.check_resumable(factories.OnlineConfig(run_dir=tmp_path / "moved_run"), saved)
     save_checkpoint(model, moved, extra={"demos_path": "run/demos", "seed": 1})
     with pytest.raises(ValueError, match="inputs"):
-        online.check_resumable(online.Config(run_dir=tmp_path / "moved_run"), saved)
+        factories.check_resumable(factories.OnlineConfig(run_dir=tmp_path / "moved_run"), saved)
     with torch.no_grad():
         next(model.parameters()).add_(1.0)
     save_checkpoint(model, encoder, extra={"demos_path": "run/demos"})
     with pytest.raises(ValueError, match="inputs"):
-        online.check_resumable(cfg, saved)
-    online.check_resumable(cfg, saved, check_inputs=False)
+        factories.check_resumable(cfg, saved)
+    factories.check_resumable(cfg, saved, check_inputs=False)
     (tmp_path / "old" / "checkpoint").mkdir(parents=True)  # a run from before settings.json: not resumed blindly
     with pytest.raises(ValueError, match="no settings.json"):
-        online.main(online.Config(run_dir=tmp_path / "run", output_dir=tmp_path / "old", resume=True, wandb=False))
+        online.main(factories.OnlineConfig(run_dir=tmp_path / "run", output_dir=tmp_path / "old", resume=True, wandb=False))
 
 
 def test_interveners_by_name(recipe):
     online = recipe("train_online")
-    assert isinstance(online.make_intervener(online.Config(intervener="none"), env=None), online.NoIntervention)
+    assert isinstance(factories.make_intervener(factories.OnlineConfig(intervener="none"), env=None), factories.NoIntervention)
     with pytest.raises(ValueError, match="intervener must be one of"):
-        online.Config(intervener="joystick")
+        factories.OnlineConfig(intervener="joystick")
     try:
         import pynput  # noqa: F401
     except ImportError:  # not installed here: the keyboard intervener says what it needs
         with pytest.raises(ImportError, match="pynput"):
-            online.make_intervener(online.Config(intervener="keyboard"), env=None)
+            factories.make_intervener(factories.OnlineConfig(intervener="keyboard"), env=None)
 
 
 def test_the_recipe_env_declares_every_key_it_writes(recipe):
@@ -154,8 +156,8 @@ def test_the_recipe_env_declares_every_key_it_writes(recipe):
     intervener and the evaluation read keep their declared shapes inside a collector's preallocated batch."""
     online = recipe("train_online")
     encoder = LatentEncoder(VQAutoencoder(VQConfig(image_size=16, hidden_channels=(8, 8), latent_channels=4)))
-    cfg = online.Config(reward="sparse")
-    env = online.make_env(cfg, encoder, online.make_reward(cfg, None, {}, seed=0), sizes=(16, 16))
+    cfg = factories.OnlineConfig(reward="sparse")
+    env = factories.make_env(cfg, encoder, factories.make_reward(cfg, None, {}, seed=0), sizes=(16, 16))
     try:
         check_env_specs(env, seed=0)
         assert env.rollout(3)["next", "is_success"].shape == (3, *env.observation_spec["is_success"].shape)
@@ -178,7 +180,7 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
                  eval_episodes=1, final_eval_episodes=1, checkpoint_every=100, wandb=False, threads=1)
     summary = pipeline.main(pipeline.Config(
         demos=2, image_size=48, wrist_image_size=32, encoder_steps=20, generator_steps=10, holdout_demos=1,
-        online=online.Config(**small, calql_weight=1.0), output_dir=tmp_path / "run"))
+        online=factories.OnlineConfig(**small, calql_weight=1.0), output_dir=tmp_path / "run"))
     assert summary["frames"] == 200 and 0.0 <= summary["final_success_rate"] <= 1.0
     task = kf_lab.TASKS["petri_dish_delidding"]  # each failed evaluation episode: its stage and latched failures
     failed = summary["final_failed_episodes"]
@@ -198,11 +200,11 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
 
     # A second invocation with a larger budget resumes: it continues from 200 steps and stores every new step,
     # here with the encoder in ONNX Runtime (a change of how, not what, it computes).
-    resumed = online.main(online.Config(**{**small, "frames": 300}, calql_weight=1.0, run_dir=tmp_path / "run",
+    resumed = online.main(factories.OnlineConfig(**{**small, "frames": 300}, calql_weight=1.0, run_dir=tmp_path / "run",
                                         output_dir=out, resume=True, encoder_runtime="onnxruntime"))
     assert resumed["frames"] == 300
     with pytest.raises(ValueError, match="other settings"):  # resuming it as another method is refused
-        online.main(online.Config(**{**small, "frames": 400}, calql_weight=1.0, run_dir=tmp_path / "run",
+        online.main(factories.OnlineConfig(**{**small, "frames": 400}, calql_weight=1.0, run_dir=tmp_path / "run",
                                   output_dir=out, resume=True, reward="sparse"))
     with pytest.raises(ValueError, match="pick another --output-dir"):  # nor an encoder other than the one there
         pipeline.prepare(pipeline.Config(demos=2, image_size=48, wrist_image_size=32, encoder_steps=20,
@@ -222,7 +224,7 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
     backend = SimulatedRobotBackend(image_size=48, wrist_image_size=32)
     server = RobotServer(backend, ServerConfig(port=0)).start()
     try:
-        robot = online.main(online.Config(**{**small, "frames": 100}, robot_port=server.port, intervener="none",
+        robot = online.main(factories.OnlineConfig(**{**small, "frames": 100}, robot_port=server.port, intervener="none",
                                           run_dir=tmp_path / "run", output_dir=tmp_path / "robot"))
     finally:
         server.close()
@@ -230,7 +232,7 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
     assert robot["frames"] == 100 and 0.0 <= robot["final_success_rate"] <= 1.0
     assert all(row["failure_modes"] == [] for row in robot["final_failed_episodes"])  # no ground truth on a robot
     with pytest.raises(ValueError, match="scripted intervener needs the simulator"):
-        online.Config(robot_port=1234)
+        factories.OnlineConfig(robot_port=1234)
 
     # A robot that dies mid-run: a clear error, and the checkpoint holds every transition the buffers had.
     class DyingArm(SimulatedRobotBackend):
@@ -246,7 +248,7 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
     server = RobotServer(backend, ServerConfig(port=0)).start()
     try:
         with pytest.raises(RobotError):
-            online.main(online.Config(**{**small, "frames": 1000, "eval_every": 1000}, robot_port=server.port,
+            online.main(factories.OnlineConfig(**{**small, "frames": 1000, "eval_every": 1000}, robot_port=server.port,
                                       intervener="none", run_dir=tmp_path / "run", output_dir=tmp_path / "dying"))
     finally:
         server.close()
@@ -262,27 +264,27 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
             os.kill(os.getpid(), signal.SIGTERM)
         return q_weight_at(frames, cfg)
 
-    q_weight_at, handler = online.q_weight_at, signal.getsignal(signal.SIGTERM)
-    monkeypatch.setattr(online, "q_weight_at", stopped_at)
+    q_weight_at, handler = factories.q_weight_at, signal.getsignal(signal.SIGTERM)
+    monkeypatch.setattr(factories, "q_weight_at", stopped_at)
     with pytest.raises(SystemExit):
-        online.main(online.Config(**{**small, "frames": 1000, "eval_every": 1000}, run_dir=tmp_path / "run",
+        online.main(factories.OnlineConfig(**{**small, "frames": 1000, "eval_every": 1000}, run_dir=tmp_path / "run",
                                   output_dir=tmp_path / "stopped"))
-    monkeypatch.setattr(online, "q_weight_at", q_weight_at)
+    monkeypatch.setattr(factories, "q_weight_at", q_weight_at)
     assert signal.getsignal(signal.SIGTERM) is handler
     progress = json.loads((tmp_path / "stopped" / "progress.json").read_text())
     meta = json.loads(next((tmp_path / "stopped" / "checkpoint").rglob("demo_online_replay.json")).read_text())
     assert progress["frames"] == meta["counts"]["online"] == 100
 
     # Swapping the loss is one config change: HIL-SERL's SAC on the same observations, with the sparse reward.
-    sac = online.main(online.Config(**{**small, "frames": 100}, loss="sac", reward="sparse",
+    sac = online.main(factories.OnlineConfig(**{**small, "frames": 100}, loss="sac", reward="sparse",
                                     run_dir=tmp_path / "run", output_dir=tmp_path / "sac"))
     assert sac["loss"] == "sac" and sac["frames"] == 100
 
     # The keyframe reward with the env's success completing the stages (not the paper's): a demo that succeeds
     # earns the whole bonus, however many of its targets it matched.
-    verified = online.Config(**small, reward="keyframe_verified", run_dir=tmp_path / "run")
-    encoder, generator, extra, demos, _ = online.load_inputs(verified)
-    rows = online.demo_buffer_rows(demos, encoder, online.make_reward(verified, generator, extra, seed=0), verified)
+    verified = factories.OnlineConfig(**small, reward="keyframe_verified", run_dir=tmp_path / "run")
+    encoder, generator, extra, demos, _ = factories.load_inputs(verified)
+    rows = factories.demo_buffer_rows(demos, encoder, factories.make_reward(verified, generator, extra, seed=0), verified)
     ends = (rows["next", "done"].reshape(-1).nonzero().flatten() + 1).tolist()
     episodes = [(rows[start:end]["next", "reward"].sum().item(), end - start,
                  rows[end - 1]["next", "terminated"].item()) for start, end in zip([0, *ends[:-1]], ends)]
@@ -294,7 +296,7 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
     # The actor/learner split of the recipe (the learner in a Ray process) on the same inputs: the learner keeps
     # to the recipe's update-to-data ratio however fast it is.
     split = recipe("train_actor_learner")
-    result = split.main(split.Config(online=online.Config(**small, run_dir=tmp_path / "run"), frames=100,
+    result = split.main(split.Config(online=factories.OnlineConfig(**small, run_dir=tmp_path / "run"), frames=100,
                                      output_dir=tmp_path / "split"))
     assert result["frames"] == result["delivered"] == 100
     assert small["offline_updates"] <= result["learner_updates"] <= small["offline_updates"] + 100

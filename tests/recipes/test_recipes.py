@@ -33,16 +33,15 @@ def test_collect_demos_stores_loadable_labelled_demos(tmp_path, recipe):
     assert episode["stage"][0] == 0 and episode["stage"][-1] == 4 and episode["is_terminal"][-1]
     with pytest.raises(FileExistsError):
         collect.main(collect.Config(demos=1, output=tmp_path / "demos"))
-    assert collect.camera_sizes(demos) == (32, 24)  # what every later recipe builds its env at
+    assert demos.camera_sizes == (32, 24)  # what every later recipe builds its env at
 
 
-def test_camera_sizes_names_what_the_demos_lack(tmp_path, recipe):
-    collect = recipe("collect_demos")
+def test_camera_sizes_names_what_the_demos_lack(tmp_path):
     with DemoWriter(tmp_path / "demos", metadata={"task": "toy", "image_size": 32}) as writer:
         writer.add_episode(make_episode([{"proprio": np.zeros(7, np.float32)}] * 3, np.zeros((2, 7)), np.zeros(2),
                                         terminated=True))
     with pytest.raises(KeyError, match="wrist_image_size"):
-        collect.camera_sizes(load_demos(tmp_path / "demos"))
+        load_demos(tmp_path / "demos").camera_sizes
 
 
 @pytest.mark.slow
@@ -109,3 +108,21 @@ def test_keyframe_pipeline_end_to_end(tmp_path, recipe):
     with pytest.raises(FileNotFoundError, match="--demos-path"):  # demos moved since the generator was trained
         validate.main(validate.Config(encoder_path=run / "encoder" / "encoder.pt", generators=("keyframes",),
                                       generator_root=tmp_path / "generator", demos_path=tmp_path / "moved"))
+
+
+def test_a_recorded_config_starts_a_recipe_again(tmp_path):
+    """``--config`` reads a config (a run's settings.json among them, less what it records beside the settings);
+    later flags override it; a setting the recipe does not have is an error."""
+    from kf_recipes import commands, factories
+
+    config = factories.OnlineConfig(task="tip_attachment", frames=123, hidden=(16, 16), run_dir=tmp_path / "run",
+                                    output_dir=tmp_path / "out", intervention=factories.InterventionConfig(
+                                        tool_patience=2))
+    path = tmp_path / "settings.json"
+    path.write_text(json.dumps(factories.settings(config, inputs=False) | {"inputs": {"demos": "abc"}}))
+    again = commands.parse(factories.OnlineConfig, ["--config", str(path)])
+    assert again == factories.OnlineConfig(**{**vars(config), "run_dir": config.run_dir.resolve()})
+    assert commands.parse(factories.OnlineConfig, ["--config", str(path), "--frames", "7"]).frames == 7
+    path.write_text(json.dumps({"task": "tip_attachment", "framse": 1}))
+    with pytest.raises(ValueError, match=r"no setting \['framse'\]"):
+        commands.parse(factories.OnlineConfig, ["--config", str(path)])

@@ -1,0 +1,77 @@
+"""What the pipeline and the benchmark share: the artefacts an online run reads (demos, encoder, generators), how
+they are sized (``ArtefactsConfig``), and ``prepare``, which makes those not yet on disk by running the
+collect_demos, train_encoder and train_generator recipes as commands."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import kf_lab
+
+from kf_recipes.commands import config_to_json, run_recipe
+from kf_recipes.factories import GENERATOR_DIRS, generator_path
+from kf_torchrl.encoders import VQConfig, load_checkpoint
+
+
+@dataclass
+class ArtefactsConfig:
+    """The demos, encoder and generators of one task."""
+
+    task: str = "petri_dish_delidding"
+    """lab task"""
+    demos: int = 20
+    """non-expert demos"""
+    image_size: int = 256
+    wrist_image_size: int = 128
+    encoder_steps: int = 600
+    encoder: VQConfig = field(default_factory=VQConfig)
+    """the encoder's architecture and quantiser"""
+    encoder_threads: int = 2
+    """torch CPU threads while the encoder trains (its weights depend on it; train_encoder --threads)"""
+    generator_steps: int = 1000
+    holdout_demos: int = 5
+    """held-out demos for the generator's evaluation"""
+    generators: tuple[str, ...] = ("keyframes",)
+    """generators to train, by target kind: keyframes (w/ KE, always: the actor's task vector), uniform (w/o KE)"""
+    output_dir: Path | None = None
+    """default outputs/pipeline/<task>"""
+
+    def __post_init__(self):
+        if self.task not in kf_lab.TASK_NAMES:
+            raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
+        if min(self.demos, self.encoder_steps, self.encoder_threads, self.generator_steps, self.holdout_demos) < 1:
+            raise ValueError("demos, encoder_steps, encoder_threads, generator_steps and holdout_demos must be >= 1")
+        if "keyframes" not in self.generators or not set(self.generators) <= set(GENERATOR_DIRS):
+            raise ValueError(f"generators must include keyframes and be among {tuple(GENERATOR_DIRS)}, "
+                             f"got {self.generators}")
+        self.output_dir = self.output_dir or Path("outputs/pipeline") / self.task
+
+
+def prepare(cfg: ArtefactsConfig) -> Path:
+    """Demos, encoder, and one generator per kind in ``cfg.generators`` for ``cfg.task`` under ``cfg.output_dir``;
+    each is made (by its recipe, as a command) only when it is not on disk. The settings each recipe was started
+    with are kept under ``commands/``. Returns the run directory the online recipes read (``run_dir``)."""
+    run = cfg.output_dir
+    demos, encoder, commands = run / "demos", run / "encoder" / "encoder.pt", run / "commands"
+    if not (demos / "manifest.json").exists():
+        run_recipe("collect_demos", {"task": cfg.task, "demos": cfg.demos, "output": str(demos),
+                                     "image_size": cfg.image_size, "wrist_image_size": cfg.wrist_image_size},
+                   commands / "collect_demos.json")
+    if not encoder.exists():
+        run_recipe("train_encoder", {"task": cfg.task, "demos_path": str(demos), "output_dir": str(encoder.parent),
+                                     "model": config_to_json(cfg.encoder), "steps": cfg.encoder_steps,
+                                     "threads": cfg.encoder_threads}, commands / "train_encoder.json")
+    trained, extra = load_checkpoint(encoder, return_extra=True)
+    if trained.config != cfg.encoder or extra.get("steps") != cfg.encoder_steps:
+        # a skipped stage must not hand the next ones an encoder other than the one asked for
+        raise ValueError(f"{encoder} was trained with {trained.config}, {extra.get('steps')} steps, not the "
+                         f"{cfg.encoder}, {cfg.encoder_steps} steps asked for: pick another --output-dir")
+    for kind in cfg.generators:
+        generator = generator_path(run, kind)
+        if not generator.exists():
+            run_recipe("train_generator", {"task": cfg.task, "demos_path": str(demos), "encoder_path": str(encoder),
+                                           "targets": kind, "steps": cfg.generator_steps,
+                                           "holdout_demos": cfg.holdout_demos, "output_dir": str(generator.parent)},
+                       commands / f"train_generator_{kind}.json")
+    return run

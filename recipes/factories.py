@@ -1,0 +1,348 @@
+"""What the online recipes share: the online run's settings (``OnlineConfig``) and the factories that build its
+env, reward, learner, demo buffer rows and intervener from them, as TorchRL's sota-implementations keep theirs in a
+``utils.py`` beside the scripts. ``train_online``, ``train_actor_learner``, the benchmark's runs, ``evaluate_runs``
+and ``reward_agreement`` assemble the same pieces from here.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import kf_lab
+import kf_robot
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.data import Unbounded
+from torchrl.envs import Compose, GymEnv, InitTracker, StepCounter, TransformedEnv
+from torchrl.envs.gym_like import default_info_dict_reader
+from tqdm import tqdm
+
+from kf_torchrl import runs
+from kf_torchrl.data import episode_transitions, load_demos, monte_carlo_returns, relabel_rewards
+from kf_torchrl.encoders import RUNTIMES, LatentEncoder, load_checkpoint
+from kf_torchrl.evaluation import evaluate
+from kf_torchrl.hil import (
+    GamepadIntervener, InterventionConfig, Intervener, KeyboardIntervener, ScriptedIntervener,
+)
+from kf_torchrl.modules import (
+    ConsistencyActor, EDMConfig, EnsembleCritic, GeneratorTargets, GridPooling, LatentBackbone, load_generator,
+    make_gaussian_actor,
+)
+from kf_torchrl.objectives import BC_LOSSES, ConRFTLoss, HILSERLLoss
+from kf_torchrl.runs import fingerprints
+from kf_torchrl.transforms import KeyframeProgressReward, LatentEncoding, SparseSuccessReward
+
+VIEWS = ("image_latent", "wrist_image_latent")  # what the keyframe reward reads
+POOLED = ("image_latent_pooled", "wrist_image_latent_pooled")  # what the actor and critic read, and the replay keeps
+OBSERVATION = (*POOLED, "proprio")
+REWARDS = ("keyframe", "keyframe_verified", "sparse")
+LOSSES = ("conrft", "bc", "sac")
+INTERVENERS = ("scripted", "keyboard", "gamepad", "none")
+GENERATOR_DIRS = {"keyframes": "generator", "uniform": "generator_uniform"}  # under run_dir, by target kind
+STORED = (*OBSERVATION, "action", "intervened",
+          *(("next", key) for key in (*OBSERVATION, "reward", "done", "terminated", "truncated")))
+
+
+
+@dataclass
+class OnlineConfig:
+    """HIL-ConRFT online training (recipes/train_online.py); every online recipe and the benchmark's runs take it."""
+
+    task: str = "petri_dish_delidding"
+    """lab task"""
+    run_dir: Path | None = None
+    """where pipeline.py put the demos, encoder and generator (default outputs/pipeline/<task>)"""
+    reward: str = "keyframe"
+    """keyframe (KeyframeProgressReward with generated targets), keyframe_verified (the same, with the env's success
+    completing the stages not yet reached: every success earns the whole bonus; not the paper's reward) or sparse
+    (-0.05 per step, +10 on success)"""
+    targets: str = "keyframes"
+    """what the keyframe reward's generator was trained on: keyframes (w/ KE) or uniform (w/o KE, the ablation)"""
+    loss: str = "conrft"
+    """conrft (consistency actor, ConRFTLoss); bc (the same actor, BC term only: HG-DAgger's learner, use with
+    --demo-fraction 1 so it learns from demos and corrections); sac (TanhNormal actor, HILSERLLoss: HIL-SERL's SAC)"""
+    bc_loss: str = "reconstruction"
+    """ConRFT BC term: reconstruction (the released code's) or consistency (true consistency training)"""
+    frames: int = 6_000
+    """online env steps (the paper's budget is 24k-36k: 40-60 minutes at 10 Hz)"""
+    frames_per_batch: int = 100
+    """env steps per collector batch"""
+    updates_per_frame: float = 1.0
+    """learner updates per collected env step (update-to-data ratio)"""
+    offline_updates: int = 3000
+    """updates on demos alone before online training (BC term only, critic warm-up; docs/online_training.md)"""
+    calql_weight: float = 0.0
+    """Cal-QL weight in the offline stage's critic loss (Cal-ConRFT; 0: a plain TD warm-up); conrft loss only"""
+    batch_size: int = 256
+    online_capacity: int = 50_000
+    """online replay capacity (FIFO beyond it); the demo buffer holds the demos plus as many interventions"""
+    demo_fraction: float = 0.5
+    """share of each batch drawn from the demo buffer (demos + interventions)"""
+    lr: float = 3e-4
+    gamma: float = 0.97
+    tau: float = 0.005
+    """soft target update rate"""
+    bc_weight: float = 0.5
+    q_weight: float = 0.1
+    """lambda_Q (ConRFTLoss keeps the paper's 1.0 as its default; why the recipe's is lower: docs/online_training.md)"""
+    q_warmup_frames: int = 0
+    """online env steps over which the Q weight ramps linearly from 0 to q_weight (0: full weight at once)"""
+    sample_bc: bool = True
+    """BC also on the one-step sample the policy acts with (ConRFTLoss.sample_bc): keeps fine-tuning stable"""
+    bc_on_demos_only: bool = True
+    """apply the BC term to demo-buffer rows only (else to every row, as the released code does)"""
+    exploration_sigma: float = 0.1
+    """std of the exploration noise added to the policy's action while collecting"""
+    hidden: tuple[int, ...] = (256, 256)
+    """actor head and critic widths"""
+    encoder_runtime: str = "torch"
+    """where the frozen encoder's convolutions run: torch, or onnxruntime (exported once at start; 1.4-2x the
+    encoder's speed on a CPU, docs/reward.md). Latents agree to float rounding, not bit for bit"""
+    pool: int = 2
+    """VQ grid cells average-pooled on a side for the actor and critic inputs (2: 512-d latents become 128-d)"""
+    intervener: str = "scripted"
+    """who may take over (HIL): scripted (the task's expert; simulation only), keyboard or gamepad (a person, e.g. on
+    a robot; kf_torchrl.hil's devices, which need pynput or pygame), none (plain RL from demos)"""
+    intervention: InterventionConfig = field(default_factory=InterventionConfig)
+    """scripted intervener rules (stall, tool disagreement, workspace), takeover length, per-episode budget"""
+    eval_ema: bool = True
+    """evaluate the EMA of the actor (ConRFT's target actor, tau) rather than its latest weights"""
+    eval_every: int = 2000
+    """env steps between evaluations"""
+    eval_episodes: int = 10
+    final_eval_episodes: int = 50
+    video: bool = True
+    """save the first final-evaluation episode (front view above the wrist view) as eval_episode.gif"""
+    checkpoint_every: int = 3000
+    """env steps between checkpoints"""
+    resume: bool = False
+    """continue from the run's last checkpoint"""
+    robot_port: int | None = None
+    """train on a robot: kf_robot's RobotEnv talking to the robot's server at this port (its secret, if any, from
+    $KF_ROBOT_SECRET); evaluations then run on the same robot between collector batches. The scripted intervener
+    needs the simulator: pick another --intervener"""
+    robot_host: str = "127.0.0.1"
+    seed: int = 0
+    output_dir: Path | None = None
+    """default outputs/online/<task>/<reward>_seed<seed>"""
+    wandb: bool = True
+    """also log to wandb (offline mode; sync later with `wandb sync`)"""
+    threads: int = 2
+    """torch CPU threads"""
+
+    def __post_init__(self):
+        if self.task not in kf_lab.TASK_NAMES:
+            raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
+        if self.reward not in REWARDS:
+            raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
+        if self.targets not in GENERATOR_DIRS:
+            raise ValueError(f"targets must be one of {tuple(GENERATOR_DIRS)}, got {self.targets!r}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.bc_loss not in BC_LOSSES:
+            raise ValueError(f"bc_loss must be one of {BC_LOSSES}, got {self.bc_loss!r}")
+        if self.encoder_runtime not in RUNTIMES:
+            raise ValueError(f"encoder_runtime must be one of {RUNTIMES}, got {self.encoder_runtime!r}")
+        if min(self.frames, self.frames_per_batch, self.batch_size, self.eval_every, self.eval_episodes,
+               self.final_eval_episodes, self.checkpoint_every, self.threads, self.online_capacity) < 1:
+            raise ValueError("frames, frames_per_batch, batch_size, eval/checkpoint periods, episode counts and "
+                             "threads must be >= 1")
+        if min(self.updates_per_frame, self.offline_updates, self.calql_weight, self.q_warmup_frames) < 0:
+            raise ValueError("updates_per_frame, offline_updates, calql_weight and q_warmup_frames must be >= 0")
+        if self.intervener not in INTERVENERS:
+            raise ValueError(f"intervener must be one of {INTERVENERS}, got {self.intervener!r}")
+        if self.robot_port is not None and self.intervener == "scripted":
+            raise ValueError("the scripted intervener needs the simulator: with --robot-port pass --intervener "
+                             "keyboard, gamepad or none")
+        if self.calql_weight and self.loss != "conrft":
+            raise ValueError(f"Cal-QL regularises ConRFT's critic: calql_weight needs --loss conrft, not {self.loss}")
+        self.run_dir = self.run_dir or Path("outputs/pipeline") / self.task
+        self.output_dir = self.output_dir or Path("outputs/online") / self.task / f"{self.reward}_seed{self.seed}"
+
+
+
+
+# What a resumed run may change: its budget, how it reports and how it computes (threads and the encoder's runtime
+# change float rounding only). Anything else (the reward, the loss, the rules...) would continue a run made one way
+# as if it had been made another.
+# run_dir may move: the inputs' fingerprints, not their place, say whether a run reads what it read before.
+RESUMABLE_CHANGES = ("frames", "resume", "output_dir", "run_dir", "threads", "encoder_runtime", "wandb", "video",
+                     "eval_every", "eval_episodes", "final_eval_episodes", "checkpoint_every")
+
+
+def input_files(cfg: OnlineConfig) -> dict[str, Path]:
+    """What the run reads under ``run_dir``, by name: the demos' manifest (it holds every array's CRC), the encoder,
+    the generator of the reward's targets and the keyframe one (the actor's task vector)."""
+    files = {"demos": cfg.run_dir / "demos" / "manifest.json", "encoder": cfg.run_dir / "encoder" / "encoder.pt"}
+    return files | {f"generator_{kind}": generator_path(cfg.run_dir, kind) for kind in {"keyframes", cfg.targets}}
+
+
+
+def input_fingerprints(cfg: OnlineConfig) -> dict[str, str | None]:
+    """``content_fingerprint`` of each of ``input_files`` (None where missing): the content, not the place, shows
+    that two runs read the same inputs; artefacts made again (another machine, another library version) may differ."""
+    return fingerprints(input_files(cfg))
+
+
+def settings(cfg: OnlineConfig, inputs: bool = True) -> dict:
+    """The config as JSON values (paths resolved) and (with ``inputs``) the fingerprints of its inputs, as saved in
+    a run's ``settings.json``."""
+    values = asdict(cfg) | ({"inputs": input_fingerprints(cfg)} if inputs else {})
+    values["run_dir"] = cfg.run_dir.resolve()
+    return json.loads(json.dumps(values, default=str))
+
+
+def check_resumable(cfg: OnlineConfig, saved: dict, check_inputs: bool = True) -> None:
+    """Raises ``ValueError`` if ``cfg`` differs from a run's saved settings beyond ``RESUMABLE_CHANGES``, or (with
+    ``check_inputs``) read other inputs than those ``run_dir`` holds now (unchecked inputs are not hashed)."""
+    allowed = RESUMABLE_CHANGES + (() if check_inputs else ("inputs",))
+    runs.check_resumable(saved, settings(cfg, inputs=check_inputs), allowed, cfg.output_dir)
+
+
+def generator_path(run_dir: Path, targets: str) -> Path:
+    """Where ``pipeline.prepare`` puts the generator trained on ``targets`` sequences."""
+    return run_dir / GENERATOR_DIRS[targets] / "generator.pt"
+
+
+def load_inputs(cfg: OnlineConfig):
+    """The frozen encoder, the generator of the reward's targets, its checkpoint's extra, the demos and the actor's
+    task vector.
+
+    The task vector is always the keyframe generator's instruction embedding, also when the reward reads the uniform
+    generator (w/o KE): the ablation must differ from Ours in the reward's targets only, and each generator learns
+    its own task embedding.
+    """
+    encoder = LatentEncoder(load_checkpoint(cfg.run_dir / "encoder" / "encoder.pt"), runtime=cfg.encoder_runtime)
+    generator, extra = load_generator(generator_path(cfg.run_dir, cfg.targets), return_extra=True)
+    demos = load_demos(cfg.run_dir / "demos")
+    instructed = generator if cfg.targets == "keyframes" else load_generator(generator_path(cfg.run_dir, "keyframes"))
+    with torch.no_grad():
+        task_vector = instructed.instruction_encoder([extra["instruction"]])[0]
+    return encoder, generator, extra, demos, task_vector
+
+
+def make_reward(cfg: OnlineConfig, generator, extra: dict, seed: int):
+    if cfg.reward == "sparse":
+        return SparseSuccessReward(success_key="is_success")
+    return KeyframeProgressReward.from_preset(cfg.task, GeneratorTargets(generator, extra["instruction"], seed=seed),
+                                              horizon=generator.config.horizon, centre=extra["latent_centre"],
+                                              verified_key="is_success" if cfg.reward == "keyframe_verified" else None)
+
+
+def make_pooling(cfg: OnlineConfig, encoder: LatentEncoder) -> TensorDictModule:
+    config = encoder.autoencoder.config
+    return TensorDictModule(GridPooling(config.code_dim, config.grid_size, cfg.pool), list(VIEWS), list(POOLED))
+
+
+def make_env(cfg: OnlineConfig, encoder: LatentEncoder, reward, sizes: tuple[int, int]) -> TransformedEnv:
+    """The lab env with ground truth for the intervener and the evaluation, latents, pooled latents, the reward."""
+    if cfg.robot_port is None:
+        env = GymEnv(kf_lab.ENV_IDS[cfg.task], image_size=sizes[0], wrist_image_size=sizes[1])
+    else:  # the lab env's spaces and keys, over the robot protocol
+        env = GymEnv(kf_robot.ROBOT_ENV_ID, host=cfg.robot_host, port=cfg.robot_port, task=cfg.task,
+                     secret=os.environ.get("KF_ROBOT_SECRET"), image_size=sizes[0], wrist_image_size=sizes[1])
+    env.set_info_dict_reader(default_info_dict_reader(["stage", "is_success"], spec={
+        "stage": Unbounded(shape=(), dtype=torch.int64), "is_success": Unbounded(shape=(), dtype=torch.bool)}))
+    pooling = make_pooling(cfg, encoder)
+    return TransformedEnv(env, Compose(
+        InitTracker(), StepCounter(), LatentEncoding(encoder, latent_dims=(encoder.latent_dim,) * 2),
+        LatentEncoding(pooling, latent_dims=(pooling.module.out_dim,) * 2), reward))
+
+
+def make_evaluation_env(cfg: OnlineConfig, encoder: LatentEncoder, generator, extra: dict,
+                        sizes: tuple[int, int]) -> TransformedEnv:
+    """The env a run evaluates on: the training env's, with the reward's targets drawn from their own stream (seed
+    + 1; they change no action). The online recipes and ``evaluate_runs.py`` share it."""
+    return make_env(cfg, encoder, make_reward(cfg, generator, extra, seed=cfg.seed + 1), sizes)
+
+
+def make_learner(cfg: OnlineConfig, encoder: LatentEncoder, task_vector: torch.Tensor):
+    """The actor and its loss (``ConRFTLoss``, with or without a critic, or ``HILSERLLoss``) on the same backbone
+    and widths."""
+    dim = make_pooling(cfg, encoder).module.out_dim
+
+    def backbone():
+        return LatentBackbone(POOLED, (dim, dim), "proprio", kf_lab.conventions.STATE_DIM, task_vector=task_vector)
+
+    action_dim = kf_lab.conventions.ACTION_DIM
+    if cfg.loss == "sac":
+        actor = make_gaussian_actor(backbone(), action_dim, hidden=cfg.hidden)
+        # One member: SACLoss makes its own ensemble of num_qvalue_nets copies. HIL-SERL's target entropy.
+        loss = HILSERLLoss(actor, EnsembleCritic(backbone(), action_dim, num_critics=1, hidden=cfg.hidden),
+                           num_qvalue_nets=2, target_entropy=-action_dim / 2)
+        loss.make_value_estimator(gamma=cfg.gamma)
+        return actor, loss
+    actor = ConsistencyActor(backbone(), action_dim, hidden=cfg.hidden, edm=EDMConfig(),
+                             exploration_sigma=cfg.exploration_sigma)
+    critic = EnsembleCritic(backbone(), action_dim, num_critics=2, hidden=cfg.hidden) if cfg.loss == "conrft" else None
+    loss = ConRFTLoss(actor, critic, bc_weight=cfg.bc_weight, q_weight=cfg.q_weight if critic else 0.0,
+                      bc_loss=cfg.bc_loss,
+                      bc_mask_key="from_demo" if cfg.bc_on_demos_only else None, gamma=cfg.gamma,
+                      sample_bc=cfg.sample_bc)
+    return actor, loss
+
+
+def q_weight_at(frames: int, cfg: OnlineConfig) -> float:
+    """The actor loss's Q weight after ``frames`` online env steps: ramped linearly from 0 over
+    ``q_warmup_frames`` (from pure imitation to the full loss), then ``q_weight``."""
+    return cfg.q_weight * (min(1.0, frames / cfg.q_warmup_frames) if cfg.q_warmup_frames else 1.0)
+
+
+def demo_buffer_rows(demos, encoder: LatentEncoder, reward, cfg: OnlineConfig) -> TensorDict:
+    """Every demo transition with latents, the reward the online env would give it, and its discounted return to
+    go (``mc_return``, for Cal-QL in the offline stage; the replay does not keep it)."""
+    rows, pooling = [], make_pooling(cfg, encoder)
+    for episode in tqdm(demos, desc="demo transitions"):
+        episode = episode.to_tensordict()
+        episode.update(pooling(encoder(episode.select("image", "wrist_image"))).select(*VIEWS, *POOLED))
+        transitions = episode_transitions(episode, (*OBSERVATION, *VIEWS))
+        if cfg.reward != "keyframe":  # the reward reads success; demos succeed where they terminate
+            transitions["next", "is_success"] = transitions["next", "terminated"].clone()
+        rows.append(monte_carlo_returns(relabel_rewards(transitions, reward, VIEWS).select(*STORED), cfg.gamma))
+    return torch.cat(rows)
+
+
+def evaluation_seeds(seed: int) -> tuple[int, int]:
+    """The first env seeds of a run's periodic and of its final evaluations: held out (demos use seeds from 0, the
+    generator's evaluation 50000, collection 10000 + 1000 * seed onwards)."""
+    first = 200_000 + 1000 * seed
+    return first, first + 500
+
+
+def evaluation_weights(cfg: OnlineConfig, loss):
+    """The weights a run evaluates with: the EMA (target) actor's with ``eval_ema``, else the actor's own (None).
+    SACLoss keeps no target actor: HIL-SERL's runs evaluate the latest weights."""
+    return loss.target_actor_network_params if cfg.eval_ema and cfg.loss != "sac" else None
+
+
+def final_evaluation(cfg: OnlineConfig, env: TransformedEnv, actor, weights=None, video: Path | None = None) -> dict:
+    """A run's final evaluation (``kf_torchrl.evaluation.evaluate`` on its final seeds): the one call that the online
+    recipes and the re-evaluation of a finished run (``evaluate_runs``) share, so that the latter reproduces the
+    former."""
+    return evaluate(env, actor, cfg.final_eval_episodes, evaluation_seeds(cfg.seed)[1],
+                    kf_lab.TASKS[cfg.task].max_episode_steps, weights, video)
+
+
+def make_intervener(cfg: OnlineConfig, env: TransformedEnv) -> Intervener:
+    """The scripted expert (reads the simulator's state), a person at a keyboard or a gamepad, or nobody."""
+    if cfg.intervener == "scripted":
+        # TorchRL's env wrappers forward unknown attributes to the Gymnasium env: unwrapped is the LabEnv
+        return ScriptedIntervener(kf_lab.ScriptedExpert(env.base_env.unwrapped, "expert").act, cfg.intervention,
+                                  seed=cfg.seed, stage_steps=kf_lab.expert_stage_steps(cfg.task))
+    return {"keyboard": KeyboardIntervener, "gamepad": GamepadIntervener, "none": NoIntervention}[cfg.intervener]()
+
+
+class NoIntervention(Intervener):
+    """Lets the policy act at every step (where no scripted expert exists: a person's device goes here)."""
+
+    def __call__(self, tensordict):
+        return None
+
+    def reset(self):
+        pass
+
+

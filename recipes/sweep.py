@@ -1,0 +1,114 @@
+"""What the benchmark sweep and the recipes that read its runs share: the methods (each a configuration of the one
+online recipe), the budgets, where a run lives and its config, whether it finished, and its final actor.
+``benchmark``, ``evaluate_runs`` and ``reward_agreement`` read runs through it."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import kf_lab
+from torchrl.checkpoint import Checkpoint
+
+from kf_recipes import factories
+from kf_recipes.factories import OnlineConfig
+
+# name -> (label, OnlineConfig fields). Settings each method's authors recommend; see docs/benchmark.md.
+METHODS = {
+    "ours": ("Ours", {}),  # keyframe reward with generated targets, consistency actor, ConRFTLoss
+    "ours_wo_ke": ("Ours w/o KE", {"targets": "uniform"}),  # generator trained on uniform time-split targets
+    "hil_conrft": ("HIL-ConRFT (sparse)", {"reward": "sparse"}),
+    # SAC from scratch (no offline stage) with demos in the buffer, HIL-SERL's critic target and entropy target.
+    "hil_serl": ("HIL-SERL", {"reward": "sparse", "loss": "sac"}),
+    # BC of the same actor on demos and corrections only; it reads no reward (sparse is the cheaper to compute).
+    "hg_dagger": ("HG-DAgger", {"loss": "bc", "demo_fraction": 1.0, "reward": "sparse"}),
+    # Not the paper's: the keyframe reward with the env's success completing the stages not yet reached, so that
+    # success always earns the whole bonus. Run only when asked for.
+    "ours_verified": ("Ours + verified success", {"reward": "keyframe_verified"}),
+}
+PAPER_METHODS = ("ours", "ours_wo_ke", "hil_conrft", "hil_serl", "hg_dagger")  # Table I's, the default sweep
+# name -> OnlineConfig fields. "default": one seed of the 4 x 5 sweep in about two hours on a 2-core CPU;
+# "paper": the paper's lower bound of 40 minutes of interaction at 10 Hz (24k env steps), with the same offline
+# stage as "default" so that only the online budget differs; "smoke": checks the machinery in seconds (CI), its
+# figures mean nothing.
+BUDGETS = {
+    "default": {"frames": 2000, "offline_updates": 3000, "eval_every": 1000, "eval_episodes": 10,
+                "final_eval_episodes": 30},
+    "paper": {"frames": 24_000, "offline_updates": 3000, "eval_every": 3000, "eval_episodes": 10,
+              "final_eval_episodes": 50},
+    "smoke": {"frames": 80, "frames_per_batch": 40, "offline_updates": 2, "eval_every": 80, "eval_episodes": 1,
+              "final_eval_episodes": 1, "batch_size": 16, "checkpoint_every": 40, "hidden": (32,)},
+}
+# OnlineConfig fields that a run's summary.json records: what can be checked of a run without settings.json
+SUMMARY_SETTINGS = ("task", "reward", "targets", "loss", "bc_loss", "calql_weight", "q_weight", "seed")
+
+
+def check_selection(tasks, methods, budget: str) -> None:
+    """Raises ``ValueError`` for an unknown or empty selection of tasks or methods, or an unknown budget."""
+    for name, chosen, known in (("task", tasks, kf_lab.TASK_NAMES), ("method", methods, METHODS),
+                                ("budget", (budget,), BUDGETS)):
+        unknown = [value for value in chosen if value not in known]
+        if unknown or not chosen:
+            raise ValueError(f"{f'unknown {name} {unknown}' if unknown else f'no {name} chosen'}; expected some of "
+                             f"{tuple(known)}")
+
+
+def run_dir(sweep_dir: Path, task: str, method: str, seed: int) -> Path:
+    return sweep_dir / "runs" / task / method / f"seed{seed}"
+
+
+def run_config(task: str, method: str, seed: int, *, budget: str, artefacts_dir: Path, sweep_dir: Path,
+               threads: int, q_weight: float = OnlineConfig.q_weight, wandb: bool = False) -> OnlineConfig:
+    """The one online recipe, configured for this method and budget, reading the task's artefacts and writing
+    under the sweep's folder."""
+    return OnlineConfig(task=task, seed=seed, run_dir=artefacts_dir / task, resume=True,
+                        output_dir=run_dir(sweep_dir, task, method, seed), wandb=wandb, threads=threads,
+                        q_weight=q_weight, **{**BUDGETS[budget], **METHODS[method][1]})
+
+
+def finished(config: OnlineConfig) -> bool:
+    """Whether the run's summary covers the budget; raises if the run there was made with other settings."""
+    path = config.output_dir / "summary.json"
+    if not path.exists():
+        return False
+    summary = json.loads(path.read_text())
+    settings = config.output_dir / "settings.json"
+    if settings.exists():  # every setting, as a resumed run checks them; the inputs are compared by the sweep
+        factories.check_resumable(config, json.loads(settings.read_text()), check_inputs=False)
+    else:  # runs made before settings.json: only what the summary records (older ones lack q_weight)
+        warnings.warn(f"{config.output_dir} has no settings.json: only {SUMMARY_SETTINGS} can be checked against "
+                      "this sweep's settings", stacklevel=2)
+        different = {key: value for key, value in summary.items()
+                     if key in SUMMARY_SETTINGS and value != getattr(config, key)}
+        if different:
+            raise ValueError(f"{config.output_dir} holds a run with {different}, not this sweep's "
+                             f"{ {key: getattr(config, key) for key in different} }: pick another --output-dir")
+    return summary["frames"] >= config.frames
+
+
+def recorded_inputs(config: OnlineConfig) -> dict:
+    """The input fingerprints a run's ``settings.json`` records (none for runs made before they were recorded)."""
+    path = config.output_dir / "settings.json"
+    return json.loads(path.read_text()).get("inputs", {}) if path.exists() else {}
+
+
+def final_actor(config: OnlineConfig):
+    """A finished run's inputs, its final actor (from its checkpoint) and the weights it evaluates with
+    (``factories.evaluation_weights``); raises if the run is not there, or the artefacts there now are not the
+    inputs it read."""
+    if not finished(config):  # also raises if the run there was made with other settings
+        raise FileNotFoundError(f"no finished run at {config.output_dir} (its summary.json): run the benchmark first")
+    if not (config.output_dir / "checkpoint").exists():
+        raise FileNotFoundError(f"the run at {config.output_dir} has no checkpoint (runs kept in results/ keep their "
+                                "records only): use it where it ran")
+    if recorded_inputs(config):  # its actor's encoder and task vector must be the ones it trained with
+        factories.check_resumable(config, json.loads((config.output_dir / "settings.json").read_text()))
+    inputs = factories.load_inputs(config)
+    encoder, _, _, _, task_vector = inputs
+    actor, loss = factories.make_learner(config, encoder, task_vector)
+    Checkpoint(loss=loss).load(config.output_dir / "checkpoint", components=["loss"])
+    with warnings.catch_warnings():  # "no target network updater": none is needed, nothing is trained here
+        warnings.filterwarnings("ignore", message="No target network updater")
+        weights = factories.evaluation_weights(config, loss)
+    return inputs, actor, weights
