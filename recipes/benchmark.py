@@ -200,8 +200,7 @@ def copy_records(source: Path, target: Path, keys) -> None:
         origin, copy = run_dir(source, *key), run_dir(target, *key)
         copy.mkdir(parents=True, exist_ok=True)
         for name in RUN_RECORDS:
-            if (origin / name).exists():  # runs made before settings.json lack it (and are tabulated with a warning)
-                shutil.copy2(origin / name, copy / name)
+            shutil.copy2(origin / name, copy / name)
 
 
 def load_run(config: OnlineConfig) -> dict:

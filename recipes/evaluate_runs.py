@@ -43,16 +43,13 @@ class Config:
     """the benchmark's --artefacts-dir: each task's demos, encoder and generators"""
     output_dir: Path = Path("outputs/benchmark")
     """the benchmark's --output-dir, where the runs and their checkpoints are"""
-    threads: int = 1
-    """torch CPU threads for a run that records none (made before settings.json); every other run is evaluated
-    with its own"""
 
     def __post_init__(self):
         sweep.check_selection(self.tasks, self.methods, self.budget)
 
     def run_config(self, task: str, method: str, seed: int):
         return sweep.run_config(task, method, seed, budget=self.budget, artefacts_dir=self.artefacts_dir,
-                                sweep_dir=self.output_dir, threads=self.threads)
+                                sweep_dir=self.output_dir)
 
 
 def evaluate_again(cfg: Config, task: str, method: str, seed: int) -> list[dict]:
@@ -64,7 +61,7 @@ def evaluate_again(cfg: Config, task: str, method: str, seed: int) -> list[dict]
     # With the run's own thread count: another one sums in another order, and over a closed loop of 60-160 steps
     # the rounding becomes other episodes (centrifuge tube loading's Ours, seed 0: 0.68 with 2 threads, 0.70 with 1).
     settings = config.output_dir / "settings.json"
-    threads = json.loads(settings.read_text())["threads"] if settings.exists() else cfg.threads
+    threads = json.loads(settings.read_text())["threads"]
     before = torch.get_num_threads()
     env = factories.make_evaluation_env(config, encoder, generator, extra, demos.camera_sizes)
     torch.set_num_threads(threads)

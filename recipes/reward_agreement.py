@@ -2,7 +2,7 @@
 
 The reward validation (``validate_reward.py``) scores scripted failures. A policy in training fails in its own ways,
 and in the benchmark a quarter to a third of the failed training episodes on three tasks were paid the whole stage
-bonus (README: why Ours trails the sparse reward). This recipe takes a finished benchmark run, rolls its actor out
+bonus (docs/reward.md). This recipe takes a finished benchmark run, rolls its actor out
 on held-out seeds as it collects (with exploration noise, no interventions: the policy's own failures), keeps each
 step's latents and the targets drawn at reset, and relabels every episode offline with ``KeyframeProgressReward``
 at each threshold theta, on the same targets and latents (``relabel_rewards``, which gives the online result; the

@@ -40,8 +40,6 @@ BUDGETS = {
     "smoke": {"frames": 80, "frames_per_batch": 40, "offline_updates": 2, "eval_every": 80, "eval_episodes": 1,
               "final_eval_episodes": 1, "batch_size": 16, "checkpoint_every": 40, "hidden": (32,)},
 }
-# OnlineConfig fields that a run's summary.json records: what can be checked of a run without settings.json
-SUMMARY_SETTINGS = ("task", "reward", "targets", "loss", "bc_loss", "calql_weight", "q_weight", "seed")
 
 
 def check_selection(tasks, methods, budget: str) -> None:
@@ -59,9 +57,9 @@ def run_dir(sweep_dir: Path, task: str, method: str, seed: int) -> Path:
 
 
 def run_config(task: str, method: str, seed: int, *, budget: str, artefacts_dir: Path, sweep_dir: Path,
-               threads: int, q_weight: float = OnlineConfig.q_weight, wandb: bool = False) -> OnlineConfig:
+               threads: int = 1, q_weight: float = OnlineConfig.q_weight, wandb: bool = False) -> OnlineConfig:
     """The one online recipe, configured for this method and budget, reading the task's artefacts and writing
-    under the sweep's folder."""
+    under the sweep's folder (``threads`` may differ from a run's own: how, not what, it computes)."""
     return OnlineConfig(task=task, seed=seed, run_dir=artefacts_dir / task, resume=True,
                         output_dir=run_dir(sweep_dir, task, method, seed), wandb=wandb, threads=threads,
                         q_weight=q_weight, **{**BUDGETS[budget], **METHODS[method][1]})
@@ -74,23 +72,17 @@ def finished(config: OnlineConfig) -> bool:
         return False
     summary = json.loads(path.read_text())
     settings = config.output_dir / "settings.json"
-    if settings.exists():  # every setting, as a resumed run checks them; the inputs are compared by the sweep
-        factories.check_resumable(config, json.loads(settings.read_text()), check_inputs=False)
-    else:  # runs made before settings.json: only what the summary records (older ones lack q_weight)
-        warnings.warn(f"{config.output_dir} has no settings.json: only {SUMMARY_SETTINGS} can be checked against "
-                      "this sweep's settings", stacklevel=2)
-        different = {key: value for key, value in summary.items()
-                     if key in SUMMARY_SETTINGS and value != getattr(config, key)}
-        if different:
-            raise ValueError(f"{config.output_dir} holds a run with {different}, not this sweep's "
-                             f"{ {key: getattr(config, key) for key in different} }: pick another --output-dir")
+    if not settings.exists():
+        raise ValueError(f"{config.output_dir} has a summary.json but no settings.json, so nothing shows which "
+                         "settings it was made with: pick another --output-dir")
+    # every setting, as a resumed run checks them; the inputs are compared by the sweep
+    factories.check_resumable(config, json.loads(settings.read_text()), check_inputs=False)
     return summary["frames"] >= config.frames
 
 
 def recorded_inputs(config: OnlineConfig) -> dict:
-    """The input fingerprints a run's ``settings.json`` records (none for runs made before they were recorded)."""
-    path = config.output_dir / "settings.json"
-    return json.loads(path.read_text()).get("inputs", {}) if path.exists() else {}
+    """The input fingerprints a run's ``settings.json`` records."""
+    return json.loads((config.output_dir / "settings.json").read_text())["inputs"]
 
 
 def final_actor(config: OnlineConfig):
@@ -102,8 +94,8 @@ def final_actor(config: OnlineConfig):
     if not (config.output_dir / "checkpoint").exists():
         raise FileNotFoundError(f"the run at {config.output_dir} has no checkpoint (runs kept in results/ keep their "
                                 "records only): use it where it ran")
-    if recorded_inputs(config):  # its actor's encoder and task vector must be the ones it trained with
-        factories.check_resumable(config, json.loads((config.output_dir / "settings.json").read_text()))
+    # its actor's encoder and task vector must be the ones it trained with
+    factories.check_resumable(config, json.loads((config.output_dir / "settings.json").read_text()))
     inputs = factories.load_inputs(config)
     encoder, _, _, _, task_vector = inputs
     actor, loss = factories.make_learner(config, encoder, task_vector)

@@ -43,8 +43,7 @@ class ConRFTLoss(LossModule):
       ``sample_bc`` adds the one-step sample's own error ``||pi(s) - a||^2`` (with the reconstruction weight at
       ``sigma_max``), as TD3+BC's BC term does. The policy samples at ``sigma_max`` only, a level the uniform draw
       of either loss visits once in 40 updates, while the Q term acts on exactly that sample: without this term
-      fine-tuning moved the sampled action off the demos (petri dish de-lidding: 0.7 success after offline BC,
-      0.0 after 2000 online steps).
+      fine-tuning moves the sampled action off the demos (measured in docs/online_training.md).
     - **Actor, Q term.** ``L_Q = -mean over the ensemble of Q(s, pi(s))`` with the critic's parameters detached.
       ``normalize_q`` divides it by the batch's mean ``|Q|`` (detached), as TD3+BC does, so the balance of the two
       terms does not drift as returns grow: without it the Q term swamps imitation and fine-tuning from a BC start

@@ -198,28 +198,27 @@ def test_runs_of_one_task_that_read_other_inputs_are_an_error_not_a_table(benchm
         benchmark.main(cfg)
 
 
-@pytest.mark.filterwarnings("ignore:.*has no settings.json")  # checked once below
 def test_a_finished_run_made_with_other_settings_is_an_error_not_a_result(benchmark, tmp_path):
     config = benchmark.run_config(benchmark.Config(workers=1, output_dir=tmp_path, q_weight=0.1), TASK, "ours", 0)
     assert not benchmark.finished(config)
     config.output_dir.mkdir(parents=True)
-    summary = {"task": TASK, "reward": "keyframe", "seed": 0, "frames": config.frames, "q_weight": 0.1}
-    (config.output_dir / "summary.json").write_text(json.dumps(summary))
-    with pytest.warns(UserWarning, match="no settings.json"):
-        assert benchmark.finished(config)
-    (config.output_dir / "summary.json").write_text(json.dumps({**summary, "frames": config.frames - 1}))
-    assert not benchmark.finished(config)  # interrupted: resumed from its checkpoint
-    (config.output_dir / "summary.json").write_text(json.dumps({**summary, "q_weight": 1.0}))
-    with pytest.raises(ValueError, match=r"holds a run with \{'q_weight': 1.0\}.*another --output-dir"):
+    (config.output_dir / "summary.json").write_text(json.dumps({"frames": config.frames}))
+    with pytest.raises(ValueError, match="no settings.json"):  # nothing shows how it was made
         benchmark.finished(config)
-    # with the run's settings.json every setting is checked, the intervener's rules too
-    (config.output_dir / "summary.json").write_text(json.dumps(summary))
+    (config.output_dir / "settings.json").write_text(json.dumps(benchmark.factories.settings(config)))
+    assert benchmark.finished(config)
+    (config.output_dir / "summary.json").write_text(json.dumps({"frames": config.frames - 1}))
+    assert not benchmark.finished(config)  # interrupted: resumed from its checkpoint
+    (config.output_dir / "summary.json").write_text(json.dumps({"frames": config.frames}))
+    # every setting is checked, the intervener's rules too
     other = dataclasses.replace(config, intervention=benchmark.factories.InterventionConfig(tool_patience=2))
     (config.output_dir / "settings.json").write_text(json.dumps(benchmark.factories.settings(other)))
     with pytest.raises(ValueError, match="intervention"):
         benchmark.finished(config)
-    (config.output_dir / "settings.json").write_text(json.dumps(benchmark.factories.settings(config)))
-    assert benchmark.finished(config)
+    other = dataclasses.replace(config, q_weight=1.0)
+    (config.output_dir / "settings.json").write_text(json.dumps(benchmark.factories.settings(other)))
+    with pytest.raises(ValueError, match=r"q_weight: 1.0 there, 0.1 now.*another --output-dir"):
+        benchmark.finished(config)
 
 
 @pytest.mark.slow

@@ -36,11 +36,14 @@ def test_a_run_without_the_record_gets_the_failed_episodes_its_final_evaluation_
         return final_evaluation(*args, **kwargs)
 
     monkeypatch.setattr(evaluate_runs.factories, "final_evaluation", recording_threads)
-    recorded = evaluate_runs.main(cfg)  # HG-DAgger never ran here: skipped
-    assert evaluated_with == [2, 2] and cfg.threads == 1  # each run with its own thread count, not --threads
+    torch.set_num_threads(1)  # the caller's count: each run is evaluated with its own (2), then this one is back
+    try:
+        recorded = evaluate_runs.main(cfg)  # HG-DAgger never ran here: skipped
+        assert evaluated_with == [2, 2] and torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)
     assert recorded == {(TASK, method, 0): made[method]["final_failed_episodes"] for method in methods}
     assert {method: json.loads(path.read_text()) for method, path in paths.items()} == made
-    assert torch.get_num_threads() == threads
     assert evaluate_runs.main(cfg) == {}  # recorded already: nothing evaluated again
 
     # A run whose evaluation does not give what it recorded (other weights, another machine) gets no record.

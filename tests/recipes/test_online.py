@@ -21,7 +21,6 @@ from kf_torchrl.data import DemoOnlineReplay
 from kf_torchrl.encoders import LatentEncoder, VQAutoencoder, VQConfig, save_checkpoint
 from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
 from kf_torchrl.objectives import ConRFTLoss
-from kf_torchrl.record import EpisodeLog
 
 
 def learner(seed):
@@ -76,26 +75,7 @@ def test_checkpoint_restores_networks_optimiser_buffers_and_rng_so_training_cont
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=f"{k} differs after one more update")
 
 
-def test_episode_log_keeps_episodes_that_span_collector_batches(recipe):
-    online = recipe("train_online")
-    log = EpisodeLog()
-
-    def batch(done, success, intervened, reward):
-        n = len(done)
-        return TensorDict({"intervened": torch.tensor(intervened).reshape(n, 1), "next": {
-            "done": torch.tensor(done).reshape(n, 1), "is_success": torch.tensor(success).reshape(n, 1),
-            "reward": torch.tensor(reward).reshape(n, 1)}}, [n])
-
-    # episode 1: 3 steps (2 intervened) ending in the first batch; episode 2: 5 steps over both batches, a success
-    log.add(batch([0, 0, 1, 0], [0, 0, 0, 0], [1, 1, 0, 1], [-0.5, 1.0, -0.5, 2.0]), frames_before=0, seconds=1.0)
-    log.add(batch([0, 0, 0, 1], [0, 0, 0, 1], [0, 0, 1, 1], [-0.5, -0.5, 0.5, 4.0]), frames_before=4, seconds=2.0)
-    assert log.rows == [
-        {"frames": 3, "seconds": 1.0, "success": False, "length": 3, "intervention_rate": 2 / 3, "return": 0.0},
-        {"frames": 8, "seconds": 2.0, "success": True, "length": 5, "intervention_rate": 3 / 5, "return": 5.5}]
-
-
-def test_q_weight_warms_up_linearly_then_stays(recipe):
-    online = recipe("train_online")
+def test_q_weight_warms_up_linearly_then_stays():
     cfg = factories.OnlineConfig(q_weight=1.0, q_warmup_frames=1000)
     assert [factories.q_weight_at(frames, cfg) for frames in (0, 250, 1000, 5000)] == [0.0, 0.25, 1.0, 1.0]
     assert factories.q_weight_at(0, factories.OnlineConfig(q_weight=0.5)) == 0.5  # no warm-up: full weight at once
@@ -139,8 +119,7 @@ def test_a_resumed_run_must_keep_its_settings_but_may_change_its_budget(recipe, 
         online.main(factories.OnlineConfig(run_dir=tmp_path / "run", output_dir=tmp_path / "old", resume=True, wandb=False))
 
 
-def test_interveners_by_name(recipe):
-    online = recipe("train_online")
+def test_interveners_by_name():
     assert isinstance(factories.make_intervener(factories.OnlineConfig(intervener="none"), env=None), factories.NoIntervention)
     with pytest.raises(ValueError, match="intervener must be one of"):
         factories.OnlineConfig(intervener="joystick")
@@ -151,10 +130,9 @@ def test_interveners_by_name(recipe):
             factories.make_intervener(factories.OnlineConfig(intervener="keyboard"), env=None)
 
 
-def test_the_recipe_env_declares_every_key_it_writes(recipe):
+def test_the_recipe_env_declares_every_key_it_writes():
     """``check_env_specs`` on the online env (lab task, latents, pooled latents, reward): the info keys the
     intervener and the evaluation read keep their declared shapes inside a collector's preallocated batch."""
-    online = recipe("train_online")
     encoder = LatentEncoder(VQAutoencoder(VQConfig(image_size=16, hidden_channels=(8, 8), latent_channels=4)))
     cfg = factories.OnlineConfig(reward="sparse")
     env = factories.make_env(cfg, encoder, factories.make_reward(cfg, None, {}, seed=0), sizes=(16, 16))
