@@ -12,6 +12,8 @@ from pathlib import Path
 
 import torch
 
+from kf_torchrl.checkpoints import fingerprint_content
+
 # Where a checkpoint's own inputs lay, as its recipe was given them (absolute or relative paths): a place, not
 # content, so not fingerprinted (those inputs are fingerprinted themselves).
 RECORDED_PLACES = ("demos_path", "demos", "encoder")
@@ -39,7 +41,8 @@ def _hash_value(digest, value) -> None:
 def content_fingerprint(path: str | Path) -> str:
     """SHA-256 of what an input holds: a JSON file's bytes (a demo set's manifest holds every array's CRC); for a
     ``.pt`` checkpoint, its tensors, config and metadata less ``RECORDED_PLACES``, so the same weights trained in
-    another folder (or saved under another file name, or by another torch version) give the same fingerprint.
+    another folder (or saved under another file name, or by another torch version) give the same fingerprint, and
+    less a format marker that older files of the format lack (``kf_torchrl.checkpoints.fingerprint_content``).
 
     Examples:
         >>> import tempfile
@@ -53,7 +56,7 @@ def content_fingerprint(path: str | Path) -> str:
     path = Path(path)
     if path.suffix != ".pt":
         return hashlib.sha256(path.read_bytes()).hexdigest()
-    blob = torch.load(path, map_location="cpu", weights_only=True)
+    blob = fingerprint_content(torch.load(path, map_location="cpu", weights_only=True))
     if isinstance(blob.get("extra"), dict):
         blob["extra"] = {key: value for key, value in blob["extra"].items() if key not in RECORDED_PLACES}
     digest = hashlib.sha256()

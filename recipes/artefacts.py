@@ -8,9 +8,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import kf_lab
-
 from kf_recipes.commands import config_to_json, run_recipe
 from kf_recipes.factories import GENERATOR_DIRS, generator_path
+from kf_torchrl._validation import positive_int
 from kf_torchrl.encoders import VQConfig, load_checkpoint
 
 
@@ -40,8 +40,8 @@ class ArtefactsConfig:
     def __post_init__(self):
         if self.task not in kf_lab.TASK_NAMES:
             raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
-        if min(self.demos, self.encoder_steps, self.encoder_threads, self.generator_steps, self.holdout_demos) < 1:
-            raise ValueError("demos, encoder_steps, encoder_threads, generator_steps and holdout_demos must be >= 1")
+        for name in ("demos", "encoder_steps", "encoder_threads", "generator_steps", "holdout_demos"):
+            positive_int(name, getattr(self, name))
         if "keyframes" not in self.generators or not set(self.generators) <= set(GENERATOR_DIRS):
             raise ValueError(f"generators must include keyframes and be among {tuple(GENERATOR_DIRS)}, "
                              f"got {self.generators}")

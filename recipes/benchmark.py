@@ -38,16 +38,17 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import kf_lab
 import matplotlib
 import numpy as np
 from tqdm import tqdm
 
+import kf_lab
 from kf_recipes import factories, sweep
 from kf_recipes.artefacts import ArtefactsConfig, prepare
 from kf_recipes.commands import config_to_json, recipe_cli, run_recipe
 from kf_recipes.factories import OnlineConfig
 from kf_recipes.sweep import BUDGETS, METHODS, PAPER_METHODS, check_selection, finished, recorded_inputs, run_dir
+from kf_torchrl._validation import positive_int
 from kf_torchrl.record import markdown_table, save_results
 
 matplotlib.use("Agg")
@@ -91,8 +92,8 @@ class Config:
 
     def __post_init__(self):
         check_selection(self.tasks, self.methods, self.budget)
-        if self.workers < 1 or self.threads < 0:
-            raise ValueError(f"workers must be >= 1 and threads >= 0, got {self.workers}, {self.threads}")
+        positive_int("workers", self.workers)
+        positive_int("threads", self.threads, minimum=0)
         if len(set(self.seeds)) != len(self.seeds) or not self.seeds:
             raise ValueError(f"seeds must be distinct and not empty, got {self.seeds}")
         self.threads = self.threads or max(1, (os.cpu_count() or 1) // self.workers)

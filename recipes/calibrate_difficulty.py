@@ -18,13 +18,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import gymnasium as gym
-import kf_lab
 import numpy as np
 import torch
 from torch import nn
 from tqdm import tqdm
 
+import kf_lab
 from kf_recipes.commands import recipe_cli
+from kf_torchrl._validation import positive_int
 from kf_torchrl.record import markdown_table, save_results
 
 
@@ -52,8 +53,8 @@ class Config:
     def __post_init__(self):
         if not set(self.tasks) <= set(kf_lab.TASK_NAMES):
             raise ValueError(f"unknown tasks {sorted(set(self.tasks) - set(kf_lab.TASK_NAMES))}")
-        if min(self.expert_episodes, self.demos, self.bc_steps, self.eval_episodes) < 1:
-            raise ValueError("episode, demo and step counts must be >= 1")
+        for name in ("expert_episodes", "demos", "bc_steps", "eval_episodes"):
+            positive_int(name, getattr(self, name))
 
 
 def demonstrator(noise: float) -> kf_lab.ExpertConfig:

@@ -13,10 +13,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
-import kf_lab
 from tqdm import tqdm
 
+import kf_lab
 from kf_recipes.commands import recipe_cli
+from kf_torchrl._validation import positive_int
 from kf_torchrl.data import DemoWriter, make_episode
 
 
@@ -50,8 +51,7 @@ class Config:
             raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
         if self.level not in kf_lab.EXPERT_LEVELS:
             raise ValueError(f"unknown level {self.level!r}; expected one of {sorted(kf_lab.EXPERT_LEVELS)}")
-        if self.demos < 1:
-            raise ValueError(f"demos must be >= 1, got {self.demos}")
+        positive_int("demos", self.demos)
         self.max_attempts = self.max_attempts or 3 * self.demos
         self.output = self.output or Path("outputs/demos") / self.task
 

@@ -22,10 +22,10 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-import kf_lab
 import torch
 from tqdm import tqdm
 
+import kf_lab
 from kf_recipes import factories, sweep
 from kf_recipes.commands import recipe_cli
 

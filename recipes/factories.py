@@ -11,8 +11,6 @@ import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import kf_lab
-import kf_robot
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
@@ -21,15 +19,28 @@ from torchrl.envs import Compose, GymEnv, InitTracker, StepCounter, TransformedE
 from torchrl.envs.gym_like import default_info_dict_reader
 from tqdm import tqdm
 
+import kf_lab
+import kf_robot
 from kf_torchrl import runs
+from kf_torchrl._validation import positive_int
 from kf_torchrl.data import episode_transitions, load_demos, monte_carlo_returns, relabel_rewards
 from kf_torchrl.encoders import RUNTIMES, LatentEncoder, load_checkpoint
 from kf_torchrl.evaluation import evaluate
 from kf_torchrl.hil import (
-    GamepadIntervener, InterventionConfig, Intervener, KeyboardIntervener, ScriptedIntervener,
+    GamepadIntervener,
+    Intervener,
+    InterventionConfig,
+    KeyboardIntervener,
+    ScriptedIntervener,
 )
 from kf_torchrl.modules import (
-    ConsistencyActor, EDMConfig, EnsembleCritic, GeneratorTargets, GridPooling, LatentBackbone, load_generator,
+    ConsistencyActor,
+    EDMConfig,
+    EnsembleCritic,
+    GeneratorTargets,
+    GridPooling,
+    LatentBackbone,
+    load_generator,
     make_gaussian_actor,
 )
 from kf_torchrl.objectives import BC_LOSSES, ConRFTLoss, HILSERLLoss
@@ -147,12 +158,13 @@ class OnlineConfig:
             raise ValueError(f"bc_loss must be one of {BC_LOSSES}, got {self.bc_loss!r}")
         if self.encoder_runtime not in RUNTIMES:
             raise ValueError(f"encoder_runtime must be one of {RUNTIMES}, got {self.encoder_runtime!r}")
-        if min(self.frames, self.frames_per_batch, self.batch_size, self.eval_every, self.eval_episodes,
-               self.final_eval_episodes, self.checkpoint_every, self.threads, self.online_capacity) < 1:
-            raise ValueError("frames, frames_per_batch, batch_size, eval/checkpoint periods, episode counts and "
-                             "threads must be >= 1")
-        if min(self.updates_per_frame, self.offline_updates, self.calql_weight, self.q_warmup_frames) < 0:
-            raise ValueError("updates_per_frame, offline_updates, calql_weight and q_warmup_frames must be >= 0")
+        for name in ("frames", "frames_per_batch", "batch_size", "eval_every", "eval_episodes", "final_eval_episodes",
+                     "checkpoint_every", "threads", "online_capacity"):
+            positive_int(name, getattr(self, name))
+        for name in ("offline_updates", "q_warmup_frames"):
+            positive_int(name, getattr(self, name), minimum=0)
+        if min(self.updates_per_frame, self.calql_weight) < 0:
+            raise ValueError("updates_per_frame and calql_weight must be >= 0")
         if self.intervener not in INTERVENERS:
             raise ValueError(f"intervener must be one of {INTERVENERS}, got {self.intervener!r}")
         if self.robot_port is not None and self.intervener == "scripted":

@@ -18,16 +18,22 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import kf_lab
 import matplotlib
 import numpy as np
 import torch
 
+import kf_lab
 from kf_recipes.commands import recipe_cli, run_recipe
+from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.keyframes import (
-    KeyframeConfig, boundary_f1, core_milestone_recall, extract_keyframes, milestone_times, stepwise_coverage,
+    KeyframeConfig,
+    boundary_f1,
+    core_milestone_recall,
+    extract_keyframes,
+    milestone_times,
+    stepwise_coverage,
     uniform_sequence,
 )
 from kf_torchrl.record import markdown_table, picture_strip, save_results
@@ -67,8 +73,10 @@ class Config:
     def __post_init__(self):
         if not set(self.tasks) <= set(kf_lab.TASK_NAMES):
             raise ValueError(f"unknown tasks {sorted(set(self.tasks) - set(kf_lab.TASK_NAMES))}")
-        if not self.seeds or self.demos < 1 or self.encoder_steps < 1:
-            raise ValueError("need at least one seed, one demo and one encoder step")
+        if not self.seeds:
+            raise ValueError("need at least one seed")
+        positive_int("demos", self.demos)
+        positive_int("encoder_steps", self.encoder_steps)
 
 
 def prepare(task: str, seed: int, cfg: Config) -> tuple[Path, Path]:

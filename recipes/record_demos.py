@@ -22,16 +22,22 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import gymnasium as gym
-import kf_lab
-import kf_robot
 import numpy as np
 import torch
 from tensordict import TensorDict
 
+import kf_lab
+import kf_robot
 from kf_recipes.commands import recipe_cli
+from kf_torchrl._validation import positive_int
 from kf_torchrl.data import DemoWriter, make_episode
 from kf_torchrl.hil import (
-    EventSource, GamepadIntervener, KeyboardIntervener, PygameJoystickSource, PynputKeyboardSource, SpaceMouseSource,
+    EventSource,
+    GamepadIntervener,
+    KeyboardIntervener,
+    PygameJoystickSource,
+    PynputKeyboardSource,
+    SpaceMouseSource,
 )
 
 DEVICES = ("keyboard", "gamepad", "spacemouse")
@@ -83,8 +89,7 @@ class Config:
             raise ValueError(f"env must be 'lab' or 'robot', got {self.env!r}")
         if self.device not in DEVICES:
             raise ValueError(f"unknown device {self.device!r}; expected one of {DEVICES}")
-        if self.demos < 1:
-            raise ValueError(f"demos must be >= 1, got {self.demos}")
+        positive_int("demos", self.demos)
         self.max_attempts = self.max_attempts or 3 * self.demos
         self.output = self.output or Path("outputs/demos") / f"{self.task}_teleop"
 

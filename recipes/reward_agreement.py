@@ -26,7 +26,6 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
-import kf_lab
 import matplotlib
 import numpy as np
 import torch
@@ -34,8 +33,10 @@ from scipy.stats import mannwhitneyu
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
+import kf_lab
 from kf_recipes import factories, sweep
 from kf_recipes.commands import recipe_cli
+from kf_torchrl._validation import positive_int
 from kf_torchrl.data import relabel_rewards
 from kf_torchrl.record import markdown_table, save_results
 from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward
@@ -79,8 +80,9 @@ class Config:
 
     def __post_init__(self):
         sweep.check_selection((self.task,), (self.method,), self.budget)
-        if self.episodes < 1 or not self.thresholds:
-            raise ValueError("episodes must be >= 1 and thresholds not empty")
+        positive_int("episodes", self.episodes)
+        if not self.thresholds:
+            raise ValueError("thresholds must not be empty")
         if any(not -1 < theta <= 1 for theta in self.thresholds):
             raise ValueError(f"thresholds must be in (-1, 1], got {self.thresholds}")
         self.thresholds = tuple(sorted({*self.thresholds, TASK_PRESETS[self.task]["threshold"]}))

@@ -9,10 +9,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import gymnasium as gym
-import kf_lab
 from tqdm import tqdm
 
+import kf_lab
 from kf_recipes.commands import recipe_cli
+from kf_torchrl._validation import positive_int
 from kf_torchrl.record import markdown_table, save_picture_strip, save_results, save_video
 
 
@@ -42,8 +43,7 @@ class Config:
         unknown = set(self.levels) - set(kf_lab.EXPERT_LEVELS)
         if unknown:
             raise ValueError(f"unknown levels {sorted(unknown)}; expected some of {sorted(kf_lab.EXPERT_LEVELS)}")
-        if self.episodes < 1:
-            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        positive_int("episodes", self.episodes)
 
 
 def success_rate(task: str, level: str, cfg: Config) -> tuple[float, float]:

@@ -8,9 +8,9 @@ import json
 import warnings
 from pathlib import Path
 
-import kf_lab
 from torchrl.checkpoint import Checkpoint
 
+import kf_lab
 from kf_recipes import factories
 from kf_recipes.factories import OnlineConfig
 

@@ -26,13 +26,14 @@ from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 
-import kf_lab
 import torch
 from torchrl.objectives import SoftUpdate
 
+import kf_lab
 from kf_recipes import factories
 from kf_recipes.commands import recipe_cli
 from kf_recipes.factories import OnlineConfig
+from kf_torchrl._validation import positive_int
 from kf_torchrl.data import DemoOnlineReplay
 from kf_torchrl.distributed import ActorConfig, ActorLoop, LearnerComponents, launch_learner
 from kf_torchrl.distributed.ray_learner import require_ray
@@ -67,8 +68,9 @@ class Config:
     """default outputs/actor_learner/<task>/<reward>_seed<seed>"""
 
     def __post_init__(self):
-        if min(self.frames, self.updates_per_publish) < 1 or self.min_transitions < 0:
-            raise ValueError("frames and updates_per_publish must be >= 1, min_transitions >= 0")
+        positive_int("frames", self.frames)
+        positive_int("updates_per_publish", self.updates_per_publish)
+        positive_int("min_transitions", self.min_transitions, minimum=0)
         self.output_dir = self.output_dir or (Path("outputs/actor_learner") / self.online.task
                                               / f"{self.online.reward}_seed{self.online.seed}")
         # Absolute: the learner's process reads the inputs and writes its checkpoint, maybe from another folder.

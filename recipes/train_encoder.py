@@ -15,14 +15,15 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import imageio.v3 as iio
-import kf_lab
 import numpy as np
 import torch
 from torchrl.record.loggers import CSVLogger
 
+import kf_lab
 from kf_recipes.commands import recipe_cli
+from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos
-from kf_torchrl.encoders import VQConfig, VQAutoencoder, save_checkpoint, train_vq, usage_from_indices
+from kf_torchrl.encoders import VQAutoencoder, VQConfig, save_checkpoint, train_vq, usage_from_indices
 
 
 @dataclass
@@ -56,10 +57,8 @@ class Config:
     def __post_init__(self):
         if self.task not in kf_lab.TASK_NAMES:
             raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
-        if self.steps < 1 or self.batch_size < 1 or self.log_every < 1 or self.picture_frames < 1:
-            raise ValueError("steps, batch_size, log_every and picture_frames must be >= 1")
-        if self.threads < 1:
-            raise ValueError(f"threads must be >= 1, got {self.threads}")
+        for name in ("steps", "batch_size", "log_every", "picture_frames", "threads"):
+            positive_int(name, getattr(self, name))
         self.demos_path = self.demos_path or Path("outputs/demos") / self.task
         self.output_dir = self.output_dir or Path("outputs/encoder") / self.task
 

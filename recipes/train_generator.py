@@ -16,18 +16,24 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import kf_lab
 import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.record.loggers import CSVLogger
 
+import kf_lab
 from kf_recipes.commands import recipe_cli, run_recipe
+from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.keyframes import KeyframeConfig, extract_keyframes, uniform_sequence
 from kf_torchrl.modules import (
-    GeneratorConfig, GeneratorTargets, KeyframeGenerator, TaskEmbedding, load_generator, save_generator,
+    GeneratorConfig,
+    GeneratorTargets,
+    KeyframeGenerator,
+    TaskEmbedding,
+    load_generator,
+    save_generator,
     train_generator,
 )
 from kf_torchrl.record import markdown_table, save_results
@@ -76,8 +82,7 @@ class Config:
             raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
         if self.targets not in ("keyframes", "uniform"):
             raise ValueError(f"targets must be 'keyframes' or 'uniform', got {self.targets!r}")
-        if self.holdout_demos < 1:
-            raise ValueError("holdout_demos must be >= 1")
+        positive_int("holdout_demos", self.holdout_demos)
         run = Path("outputs/keyframes") / self.task / "seed0"
         self.demos_path = self.demos_path or run / "demos"
         self.encoder_path = self.encoder_path or run / "encoder" / "encoder.pt"

@@ -23,7 +23,6 @@ import json
 import time
 from dataclasses import dataclass, field
 
-import kf_lab
 import torch
 from tensordict import TensorDict
 from torchrl.checkpoint import Checkpoint, GlobalRNGState
@@ -32,6 +31,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.objectives import SoftUpdate
 from tqdm import tqdm
 
+import kf_lab
 from kf_recipes import factories
 from kf_recipes.commands import recipe_cli
 from kf_recipes.factories import OnlineConfig

@@ -20,7 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import kf_lab
 import numpy as np
 import torch
 from scipy.stats import spearmanr
@@ -29,7 +28,9 @@ from torchrl.envs import Compose, GymEnv, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 from tqdm import tqdm
 
+import kf_lab
 from kf_recipes.commands import recipe_cli
+from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.modules import GeneratorTargets, load_generator
@@ -74,8 +75,7 @@ class Config:
     def __post_init__(self):
         if self.task not in kf_lab.TASK_NAMES:
             raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
-        if self.episodes < 1:
-            raise ValueError("episodes must be >= 1")
+        positive_int("episodes", self.episodes)
         self.encoder_path = self.encoder_path or Path("outputs/keyframes") / self.task / "seed0/encoder/encoder.pt"
         self.output_dir = self.output_dir or Path("outputs/reward") / self.task
 

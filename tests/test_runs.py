@@ -52,3 +52,17 @@ def test_sigterm_raises_in_the_main_thread_and_restores_the_handler():
     thread.start()
     thread.join()
     assert entered == [before]
+
+
+def test_a_generator_fingerprints_alike_with_or_without_its_format_marker(tmp_path):
+    """Generator checkpoints saved before the format marker existed fingerprint as the same weights saved now."""
+    from kf_torchrl.modules import GeneratorConfig, KeyframeGenerator, TaskEmbedding, save_generator
+
+    torch.manual_seed(0)
+    generator = KeyframeGenerator(GeneratorConfig(horizon=2, latent_dims=(4, 4), width=8, layers=1),
+                                  TaskEmbedding(["open the dish"]))
+    marked = save_generator(generator, tmp_path / "generator.pt", extra={"instruction": "open the dish"})
+    blob = torch.load(marked, weights_only=True)
+    assert blob.pop("format") == "kf_torchrl.keyframe_generator"
+    torch.save(blob, tmp_path / "unmarked.pt")
+    assert content_fingerprint(tmp_path / "unmarked.pt") == content_fingerprint(marked)

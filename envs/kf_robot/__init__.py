@@ -26,7 +26,9 @@ from .protocol import (
     DEFAULT_PORT, PROTOCOL_VERSION, MotionLimits, ProtocolError, RobotCommandError, RobotConnectionError, RobotError,
     RobotTimeoutError,
 )
-from .server import RobotBackend, RobotServer, RobotState, ServerConfig, SimulatedRobotBackend
+from .backend import RobotBackend, RobotState
+from .server import RobotServer, ServerConfig
+from .simulated import SimulatedRobotBackend
 
 ROBOT_ENV_ID = "kf_robot/Robot-v0"
 

@@ -14,6 +14,7 @@ from kf_lab.cameras import check_image_size
 from kf_lab.conventions import (
     ACTION_DIM, CONTROL_HZ, IMAGE_KEY, STATE_DIM, STATE_KEY, WRIST_IMAGE_KEY, validate_action,
 )
+from kf_torchrl._validation import positive_int
 
 from .client import RobotClient
 from .protocol import DEFAULT_PORT, MotionLimits, RobotError, RobotTimeoutError, StateReply
@@ -148,9 +149,7 @@ class RobotEnv(gym.Env):
         if not isinstance(self.action_scale, ActionScale) or not isinstance(self.safety, SafetyConfig):
             raise ValueError("action_scale must be a kf_lab.ActionScale and safety a SafetyConfig")
         self.max_episode_steps = self.task.max_episode_steps if max_episode_steps is None else max_episode_steps
-        if isinstance(self.max_episode_steps, bool) or not isinstance(self.max_episode_steps, int) \
-                or self.max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be a positive int, got {self.max_episode_steps!r}")
+        positive_int("max_episode_steps", self.max_episode_steps)
         self.local_cameras = dict(cameras or {})
         if unknown := set(self.local_cameras) - set(IMAGE_KEYS):
             raise ValueError(f"cameras may only give {IMAGE_KEYS}, got {sorted(unknown)}")

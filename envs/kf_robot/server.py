@@ -1,8 +1,7 @@
-"""The robot side: ``RobotBackend`` (what a user implements for an arm), ``RobotServer`` (serves it over the
-protocol of ``kf_robot.protocol``) and ``SimulatedRobotBackend`` (a ``kf_lab`` task, so the whole hardware path
-runs without a robot).
+"""The robot side of the transport: ``RobotServer`` serves a ``RobotBackend`` (``kf_robot.backend``) over the
+protocol of ``kf_robot.protocol``; ``ServerConfig`` says where it listens and how strict it is.
 
-Run a simulated robot from a shell; it prints the address it listens on::
+Run a simulated robot (``kf_robot.simulated``) from a shell; it prints the address it listens on (``kf_robot.cli``)::
 
     python -m kf_robot.server --task petri_dish_delidding --port 0
 
@@ -13,127 +12,25 @@ Every backend method except ``stop`` is called from that one worker thread.
 
 from __future__ import annotations
 
-import abc
-import argparse
 import hmac
 import ipaddress
-import os
 import queue
 import select
 import socket
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from kf_lab import TASK_NAMES, ActionScale, LabEnv, Workspace
-from kf_lab.conventions import IMAGE_KEY, WRIST_IMAGE_KEY
-from kf_lab.robot import rpy_to_quat
 
+from .backend import RobotBackend, RobotState
 from .protocol import (
-    DEFAULT_PORT, MAX_REQUEST_BYTES, MAX_TEXT_CHARS, MIN_SECRET_CHARS, PROPRIO_DIM, PROTOCOL_VERSION, Close, Hello,
-    MotionLimits, ProtocolError, ReadState, Reset, ServerInfo, StateReply, Step, Stop, check_info, error_header,
-    hello_reply_header, ok_header, parse_request, recv_message, request_id_of, send_message, state_reply_message,
+    DEFAULT_PORT, MAX_REQUEST_BYTES, MAX_TEXT_CHARS, MIN_SECRET_CHARS, PROTOCOL_VERSION, Close, Hello, MotionLimits,
+    ProtocolError, ReadState, Reset, ServerInfo, StateReply, Step, Stop, error_header, hello_reply_header, ok_header,
+    parse_request, recv_message, request_id_of, send_message, state_reply_message,
 )
-
-
-@dataclass(frozen=True)
-class RobotState:
-    """What a backend reads back after a command: proprioception and, where it knows them, task facts.
-
-    Args:
-        proprio: 7 numbers as ``kf_lab.conventions`` defines them: TCP position (x, y, z) in metres in the task
-            frame, roll-pitch-yaw in radians relative to the tool-down home orientation, tool state in ``[0, 1]``.
-        info: task facts for the client's ``info`` (``stage``, ``is_success``...); a real robot gives none.
-
-    Examples:
-        >>> import numpy as np
-        >>> RobotState(np.zeros(7), {"stage": np.int64(2)}).info
-        {'stage': 2}
-        >>> RobotState(np.full(7, np.nan))
-        Traceback (most recent call last):
-        ...
-        ValueError: RobotState.proprio must be 7 finite numbers, got [nan, nan, nan, nan, nan, nan, nan]
-    """
-
-    proprio: np.ndarray
-    info: Mapping = field(default_factory=dict)
-
-    def __post_init__(self):
-        proprio = np.asarray(self.proprio, dtype=np.float32)
-        if proprio.shape != (PROPRIO_DIM,) or not np.all(np.isfinite(proprio)):
-            raise ValueError(f"RobotState.proprio must be {PROPRIO_DIM} finite numbers, got {proprio.tolist()}")
-        object.__setattr__(self, "proprio", proprio)
-        try:
-            object.__setattr__(self, "info", check_info(dict(self.info)))
-        except ProtocolError as error:
-            raise ValueError(f"RobotState.info: {error}") from None
-
-
-class RobotBackend(abc.ABC):
-    """The arm behind a ``RobotServer``: fill these methods in with your robot SDK's calls.
-
-    The server validates every command before calling a method: ``apply`` only ever sees finite increments within
-    the server's ``MotionLimits``. ``stop`` is called from another thread than the other methods, possibly while
-    ``apply`` runs, and must be safe there (typically: set the SDK's halt flag or call its stop). The
-    template in ``docs/robot_protocol.md`` shows a skeleton.
-
-    Attributes:
-        can_reset: whether ``reset`` also resets the scene (a simulator); if not, the client asks a human.
-        tool: the tool, as ``kf_lab`` tasks name it (``"gripper"``, ``"pipette"``, ``"pipette_with_tip"``); the
-            client checks it against its task, since the tool command means different things per tool.
-
-    Examples:
-        >>> import numpy as np
-        >>> class StillArm(RobotBackend):  # a robot that never moves, with one 2 x 2 camera
-        ...     tool = "gripper"
-        ...     def camera_sizes(self): return {"image": (2, 2)}
-        ...     def reset(self, seed=None): return self.read_state()
-        ...     def apply(self, delta, tool): return self.read_state()
-        ...     def read_state(self): return RobotState(np.zeros(7))
-        ...     def stop(self): pass
-        ...     def cameras(self): return {"image": np.zeros((2, 2, 3), np.uint8)}
-        >>> StillArm().apply(np.zeros(6), 0.0).proprio.dtype
-        dtype('float32')
-    """
-
-    can_reset: bool = False
-    tool: str | None = None
-
-    @abc.abstractmethod
-    def camera_sizes(self) -> dict[str, tuple[int, int]]:
-        """Camera name (``"image"``, ``"wrist_image"``) to the (height, width) that ``cameras`` returns."""
-
-    @abc.abstractmethod
-    def reset(self, seed: int | None = None) -> RobotState:
-        """Moves to the start pose (and, if ``can_reset``, resets the scene with ``seed``); returns the state."""
-
-    @abc.abstractmethod
-    def apply(self, delta: np.ndarray, tool: float) -> RobotState:
-        """Adds ``delta`` (x, y, z in metres, roll, pitch, yaw in radians, world axes) to the commanded TCP pose,
-        sets the tool command (normalised, ``[-1, 1]``), waits for the control period and returns the state."""
-
-    @abc.abstractmethod
-    def read_state(self) -> RobotState:
-        """The current state, without moving."""
-
-    @abc.abstractmethod
-    def stop(self) -> None:
-        """Halts all motion now and holds the current pose; the tool keeps its command."""
-
-    @abc.abstractmethod
-    def cameras(self) -> dict[str, np.ndarray]:
-        """The newest frame of every camera: RGB ``uint8`` of shape ``(height, width, 3)`` per ``camera_sizes``."""
-
-    def frame_ages(self) -> dict[str, float]:
-        """Seconds since each frame of the last ``cameras()`` call was captured; empty means just captured."""
-        return {}
-
-    def close(self) -> None:
-        """Releases the robot and cameras (the server never calls it: whoever made the backend does)."""
 
 
 def is_loopback(host: str) -> bool:
@@ -487,124 +384,7 @@ class _Session:
         return True
 
 
-class SimulatedRobotBackend(RobotBackend):
-    """A ``kf_lab`` task behind the robot protocol: the hardware path, end to end, with no robot.
-
-    The lab env's action scale is set to the server's motion limits, so every increment the server accepts maps
-    into ``[-1, 1]`` without clipping and the simulated arm moves by exactly the commanded ``delta``. MuJoCo's
-    renderer is bound to the thread that made it, so the env lives on one thread of its own.
-
-    Args:
-        task: a ``kf_lab`` task name.
-        image_size: front camera size, an int or (height, width).
-        wrist_image_size: wrist camera size.
-        limits: the server's motion limits (must match the ``ServerConfig``'s).
-        plunger: fraction of the plunger stroke per step at a tool command of 1 (pipette tasks).
-        workspace: bounds of the simulated arm's commanded pose.
-        difficulty: the task's ``Difficulty``.
-        seed: seed of the first episode.
-
-    Examples:
-        >>> import numpy as np
-        >>> backend = SimulatedRobotBackend("petri_dish_delidding", image_size=16, wrist_image_size=16, seed=0)
-        >>> before = backend.read_state().proprio
-        >>> after = backend.apply(np.array([0.01, 0, 0, 0, 0, 0]), tool=-1.0).proprio
-        >>> round(float(after[0] - before[0]), 3), backend.tool, backend.cameras()["image"].shape
-        (0.01, 'gripper', (16, 16, 3))
-        >>> backend.close()
-    """
-
-    can_reset = True
-
-    def __init__(self, task: str = "petri_dish_delidding", image_size=256, wrist_image_size=128,
-                 limits: MotionLimits | None = None, plunger: float = ActionScale().plunger,
-                 workspace: Workspace | None = None, difficulty=None, seed: int | None = None):
-        if task not in TASK_NAMES:
-            raise ValueError(f"unknown task {task!r}; expected one of {TASK_NAMES}")
-        self.limits = limits or MotionLimits()
-        scale = ActionScale(translation=self.limits.max_translation, rotation=self.limits.max_rotation,
-                            plunger=plunger)
-        self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kf_robot-sim")
-        self.env = self._call(lambda: LabEnv(task, obs_mode="pixels", image_size=image_size,
-                                             wrist_image_size=wrist_image_size, difficulty=difficulty,
-                                             action_scale=scale, workspace=workspace, terminate_on_success=False))
-        self.tool = self.env.task.tool
-        self._observation: dict = {}
-        self._info: dict = {}
-        self.reset(seed)  # so that read_state and cameras have a scene before the client's first reset
-
-    def _call(self, function):
-        return self._thread.submit(function).result()
-
-    def camera_sizes(self) -> dict[str, tuple[int, int]]:
-        return {IMAGE_KEY: self.env.image_size, WRIST_IMAGE_KEY: self.env.wrist_image_size}
-
-    def reset(self, seed: int | None = None) -> RobotState:
-        self._observation, self._info = self._call(lambda: self.env.reset(seed=seed))
-        return self.read_state()
-
-    def apply(self, delta: np.ndarray, tool: float) -> RobotState:
-        action = np.empty(7)
-        action[:3] = np.asarray(delta[:3]) / self.limits.max_translation
-        action[3:6] = np.asarray(delta[3:6]) / self.limits.max_rotation
-        action[6] = tool
-        if np.any(np.abs(action[:6]) > 1 + 1e-9):  # the lab env would clip it silently: a configuration mismatch
-            raise ValueError(f"delta {np.asarray(delta).tolist()} exceeds this backend's {self.limits}: give the "
-                             f"SimulatedRobotBackend the server's MotionLimits")
-        self._observation, _, _, _, self._info = self._call(lambda: self.env.step(action))
-        return self.read_state()
-
-    def read_state(self) -> RobotState:
-        return RobotState(self._observation["proprio"], self._info)
-
-    def stop(self) -> None:
-        self._call(self._hold_pose)
-
-    def _hold_pose(self) -> None:
-        """The simulated arm moves only inside ``step``; stopping makes its commanded pose the measured one, as a
-        real arm's stop does, so that no motion left over from the last command runs on the next step."""
-        robot, proprio = self.env.robot, self.env.robot.proprioception().astype(np.float64)
-        robot.target_pos = np.clip(proprio[:3], robot.low, robot.high)
-        robot.target_rpy = proprio[3:6]
-        self.env.data.mocap_pos[0] = robot.target_pos
-        self.env.data.mocap_quat[0] = rpy_to_quat(robot.target_rpy)
-
-    def cameras(self) -> dict[str, np.ndarray]:
-        return {IMAGE_KEY: self._observation[IMAGE_KEY], WRIST_IMAGE_KEY: self._observation[WRIST_IMAGE_KEY]}
-
-    def close(self) -> None:
-        self._call(self.env.close)
-        self._thread.shutdown()
-
-
-def main(argv: list[str] | None = None) -> None:
-    """Serves a simulated lab task: ``python -m kf_robot.server --task petri_dish_delidding --port 0``."""
-    parser = argparse.ArgumentParser(prog="python -m kf_robot.server", description=main.__doc__)
-    parser.add_argument("--task", default="petri_dish_delidding", choices=TASK_NAMES)
-    parser.add_argument("--host", default="127.0.0.1", help="address to bind; not loopback needs a secret")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="0 picks a free port (printed)")
-    parser.add_argument("--image-size", type=int, default=256, help="front camera side in pixels")
-    parser.add_argument("--wrist-image-size", type=int, default=128, help="wrist camera side in pixels")
-    parser.add_argument("--seed", type=int, default=None, help="seed of the first episode")
-    parser.add_argument("--secret-env", default="KF_ROBOT_SECRET",
-                        help="environment variable holding the shared secret (never on the command line, where "
-                             "other users can read it)")
-    args = parser.parse_args(argv)
-    try:
-        config = ServerConfig(host=args.host, port=args.port, secret=os.environ.get(args.secret_env) or None)
-    except ValueError as error:
-        parser.error(f"{error} (in the environment variable {args.secret_env})")
-    backend = SimulatedRobotBackend(args.task, args.image_size, args.wrist_image_size, config.limits, seed=args.seed)
-    server = RobotServer(backend, config)
-    print(f"kf_robot server ({args.task}, simulated) listening on {server.host}:{server.port}", flush=True)
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.close()
-        backend.close()
-
-
 if __name__ == "__main__":
+    from kf_robot.cli import main
+
     main()

@@ -28,6 +28,8 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 
+from .._validation import positive_int
+
 FORMAT = "kf_torchrl.demo_online_replay"
 VERSION = 1
 METADATA_FILE = "demo_online_replay.json"
@@ -51,12 +53,6 @@ class ExtendCounts:
 
 def _make_buffer(capacity: int) -> TensorDictReplayBuffer:
     return TensorDictReplayBuffer(storage=LazyTensorStorage(capacity), sampler=RandomSampler())
-
-
-def _check_count(name: str, value, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return value
 
 
 def _schema(td: TensorDictBase) -> dict:
@@ -111,13 +107,13 @@ class DemoOnlineReplay:
     def __init__(self, demo_capacity: int, online_capacity: int, *, demo_fraction: float = 0.5,
                  batch_size: int | None = None, intervention_key: NestedKey = "intervened",
                  interventions_to_online: bool = True):
-        self.demo_capacity = _check_count("demo_capacity", demo_capacity, 1)
-        self.online_capacity = _check_count("online_capacity", online_capacity, 1)
+        self.demo_capacity = positive_int("demo_capacity", demo_capacity)
+        self.online_capacity = positive_int("online_capacity", online_capacity)
         if isinstance(demo_fraction, bool) or not isinstance(demo_fraction, (int, float)) \
                 or not math.isfinite(demo_fraction) or not 0 <= demo_fraction <= 1:
             raise ValueError(f"demo_fraction must be a number in [0, 1], got {demo_fraction!r}")
         self.demo_fraction = float(demo_fraction)
-        self.batch_size = None if batch_size is None else _check_count("batch_size", batch_size, 1)
+        self.batch_size = None if batch_size is None else positive_int("batch_size", batch_size)
         if not isinstance(interventions_to_online, bool):
             raise TypeError(f"interventions_to_online must be a bool, got {interventions_to_online!r}")
         self.intervention_key = intervention_key
@@ -260,7 +256,7 @@ class DemoOnlineReplay:
         batch_size = self.batch_size if batch_size is None else batch_size
         if batch_size is None:
             raise ValueError("sample() needs a batch_size, here or at construction")
-        _check_count("batch_size", batch_size, 1)
+        positive_int("batch_size", batch_size)
         if not len(self):
             raise RuntimeError("cannot sample from an empty DemoOnlineReplay: add demos or online data first")
         if not self.num_online:

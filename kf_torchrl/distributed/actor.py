@@ -39,15 +39,11 @@ from tensordict.utils import NestedKey
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 
+from .._validation import positive_int
 from .learner import Learner, VersionedWeights
 from .ray_learner import require_ray
 
 log = logging.getLogger(__name__)
-
-
-def _positive_int(value, name: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
 
 
 @dataclass
@@ -77,7 +73,7 @@ class ActorConfig:
 
     def __post_init__(self):
         for name in ("frames_per_batch", "poll_every", "max_in_flight", "backlog_capacity", "retry_every"):
-            _positive_int(getattr(self, name), name)
+            positive_int(name, getattr(self, name))
         if not self.poll_timeout_s >= 0:
             raise ValueError(f"poll_timeout_s must be >= 0, got {self.poll_timeout_s!r}")
 

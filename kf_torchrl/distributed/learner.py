@@ -27,6 +27,7 @@ from torchrl.checkpoint import Checkpoint, GlobalRNGState
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import TargetNetUpdater
 
+from kf_torchrl._validation import positive_int
 from kf_torchrl.data import DemoOnlineReplay
 
 
@@ -78,12 +79,6 @@ class VersionedWeights:
 
     version: int
     weights: TensorDictBase
-
-
-def _non_negative_int(value, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-        raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
-    return value
 
 
 class Learner:
@@ -142,7 +137,7 @@ class Learner:
         if not isinstance(components, LearnerComponents):
             raise TypeError(f"make_components must return LearnerComponents, got {type(components).__name__}")
         self.components = components
-        self.min_transitions = _non_negative_int(min_transitions, "min_transitions")
+        self.min_transitions = positive_int("min_transitions", min_transitions, minimum=0)
         self.counters = {"transitions_received": 0, "batches_received": 0, "updates_done": 0}
         self.last_losses: dict[str, float] = {}
         # One lock serialises what changes the learner (writes to the replay, update steps, restores); weight
@@ -178,7 +173,7 @@ class Learner:
         Makes none while :meth:`ready` is false. The lock is taken per update, so transitions and other calls
         are served between two updates.
         """
-        _non_negative_int(num_updates, "num_updates")
+        positive_int("num_updates", num_updates, minimum=0)
         done = 0
         while done < num_updates and self.ready():
             with self._lock:
@@ -215,9 +210,8 @@ class Learner:
         call; returns how many updates it made.
         """
         if total_updates is not None:
-            _non_negative_int(total_updates, "total_updates")
-        if _non_negative_int(updates_per_publish, "updates_per_publish") < 1:
-            raise ValueError("updates_per_publish must be >= 1")
+            positive_int("total_updates", total_updates, minimum=0)
+        positive_int("updates_per_publish", updates_per_publish)
         if max_updates_per_transition is not None and not max_updates_per_transition >= 0:
             raise ValueError(f"max_updates_per_transition must be >= 0 or None, got {max_updates_per_transition}")
         self._stop.clear()

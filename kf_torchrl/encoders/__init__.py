@@ -1,9 +1,16 @@
-"""The visual encoder E: a VQ (or FSQ) auto-encoder over both camera views and its frozen TensorDictModule."""
+"""The visual encoder E: a VQ (or FSQ) auto-encoder over both camera views and its frozen TensorDictModule.
 
-from .vq import (
-    RUNTIMES, EMAVectorQuantizer, FiniteScalarQuantizer, LatentEncoder, TrainHistory, VQAutoencoder, VQConfig,
-    load_checkpoint, make_latent_encoder, prepare_frames, save_checkpoint, train_vq, usage_from_indices,
-)
+One module per job: ``quantizers`` (``EMAVectorQuantizer``, ``FiniteScalarQuantizer``), ``autoencoder``
+(``VQConfig``, ``VQAutoencoder``), ``latent_encoder`` (``LatentEncoder``, run by torch or, through
+``onnx_runtime``, by ONNX Runtime), ``training`` (``train_vq``) and ``checkpoints`` (``save_checkpoint``,
+``load_checkpoint``). Import them from here.
+"""
+
+from .autoencoder import VQAutoencoder, VQConfig
+from .checkpoints import load_checkpoint, save_checkpoint
+from .latent_encoder import RUNTIMES, LatentEncoder, make_latent_encoder
+from .quantizers import EMAVectorQuantizer, FiniteScalarQuantizer, usage_from_indices
+from .training import TrainHistory, prepare_frames, train_vq
 
 __all__ = [
     "RUNTIMES", "EMAVectorQuantizer", "FiniteScalarQuantizer", "LatentEncoder", "TrainHistory", "VQAutoencoder",

@@ -14,6 +14,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from .._validation import positive_int
+
 
 def _check_unbatched(tensordict: TensorDictBase, name: str) -> None:
     if tensordict.batch_dims:
@@ -135,11 +137,6 @@ class InterventionPolicy(TensorDictModuleBase):
         return tensordict
 
 
-def _positive_int(value, name: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be a positive int, got {value!r}")
-
-
 @dataclass(frozen=True)
 class InterventionConfig:
     """When :class:`ScriptedIntervener` takes over, and for how long.
@@ -184,7 +181,7 @@ class InterventionConfig:
 
     def __post_init__(self):
         for name in ("stall_steps", "takeover_steps", "max_takeovers", "tool_patience"):
-            _positive_int(getattr(self, name), name)
+            positive_int(name, getattr(self, name))
         if not 0.0 <= self.intervention_probability <= 1.0:
             raise ValueError(f"intervention_probability must be in [0, 1], got {self.intervention_probability}")
         if not (math.isfinite(self.stall_factor) and self.stall_factor > 0):
@@ -266,7 +263,7 @@ class ScriptedIntervener(Intervener):
             if not len(stage_steps):
                 raise ValueError("stage_steps needs one entry per stage, got none")
             for n in stage_steps:
-                _positive_int(n, "every entry of stage_steps")
+                positive_int("every entry of stage_steps", n)
         self.expert, self.config = expert, config
         self.stall_limits = None if stage_steps is None else tuple(
             max(config.stall_steps, math.ceil(config.stall_factor * n)) for n in stage_steps)

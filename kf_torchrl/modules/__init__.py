@@ -4,11 +4,14 @@ from .backbone import GridPooling, LatentBackbone, backbone_features
 from .consistency_actor import ConsistencyActor, EDMConfig
 from .critic import EnsembleCritic, EnsembleLinear
 from .gaussian_actor import make_gaussian_actor
-from .keyframe_generator import (
-    GeneratorConfig, GeneratorHistory, GeneratorTargets, KeyframeGenerator, SentenceEmbedding, TaskEmbedding,
-    load_generator, save_generator, train_generator,
-)
+from .generator_checkpoints import load_generator, save_generator
+from .generator_targets import GeneratorTargets
+from .generator_training import GeneratorHistory, train_generator
+from .instruction_embedding import SentenceEmbedding, TaskEmbedding
+from .keyframe_generator import GeneratorConfig, KeyframeGenerator
 
-__all__ = ["ConsistencyActor", "EDMConfig", "EnsembleCritic", "EnsembleLinear", "GeneratorConfig",
-           "GeneratorHistory", "GeneratorTargets", "GridPooling", "KeyframeGenerator", "LatentBackbone", "SentenceEmbedding",
-           "TaskEmbedding", "backbone_features", "load_generator", "make_gaussian_actor", "save_generator", "train_generator"]
+__all__ = [
+    "ConsistencyActor", "EDMConfig", "EnsembleCritic", "EnsembleLinear", "GeneratorConfig", "GeneratorHistory",
+    "GeneratorTargets", "GridPooling", "KeyframeGenerator", "LatentBackbone", "SentenceEmbedding", "TaskEmbedding",
+    "backbone_features", "load_generator", "make_gaussian_actor", "save_generator", "train_generator",
+]

@@ -23,6 +23,8 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from .._validation import positive_int
+
 # The paper's appendix table: per-task view weights (front, wrist) and similarity threshold.
 TASK_PRESETS: dict[str, dict] = {
     "petri_dish_delidding": {"view_weights": (0.5, 0.5), "threshold": 0.7},
@@ -40,8 +42,7 @@ def geometric_bonuses(horizon: int, total: float = 10.0, ratio: float = 1.3) -> 
         >>> round(bonuses.sum().item(), 6), round((bonuses[1] / bonuses[0]).item(), 6)
         (10.0, 1.3)
     """
-    if not (isinstance(horizon, int) and horizon >= 1):
-        raise ValueError(f"horizon must be a positive int, got {horizon!r}")
+    positive_int("horizon", horizon)
     if not (math.isfinite(total) and total > 0):
         raise ValueError(f"the bonus budget must be finite and > 0, got {total!r}")
     if not (math.isfinite(ratio) and ratio > 0):

@@ -114,6 +114,9 @@ def test_checkpoint_round_trip_gives_identical_latents(tmp_path, quantizer):
         load_checkpoint(tmp_path / "other.pt")
     with pytest.raises(FileNotFoundError):
         load_checkpoint(tmp_path / "missing.pt")
+    # what a checkpoint holds (content fingerprints hash all of it): the marker, the config, the weights, the extra
+    blob = torch.load(path, weights_only=True)
+    assert set(blob) == {"format", "config", "state_dict", "extra"} and blob["format"] == "kf_torchrl.vq_autoencoder"
 
 
 def test_inference_sees_the_pixels_training_was_given():
@@ -182,10 +185,20 @@ def test_onnx_runtime_gives_torchs_latents_and_survives_copies(quantizer):
     (dict(restart_window=-1), "restart_window"),
     (dict(dead_code_threshold=0.0), "dead_code_threshold"),
     (dict(latent_channels=0), "latent_channels"),
+    (dict(latent_channels=2.5), "latent_channels must be a positive int"),
 ])
 def test_bad_config_values_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
         VQConfig(**{**TINY, **kwargs})
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(steps=0), "steps must be a positive int, got 0"), (dict(batch_size=2.0), "batch_size must be a positive int"),
+    (dict(log_every=-1), "log_every must be a positive int"), (dict(lr=float("nan")), "lr must be finite"),
+])
+def test_bad_training_settings_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        train_vq(squares(2), VQConfig(**TINY), progress=False, **kwargs)
 
 
 def test_wrong_images_raise_clear_errors():

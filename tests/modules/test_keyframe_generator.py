@@ -102,3 +102,50 @@ def test_bad_inputs():
         train_generator(torch.zeros(2, 6), torch.zeros(3, H, 6), ["left"] * 2, generator, steps=1)
     with pytest.raises(ValueError, match="latent keys"):
         GeneratorTargets(generator, "left", latent_keys=("image_latent",))
+
+
+def test_checkpoints_carry_the_generator_marker_and_files_without_it_still_load(tmp_path):
+    from dataclasses import asdict
+
+    from kf_torchrl.checkpoints import GENERATOR_FORMAT, fingerprint_content
+
+    generator = make()
+    initial, targets, _ = synthetic(8)
+    generator.fit_normalisation(initial, targets)
+    marked = torch.load(save_generator(generator, tmp_path / "marked.pt", extra={"task": "t"}), weights_only=True)
+    assert marked["format"] == GENERATOR_FORMAT
+    assert set(marked) == {"format", "config", "instruction_encoder", "state_dict", "extra"}
+    # a file as generators were saved without the marker: the same dict less "format"
+    unmarked = {"config": asdict(generator.config), "instruction_encoder": generator.instruction_encoder.spec(),
+                "state_dict": generator.state_dict(), "extra": {"task": "t"}}
+    torch.save(unmarked, tmp_path / "unmarked.pt")
+    assert fingerprint_content(marked).keys() == unmarked.keys()
+    loaded, extra = load_generator(tmp_path / "unmarked.pt", return_extra=True)
+    assert extra == {"task": "t"}
+    noise = [torch.Generator().manual_seed(0) for _ in range(2)]
+    torch.testing.assert_close(loaded.sample(initial, ["left"] * 8, generator=noise[0]),
+                               load_generator(tmp_path / "marked.pt").sample(initial, ["left"] * 8, generator=noise[1]))
+    torch.save({**unmarked, "other": 1}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a kf_torchrl.keyframe_generator checkpoint"):
+        load_generator(tmp_path / "other.pt")
+    with pytest.raises(FileNotFoundError, match="no generator checkpoint"):
+        load_generator(tmp_path / "missing.pt")
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(samples=0), "samples must be a positive int, got 0"),
+    (dict(samples=1.5), "samples must be a positive int, got 1.5"),
+])
+def test_target_source_rejects_bad_sample_counts(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        GeneratorTargets(make(), "left", **kwargs)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(steps=0), "steps must be a positive int"), (dict(batch_size=0), "batch_size must be a positive int"),
+    (dict(log_every=True), "log_every must be a positive int"), (dict(lr=0.0), "lr must be finite and > 0"),
+])
+def test_training_rejects_bad_settings(kwargs, match):
+    initial, targets, instructions = synthetic(4)
+    with pytest.raises(ValueError, match=match):
+        train_generator(initial, targets, instructions, make(), progress=False, **kwargs)

@@ -1,6 +1,7 @@
 """The robot server: who may connect, what reaches the backend (only valid commands), and when the robot stops."""
 
 import doctest
+import importlib
 import json
 import os
 import re
@@ -13,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from kf_robot import RobotClient, RobotCommandError, RobotConnectionError, RobotState, ServerConfig, server
+from kf_robot import RobotClient, RobotCommandError, RobotConnectionError, RobotState, ServerConfig, cli, server
 from kf_robot.protocol import (
     MAGIC, MAX_REQUEST_BYTES, PREFIX, MotionLimits, RobotTimeoutError, Step, recv_message, request_header,
     send_message,
@@ -241,7 +242,7 @@ def test_the_command_line_server_prints_its_port_and_serves(tmp_path):
 def test_the_command_line_server_will_not_listen_off_loopback_without_a_secret(monkeypatch, capsys):
     monkeypatch.delenv("KF_ROBOT_TEST_SECRET", raising=False)
     with pytest.raises(SystemExit):
-        server.main(["--host", "0.0.0.0", "--secret-env", "KF_ROBOT_TEST_SECRET"])
+        cli.main(["--host", "0.0.0.0", "--secret-env", "KF_ROBOT_TEST_SECRET"])
     assert "pass a secret" in capsys.readouterr().err
 
 
@@ -264,8 +265,9 @@ def test_the_server_speaks_the_motion_limits_it_enforces(faulty_backend, serve):
     assert len(backend.commands) == 1
 
 
-def test_examples_in_the_server_docstrings_run():
-    assert doctest.testmod(server).failed == 0
+@pytest.mark.parametrize("module", ["backend", "server", "simulated", "cli"])
+def test_examples_in_the_server_docstrings_run(module):
+    assert doctest.testmod(importlib.import_module(f"kf_robot.{module}")).failed == 0
 
 
 
