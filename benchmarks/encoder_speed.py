@@ -63,11 +63,15 @@ class Config:
 
 def frames_per_second(encoder: LatentEncoder, batch: int, cfg: Config) -> tuple[float, float]:
     """Best and median frames per second of ``encoder`` on ``batch`` random two-view frames."""
-    td = TensorDict({
-        "image": torch.randint(0, 256, (batch, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8),
-        "wrist_image": torch.randint(0, 256, (batch, cfg.wrist_image_size, cfg.wrist_image_size, 3),
-                                     dtype=torch.uint8),
-    }, batch_size=[batch])
+    td = TensorDict(
+        {
+            "image": torch.randint(0, 256, (batch, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8),
+            "wrist_image": torch.randint(
+                0, 256, (batch, cfg.wrist_image_size, cfg.wrist_image_size, 3), dtype=torch.uint8
+            ),
+        },
+        batch_size=[batch],
+    )
     for _ in range(3):
         encoder(td)
     rates = []
@@ -97,7 +101,7 @@ def matmul_gflops(cfg: Config, n: int = 1024) -> float:
         while (elapsed := time.perf_counter() - start) < cfg.min_seconds or calls == 0:
             torch.mm(a, b)
             calls += 1
-        best = max(best, 2 * n ** 3 * calls / elapsed / 1e9)
+        best = max(best, 2 * n**3 * calls / elapsed / 1e9)
     return best
 
 
@@ -115,15 +119,31 @@ def main(cfg: Config) -> list[dict]:
         for batch in cfg.batch_sizes:
             for runtime, encoder in encoders.items():
                 best, median = frames_per_second(encoder, batch, cfg)
-                rows.append({"encoder": name, "runtime": runtime, "S": model.config.image_size, "D": model.latent_dim,
-                             "batch": batch, "best": best, "median": median, "gflop": flops / 1e9})
-    print(f"\nLatentEncoder frames/s (front {cfg.image_size} px + wrist {cfg.wrist_image_size} px per frame), "
-          f"torch {torch.__version__}, {torch.get_num_threads()} threads:")
-    print("| encoder | runtime | model px | D per view | batch | frames/s (best) | frames/s (median) | "
-          "conv GFLOP per frame | conv GFLOP/s (best) |\n|---|---|---|---|---|---|---|---|---|")
+                rows.append(
+                    {
+                        "encoder": name,
+                        "runtime": runtime,
+                        "S": model.config.image_size,
+                        "D": model.latent_dim,
+                        "batch": batch,
+                        "best": best,
+                        "median": median,
+                        "gflop": flops / 1e9,
+                    }
+                )
+    print(
+        f"\nLatentEncoder frames/s (front {cfg.image_size} px + wrist {cfg.wrist_image_size} px per frame), "
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads:"
+    )
+    print(
+        "| encoder | runtime | model px | D per view | batch | frames/s (best) | frames/s (median) | "
+        "conv GFLOP per frame | conv GFLOP/s (best) |\n|---|---|---|---|---|---|---|---|---|"
+    )
     for r in rows:
-        print(f"| {r['encoder']} | {r['runtime']} | {r['S']} | {r['D']} | {r['batch']} | {r['best']:.0f} | "
-              f"{r['median']:.0f} | {r['gflop']:.4f} | {r['gflop'] * r['best']:.1f} |")
+        print(
+            f"| {r['encoder']} | {r['runtime']} | {r['S']} | {r['D']} | {r['batch']} | {r['best']:.0f} | "
+            f"{r['median']:.0f} | {r['gflop']:.4f} | {r['gflop'] * r['best']:.1f} |"
+        )
     print(f"\nreference: a 1024 x 1024 float32 matrix product, {matmul_gflops(cfg):.1f} GFLOP/s (best)")
     return rows
 

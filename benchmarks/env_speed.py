@@ -14,10 +14,11 @@ import time
 from dataclasses import dataclass
 
 import kf_lab
+from kf_lab.scene import SUBSTEPS
+
 import mujoco
 import numpy as np
 import tyro
-from kf_lab.scene import SUBSTEPS
 
 
 @dataclass
@@ -76,8 +77,10 @@ def measure(task: str, obs_mode: str, cfg: Config) -> tuple[float, float]:
     actions = np.random.default_rng(cfg.seed).uniform(-1, 1, size=(cfg.steps, 7)).astype(np.float32)
     renderers = []
     if obs_mode == "pixels":
-        renderers = [(camera, mujoco.Renderer(env.model, *size))
-                     for camera, size in (("front", env.image_size), ("wrist", env.wrist_image_size))]
+        renderers = [
+            (camera, mujoco.Renderer(env.model, *size))
+            for camera, size in (("front", env.image_size), ("wrist", env.wrist_image_size))
+        ]
     wrapper, bound = [], []
     for _ in range(cfg.repeats):
         seconds, controls, resets = wrapper_run(env, actions, cfg.seed)
@@ -90,8 +93,10 @@ def measure(task: str, obs_mode: str, cfg: Config) -> tuple[float, float]:
 
 
 def main(cfg: Config) -> None:
-    print(f"steps per second, best of {cfg.repeats} x {cfg.steps} steps, random actions; cameras "
-          f"{cfg.image_size}px front + {cfg.wrist_image_size}px wrist")
+    print(
+        f"steps per second, best of {cfg.repeats} x {cfg.steps} steps, random actions; cameras "
+        f"{cfg.image_size}px front + {cfg.wrist_image_size}px wrist"
+    )
     print("| task | mode | env steps/s | bound steps/s | overhead |")
     print("|---|---|---|---|---|")
     for task in cfg.tasks:

@@ -51,23 +51,43 @@ def backbone(cfg: Config) -> LatentBackbone:
 
 def random_batch(size: int, latent: int) -> TensorDict:
     def observation():
-        return {"image_latent": torch.randn(size, latent), "wrist_image_latent": torch.randn(size, latent),
-                "proprio": torch.randn(size, PROPRIO)}
-    return TensorDict({**observation(), "action": torch.rand(size, ACTION) * 2 - 1, "next": {
-        **observation(), "reward": torch.randn(size, 1), "done": torch.zeros(size, 1, dtype=torch.bool),
-        "terminated": torch.zeros(size, 1, dtype=torch.bool)}}, [size])
+        return {
+            "image_latent": torch.randn(size, latent),
+            "wrist_image_latent": torch.randn(size, latent),
+            "proprio": torch.randn(size, PROPRIO),
+        }
+
+    return TensorDict(
+        {
+            **observation(),
+            "action": torch.rand(size, ACTION) * 2 - 1,
+            "next": {
+                **observation(),
+                "reward": torch.randn(size, 1),
+                "done": torch.zeros(size, 1, dtype=torch.bool),
+                "terminated": torch.zeros(size, 1, dtype=torch.bool),
+            },
+        },
+        [size],
+    )
 
 
 def conrft_learner(cfg: Config):
-    loss = ConRFTLoss(ConsistencyActor(backbone(cfg), ACTION, hidden=cfg.hidden),
-                      EnsembleCritic(backbone(cfg), ACTION, num_critics=2, hidden=cfg.hidden))
+    loss = ConRFTLoss(
+        ConsistencyActor(backbone(cfg), ACTION, hidden=cfg.hidden),
+        EnsembleCritic(backbone(cfg), ACTION, num_critics=2, hidden=cfg.hidden),
+    )
     return loss, ("loss_actor", "loss_qvalue")
 
 
 def sac_learner(cfg: Config):
     critic = EnsembleCritic(backbone(cfg), ACTION, num_critics=1, hidden=cfg.hidden)  # SACLoss makes two copies
-    loss = SACLoss(make_gaussian_actor(backbone(cfg), ACTION, hidden=cfg.hidden), critic, num_qvalue_nets=2,
-                   target_entropy=-float(ACTION))
+    loss = SACLoss(
+        make_gaussian_actor(backbone(cfg), ACTION, hidden=cfg.hidden),
+        critic,
+        num_qvalue_nets=2,
+        target_entropy=-float(ACTION),
+    )
     loss.make_value_estimator(gamma=0.97)
     return loss, ("loss_actor", "loss_qvalue", "loss_alpha")
 
@@ -100,8 +120,10 @@ def main(cfg: Config) -> dict:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(0)
     results = {"ConRFTLoss": updates_per_second(conrft_learner, cfg), "SACLoss": updates_per_second(sac_learner, cfg)}
-    print(f"batch {cfg.batch_size}, hidden {cfg.hidden}, pool {cfg.pool}, {cfg.threads} threads, best of "
-          f"{cfg.repeats} x {cfg.updates} updates")
+    print(
+        f"batch {cfg.batch_size}, hidden {cfg.hidden}, pool {cfg.pool}, {cfg.threads} threads, best of "
+        f"{cfg.repeats} x {cfg.updates} updates"
+    )
     for name, rate in results.items():
         print(f"  {name:11s} {rate:7.1f} updates/s")
     print(f"  ratio ConRFT / SAC: {results['ConRFTLoss'] / results['SACLoss']:.2f}")

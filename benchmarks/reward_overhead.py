@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import kf_lab
+
 import torch
 import tyro
 from tensordict import TensorDict
@@ -113,19 +114,27 @@ def main(cfg: Config) -> None:
     autoencoders = {"-".join(map(str, model.config.hidden_channels)) + " channels": model for model in models}
     dims = {model.latent_dim for model in models}
     if len(autoencoders) != len(models) or len(dims) != 1:
-        raise ValueError("give encoders of different channels (the cost does not depend on the weights) and one "
-                         f"latent size (the reward's targets); got {list(autoencoders)}, sizes {sorted(dims)}")
+        raise ValueError(
+            "give encoders of different channels (the cost does not depend on the weights) and one "
+            f"latent size (the reward's targets); got {list(autoencoders)}, sizes {sorted(dims)}"
+        )
     dim = dims.pop()
-    encoders = {f"{name}, {runtime}": LatentEncoder(model, runtime=runtime)
-                for name, model in autoencoders.items() for runtime in cfg.runtimes}
+    encoders = {
+        f"{name}, {runtime}": LatentEncoder(model, runtime=runtime)
+        for name, model in autoencoders.items()
+        for runtime in cfg.runtimes
+    }
     targets = TensorDict({key: torch.randn(8, dim) for key in KEYS})
     reward = KeyframeProgressReward.from_preset(cfg.task, FixedTargets(targets))
-    make = lambda: GymEnv(kf_lab.ENV_IDS[cfg.task], image_size=cfg.image_size,  # noqa: E731
-                          wrist_image_size=cfg.wrist_image_size)
+
+    def make():
+        return GymEnv(kf_lab.ENV_IDS[cfg.task], image_size=cfg.image_size, wrist_image_size=cfg.wrist_image_size)
+
     plain = make()
-    transformed = {name: TransformedEnv(make(), Compose(LatentEncoding(encoder, latent_dims=(dim, dim)),
-                                                        reward.clone()))
-                   for name, encoder in encoders.items()}
+    transformed = {
+        name: TransformedEnv(make(), Compose(LatentEncoding(encoder, latent_dims=(dim, dim)), reward.clone()))
+        for name, encoder in encoders.items()
+    }
     actions = torch.rand(cfg.steps, 7) * 2 - 1
     # Alternated, best of each: the host's speed drifts, and every env should see the same moments of it.
     base, full = float("inf"), dict.fromkeys(transformed, float("inf"))
@@ -151,13 +160,22 @@ def main(cfg: Config) -> None:
     sample = (time.perf_counter() - start) / 10
 
     n = cfg.relabel_batch
-    batch = TensorDict({
-        "keyframe_targets": TensorDict({key: torch.randn(n, 8, dim) for key in KEYS}, [n]),
-        "keyframe_stage": torch.randint(0, 8, (n, 1)),
-        "next": TensorDict({**{key: torch.randn(n, dim) for key in KEYS}, "reward": torch.zeros(n, 1),
-                            "done": torch.zeros(n, 1, dtype=torch.bool),
-                            "terminated": torch.zeros(n, 1, dtype=torch.bool)}, [n]),
-    }, [n])
+    batch = TensorDict(
+        {
+            "keyframe_targets": TensorDict({key: torch.randn(n, 8, dim) for key in KEYS}, [n]),
+            "keyframe_stage": torch.randint(0, 8, (n, 1)),
+            "next": TensorDict(
+                {
+                    **{key: torch.randn(n, dim) for key in KEYS},
+                    "reward": torch.zeros(n, 1),
+                    "done": torch.zeros(n, 1, dtype=torch.bool),
+                    "terminated": torch.zeros(n, 1, dtype=torch.bool),
+                },
+                [n],
+            ),
+        },
+        [n],
+    )
     relabeller, relabel = reward.clone(), 0.0
     for _ in range(cfg.repeats):  # best of the repeats: the first call also pays for allocating the outputs
         start = time.perf_counter()
@@ -171,8 +189,10 @@ def main(cfg: Config) -> None:
             relabeller(one)
         reward_step = min(reward_step, (time.perf_counter() - start) / len(actions))
 
-    print(f"{cfg.task}, front {cfg.image_size}px + wrist {cfg.wrist_image_size}px, latent D = {dim} per view, "
-          f"torch threads {torch.get_num_threads()}")
+    print(
+        f"{cfg.task}, front {cfg.image_size}px + wrist {cfg.wrist_image_size}px, latent D = {dim} per view, "
+        f"torch threads {torch.get_num_threads()}"
+    )
     print("| measure | value |\n|---|---|")
     print(f"| rendered env step (plain GymEnv) | {base * 1e3:.2f} ms |")
     print(f"| reward alone, per step (one transition, caches warm) | {reward_step * 1e3:.2f} ms |")
@@ -180,12 +200,18 @@ def main(cfg: Config) -> None:
         print(f"| with LatentEncoding ({name}) + KeyframeProgressReward | {seconds * 1e3:.2f} ms |")
         print(f"| overhead of encoding ({name}) + reward | {seconds / base - 1:+.1%} of a rendered step |")
         added, cold, warm = (statistics.median(values[name]) for values in (same_steps, after_step, alone))
-        print(f"| the same, timed on the same steps ({name}; median) | {added * 1e3:.2f} ms, "
-              f"{added / base:+.1%} of a rendered step |")
-        print(f"| of which: encoding ({name}) right after a step / the same frames back to back (median) | "
-              f"{cold * 1e3:.2f} / {warm * 1e3:.2f} ms |")
-        print(f"| of which: the rest, bookkeeping and the reward's cost beyond its warm-cache figure ({name}) | "
-              f"{(added - cold - reward_step) * 1e3:.2f} ms |")
+        print(
+            f"| the same, timed on the same steps ({name}; median) | {added * 1e3:.2f} ms, "
+            f"{added / base:+.1%} of a rendered step |"
+        )
+        print(
+            f"| of which: encoding ({name}) right after a step / the same frames back to back (median) | "
+            f"{cold * 1e3:.2f} / {warm * 1e3:.2f} ms |"
+        )
+        print(
+            f"| of which: the rest, bookkeeping and the reward's cost beyond its warm-cache figure ({name}) | "
+            f"{(added - cold - reward_step) * 1e3:.2f} ms |"
+        )
     print(f"| generator sampling at reset (8 Euler steps) | {sample * 1e3:.1f} ms |")
     print(f"| offline relabelling | {relabel:,.0f} transitions/s |")
     plain.close()

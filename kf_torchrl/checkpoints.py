@@ -65,8 +65,12 @@ def load_checkpoint_file(path: str | Path, marker: str, what: str, unmarked_keys
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no {what} checkpoint there")
     blob = torch.load(path, map_location="cpu", weights_only=True)
-    if isinstance(blob, dict) and FORMAT_KEY not in blob and unmarked_keys is not None and set(blob) == set(
-            unmarked_keys):
+    if (
+        isinstance(blob, dict)
+        and FORMAT_KEY not in blob
+        and unmarked_keys is not None
+        and set(blob) == set(unmarked_keys)
+    ):
         return blob
     if not isinstance(blob, dict) or blob.get(FORMAT_KEY) != marker:
         raise ValueError(f"{path}: not a {marker} checkpoint")

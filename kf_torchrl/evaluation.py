@@ -13,8 +13,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from kf_torchrl.record import save_video
 
 
-def evaluate(env: EnvBase, actor, episodes: int, seed: int, max_steps: int, weights=None,
-             video: Path | None = None) -> dict:
+def evaluate(
+    env: EnvBase, actor, episodes: int, seed: int, max_steps: int, weights=None, video: Path | None = None
+) -> dict:
     """Deterministic-mode rollouts from seeds ``seed, seed + 1, ...``, no interventions.
 
     The env writes ``("next", "is_success")`` and ``("next", "stage")`` (the lab env's and the robot env's info).
@@ -64,11 +65,19 @@ def evaluate(env: EnvBase, actor, episodes: int, seed: int, max_steps: int, weig
             lengths.append(data.batch_size[0])
             if not successes[-1]:
                 stage = int(data["next", "stage"][-1])
-                failed.append({"stage": task.stage_name(stage) if task is not None else str(stage),
-                               "failure_modes": sorted(mode for mode, flagged in getattr(task, "failures", {}).items()
-                                                       if flagged)})
+                failed.append(
+                    {
+                        "stage": task.stage_name(stage) if task is not None else str(stage),
+                        "failure_modes": sorted(
+                            mode for mode, flagged in getattr(task, "failures", {}).items() if flagged
+                        ),
+                    }
+                )
             if video is not None and episode == 0:
                 views = [torch.cat([data[key], data["next", key][-1:]]).numpy() for key in ("image", "wrist_image")]
                 save_video(list(zip(*views)), video)
-    return {"success_rate": float(np.mean(successes)), "episode_length": float(np.mean(lengths)),
-            "failed_episodes": failed}
+    return {
+        "success_rate": float(np.mean(successes)),
+        "episode_length": float(np.mean(lengths)),
+        "failed_episodes": failed,
+    }

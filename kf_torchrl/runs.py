@@ -87,8 +87,11 @@ def settings_differences(saved: dict, current: dict, allowed: Iterable[str] = ()
         {'seed': (0, 1)}
     """
     allowed = set(allowed)
-    return {key: (saved.get(key), current.get(key)) for key in sorted(saved.keys() | current.keys())
-            if key not in allowed and saved.get(key) != current.get(key)}
+    return {
+        key: (saved.get(key), current.get(key))
+        for key in sorted(saved.keys() | current.keys())
+        if key not in allowed and saved.get(key) != current.get(key)
+    }
 
 
 def check_resumable(saved: dict, current: dict, allowed: Iterable[str], where: str | Path) -> None:
@@ -97,16 +100,18 @@ def check_resumable(saved: dict, current: dict, allowed: Iterable[str], where: s
 
     Examples:
         >>> check_resumable({"seed": 0, "frames": 100}, {"seed": 0, "frames": 200}, ("frames",), "outputs/run")
-        >>> check_resumable({"seed": 0}, {"seed": 1}, (), "outputs/run")
+        >>> check_resumable({"seed": 0}, {"seed": 1}, (), "outputs/run")  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        ValueError: outputs/run holds a run made with other settings (seed: 0 there, 1 now): resume it with its own settings or pick another --output-dir
+        ValueError: outputs/run holds a run made with other settings (seed: 0 there, 1 now): resume it with its ...
     """
     different = settings_differences(saved, current, allowed)
     if different:
-        raise ValueError(f"{where} holds a run made with other settings ("
-                         + ", ".join(f"{key}: {there!r} there, {now!r} now" for key, (there, now) in different.items())
-                         + "): resume it with its own settings or pick another --output-dir")
+        raise ValueError(
+            f"{where} holds a run made with other settings ("
+            + ", ".join(f"{key}: {there!r} there, {now!r} now" for key, (there, now) in different.items())
+            + "): resume it with its own settings or pick another --output-dir"
+        )
 
 
 @contextlib.contextmanager

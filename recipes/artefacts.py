@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import kf_lab
+
 from kf_recipes.commands import config_to_json, run_recipe
 from kf_recipes.factories import GENERATOR_DIRS, generator_path
 from kf_torchrl._validation import positive_int
@@ -43,8 +44,9 @@ class ArtefactsConfig:
         for name in ("demos", "encoder_steps", "encoder_threads", "generator_steps", "holdout_demos"):
             positive_int(name, getattr(self, name))
         if "keyframes" not in self.generators or not set(self.generators) <= set(GENERATOR_DIRS):
-            raise ValueError(f"generators must include keyframes and be among {tuple(GENERATOR_DIRS)}, "
-                             f"got {self.generators}")
+            raise ValueError(
+                f"generators must include keyframes and be among {tuple(GENERATOR_DIRS)}, got {self.generators}"
+            )
         self.output_dir = self.output_dir or Path("outputs/pipeline") / self.task
 
 
@@ -55,23 +57,51 @@ def prepare(cfg: ArtefactsConfig) -> Path:
     run = cfg.output_dir
     demos, encoder, commands = run / "demos", run / "encoder" / "encoder.pt", run / "commands"
     if not (demos / "manifest.json").exists():
-        run_recipe("collect_demos", {"task": cfg.task, "demos": cfg.demos, "output": str(demos),
-                                     "image_size": cfg.image_size, "wrist_image_size": cfg.wrist_image_size},
-                   commands / "collect_demos.json")
+        run_recipe(
+            "collect_demos",
+            {
+                "task": cfg.task,
+                "demos": cfg.demos,
+                "output": str(demos),
+                "image_size": cfg.image_size,
+                "wrist_image_size": cfg.wrist_image_size,
+            },
+            commands / "collect_demos.json",
+        )
     if not encoder.exists():
-        run_recipe("train_encoder", {"task": cfg.task, "demos_path": str(demos), "output_dir": str(encoder.parent),
-                                     "model": config_to_json(cfg.encoder), "steps": cfg.encoder_steps,
-                                     "threads": cfg.encoder_threads}, commands / "train_encoder.json")
+        run_recipe(
+            "train_encoder",
+            {
+                "task": cfg.task,
+                "demos_path": str(demos),
+                "output_dir": str(encoder.parent),
+                "model": config_to_json(cfg.encoder),
+                "steps": cfg.encoder_steps,
+                "threads": cfg.encoder_threads,
+            },
+            commands / "train_encoder.json",
+        )
     trained, extra = load_checkpoint(encoder, return_extra=True)
     if trained.config != cfg.encoder or extra.get("steps") != cfg.encoder_steps:
         # a skipped stage must not hand the next ones an encoder other than the one asked for
-        raise ValueError(f"{encoder} was trained with {trained.config}, {extra.get('steps')} steps, not the "
-                         f"{cfg.encoder}, {cfg.encoder_steps} steps asked for: pick another --output-dir")
+        raise ValueError(
+            f"{encoder} was trained with {trained.config}, {extra.get('steps')} steps, not the "
+            f"{cfg.encoder}, {cfg.encoder_steps} steps asked for: pick another --output-dir"
+        )
     for kind in cfg.generators:
         generator = generator_path(run, kind)
         if not generator.exists():
-            run_recipe("train_generator", {"task": cfg.task, "demos_path": str(demos), "encoder_path": str(encoder),
-                                           "targets": kind, "steps": cfg.generator_steps,
-                                           "holdout_demos": cfg.holdout_demos, "output_dir": str(generator.parent)},
-                       commands / f"train_generator_{kind}.json")
+            run_recipe(
+                "train_generator",
+                {
+                    "task": cfg.task,
+                    "demos_path": str(demos),
+                    "encoder_path": str(encoder),
+                    "targets": kind,
+                    "steps": cfg.generator_steps,
+                    "holdout_demos": cfg.holdout_demos,
+                    "output_dir": str(generator.parent),
+                },
+                commands / f"train_generator_{kind}.json",
+            )
     return run

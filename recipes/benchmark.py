@@ -16,9 +16,9 @@ Runs go one after another in this process, or over ``--workers`` Ray worker proc
 running Ray cluster with ``--ray-address`` (every node needs this repository and its environment at the same path).
 Ray rather than a home-made scheduler: it places, retries and reports the runs, on one machine or many.
 
-Run: ``kf-benchmark`` (or ``.venv/bin/python recipes/benchmark.py``) (the full 4 x 5 sweep, one seed, default budget, 2 workers);
-``--tasks``, ``--methods``, ``--seeds`` select a subset; ``--budget paper`` gives the paper's interaction budget;
-``--report-only`` writes the table and figure from the selected runs that have finished, starting none;
+Run: ``kf-benchmark`` (or ``.venv/bin/python recipes/benchmark.py``) (the full 4 x 5 sweep, one seed, default budget,
+2 workers); ``--tasks``, ``--methods``, ``--seeds`` select a subset; ``--budget paper`` gives the paper's interaction
+budget; ``--report-only`` writes the table and figure from the selected runs that have finished, starting none;
 ``--keep-dir`` copies the table, figure and the runs' small records (no checkpoints) to a folder kept in the
 repository (``results/``), from which ``--report-only`` rebuilds the table on any machine, and whose runs a sweep
 given the same ``--keep-dir`` on another machine counts as finished.
@@ -38,11 +38,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import kf_lab
+
 import matplotlib
 import numpy as np
 from tqdm import tqdm
 
-import kf_lab
 from kf_recipes import factories, sweep
 from kf_recipes.artefacts import ArtefactsConfig, prepare
 from kf_recipes.commands import config_to_json, recipe_cli, run_recipe
@@ -106,8 +107,17 @@ class Config:
 
 def run_config(cfg: Config, task: str, method: str, seed: int) -> OnlineConfig:
     """The one online recipe, configured for this method and this sweep's budget and folders."""
-    return sweep.run_config(task, method, seed, budget=cfg.budget, artefacts_dir=cfg.artefacts_dir,
-                            sweep_dir=cfg.output_dir, threads=cfg.threads, q_weight=cfg.q_weight, wandb=cfg.wandb)
+    return sweep.run_config(
+        task,
+        method,
+        seed,
+        budget=cfg.budget,
+        artefacts_dir=cfg.artefacts_dir,
+        sweep_dir=cfg.output_dir,
+        threads=cfg.threads,
+        q_weight=cfg.q_weight,
+        wandb=cfg.wandb,
+    )
 
 
 def check_same_inputs(inputs: dict[tuple, dict]) -> None:
@@ -119,17 +129,20 @@ def check_same_inputs(inputs: dict[tuple, dict]) -> None:
         for name, digest in fingerprints.items():
             other, other_digest = first.setdefault((key[0], name), (key, digest))
             if digest != other_digest:
-                raise ValueError(f"{'/'.join(map(str, key))} read another {name} than {'/'.join(map(str, other))} "
-                                 f"({str(digest)[:12]} against {str(other_digest)[:12]}): runs of one task in one "
-                                 "table must share their inputs; pick another --output-dir or --artefacts-dir")
+                raise ValueError(
+                    f"{'/'.join(map(str, key))} read another {name} than {'/'.join(map(str, other))} "
+                    f"({str(digest)[:12]} against {str(other_digest)[:12]}): runs of one task in one "
+                    "table must share their inputs; pick another --output-dir or --artefacts-dir"
+                )
 
 
 def prepare_task(cfg: Config, task: str) -> Path:
     """Demos, encoder and the generators this sweep's methods read, for one task (the keyframe one always: every
     actor's task vector comes from it)."""
     generators = sorted({"keyframes"} | {METHODS[method][1].get("targets", "keyframes") for method in cfg.methods})
-    return prepare(dataclasses.replace(cfg.pipeline, task=task, output_dir=cfg.artefacts_dir / task,
-                                                generators=tuple(generators)))
+    return prepare(
+        dataclasses.replace(cfg.pipeline, task=task, output_dir=cfg.artefacts_dir / task, generators=tuple(generators))
+    )
 
 
 def execute(cfg: Config, jobs: list[tuple[str, callable, tuple]]) -> list[str]:
@@ -151,9 +164,14 @@ def execute(cfg: Config, jobs: list[tuple[str, callable, tuple]]) -> list[str]:
 
     environment = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     # Runs log to their own directories (CSV, summary); their progress bars would interleave on the driver.
-    ray.init(address=cfg.ray_address, num_cpus=None if cfg.ray_address else cfg.workers, log_to_driver=False,
-             runtime_env={"env_vars": environment}, include_dashboard=False,
-             ignore_reinit_error=True)
+    ray.init(
+        address=cfg.ray_address,
+        num_cpus=None if cfg.ray_address else cfg.workers,
+        log_to_driver=False,
+        runtime_env={"env_vars": environment},
+        include_dashboard=False,
+        ignore_reinit_error=True,
+    )
     try:
         remote = ray.remote(num_cpus=cfg.threads if cfg.ray_address else 1)(lambda function, args: function(*args))
         pending = {remote.remote(function, args): name for name, function, args in jobs}
@@ -207,8 +225,12 @@ def copy_records(source: Path, target: Path, keys) -> None:
 def load_run(config: OnlineConfig) -> dict:
     read = lambda name: json.loads((config.output_dir / f"{name}.json").read_text())  # noqa: E731
     evaluations = periodic_evaluations(read("history"))
-    return {**read("summary"), "evaluations": evaluations, "steps_to_goal": steps_to_goal(evaluations),
-            "episodes": read("episodes")}
+    return {
+        **read("summary"),
+        "evaluations": evaluations,
+        "steps_to_goal": steps_to_goal(evaluations),
+        "episodes": read("episodes"),
+    }
 
 
 def seeds_note(seeds: Sequence[int], of: Sequence[int]) -> str:
@@ -232,14 +254,17 @@ def paired_comparison(results: dict, method: str, reference: str = "ours") -> tu
     """``reference`` against ``method`` over the (task, seed) pairs both finished, which share their held-out
     evaluation states: (ahead, level, behind, mean difference of final success, one-sided sign-test p of being
     ahead that often by chance, ties dropped)."""
-    pairs = [(run["final_success_rate"], results[task, method, seed]["final_success_rate"])
-             for (task, name, seed), run in results.items() if name == reference and (task, method, seed) in results]
+    pairs = [
+        (run["final_success_rate"], results[task, method, seed]["final_success_rate"])
+        for (task, name, seed), run in results.items()
+        if name == reference and (task, method, seed) in results
+    ]
     if not pairs:
         raise ValueError(f"no (task, seed) has finished runs of both {reference!r} and {method!r}")
     differences = np.array([ours - other for ours, other in pairs])
     ahead, behind = int((differences > 1e-9).sum()), int((differences < -1e-9).sum())
     untied = ahead + behind
-    p_value = sum(math.comb(untied, k) for k in range(ahead, untied + 1)) / 2 ** untied
+    p_value = sum(math.comb(untied, k) for k in range(ahead, untied + 1)) / 2**untied
     return ahead, len(pairs) - untied, behind, float(differences.mean()), p_value
 
 
@@ -247,8 +272,11 @@ def returns_by_outcome(runs: dict[int, dict], seeds: Sequence[int]) -> str:
     """Mean return of the successful / the failed training episodes of ``runs`` (by seed), pooled over the runs
     whose every episode logged its return (not those made, or begun, before episodes logged it), and which seeds
     they are where some of the table's ``seeds`` are missing."""
-    logged = {seed: run["episodes"] for seed, run in runs.items()
-              if run["episodes"] and all("return" in episode for episode in run["episodes"])}
+    logged = {
+        seed: run["episodes"]
+        for seed, run in runs.items()
+        if run["episodes"] and all("return" in episode for episode in run["episodes"])
+    }
     if not logged:
         return "-"
     episodes = [episode for run_episodes in logged.values() for episode in run_episodes]
@@ -276,13 +304,9 @@ def counts(names) -> str:
     return ", ".join(f"{name} {n}" for name, n in Counter(names).most_common())
 
 
-def write_table(cfg: Config, results: dict) -> Path:
-    """Table I: final success per task and method (mean ± std over seeds) and the mean over tasks (mean ± std
-    over the seeds that finished every task, of each seed's mean over tasks); the periodic
-    evaluations along the run (mean over seeds); the env steps to the first periodic evaluation at >= 80% success
-    (mean over the seeds that got there, and how many did); the training episodes' return, successful / failed;
-    where the final evaluation's failed episodes stopped; Ours paired against each other method."""
-    labels = [METHODS[method][0] for method in cfg.methods]
+def task_rows(cfg: Config, results: dict) -> tuple[list, list, list, list, list]:
+    """Per task, one cell per method: final success (with the mean over tasks as a last row), the periodic
+    evaluations, steps to the goal, the training episodes' returns and where the failed evaluations stopped."""
     success_rows, curve_rows, steps_rows, return_rows, failure_rows = [], [], [], [], []
     for task in cfg.tasks:
         success_row, curve_row, steps_row, return_row, failure_row = [task], [task], [task], [task], [task]
@@ -296,53 +320,104 @@ def write_table(cfg: Config, results: dict) -> Path:
             length = min(map(len, curves), default=0)
             curve_row.append(" / ".join(f"{np.mean([c[i] for c in curves]):.1f}" for i in range(length)) or "-")
             reached = [run["steps_to_goal"] for run in runs if run["steps_to_goal"] is not None]
-            steps_row.append(f"{np.mean(reached):.0f} ({len(reached)}/{len(runs)})" if reached else
-                             f"not reached (0/{len(runs)})" if runs else "-")
+            steps_row.append(
+                f"{np.mean(reached):.0f} ({len(reached)}/{len(runs)})"
+                if reached
+                else f"not reached (0/{len(runs)})"
+                if runs
+                else "-"
+            )
         success_rows.append(success_row)
         curve_rows.append(curve_row)
         steps_rows.append(steps_row)
         return_rows.append(return_row)
         failure_rows.append(failure_row)
-    task_means = {method: {seed: np.mean([results[task, method, seed]["final_success_rate"] for task in cfg.tasks])
-                           for seed in cfg.seeds if all((task, method, seed) in results for task in cfg.tasks)}
-                  for method in cfg.methods}
-    success_rows.append(["**mean over tasks**", *(f"**{spread(task_means[m], cfg.seeds)}**" if task_means[m]
-                                                  else "-" for m in cfg.methods)])
-    budget = BUDGETS[cfg.budget]
-    text = (f"Final success rate, deterministic evaluation of {budget['final_eval_episodes']} held-out episodes "
-            f"after {budget['frames']} online env steps (mean ± std over seeds {list(cfg.seeds)}; a cell that "
-            "names seeds averages only those):\n\n"
-            + markdown_table(["task", *labels], success_rows)
-            + f"\n\nPeriodic evaluations ({budget['eval_episodes']} episodes every {budget['eval_every']} env steps; "
-              "the first is after the offline stage, where a method has one):\n\n"
-            + markdown_table(["task", *labels], curve_rows)
-            + f"\n\nEnv steps to the first periodic evaluation with success >= {SUCCESS_GOAL:.0%} (0: already after "
-              "the offline stage):\n\n"
-            + markdown_table(["task", *labels], steps_rows))
-    if any(cell != "-" for row in return_rows for cell in row[1:]):
-        text += ("\n\nReturn of the training episodes under each method's own reward, successful / failed (mean "
-                 "over the episodes of all seeds; how far the reward agrees with success; - for runs made before "
-                 "episodes logged their return):\n\n" + markdown_table(["task", *labels], return_rows))
-    if any(cell != "-" for row in failure_rows for cell in row[1:]):
-        text += ("\n\nWhere the failed episodes of the final evaluation stopped: the stage they were in, then the "
-                 "failure modes the simulator flagged (summed over seeds; - for runs made before the evaluation "
-                 "recorded them):\n\n" + markdown_table(["task", *labels], failure_rows))
+    task_means = {
+        method: {
+            seed: np.mean([results[task, method, seed]["final_success_rate"] for task in cfg.tasks])
+            for seed in cfg.seeds
+            if all((task, method, seed) in results for task in cfg.tasks)
+        }
+        for method in cfg.methods
+    }
+    success_rows.append(
+        [
+            "**mean over tasks**",
+            *(f"**{spread(task_means[m], cfg.seeds)}**" if task_means[m] else "-" for m in cfg.methods),
+        ]
+    )
+    return success_rows, curve_rows, steps_rows, return_rows, failure_rows
+
+
+def paired_rows(cfg: Config, results: dict) -> list[list]:
+    """Ours against each other method of the table, paired by task and seed (methods with no pair are left out)."""
     rows = []
     for method in (method for method in cfg.methods if method != "ours"):
         try:
             ahead, level, behind, difference, p_value = paired_comparison(results, method)
         except ValueError:  # no (task, seed) where both finished: nothing to pair
             continue
-        rows.append([METHODS[method][0], ahead + level + behind, f"{ahead} / {level} / {behind}",
-                     f"{difference:+.3f}", f"{p_value:.3f}"])
+        rows.append(
+            [
+                METHODS[method][0],
+                ahead + level + behind,
+                f"{ahead} / {level} / {behind}",
+                f"{difference:+.3f}",
+                f"{p_value:.3f}",
+            ]
+        )
+    return rows
+
+
+def write_table(cfg: Config, results: dict) -> Path:
+    """Table I: final success per task and method (mean ± std over seeds) and the mean over tasks (mean ± std
+    over the seeds that finished every task, of each seed's mean over tasks); the periodic
+    evaluations along the run (mean over seeds); the env steps to the first periodic evaluation at >= 80% success
+    (mean over the seeds that got there, and how many did); the training episodes' return, successful / failed;
+    where the final evaluation's failed episodes stopped; Ours paired against each other method."""
+    labels = [METHODS[method][0] for method in cfg.methods]
+    success_rows, curve_rows, steps_rows, return_rows, failure_rows = task_rows(cfg, results)
+    budget = BUDGETS[cfg.budget]
+    text = (
+        f"Final success rate, deterministic evaluation of {budget['final_eval_episodes']} held-out episodes "
+        f"after {budget['frames']} online env steps (mean ± std over seeds {list(cfg.seeds)}; a cell that "
+        "names seeds averages only those):\n\n"
+        + markdown_table(["task", *labels], success_rows)
+        + f"\n\nPeriodic evaluations ({budget['eval_episodes']} episodes every {budget['eval_every']} env steps; "
+        "the first is after the offline stage, where a method has one):\n\n"
+        + markdown_table(["task", *labels], curve_rows)
+        + f"\n\nEnv steps to the first periodic evaluation with success >= {SUCCESS_GOAL:.0%} (0: already after "
+        "the offline stage):\n\n" + markdown_table(["task", *labels], steps_rows)
+    )
+    if any(cell != "-" for row in return_rows for cell in row[1:]):
+        text += (
+            "\n\nReturn of the training episodes under each method's own reward, successful / failed (mean "
+            "over the episodes of all seeds; how far the reward agrees with success; - for runs made before "
+            "episodes logged their return):\n\n" + markdown_table(["task", *labels], return_rows)
+        )
+    if any(cell != "-" for row in failure_rows for cell in row[1:]):
+        text += (
+            "\n\nWhere the failed episodes of the final evaluation stopped: the stage they were in, then the "
+            "failure modes the simulator flagged (summed over seeds; - for runs made before the evaluation "
+            "recorded them):\n\n" + markdown_table(["task", *labels], failure_rows)
+        )
+    rows = paired_rows(cfg, results)
     if rows:
-        text += ("\n\nOurs against each method, paired by task and seed (the same held-out evaluation states): "
-                 "final success ahead / level / behind, the mean difference, and the one-sided sign-test p of "
-                 "being ahead that often by chance (ties dropped):\n\n"
-                 + markdown_table(["method", "pairs", "Ours ahead / level / behind", "mean difference", "p"], rows))
-    payload = {"budget": cfg.budget, "budget_settings": budget, "seeds": list(cfg.seeds), "runs": [
-        {key: value for key, value in run.items() if key != "episodes"} | {"method": method}
-        for (task, method, seed), run in sorted(results.items())]}
+        text += (
+            "\n\nOurs against each method, paired by task and seed (the same held-out evaluation states): "
+            "final success ahead / level / behind, the mean difference, and the one-sided sign-test p of "
+            "being ahead that often by chance (ties dropped):\n\n"
+            + markdown_table(["method", "pairs", "Ours ahead / level / behind", "mean difference", "p"], rows)
+        )
+    payload = {
+        "budget": cfg.budget,
+        "budget_settings": budget,
+        "seeds": list(cfg.seeds),
+        "runs": [
+            {key: value for key, value in run.items() if key != "episodes"} | {"method": method}
+            for (task, method, seed), run in sorted(results.items())
+        ],
+    }
     return save_results(cfg.output_dir, "table", text, payload)
 
 
@@ -370,8 +445,13 @@ def plot_learning_curves(cfg: Config, results: dict) -> Path:
             if not runs:
                 continue
             for axis, (key, _) in zip(row, panels):
-                curves = [(np.array([episode["seconds"] / 60 for episode in episodes]),
-                           running_average([float(episode[key]) for episode in episodes])) for episodes in runs]
+                curves = [
+                    (
+                        np.array([episode["seconds"] / 60 for episode in episodes]),
+                        running_average([float(episode[key]) for episode in episodes]),
+                    )
+                    for episodes in runs
+                ]
                 minutes, mean, low, high = seed_band(curves)
                 axis.plot(minutes, mean, color=colours[method], label=METHODS[method][0])
                 if len(runs) > 1:
@@ -382,10 +462,20 @@ def plot_learning_curves(cfg: Config, results: dict) -> Path:
             axis.grid(alpha=0.3)
     handles = {label: handle for axis in axes.flat for handle, label in zip(*axis.get_legend_handles_labels())}
     if handles:  # no finished episode yet: nothing to name
-        figure.legend(handles.values(), handles.keys(), loc="upper center", ncol=len(handles), fontsize=8,
-                      bbox_to_anchor=(0.5, 1 - 0.3 / height), frameon=False)
-    figure.suptitle(f"training episodes, running average over {CURVE_WINDOW} episodes ({cfg.budget} budget); "
-                    "over several seeds: mean and range (the table says how many)", y=1 - 0.05 / height)
+        figure.legend(
+            handles.values(),
+            handles.keys(),
+            loc="upper center",
+            ncol=len(handles),
+            fontsize=8,
+            bbox_to_anchor=(0.5, 1 - 0.3 / height),
+            frameon=False,
+        )
+    figure.suptitle(
+        f"training episodes, running average over {CURVE_WINDOW} episodes ({cfg.budget} budget); "
+        "over several seeds: mean and range (the table says how many)",
+        y=1 - 0.05 / height,
+    )
     figure.tight_layout(rect=(0, 0, 1, 1 - 0.4 / height))
     path = cfg.output_dir / "learning_curves.png"
     figure.savefig(path, dpi=100)
@@ -396,11 +486,23 @@ def plot_learning_curves(cfg: Config, results: dict) -> Path:
 def main(cfg: Config) -> dict:
     started = time.perf_counter()
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
-    configs = {(task, method, seed): run_config(cfg, task, method, seed)
-               for task in cfg.tasks for method in cfg.methods for seed in cfg.seeds}
+    configs = {
+        (task, method, seed): run_config(cfg, task, method, seed)
+        for task in cfg.tasks
+        for method in cfg.methods
+        for seed in cfg.seeds
+    }
     if cfg.keep_dir is not None:  # runs kept by earlier sweeps (e.g. on another machine) are finished here too
-        copy_records(cfg.keep_dir, cfg.output_dir, [key for key in configs if not run_dir(cfg.output_dir, *key).exists()
-                                                    and (run_dir(cfg.keep_dir, *key) / "summary.json").exists()])
+        copy_records(
+            cfg.keep_dir,
+            cfg.output_dir,
+            [
+                key
+                for key in configs
+                if not run_dir(cfg.output_dir, *key).exists()
+                and (run_dir(cfg.keep_dir, *key) / "summary.json").exists()
+            ],
+        )
     unfinished = [key for key, config in configs.items() if not finished(config)]
     todo = [] if cfg.report_only else unfinished
     print(f"{len(configs) - len(unfinished)} of {len(configs)} runs already finished; running {len(todo)}")
@@ -409,23 +511,41 @@ def main(cfg: Config) -> dict:
     if failed:
         raise RuntimeError(f"preparation failed for {failed}; no run started")
     # the finished runs' recorded inputs, and the artefacts the runs about to start will read
-    check_same_inputs({key: recorded_inputs(config) if key not in todo else factories.input_fingerprints(config)
-                       for key, config in configs.items() if key not in unfinished or key in todo})
+    check_same_inputs(
+        {
+            key: recorded_inputs(config) if key not in todo else factories.input_fingerprints(config)
+            for key, config in configs.items()
+            if key not in unfinished or key in todo
+        }
+    )
     commands = cfg.output_dir / "commands"  # the settings each run was started with
-    failed = execute(cfg, [("/".join(map(str, key)), run_recipe,
-                            ("train_online", config_to_json(configs[key]), commands / f"{'_'.join(map(str, key))}.json"))
-                           for key in todo])
+    failed = execute(
+        cfg,
+        [
+            (
+                "/".join(map(str, key)),
+                run_recipe,
+                ("train_online", config_to_json(configs[key]), commands / f"{'_'.join(map(str, key))}.json"),
+            )
+            for key in todo
+        ],
+    )
     # finished now: those that were (checked above, not again), and those of this invocation that ran to the end
-    results = {key: load_run(config) for key, config in configs.items()
-               if key not in unfinished or (key in todo and finished(config))}
+    results = {
+        key: load_run(config)
+        for key, config in configs.items()
+        if key not in unfinished or (key in todo and finished(config))
+    }
     table, figure = write_table(cfg, results), plot_learning_curves(cfg, results)
     if cfg.keep_dir is not None:
         copy_records(cfg.output_dir, cfg.keep_dir, results)
         for path in (table, table.with_suffix(".json"), figure):
             shutil.copy2(path, cfg.keep_dir / path.name)
     minutes = (time.perf_counter() - started) / 60
-    print(f"\n{table.read_text()}\n\ntable {table} (and .json), figure {figure}; this invocation took {minutes:.1f} "
-          f"min for {len(todo)} runs")
+    print(
+        f"\n{table.read_text()}\n\ntable {table} (and .json), figure {figure}; this invocation took {minutes:.1f} "
+        f"min for {len(todo)} runs"
+    )
     if failed:
         raise RuntimeError(f"{len(failed)} runs failed: {failed}; run the sweep again to retry them")
     return results

@@ -17,13 +17,14 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import kf_lab
+
 import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
 from tqdm import tqdm
 
-import kf_lab
 from kf_recipes.commands import recipe_cli
 from kf_torchrl._validation import positive_int
 from kf_torchrl.record import markdown_table, save_results
@@ -91,8 +92,14 @@ def train_bc(observations: torch.Tensor, actions: torch.Tensor, steps: int, seed
         normalise.weight.copy_(torch.diag(1 / std))
         normalise.bias.copy_(-mean / std)
     normalise.requires_grad_(False)
-    mlp = nn.Sequential(nn.Linear(observations.shape[1], 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(),
-                        nn.Linear(256, actions.shape[1]), nn.Tanh())
+    mlp = nn.Sequential(
+        nn.Linear(observations.shape[1], 256),
+        nn.ReLU(),
+        nn.Linear(256, 256),
+        nn.ReLU(),
+        nn.Linear(256, actions.shape[1]),
+        nn.Tanh(),
+    )
     optimiser = torch.optim.Adam(mlp.parameters(), lr=1e-3)
     policy = nn.Sequential(normalise, mlp)
     for _ in range(steps):
@@ -122,8 +129,9 @@ def main(cfg: Config) -> dict:
     results = {}
     for task in tqdm(cfg.tasks, desc="tasks"):
         env = gym.make(kf_lab.ENV_IDS[task], obs_mode="state")
-        row = {f"expert@{noise:g}": expert_success(env, noise, cfg.expert_episodes, cfg.seed)
-               for noise in cfg.noise_levels}
+        row = {
+            f"expert@{noise:g}": expert_success(env, noise, cfg.expert_episodes, cfg.seed) for noise in cfg.noise_levels
+        }
         observations, actions = collect_demos(env, cfg.demos, cfg.seed + 10_000)
         policy = train_bc(observations, actions, cfg.bc_steps, cfg.seed)
         row[f"BC ({cfg.demos} demos)"] = bc_success(env, policy, cfg.eval_episodes, cfg.seed)
@@ -133,8 +141,10 @@ def main(cfg: Config) -> dict:
     columns = list(next(iter(results.values())))
     table = markdown_table(["task", *columns], [[task, *(row[c] for c in columns)] for task, row in results.items()])
     save_results(cfg.output_dir, "calibration", table, results)
-    print(f"\nSuccess rates (expert: {cfg.expert_episodes} episodes per noise level; BC: {cfg.eval_episodes} "
-          f"held-out episodes):\n{table}")
+    print(
+        f"\nSuccess rates (expert: {cfg.expert_episodes} episodes per noise level; BC: {cfg.eval_episodes} "
+        f"held-out episodes):\n{table}"
+    )
     return results
 
 

@@ -12,10 +12,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import kf_lab
+
 import gymnasium as gym
 from tqdm import tqdm
 
-import kf_lab
 from kf_recipes.commands import recipe_cli
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import DemoWriter, make_episode
@@ -61,27 +62,39 @@ def main(cfg: Config) -> Path:
     expert = kf_lab.ScriptedExpert(env, cfg.level)
     task = env.unwrapped.task
     metadata = {
-        "task": cfg.task, "env_id": kf_lab.ENV_IDS[cfg.task], "instruction": task.instruction,
-        "stages": list(task.stages), "core_stages": list(task.core_stages),
-        "failure_modes": list(task.failure_modes), "control_hz": kf_lab.conventions.CONTROL_HZ,
-        "image_size": cfg.image_size, "wrist_image_size": cfg.wrist_image_size, "demonstrator": cfg.level,
+        "task": cfg.task,
+        "env_id": kf_lab.ENV_IDS[cfg.task],
+        "instruction": task.instruction,
+        "stages": list(task.stages),
+        "core_stages": list(task.core_stages),
+        "failure_modes": list(task.failure_modes),
+        "control_hz": kf_lab.conventions.CONTROL_HZ,
+        "image_size": cfg.image_size,
+        "wrist_image_size": cfg.wrist_image_size,
+        "demonstrator": cfg.level,
     }
     seeds, successes = [], []
-    with DemoWriter(cfg.output, metadata, overwrite=cfg.overwrite) as writer, \
-            tqdm(total=cfg.demos, desc=f"demos of {cfg.task}") as progress:
+    with (
+        DemoWriter(cfg.output, metadata, overwrite=cfg.overwrite) as writer,
+        tqdm(total=cfg.demos, desc=f"demos of {cfg.task}") as progress,
+    ):
         for seed in range(cfg.seed, cfg.seed + cfg.max_attempts):
             episode = kf_lab.run_expert_episode(env, expert, seed)
             if episode.success or cfg.keep_failures:
-                writer.add_episode(make_episode(episode.observations, episode.actions, episode.rewards,
-                                                episode.terminated, episode.stages))
+                writer.add_episode(
+                    make_episode(
+                        episode.observations, episode.actions, episode.rewards, episode.terminated, episode.stages
+                    )
+                )
                 seeds.append(seed)
                 successes.append(episode.success)
                 progress.update()
             if len(seeds) == cfg.demos:
                 break
         else:
-            raise RuntimeError(f"only {len(seeds)} of {cfg.demos} demos succeeded in {cfg.max_attempts} attempts; "
-                               f"nothing was written")
+            raise RuntimeError(
+                f"only {len(seeds)} of {cfg.demos} demos succeeded in {cfg.max_attempts} attempts; nothing was written"
+            )
         writer.metadata.update(seeds=seeds, successes=successes)
     env.close()
     print(f"{len(seeds)} demos of {cfg.task} in {cfg.output} ({sum(successes)} successful)")

@@ -76,11 +76,13 @@ def parse(config_class, args: Sequence[str] | None = None):
         if at + 1 >= len(args):
             raise SystemExit("--config needs a path to a JSON file of settings")
         path = Path(args[at + 1])
-        del args[at:at + 2]
+        del args[at : at + 2]
         values = {key: value for key, value in json.loads(path.read_text()).items() if key not in RECORDED_NOT_SET}
         default = config_from_json(config_class, values)
-    description = (config_class.__doc__ or "").strip() + ("\n\n--config PATH: start from the settings in a JSON file "
-                                                          "(e.g. a run's settings.json); later flags override them")
+    description = (config_class.__doc__ or "").strip() + (
+        "\n\n--config PATH: start from the settings in a JSON file "
+        "(e.g. a run's settings.json); later flags override them"
+    )
     return tyro.cli(config_class, args=args, default=default, description=description)
 
 
@@ -107,5 +109,6 @@ def run_recipe(name: str, settings: dict, config_file: Path) -> None:
     config_file.write_text(json.dumps(settings, indent=1, default=str))
     done = subprocess.run([sys.executable, "-m", f"kf_recipes.{name}", "--config", str(config_file)], check=False)
     if done.returncode:
-        raise RuntimeError(f"recipe {name} failed (exit code {done.returncode}); it was started with the settings "
-                           f"in {config_file}")
+        raise RuntimeError(
+            f"recipe {name} failed (exit code {done.returncode}); it was started with the settings in {config_file}"
+        )

@@ -22,10 +22,11 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import kf_lab
+
 import torch
 from tqdm import tqdm
 
-import kf_lab
 from kf_recipes import factories, sweep
 from kf_recipes.commands import recipe_cli
 
@@ -48,8 +49,9 @@ class Config:
         sweep.check_selection(self.tasks, self.methods, self.budget)
 
     def run_config(self, task: str, method: str, seed: int):
-        return sweep.run_config(task, method, seed, budget=self.budget, artefacts_dir=self.artefacts_dir,
-                                sweep_dir=self.output_dir)
+        return sweep.run_config(
+            task, method, seed, budget=self.budget, artefacts_dir=self.artefacts_dir, sweep_dir=self.output_dir
+        )
 
 
 def evaluate_again(cfg: Config, task: str, method: str, seed: int) -> list[dict]:
@@ -73,10 +75,12 @@ def evaluate_again(cfg: Config, task: str, method: str, seed: int) -> list[dict]
     again = result["success_rate"], result["episode_length"]
     recorded = summary["final_success_rate"], summary["final_episode_length"]
     if summary["final_eval_episodes"] != config.final_eval_episodes or again != recorded:
-        raise RuntimeError(f"{config.output_dir}: the final evaluation again gives success {again[0]}, episode length "
-                           f"{again[1]} over {config.final_eval_episodes} episodes, not the recorded {recorded[0]}, "
-                           f"{recorded[1]} over {summary['final_eval_episodes']} (with {threads} torch threads): "
-                           "nothing recorded; evaluate a run on the machine that made it")
+        raise RuntimeError(
+            f"{config.output_dir}: the final evaluation again gives success {again[0]}, episode length "
+            f"{again[1]} over {config.final_eval_episodes} episodes, not the recorded {recorded[0]}, "
+            f"{recorded[1]} over {summary['final_eval_episodes']} (with {threads} torch threads): "
+            "nothing recorded; evaluate a run on the machine that made it"
+        )
     return result["failed_episodes"]
 
 
@@ -97,8 +101,10 @@ def main(cfg: Config) -> dict[tuple[str, str, int], list[dict]]:
         failed = evaluate_again(cfg, task, method, seed)
         path.write_text(json.dumps(summary | {"final_failed_episodes": failed}, indent=2))
         recorded[task, method, seed] = failed
-        runs.write(f"{task} {method} seed {seed}: reproduced (success {summary['final_success_rate']}); "
-                   f"{len(failed)} failed episodes recorded, stopped in {sorted({row['stage'] for row in failed})}")
+        runs.write(
+            f"{task} {method} seed {seed}: reproduced (success {summary['final_success_rate']}); "
+            f"{len(failed)} failed episodes recorded, stopped in {sorted({row['stage'] for row in failed})}"
+        )
     return recorded
 
 

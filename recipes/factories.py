@@ -11,6 +11,9 @@ import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import kf_lab
+import kf_robot
+
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
@@ -19,8 +22,6 @@ from torchrl.envs import Compose, GymEnv, InitTracker, StepCounter, TransformedE
 from torchrl.envs.gym_like import default_info_dict_reader
 from tqdm import tqdm
 
-import kf_lab
-import kf_robot
 from kf_torchrl import runs
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import episode_transitions, load_demos, monte_carlo_returns, relabel_rewards
@@ -54,9 +55,12 @@ REWARDS = ("keyframe", "keyframe_verified", "sparse")
 LOSSES = ("conrft", "bc", "sac")
 INTERVENERS = ("scripted", "keyboard", "gamepad", "none")
 GENERATOR_DIRS = {"keyframes": "generator", "uniform": "generator_uniform"}  # under run_dir, by target kind
-STORED = (*OBSERVATION, "action", "intervened",
-          *(("next", key) for key in (*OBSERVATION, "reward", "done", "terminated", "truncated")))
-
+STORED = (
+    *OBSERVATION,
+    "action",
+    "intervened",
+    *(("next", key) for key in (*OBSERVATION, "reward", "done", "terminated", "truncated")),
+)
 
 
 @dataclass
@@ -158,8 +162,17 @@ class OnlineConfig:
             raise ValueError(f"bc_loss must be one of {BC_LOSSES}, got {self.bc_loss!r}")
         if self.encoder_runtime not in RUNTIMES:
             raise ValueError(f"encoder_runtime must be one of {RUNTIMES}, got {self.encoder_runtime!r}")
-        for name in ("frames", "frames_per_batch", "batch_size", "eval_every", "eval_episodes", "final_eval_episodes",
-                     "checkpoint_every", "threads", "online_capacity"):
+        for name in (
+            "frames",
+            "frames_per_batch",
+            "batch_size",
+            "eval_every",
+            "eval_episodes",
+            "final_eval_episodes",
+            "checkpoint_every",
+            "threads",
+            "online_capacity",
+        ):
             positive_int(name, getattr(self, name))
         for name in ("offline_updates", "q_warmup_frames"):
             positive_int(name, getattr(self, name), minimum=0)
@@ -168,22 +181,34 @@ class OnlineConfig:
         if self.intervener not in INTERVENERS:
             raise ValueError(f"intervener must be one of {INTERVENERS}, got {self.intervener!r}")
         if self.robot_port is not None and self.intervener == "scripted":
-            raise ValueError("the scripted intervener needs the simulator: with --robot-port pass --intervener "
-                             "keyboard, gamepad or none")
+            raise ValueError(
+                "the scripted intervener needs the simulator: with --robot-port pass --intervener "
+                "keyboard, gamepad or none"
+            )
         if self.calql_weight and self.loss != "conrft":
             raise ValueError(f"Cal-QL regularises ConRFT's critic: calql_weight needs --loss conrft, not {self.loss}")
         self.run_dir = self.run_dir or Path("outputs/pipeline") / self.task
         self.output_dir = self.output_dir or Path("outputs/online") / self.task / f"{self.reward}_seed{self.seed}"
 
 
-
-
 # What a resumed run may change: its budget, how it reports and how it computes (threads and the encoder's runtime
 # change float rounding only). Anything else (the reward, the loss, the rules...) would continue a run made one way
 # as if it had been made another.
 # run_dir may move: the inputs' fingerprints, not their place, say whether a run reads what it read before.
-RESUMABLE_CHANGES = ("frames", "resume", "output_dir", "run_dir", "threads", "encoder_runtime", "wandb", "video",
-                     "eval_every", "eval_episodes", "final_eval_episodes", "checkpoint_every")
+RESUMABLE_CHANGES = (
+    "frames",
+    "resume",
+    "output_dir",
+    "run_dir",
+    "threads",
+    "encoder_runtime",
+    "wandb",
+    "video",
+    "eval_every",
+    "eval_episodes",
+    "final_eval_episodes",
+    "checkpoint_every",
+)
 
 
 def input_files(cfg: OnlineConfig) -> dict[str, Path]:
@@ -191,7 +216,6 @@ def input_files(cfg: OnlineConfig) -> dict[str, Path]:
     the generator of the reward's targets and the keyframe one (the actor's task vector)."""
     files = {"demos": cfg.run_dir / "demos" / "manifest.json", "encoder": cfg.run_dir / "encoder" / "encoder.pt"}
     return files | {f"generator_{kind}": generator_path(cfg.run_dir, kind) for kind in {"keyframes", cfg.targets}}
-
 
 
 def input_fingerprints(cfg: OnlineConfig) -> dict[str, str | None]:
@@ -240,9 +264,13 @@ def load_inputs(cfg: OnlineConfig):
 def make_reward(cfg: OnlineConfig, generator, extra: dict, seed: int):
     if cfg.reward == "sparse":
         return SparseSuccessReward(success_key="is_success")
-    return KeyframeProgressReward.from_preset(cfg.task, GeneratorTargets(generator, extra["instruction"], seed=seed),
-                                              horizon=generator.config.horizon, centre=extra["latent_centre"],
-                                              verified_key="is_success" if cfg.reward == "keyframe_verified" else None)
+    return KeyframeProgressReward.from_preset(
+        cfg.task,
+        GeneratorTargets(generator, extra["instruction"], seed=seed),
+        horizon=generator.config.horizon,
+        centre=extra["latent_centre"],
+        verified_key="is_success" if cfg.reward == "keyframe_verified" else None,
+    )
 
 
 def make_pooling(cfg: OnlineConfig, encoder: LatentEncoder) -> TensorDictModule:
@@ -255,18 +283,37 @@ def make_env(cfg: OnlineConfig, encoder: LatentEncoder, reward, sizes: tuple[int
     if cfg.robot_port is None:
         env = GymEnv(kf_lab.ENV_IDS[cfg.task], image_size=sizes[0], wrist_image_size=sizes[1])
     else:  # the lab env's spaces and keys, over the robot protocol
-        env = GymEnv(kf_robot.ROBOT_ENV_ID, host=cfg.robot_host, port=cfg.robot_port, task=cfg.task,
-                     secret=os.environ.get("KF_ROBOT_SECRET"), image_size=sizes[0], wrist_image_size=sizes[1])
-    env.set_info_dict_reader(default_info_dict_reader(["stage", "is_success"], spec={
-        "stage": Unbounded(shape=(), dtype=torch.int64), "is_success": Unbounded(shape=(), dtype=torch.bool)}))
+        env = GymEnv(
+            kf_robot.ROBOT_ENV_ID,
+            host=cfg.robot_host,
+            port=cfg.robot_port,
+            task=cfg.task,
+            secret=os.environ.get("KF_ROBOT_SECRET"),
+            image_size=sizes[0],
+            wrist_image_size=sizes[1],
+        )
+    env.set_info_dict_reader(
+        default_info_dict_reader(
+            ["stage", "is_success"],
+            spec={"stage": Unbounded(shape=(), dtype=torch.int64), "is_success": Unbounded(shape=(), dtype=torch.bool)},
+        )
+    )
     pooling = make_pooling(cfg, encoder)
-    return TransformedEnv(env, Compose(
-        InitTracker(), StepCounter(), LatentEncoding(encoder, latent_dims=(encoder.latent_dim,) * 2),
-        LatentEncoding(pooling, latent_dims=(pooling.module.out_dim,) * 2), reward))
+    return TransformedEnv(
+        env,
+        Compose(
+            InitTracker(),
+            StepCounter(),
+            LatentEncoding(encoder, latent_dims=(encoder.latent_dim,) * 2),
+            LatentEncoding(pooling, latent_dims=(pooling.module.out_dim,) * 2),
+            reward,
+        ),
+    )
 
 
-def make_evaluation_env(cfg: OnlineConfig, encoder: LatentEncoder, generator, extra: dict,
-                        sizes: tuple[int, int]) -> TransformedEnv:
+def make_evaluation_env(
+    cfg: OnlineConfig, encoder: LatentEncoder, generator, extra: dict, sizes: tuple[int, int]
+) -> TransformedEnv:
     """The env a run evaluates on: the training env's, with the reward's targets drawn from their own stream (seed
     + 1; they change no action). The online recipes and ``evaluate_runs.py`` share it."""
     return make_env(cfg, encoder, make_reward(cfg, generator, extra, seed=cfg.seed + 1), sizes)
@@ -284,17 +331,28 @@ def make_learner(cfg: OnlineConfig, encoder: LatentEncoder, task_vector: torch.T
     if cfg.loss == "sac":
         actor = make_gaussian_actor(backbone(), action_dim, hidden=cfg.hidden)
         # One member: SACLoss makes its own ensemble of num_qvalue_nets copies. HIL-SERL's target entropy.
-        loss = HILSERLLoss(actor, EnsembleCritic(backbone(), action_dim, num_critics=1, hidden=cfg.hidden),
-                           num_qvalue_nets=2, target_entropy=-action_dim / 2)
+        loss = HILSERLLoss(
+            actor,
+            EnsembleCritic(backbone(), action_dim, num_critics=1, hidden=cfg.hidden),
+            num_qvalue_nets=2,
+            target_entropy=-action_dim / 2,
+        )
         loss.make_value_estimator(gamma=cfg.gamma)
         return actor, loss
-    actor = ConsistencyActor(backbone(), action_dim, hidden=cfg.hidden, edm=EDMConfig(),
-                             exploration_sigma=cfg.exploration_sigma)
+    actor = ConsistencyActor(
+        backbone(), action_dim, hidden=cfg.hidden, edm=EDMConfig(), exploration_sigma=cfg.exploration_sigma
+    )
     critic = EnsembleCritic(backbone(), action_dim, num_critics=2, hidden=cfg.hidden) if cfg.loss == "conrft" else None
-    loss = ConRFTLoss(actor, critic, bc_weight=cfg.bc_weight, q_weight=cfg.q_weight if critic else 0.0,
-                      bc_loss=cfg.bc_loss,
-                      bc_mask_key="from_demo" if cfg.bc_on_demos_only else None, gamma=cfg.gamma,
-                      sample_bc=cfg.sample_bc)
+    loss = ConRFTLoss(
+        actor,
+        critic,
+        bc_weight=cfg.bc_weight,
+        q_weight=cfg.q_weight if critic else 0.0,
+        bc_loss=cfg.bc_loss,
+        bc_mask_key="from_demo" if cfg.bc_on_demos_only else None,
+        gamma=cfg.gamma,
+        sample_bc=cfg.sample_bc,
+    )
     return actor, loss
 
 
@@ -335,16 +393,27 @@ def final_evaluation(cfg: OnlineConfig, env: TransformedEnv, actor, weights=None
     """A run's final evaluation (``kf_torchrl.evaluation.evaluate`` on its final seeds): the one call that the online
     recipes and the re-evaluation of a finished run (``evaluate_runs``) share, so that the latter reproduces the
     former."""
-    return evaluate(env, actor, cfg.final_eval_episodes, evaluation_seeds(cfg.seed)[1],
-                    kf_lab.TASKS[cfg.task].max_episode_steps, weights, video)
+    return evaluate(
+        env,
+        actor,
+        cfg.final_eval_episodes,
+        evaluation_seeds(cfg.seed)[1],
+        kf_lab.TASKS[cfg.task].max_episode_steps,
+        weights,
+        video,
+    )
 
 
 def make_intervener(cfg: OnlineConfig, env: TransformedEnv) -> Intervener:
     """The scripted expert (reads the simulator's state), a person at a keyboard or a gamepad, or nobody."""
     if cfg.intervener == "scripted":
         # TorchRL's env wrappers forward unknown attributes to the Gymnasium env: unwrapped is the LabEnv
-        return ScriptedIntervener(kf_lab.ScriptedExpert(env.base_env.unwrapped, "expert").act, cfg.intervention,
-                                  seed=cfg.seed, stage_steps=kf_lab.expert_stage_steps(cfg.task))
+        return ScriptedIntervener(
+            kf_lab.ScriptedExpert(env.base_env.unwrapped, "expert").act,
+            cfg.intervention,
+            seed=cfg.seed,
+            stage_steps=kf_lab.expert_stage_steps(cfg.task),
+        )
     return {"keyboard": KeyboardIntervener, "gamepad": GamepadIntervener, "none": NoIntervention}[cfg.intervener]()
 
 
@@ -356,5 +425,3 @@ class NoIntervention(Intervener):
 
     def reset(self):
         pass
-
-

@@ -18,11 +18,12 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import kf_lab
+
 import matplotlib
 import numpy as np
 import torch
 
-import kf_lab
 from kf_recipes.commands import recipe_cli, run_recipe
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos
@@ -84,13 +85,31 @@ def prepare(task: str, seed: int, cfg: Config) -> tuple[Path, Path]:
     run = cfg.output_dir / task / f"seed{seed}"
     demos, encoder = run / "demos", run / "encoder" / "encoder.pt"
     if not (demos / "manifest.json").exists():
-        run_recipe("collect_demos", {"task": task, "demos": cfg.demos, "seed": 1000 * seed, "output": str(demos),
-                                     "image_size": cfg.image_size, "wrist_image_size": cfg.wrist_image_size},
-                   run / "commands" / "collect_demos.json")
+        run_recipe(
+            "collect_demos",
+            {
+                "task": task,
+                "demos": cfg.demos,
+                "seed": 1000 * seed,
+                "output": str(demos),
+                "image_size": cfg.image_size,
+                "wrist_image_size": cfg.wrist_image_size,
+            },
+            run / "commands" / "collect_demos.json",
+        )
     if not encoder.exists():
-        run_recipe("train_encoder", {"task": task, "demos_path": str(demos), "output_dir": str(encoder.parent),
-                                     "steps": cfg.encoder_steps, "seed": seed, "threads": cfg.threads},
-                   run / "commands" / "train_encoder.json")
+        run_recipe(
+            "train_encoder",
+            {
+                "task": task,
+                "demos_path": str(demos),
+                "output_dir": str(encoder.parent),
+                "steps": cfg.encoder_steps,
+                "seed": seed,
+                "threads": cfg.threads,
+            },
+            run / "commands" / "train_encoder.json",
+        )
     return demos, encoder
 
 
@@ -124,16 +143,25 @@ def evaluate_task(task: str, cfg: Config) -> tuple[dict, dict]:
         for episode in demos:
             latents = encoder(episode.select("image", "wrist_image").to_tensordict())
             stage = episode["stage"].clone()
-            found = {name: extract_keyframes(latents["image_latent"], latents["wrist_image_latent"], variant)
-                     for name, variant in variants.items()}
+            found = {
+                name: extract_keyframes(latents["image_latent"], latents["wrist_image_latent"], variant)
+                for name, variant in variants.items()
+            }
             for name, extracted in found.items():
                 rows[name].append(score(extracted["sequence"], stage, core))
             rows["w/o KE"].append(score(uniform_sequence(stage.numel(), cfg.keyframes.horizon), stage, core))
             if example is None:
-                example = {"extracted": found["w/ KE"], "stage": stage, "episode": episode, "core": core,
-                           "stages": demos.metadata["stages"]}
-    means = {method: {metric: float(np.mean([r[metric] for r in method_rows])) for metric in method_rows[0]}
-             for method, method_rows in rows.items()}
+                example = {
+                    "extracted": found["w/ KE"],
+                    "stage": stage,
+                    "episode": episode,
+                    "core": core,
+                    "stages": demos.metadata["stages"],
+                }
+    means = {
+        method: {metric: float(np.mean([r[metric] for r in method_rows])) for metric in method_rows[0]}
+        for method, method_rows in rows.items()
+    }
     return means, example
 
 
@@ -142,15 +170,21 @@ def draw(task: str, example: dict, path: Path) -> Path:
     extracted, stage, episode = example["extracted"], example["stage"], example["episode"]
     milestones = milestone_times(stage).tolist()
     sequence = extracted["sequence"].tolist()
-    strip = picture_strip([(episode["image"][t].numpy(), episode["wrist_image"][t].numpy()) for t in sequence],
-                          count=len(sequence))
+    strip = picture_strip(
+        [(episode["image"][t].numpy(), episode["wrist_image"][t].numpy()) for t in sequence], count=len(sequence)
+    )
     figure, (curves, thumbs) = plt.subplots(2, 1, figsize=(12, 7), gridspec_kw={"height_ratios": [1.2, 1]})
     curves.plot(extracted["velocity"].numpy(), label="latent velocity v")
     curves.plot(extracted["acceleration"].abs().numpy(), label="|acceleration| |a|")
     for index, t in enumerate(milestones):
         core = index in example["core"]
-        curves.axvline(t, color="red" if core else "grey", linestyle="--", linewidth=2 if core else 1,
-                       label=("core milestone" if core else "milestone") if index in (example["core"][0], 0) else None)
+        curves.axvline(
+            t,
+            color="red" if core else "grey",
+            linestyle="--",
+            linewidth=2 if core else 1,
+            label=("core milestone" if core else "milestone") if index in (example["core"][0], 0) else None,
+        )
         curves.text(t, curves.get_ylim()[1] * 0.95, example["stages"][index], rotation=90, va="top", fontsize=8)
     keyframes = extracted["keyframes"].tolist()
     curves.scatter(keyframes, extracted["score"][keyframes].numpy(), color="black", zorder=3, label="keyframes")
@@ -175,14 +209,21 @@ def main(cfg: Config) -> dict:
         draw(task, example, cfg.output_dir / f"{task}.png")
     metrics = list(next(iter(results.values()))["w/ KE"])
     shown = [m for m in metrics if m.endswith(("@2", "@5", f"@{RELATIVE_TOLERANCE:g}T"))]
-    rows = [[task, method, *(values[m] for m in shown)] for task, methods in results.items()
-            for method, values in methods.items()]
-    rows += [["mean", method, *(float(np.mean([results[t][method][m] for t in results])) for m in shown)]
-             for method in next(iter(results.values()))]
+    rows = [
+        [task, method, *(values[m] for m in shown)]
+        for task, methods in results.items()
+        for method, values in methods.items()
+    ]
+    rows += [
+        ["mean", method, *(float(np.mean([results[t][method][m] for t in results])) for m in shown)]
+        for method in next(iter(results.values()))
+    ]
     table = markdown_table(["task", "method", *shown], rows)
     save_results(cfg.output_dir, "table", table, results)
-    print(f"\nKeyframes vs uniform sampling, mean over {cfg.demos} demos x seeds {list(cfg.seeds)} "
-          f"(all tolerances in table.json):\n{table}\n\nfigures in {cfg.output_dir}/<task>.png")
+    print(
+        f"\nKeyframes vs uniform sampling, mean over {cfg.demos} demos x seeds {list(cfg.seeds)} "
+        f"(all tolerances in table.json):\n{table}\n\nfigures in {cfg.output_dir}/<task>.png"
+    )
     return results
 
 

@@ -1,7 +1,8 @@
 """The whole method on one lab task: demos -> VQ encoder -> keyframes -> generator -> HIL-ConRFT -> evaluation.
 
-Each stage is one of the other recipes, run as a command with this run's paths (the settings it was started with
-are kept in ``commands/``), and is skipped when its output is already on disk (so an interrupted run picks up where it stopped; ``train_online`` resumes from its checkpoint):
+Each stage is one of the other recipes, run as a command with this run's paths (the settings it was started with are
+kept in ``commands/``), and is skipped when its output is already on disk (so an interrupted run picks up where it
+stopped; ``train_online`` resumes from its checkpoint):
 
 1. ``collect_demos``: non-expert scripted demos (imperfect, like a human's);
 2. ``train_encoder``: the VQ encoder on their front and wrist frames;
@@ -10,13 +11,13 @@ are kept in ``commands/``), and is skipped when its output is already on disk (s
 4. ``train_online``: the keyframe reward with generated targets, the consistency actor trained online with the
    scripted intervener, evaluated in deterministic mode; prints the success rate and where the figures are.
 
-Run (the README's main command): ``kf-pipeline`` or ``.venv/bin/python recipes/pipeline.py`` (petri dish de-lidding: 10-20 minutes
-on a 2-core CPU, measured); ``--task``, ``--demos``, ``--encoder-steps``, ``--generator-steps``, ``--online.frames``
-size it; ``--encoder.hidden-channels 16 32 32`` trains a lighter encoder (about a quarter of the multiply-adds, for
-the reward's per-step cost; docs/reward.md). ``--prepare-only --generators keyframes uniform`` stops after
-stage 3 and prints the fingerprints of what it made (``kf_torchrl.runs.content_fingerprint``: the content, not the
-paths the checkpoints record): the artefacts a benchmark sweep reads (``--artefacts-dir``), which its runs record and
-compare.
+Run (the README's main command): ``kf-pipeline`` or ``.venv/bin/python recipes/pipeline.py`` (petri dish de-lidding:
+10-20 minutes on a 2-core CPU, measured); ``--task``, ``--demos``, ``--encoder-steps``, ``--generator-steps``,
+``--online.frames`` size it; ``--encoder.hidden-channels 16 32 32`` trains a lighter encoder (about a quarter of the
+multiply-adds, for the reward's per-step cost; docs/reward.md). ``--prepare-only --generators keyframes uniform``
+stops after stage 3 and prints the fingerprints of what it made (``kf_torchrl.runs.content_fingerprint``: the content,
+not the paths the checkpoints record): the artefacts a benchmark sweep reads (``--artefacts-dir``), which its runs
+record and compare.
 """
 
 from __future__ import annotations
@@ -54,11 +55,13 @@ def main(cfg: Config) -> dict:
     online = dataclasses.replace(cfg.online, task=cfg.task, run_dir=run, output_dir=run / "online", resume=True)
     run_recipe("train_online", config_to_json(online), run / "commands" / "train_online.json")
     summary = json.loads((online.output_dir / "summary.json").read_text())
-    print(f"\n{cfg.task}: success rate {summary['final_success_rate']:.2f} over {summary['final_eval_episodes']} "
-          f"held-out episodes after {summary['frames']} online env steps ({summary['minutes']:.1f} min online).\n"
-          f"Pictures: {encoder / 'reconstructions.png'} (encoder), {online.output_dir / 'curves.png'} "
-          f"(learning curves), {online.output_dir / 'eval_episode.gif'} (an evaluation episode, both cameras); "
-          f"tables in {generator / 'evaluation.md'} and {online.output_dir / 'summary.md'}")
+    print(
+        f"\n{cfg.task}: success rate {summary['final_success_rate']:.2f} over {summary['final_eval_episodes']} "
+        f"held-out episodes after {summary['frames']} online env steps ({summary['minutes']:.1f} min online).\n"
+        f"Pictures: {encoder / 'reconstructions.png'} (encoder), {online.output_dir / 'curves.png'} "
+        f"(learning curves), {online.output_dir / 'eval_episode.gif'} (an evaluation episode, both cameras); "
+        f"tables in {generator / 'evaluation.md'} and {online.output_dir / 'summary.md'}"
+    )
     return summary
 
 

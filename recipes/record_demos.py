@@ -21,13 +21,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import kf_lab
+import kf_robot
+
 import gymnasium as gym
 import numpy as np
 import torch
 from tensordict import TensorDict
 
-import kf_lab
-import kf_robot
 from kf_recipes.commands import recipe_cli
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import DemoWriter, make_episode
@@ -121,12 +122,14 @@ class EpisodeControls:
         return events
 
 
-def make_intervener(device: str, source: EventSource | None = None) -> tuple[KeyboardIntervener | GamepadIntervener,
-                                                                             EpisodeControls]:
+def make_intervener(
+    device: str, source: EventSource | None = None
+) -> tuple[KeyboardIntervener | GamepadIntervener, EpisodeControls]:
     """The device's intervener, reading from ``source`` (default: the device itself) through ``EpisodeControls``."""
     if source is None:
-        source = {"keyboard": PynputKeyboardSource, "gamepad": PygameJoystickSource,
-                  "spacemouse": SpaceMouseSource}[device]()
+        source = {"keyboard": PynputKeyboardSource, "gamepad": PygameJoystickSource, "spacemouse": SpaceMouseSource}[
+            device
+        ]()
     controls = EpisodeControls(source, END_EVENTS[device])
     intervener = KeyboardIntervener(controls) if device == "keyboard" else GamepadIntervener(controls)
     return intervener, controls
@@ -134,15 +137,24 @@ def make_intervener(device: str, source: EventSource | None = None) -> tuple[Key
 
 def make_env(cfg: Config, ask: Callable[[str], str]) -> gym.Env:
     if cfg.env == "lab":
-        return gym.make(kf_lab.ENV_IDS[cfg.task], image_size=cfg.image_size or 256,
-                        wrist_image_size=cfg.wrist_image_size or 128)
-    return gym.make(kf_robot.ROBOT_ENV_ID, host=cfg.host, port=cfg.port, secret=os.environ.get(cfg.secret_env),
-                    task=cfg.task, image_size=cfg.image_size, wrist_image_size=cfg.wrist_image_size,
-                    reset_prompt=ask)
+        return gym.make(
+            kf_lab.ENV_IDS[cfg.task], image_size=cfg.image_size or 256, wrist_image_size=cfg.wrist_image_size or 128
+        )
+    return gym.make(
+        kf_robot.ROBOT_ENV_ID,
+        host=cfg.host,
+        port=cfg.port,
+        secret=os.environ.get(cfg.secret_env),
+        task=cfg.task,
+        image_size=cfg.image_size,
+        wrist_image_size=cfg.wrist_image_size,
+        reset_prompt=ask,
+    )
 
 
-def record_episode(env: gym.Env, intervener, controls: EpisodeControls, tool: str, seed: int, realtime: bool,
-                   ask: Callable[[str], str]) -> tuple[dict, bool]:
+def record_episode(
+    env: gym.Env, intervener, controls: EpisodeControls, tool: str, seed: int, realtime: bool, ask: Callable[[str], str]
+) -> tuple[dict, bool]:
     """One demo: reset, wait for the first takeover, record until the end control, termination or truncation.
 
     Returns the ``make_episode`` arguments and whether the demo succeeded.
@@ -179,8 +191,13 @@ def record_episode(env: gym.Env, intervener, controls: EpisodeControls, tool: st
         success = bool(info["is_success"])
     else:  # a real robot does not know: the demonstrator does
         success = ask(SUCCESS_QUESTION).strip().lower().startswith("y")
-    episode = dict(observations=observations, actions=np.stack(actions), rewards=np.asarray(rewards, np.float32),
-                   terminated=bool(terminated or controls.ended), stages=stages)
+    episode = dict(
+        observations=observations,
+        actions=np.stack(actions),
+        rewards=np.asarray(rewards, np.float32),
+        terminated=bool(terminated or controls.ended),
+        stages=stages,
+    )
     return episode, success
 
 
@@ -194,13 +211,18 @@ def main(cfg: Config, source: EventSource | None = None, ask: Callable[[str], st
         spaces = env.observation_space
         image, wrist = spaces["image"].shape[:2], spaces["wrist_image"].shape[:2]
         metadata = {
-            "task": cfg.task, "env_id": kf_lab.ENV_IDS[cfg.task] if cfg.env == "lab" else kf_robot.ROBOT_ENV_ID,
-            "instruction": task.instruction, "stages": list(task.stages), "core_stages": list(task.core_stages),
-            "failure_modes": list(task.failure_modes), "control_hz": kf_lab.conventions.CONTROL_HZ,
+            "task": cfg.task,
+            "env_id": kf_lab.ENV_IDS[cfg.task] if cfg.env == "lab" else kf_robot.ROBOT_ENV_ID,
+            "instruction": task.instruction,
+            "stages": list(task.stages),
+            "core_stages": list(task.core_stages),
+            "failure_modes": list(task.failure_modes),
+            "control_hz": kf_lab.conventions.CONTROL_HZ,
             # an int for a square camera, as collect_demos.py writes, else [height, width]; LabEnv takes both
             "image_size": image[0] if image[0] == image[1] else list(image),
             "wrist_image_size": wrist[0] if wrist[0] == wrist[1] else list(wrist),
-            "demonstrator": f"teleop:{cfg.device}", "source": cfg.env,
+            "demonstrator": f"teleop:{cfg.device}",
+            "source": cfg.env,
         }
         seeds, successes = [], []
         with DemoWriter(cfg.output, metadata, overwrite=cfg.overwrite) as writer:
@@ -211,13 +233,18 @@ def main(cfg: Config, source: EventSource | None = None, ask: Callable[[str], st
                     writer.add_episode(make_episode(**episode))
                     seeds.append(seed)
                     successes.append(success)
-                print(f"  {len(episode['actions'])} steps, {'success' if success else 'failure'}, "
-                      f"{'stored' if success or cfg.keep_failures else 'dropped'}", flush=True)
+                print(
+                    f"  {len(episode['actions'])} steps, {'success' if success else 'failure'}, "
+                    f"{'stored' if success or cfg.keep_failures else 'dropped'}",
+                    flush=True,
+                )
                 if len(seeds) == cfg.demos:
                     break
             else:
-                raise RuntimeError(f"only {len(seeds)} of {cfg.demos} demos were kept in {cfg.max_attempts} "
-                                   f"attempts; nothing was written")
+                raise RuntimeError(
+                    f"only {len(seeds)} of {cfg.demos} demos were kept in {cfg.max_attempts} "
+                    f"attempts; nothing was written"
+                )
             writer.metadata.update(seeds=seeds, successes=successes)
     finally:
         env.close()

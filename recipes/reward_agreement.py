@@ -26,6 +26,8 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
+import kf_lab
+
 import matplotlib
 import numpy as np
 import torch
@@ -33,7 +35,6 @@ from scipy.stats import mannwhitneyu
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
-import kf_lab
 from kf_recipes import factories, sweep
 from kf_recipes.commands import recipe_cli
 from kf_torchrl._validation import positive_int
@@ -97,8 +98,15 @@ def mean(rollouts: list[dict], key: str) -> float:
 
 def load_run(cfg: Config):
     """The run's config, its inputs and its final actor (with the weights it is evaluated with)."""
-    config = sweep.run_config(cfg.task, cfg.method, cfg.seed, budget=cfg.budget, artefacts_dir=cfg.artefacts_dir,
-                              sweep_dir=cfg.sweep_dir, threads=cfg.threads)
+    config = sweep.run_config(
+        cfg.task,
+        cfg.method,
+        cfg.seed,
+        budget=cfg.budget,
+        artefacts_dir=cfg.artefacts_dir,
+        sweep_dir=cfg.sweep_dir,
+        threads=cfg.threads,
+    )
     return (config, *sweep.final_actor(config))
 
 
@@ -106,8 +114,9 @@ def roll_out(cfg: Config, config, inputs, actor, weights) -> list:
     """The actor's episodes through the lab env with the keyframe reward of the run's targets (at its preset)."""
     encoder, generator, extra, demos, _ = inputs
     scoring = dataclasses.replace(config, reward="keyframe")  # the paper's reward, whatever the run trained with
-    env = factories.make_env(scoring, encoder, factories.make_reward(scoring, generator, extra, cfg.episode_seed),
-                             demos.camera_sizes)
+    env = factories.make_env(
+        scoring, encoder, factories.make_reward(scoring, generator, extra, cfg.episode_seed), demos.camera_sizes
+    )
     torch.manual_seed(cfg.episode_seed)  # the exploration noise: the same rollouts, so the same table, every time
     mode = ExplorationType.RANDOM if cfg.exploration else ExplorationType.DETERMINISTIC
     max_steps, episodes = kf_lab.TASKS[cfg.task].max_episode_steps, []
@@ -125,14 +134,24 @@ def score(episode, task: str, theta: float, centre, verified: bool) -> dict:
     it reached all H (every stage reached is the whole bonus paid)."""
     targets = {key: episode[0][TARGETS][key] for key in VIEWS}
     horizon = targets[VIEWS[0]].shape[0]
-    reward = KeyframeProgressReward.from_preset(task, FixedTargets(targets), horizon=horizon, threshold=theta,
-                                                centre=centre, verified_key="is_success" if verified else None)
+    reward = KeyframeProgressReward.from_preset(
+        task,
+        FixedTargets(targets),
+        horizon=horizon,
+        threshold=theta,
+        centre=centre,
+        verified_key="is_success" if verified else None,
+    )
     keys = (*VIEWS, *(("next", key) for key in (*VIEWS, "is_success")))
     out = relabel_rewards(episode.select(*keys), reward, VIEWS)
     rewards = out["next", "reward"]
     stages = int(out["next", reward.stage_key][-1])
-    return {"return": float(rewards.sum()), "bonus": float((rewards - reward.step_penalty).sum()), "stages": stages,
-            "complete": stages == horizon}
+    return {
+        "return": float(rewards.sum()),
+        "bonus": float((rewards - reward.step_penalty).sum()),
+        "stages": stages,
+        "complete": stages == horizon,
+    }
 
 
 def auc(successes: list[float], failures: list[float]) -> float:
@@ -158,7 +177,8 @@ def agreement(cfg: Config, episodes: list, centre) -> dict:
                 "failed_paid_in_full": mean(lost, "complete"),
                 "successful_all_stages": mean(won, "complete"),
                 "auc": auc([row["bonus"] for row in won], [row["bonus"] for row in lost]),
-                "episodes": scored}
+                "episodes": scored,
+            }
     return {"success": success, "thresholds": by_theta}
 
 
@@ -178,8 +198,10 @@ def plot(cfg: Config, results: dict, path: Path) -> None:
     auc_axis.set(xlabel="threshold theta", ylabel="AUC of the bonus for success", ylim=(0, 1.02))
     auc_axis.legend(fontsize=8)
     wins = sum(results["success"])
-    figure.suptitle(f"{cfg.task}, {cfg.method} seed {cfg.seed}: {wins} of {len(results['success'])} episodes "
-                    "successful", fontsize=10)
+    figure.suptitle(
+        f"{cfg.task}, {cfg.method} seed {cfg.seed}: {wins} of {len(results['success'])} episodes successful",
+        fontsize=10,
+    )
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)
@@ -195,23 +217,44 @@ def main(cfg: Config) -> dict:
     online = [float(episode["next", "reward"].sum()) for episode in episodes]
     relabelled = [row["return"] for row in results["thresholds"][preset]["keyframe"]["episodes"]]
     if not np.allclose(online, relabelled, atol=1e-3):
-        raise RuntimeError(f"the offline relabel at theta {preset} does not reproduce the online returns "
-                           f"({online[:3]} against {relabelled[:3]}, ...)")
+        raise RuntimeError(
+            f"the offline relabel at theta {preset} does not reproduce the online returns "
+            f"({online[:3]} against {relabelled[:3]}, ...)"
+        )
     results |= {"run": str(config.output_dir), "online_returns": online, "exploration": cfg.exploration}
-    head = ["theta", "bonus, successful / failed", "failures paid in full", "successes reaching every stage",
-            "AUC", "AUC with verified success"]
-    body = [[f"{theta}{' (preset)' if theta == preset else ''}",
-             f"{row['keyframe']['bonus_successful']:.2f} / {row['keyframe']['bonus_failed']:.2f}",
-             row["keyframe"]["failed_paid_in_full"], row["keyframe"]["successful_all_stages"],
-             row["keyframe"]["auc"], row["verified"]["auc"]] for theta, row in results["thresholds"].items()]
+    head = [
+        "theta",
+        "bonus, successful / failed",
+        "failures paid in full",
+        "successes reaching every stage",
+        "AUC",
+        "AUC with verified success",
+    ]
+    body = [
+        [
+            f"{theta}{' (preset)' if theta == preset else ''}",
+            f"{row['keyframe']['bonus_successful']:.2f} / {row['keyframe']['bonus_failed']:.2f}",
+            row["keyframe"]["failed_paid_in_full"],
+            row["keyframe"]["successful_all_stages"],
+            row["keyframe"]["auc"],
+            row["verified"]["auc"],
+        ]
+        for theta, row in results["thresholds"].items()
+    ]
     table = markdown_table(head, body)
-    path = save_results(cfg.output_dir, "agreement", table, {**results, "thresholds": {
-        str(theta): row for theta, row in results["thresholds"].items()}})
+    path = save_results(
+        cfg.output_dir,
+        "agreement",
+        table,
+        {**results, "thresholds": {str(theta): row for theta, row in results["thresholds"].items()}},
+    )
     plot(cfg, results, cfg.output_dir / "agreement.png")
     wins = sum(results["success"])
-    print(f"\n{cfg.task}, {cfg.method} seed {cfg.seed}: {wins} of {cfg.episodes} episodes successful "
-          f"({'with' if cfg.exploration else 'without'} exploration noise); the keyframe reward by theta:\n{table}\n"
-          f"{path}, {cfg.output_dir / 'agreement.png'}")
+    print(
+        f"\n{cfg.task}, {cfg.method} seed {cfg.seed}: {wins} of {cfg.episodes} episodes successful "
+        f"({'with' if cfg.exploration else 'without'} exploration noise); the keyframe reward by theta:\n{table}\n"
+        f"{path}, {cfg.output_dir / 'agreement.png'}"
+    )
     return results
 
 

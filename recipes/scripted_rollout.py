@@ -8,10 +8,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import kf_lab
+
 import gymnasium as gym
 from tqdm import tqdm
 
-import kf_lab
 from kf_recipes.commands import recipe_cli
 from kf_torchrl._validation import positive_int
 from kf_torchrl.record import markdown_table, save_picture_strip, save_results, save_video
@@ -50,34 +51,49 @@ def success_rate(task: str, level: str, cfg: Config) -> tuple[float, float]:
     """Success rate and mean episode length of one demonstrator level, state-only."""
     env = gym.make(kf_lab.ENV_IDS[task], obs_mode="state")
     expert = kf_lab.ScriptedExpert(env, level)
-    episodes = [kf_lab.run_expert_episode(env, expert, cfg.seed + i)
-                for i in tqdm(range(cfg.episodes), desc=f"{task} {level}", leave=False)]
+    episodes = [
+        kf_lab.run_expert_episode(env, expert, cfg.seed + i)
+        for i in tqdm(range(cfg.episodes), desc=f"{task} {level}", leave=False)
+    ]
     env.close()
     return (sum(e.success for e in episodes) / len(episodes), sum(e.length for e in episodes) / len(episodes))
 
 
 def record(task: str, cfg: Config) -> tuple[Path, Path]:
     """Renders one non-expert episode with both cameras and saves its picture strip and video."""
-    env = gym.make(kf_lab.ENV_IDS[task], obs_mode="state", image_size=cfg.image_size,
-                   wrist_image_size=cfg.wrist_image_size)
+    env = gym.make(
+        kf_lab.ENV_IDS[task], obs_mode="state", image_size=cfg.image_size, wrist_image_size=cfg.wrist_image_size
+    )
     episode = kf_lab.run_expert_episode(env, kf_lab.ScriptedExpert(env, "non_expert"), cfg.seed, record=True)
     env.close()
-    return (save_picture_strip(episode.frames, cfg.output_dir / f"{task}_strip.png"),
-            save_video(episode.frames, cfg.output_dir / f"{task}.gif"))
+    return (
+        save_picture_strip(episode.frames, cfg.output_dir / f"{task}_strip.png"),
+        save_video(episode.frames, cfg.output_dir / f"{task}.gif"),
+    )
 
 
 def main(cfg: Config) -> dict:
     results = {}
     for task in cfg.tasks:
-        results[task] = {level: dict(zip(("success_rate", "mean_length"), success_rate(task, level, cfg)))
-                         for level in cfg.levels}
+        results[task] = {
+            level: dict(zip(("success_rate", "mean_length"), success_rate(task, level, cfg))) for level in cfg.levels
+        }
         strip, video = record(task, cfg)
         results[task]["strip"], results[task]["video"] = str(strip), str(video)
 
     table = markdown_table(
         ["task", *(f"{level} success (mean length)" for level in cfg.levels)],
-        [[task, *(f"{results[task][level]['success_rate']:.2f} ({results[task][level]['mean_length']:.0f})"
-                  for level in cfg.levels)] for task in cfg.tasks])
+        [
+            [
+                task,
+                *(
+                    f"{results[task][level]['success_rate']:.2f} ({results[task][level]['mean_length']:.0f})"
+                    for level in cfg.levels
+                ),
+            ]
+            for task in cfg.tasks
+        ],
+    )
     save_results(cfg.output_dir, "success_rates", table, results)
     print(f"\nScripted-expert success over {cfg.episodes} seeds (state-only):\n{table}")
     print(f"\nPicture strips and videos in {cfg.output_dir}/")

@@ -8,9 +8,10 @@ import json
 import warnings
 from pathlib import Path
 
+import kf_lab
+
 from torchrl.checkpoint import Checkpoint
 
-import kf_lab
 from kf_recipes import factories
 from kf_recipes.factories import OnlineConfig
 
@@ -33,36 +34,77 @@ PAPER_METHODS = ("ours", "ours_wo_ke", "hil_conrft", "hil_serl", "hg_dagger")  #
 # stage as "default" so that only the online budget differs; "smoke": checks the machinery in seconds (CI), its
 # figures mean nothing.
 BUDGETS = {
-    "default": {"frames": 2000, "offline_updates": 3000, "eval_every": 1000, "eval_episodes": 10,
-                "final_eval_episodes": 30},
-    "paper": {"frames": 24_000, "offline_updates": 3000, "eval_every": 3000, "eval_episodes": 10,
-              "final_eval_episodes": 50},
-    "smoke": {"frames": 80, "frames_per_batch": 40, "offline_updates": 2, "eval_every": 80, "eval_episodes": 1,
-              "final_eval_episodes": 1, "batch_size": 16, "checkpoint_every": 40, "hidden": (32,)},
+    "default": {
+        "frames": 2000,
+        "offline_updates": 3000,
+        "eval_every": 1000,
+        "eval_episodes": 10,
+        "final_eval_episodes": 30,
+    },
+    "paper": {
+        "frames": 24_000,
+        "offline_updates": 3000,
+        "eval_every": 3000,
+        "eval_episodes": 10,
+        "final_eval_episodes": 50,
+    },
+    "smoke": {
+        "frames": 80,
+        "frames_per_batch": 40,
+        "offline_updates": 2,
+        "eval_every": 80,
+        "eval_episodes": 1,
+        "final_eval_episodes": 1,
+        "batch_size": 16,
+        "checkpoint_every": 40,
+        "hidden": (32,),
+    },
 }
 
 
 def check_selection(tasks, methods, budget: str) -> None:
     """Raises ``ValueError`` for an unknown or empty selection of tasks or methods, or an unknown budget."""
-    for name, chosen, known in (("task", tasks, kf_lab.TASK_NAMES), ("method", methods, METHODS),
-                                ("budget", (budget,), BUDGETS)):
+    for name, chosen, known in (
+        ("task", tasks, kf_lab.TASK_NAMES),
+        ("method", methods, METHODS),
+        ("budget", (budget,), BUDGETS),
+    ):
         unknown = [value for value in chosen if value not in known]
         if unknown or not chosen:
-            raise ValueError(f"{f'unknown {name} {unknown}' if unknown else f'no {name} chosen'}; expected some of "
-                             f"{tuple(known)}")
+            raise ValueError(
+                f"{f'unknown {name} {unknown}' if unknown else f'no {name} chosen'}; expected some of {tuple(known)}"
+            )
 
 
 def run_dir(sweep_dir: Path, task: str, method: str, seed: int) -> Path:
     return sweep_dir / "runs" / task / method / f"seed{seed}"
 
 
-def run_config(task: str, method: str, seed: int, *, budget: str, artefacts_dir: Path, sweep_dir: Path,
-               threads: int = 1, q_weight: float = OnlineConfig.q_weight, wandb: bool = False) -> OnlineConfig:
+def run_config(
+    task: str,
+    method: str,
+    seed: int,
+    *,
+    budget: str,
+    artefacts_dir: Path,
+    sweep_dir: Path,
+    threads: int = 1,
+    q_weight: float = OnlineConfig.q_weight,
+    wandb: bool = False,
+) -> OnlineConfig:
     """The one online recipe, configured for this method and budget, reading the task's artefacts and writing
     under the sweep's folder (``threads`` may differ from a run's own: how, not what, it computes)."""
-    return OnlineConfig(task=task, seed=seed, run_dir=artefacts_dir / task, resume=True,
-                        output_dir=run_dir(sweep_dir, task, method, seed), wandb=wandb, threads=threads,
-                        q_weight=q_weight, **{**BUDGETS[budget], **METHODS[method][1]})
+    return OnlineConfig(
+        task=task,
+        seed=seed,
+        run_dir=artefacts_dir / task,
+        resume=True,
+        output_dir=run_dir(sweep_dir, task, method, seed),
+        wandb=wandb,
+        threads=threads,
+        q_weight=q_weight,
+        **{**BUDGETS[budget], **METHODS[method][1]},
+    )
 
 
 def finished(config: OnlineConfig) -> bool:
@@ -73,8 +115,10 @@ def finished(config: OnlineConfig) -> bool:
     summary = json.loads(path.read_text())
     settings = config.output_dir / "settings.json"
     if not settings.exists():
-        raise ValueError(f"{config.output_dir} has a summary.json but no settings.json, so nothing shows which "
-                         "settings it was made with: pick another --output-dir")
+        raise ValueError(
+            f"{config.output_dir} has a summary.json but no settings.json, so nothing shows which "
+            "settings it was made with: pick another --output-dir"
+        )
     # every setting, as a resumed run checks them; the inputs are compared by the sweep
     factories.check_resumable(config, json.loads(settings.read_text()), check_inputs=False)
     return summary["frames"] >= config.frames
@@ -92,8 +136,10 @@ def final_actor(config: OnlineConfig):
     if not finished(config):  # also raises if the run there was made with other settings
         raise FileNotFoundError(f"no finished run at {config.output_dir} (its summary.json): run the benchmark first")
     if not (config.output_dir / "checkpoint").exists():
-        raise FileNotFoundError(f"the run at {config.output_dir} has no checkpoint (runs kept in results/ keep their "
-                                "records only): use it where it ran")
+        raise FileNotFoundError(
+            f"the run at {config.output_dir} has no checkpoint (runs kept in results/ keep their "
+            "records only): use it where it ran"
+        )
     # its actor's encoder and task vector must be the ones it trained with
     factories.check_resumable(config, json.loads((config.output_dir / "settings.json").read_text()))
     inputs = factories.load_inputs(config)

@@ -14,12 +14,13 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import kf_lab
+
 import imageio.v3 as iio
 import numpy as np
 import torch
 from torchrl.record.loggers import CSVLogger
 
-import kf_lab
 from kf_recipes.commands import recipe_cli
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos
@@ -65,8 +66,7 @@ class Config:
 
 def gather_frames(demos) -> dict[str, torch.Tensor]:
     """All front and all wrist frames of a demo set, ``uint8 [N, H, W, 3]`` per view."""
-    return {key: torch.cat([torch.as_tensor(episode[key]) for episode in demos])
-            for key in ("image", "wrist_image")}
+    return {key: torch.cat([torch.as_tensor(episode[key]) for episode in demos]) for key in ("image", "wrist_image")}
 
 
 def reconstruction_picture(model: VQAutoencoder, frames: dict[str, torch.Tensor], count: int) -> np.ndarray:
@@ -89,13 +89,15 @@ def evaluate(model: VQAutoencoder, frames: dict[str, torch.Tensor], chunk: int =
     for key, images in frames.items():
         errors, indices = [], []
         for start in range(0, images.shape[0], chunk):
-            out = model(images[start:start + chunk])
+            out = model(images[start : start + chunk])
             errors.append(out["loss_reconstruction"].item() * out["indices"].shape[0])
             indices.append(out["indices"].flatten())
         indices = torch.cat(indices)
         all_indices.append(indices)
-        results[key] = {"loss_reconstruction": sum(errors) / images.shape[0],
-                        **usage_from_indices(indices, model.config.num_codes)}
+        results[key] = {
+            "loss_reconstruction": sum(errors) / images.shape[0],
+            **usage_from_indices(indices, model.config.num_codes),
+        }
     results["pooled"] = usage_from_indices(torch.cat(all_indices), model.config.num_codes)
     return results
 
@@ -104,8 +106,10 @@ def main(cfg: Config) -> dict:
     torch.set_num_threads(cfg.threads)
     demos = load_demos(cfg.demos_path)
     frames = gather_frames(demos)
-    print(f"{len(demos)} demos from {cfg.demos_path}: " + ", ".join(
-        f"{len(v)} {k} frames {tuple(v.shape[1:3])}" for k, v in frames.items()))
+    print(
+        f"{len(demos)} demos from {cfg.demos_path}: "
+        + ", ".join(f"{len(v)} {k} frames {tuple(v.shape[1:3])}" for k, v in frames.items())
+    )
 
     run_name = f"{cfg.task}__{cfg.model.quantizer}__{cfg.seed}__{int(time.time())}"
     logger = CSVLogger(exp_name=run_name, log_dir=str(cfg.output_dir / "logs"))
@@ -115,25 +119,49 @@ def main(cfg: Config) -> dict:
             if name != "step":
                 logger.log_scalar(f"train/{name}", float(value), step=step)
 
-    model, history = train_vq(list(frames.values()), cfg.model, steps=cfg.steps, batch_size=cfg.batch_size,
-                              lr=cfg.lr, seed=cfg.seed, log_every=cfg.log_every, logger_callback=log)
+    model, history = train_vq(
+        list(frames.values()),
+        cfg.model,
+        steps=cfg.steps,
+        batch_size=cfg.batch_size,
+        lr=cfg.lr,
+        seed=cfg.seed,
+        log_every=cfg.log_every,
+        logger_callback=log,
+    )
     metrics = evaluate(model, frames)
     for view in frames:
         for name in ("loss_reconstruction", "usage", "perplexity"):
             logger.log_scalar(f"eval/{view}_{name}", metrics[view][name], step=cfg.steps)
 
-    checkpoint = save_checkpoint(model, cfg.output_dir / "encoder.pt", extra={
-        "task": cfg.task, "demos_path": str(cfg.demos_path), "steps": cfg.steps, "seed": cfg.seed,
-        "eval": metrics})  # no timings (they are in summary.json): the same training writes the same bytes
+    checkpoint = save_checkpoint(
+        model,
+        cfg.output_dir / "encoder.pt",
+        extra={
+            "task": cfg.task,
+            "demos_path": str(cfg.demos_path),
+            "steps": cfg.steps,
+            "seed": cfg.seed,
+            "eval": metrics,
+        },
+    )  # no timings (they are in summary.json): the same training writes the same bytes
     picture = cfg.output_dir / "reconstructions.png"
     iio.imwrite(picture, reconstruction_picture(model, frames, cfg.picture_frames))
-    summary = {"config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
-               "train_seconds": history.seconds, "final_train": history.final, "eval": metrics,
-               "checkpoint": str(checkpoint), "picture": str(picture), "csv_logs": str(logger.log_dir)}
+    summary = {
+        "config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
+        "train_seconds": history.seconds,
+        "final_train": history.final,
+        "eval": metrics,
+        "checkpoint": str(checkpoint),
+        "picture": str(picture),
+        "csv_logs": str(logger.log_dir),
+    }
     (cfg.output_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
 
-    print(f"\ntrained {cfg.steps} steps in {history.seconds:.0f} s; codebook of {model.config.num_codes} "
-          f"({cfg.model.quantizer}), latent D = {model.latent_dim} per view")
+    print(
+        f"\ntrained {cfg.steps} steps in {history.seconds:.0f} s; codebook of {model.config.num_codes} "
+        f"({cfg.model.quantizer}), latent D = {model.latent_dim} per view"
+    )
     print("| view | recon MSE ([-1,1] units) | codebook usage | perplexity |\n|---|---|---|---|")
     for view in frames:
         m = metrics[view]

@@ -16,12 +16,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import kf_lab
+
 import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.record.loggers import CSVLogger
 
-import kf_lab
 from kf_recipes.commands import recipe_cli, run_recipe
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos
@@ -105,6 +106,65 @@ def demo_examples(demos, encoder: LatentEncoder, cfg: Config) -> tuple[torch.Ten
     return torch.stack(initial), torch.stack(targets)
 
 
+def train_or_load(cfg: Config, initial, targets, instruction: str, dims: list[int], centre: torch.Tensor):
+    """The generator trained on the demos' (initial latents, target sequence) pairs, or the one already saved
+    (unless ``--retrain``), and its training seconds (None when loaded)."""
+    checkpoint = cfg.output_dir / "generator.pt"
+    if checkpoint.exists() and not cfg.retrain:
+        print(f"re-evaluating the generator already trained at {checkpoint} (--retrain to train it again)")
+        return load_generator(checkpoint), None
+    # torch seeds its global RNG afresh in every process, and the weights are drawn from it here: without this
+    # seed the same demos gave another generator (and another fingerprint) in every process
+    torch.manual_seed(cfg.seed)
+    generator = KeyframeGenerator(
+        GeneratorConfig(horizon=cfg.keyframes.horizon, latent_dims=tuple(dims), width=cfg.width, layers=cfg.layers),
+        TaskEmbedding([instruction]),
+    )
+    logger = CSVLogger(exp_name=f"{cfg.task}__generator__{cfg.targets}__{cfg.seed}", log_dir=str(cfg.output_dir))
+    history = train_generator(
+        initial,
+        targets,
+        [instruction] * len(initial),
+        generator,
+        steps=cfg.steps,
+        batch_size=cfg.batch_size,
+        lr=cfg.lr,
+        seed=cfg.seed,
+        logger_callback=lambda step, row: logger.log_scalar("train/loss", row["loss"], step),
+    )
+    save_generator(
+        generator,
+        checkpoint,
+        extra={
+            "task": cfg.task,
+            "targets": cfg.targets,
+            "demos": str(cfg.demos_path),
+            "encoder": str(cfg.encoder_path),
+            "instruction": instruction,  # no timings: the same training writes the same bytes (runs fingerprint it)
+            "latent_centre": {view: c.tolist() for view, c in zip(VIEWS, centre.split(dims))},
+        },
+    )
+    return generator, history.seconds
+
+
+def held_out_demos(cfg: Config, demos) -> Path:
+    """The held-out demos (seeds from 50000, at the training demos' camera sizes), collected once beside the
+    generator's folder by the collect_demos recipe."""
+    path = cfg.output_dir.parent / "holdout_demos"
+    if not (path / "manifest.json").exists():
+        image_size, wrist_image_size = demos.camera_sizes
+        settings = {
+            "task": cfg.task,
+            "demos": cfg.holdout_demos,
+            "seed": 50_000,
+            "output": str(path),
+            "image_size": image_size,
+            "wrist_image_size": wrist_image_size,
+        }
+        run_recipe("collect_demos", settings, cfg.output_dir.parent / "commands" / "collect_holdout_demos.json")
+    return path
+
+
 def main(cfg: Config) -> dict:
     torch.set_num_threads(cfg.threads)
     demos = load_demos(cfg.demos_path, min_length=cfg.keyframes.horizon + 1)
@@ -112,59 +172,40 @@ def main(cfg: Config) -> dict:
     instruction = demos.metadata["instruction"]
     initial, targets = demo_examples(demos, encoder, cfg)
     dims = [encoder.latent_dim] * len(VIEWS)
-
-    checkpoint = cfg.output_dir / "generator.pt"
     centre = torch.cat([initial, targets.flatten(0, 1)]).mean(0)
-    if checkpoint.exists() and not cfg.retrain:
-        generator, seconds = load_generator(checkpoint), None
-        print(f"re-evaluating the generator already trained at {checkpoint} (--retrain to train it again)")
-    else:
-        # torch seeds its global RNG afresh in every process, and the weights are drawn from it here: without this
-        # seed the same demos gave another generator (and another fingerprint) in every process
-        torch.manual_seed(cfg.seed)
-        generator = KeyframeGenerator(GeneratorConfig(horizon=cfg.keyframes.horizon, latent_dims=tuple(dims),
-                                                      width=cfg.width, layers=cfg.layers),
-                                      TaskEmbedding([instruction]))
-        logger = CSVLogger(exp_name=f"{cfg.task}__generator__{cfg.targets}__{cfg.seed}", log_dir=str(cfg.output_dir))
-        history = train_generator(
-            initial, targets, [instruction] * len(initial), generator, steps=cfg.steps, batch_size=cfg.batch_size,
-            lr=cfg.lr, seed=cfg.seed, logger_callback=lambda step, row: logger.log_scalar("train/loss", row["loss"],
-                                                                                          step))
-        seconds = history.seconds
-        save_generator(generator, checkpoint, extra={
-            "task": cfg.task, "targets": cfg.targets, "demos": str(cfg.demos_path), "encoder": str(cfg.encoder_path),
-            "instruction": instruction,  # no timings: the same training writes the same bytes (runs fingerprint it)
-            "latent_centre": {view: c.tolist() for view, c in zip(VIEWS, centre.split(dims))}})
+    generator, seconds = train_or_load(cfg, initial, targets, instruction, dims, centre)
 
-    holdout_path = cfg.output_dir.parent / "holdout_demos"
-    if not (holdout_path / "manifest.json").exists():
-        image_size, wrist_image_size = demos.camera_sizes
-        run_recipe("collect_demos", {"task": cfg.task, "demos": cfg.holdout_demos, "seed": 50_000,
-                                     "output": str(holdout_path), "image_size": image_size,
-                                     "wrist_image_size": wrist_image_size},
-                   cfg.output_dir.parent / "commands" / "collect_holdout_demos.json")
-    held_initial, held_targets = demo_examples(load_demos(holdout_path), encoder, cfg)
+    held_initial, held_targets = demo_examples(load_demos(held_out_demos(cfg, demos)), encoder, cfg)
     # The same call the reward makes at every reset, averaged samples included.
     generated = GeneratorTargets(generator, instruction, seed=cfg.seed)(
-        TensorDict(dict(zip(VIEWS, held_initial.split(dims, -1))), [len(held_initial)]))["keyframe_targets"]
+        TensorDict(dict(zip(VIEWS, held_initial.split(dims, -1))), [len(held_initial)])
+    )["keyframe_targets"]
     generated = torch.cat([generated[view] for view in VIEWS], dim=-1)
     nearest = targets[torch.cdist(held_initial, initial).argmin(1)]
     mean = targets.mean(0, keepdim=True).expand_as(held_targets)
     weights = TASK_PRESETS[cfg.task]["view_weights"]
+
     def by_view(x):
         return dict(zip(VIEWS, x.split(dims, -1)))
 
-    table = {name: fused_similarity(by_view(prediction), by_view(held_targets), VIEWS, weights,
-                                    by_view(centre)).mean(0).tolist()
-             for name, prediction in (("generator", generated), ("nearest demo", nearest), ("mean sequence", mean))}
-
-    text = markdown_table(["predictor", *(f"stage {h + 1}" for h in range(cfg.keyframes.horizon)), "mean"],
-                          [[name, *values, float(np.mean(values))] for name, values in table.items()])
+    table = {
+        name: fused_similarity(by_view(prediction), by_view(held_targets), VIEWS, weights, by_view(centre))
+        .mean(0)
+        .tolist()
+        for name, prediction in (("generator", generated), ("nearest demo", nearest), ("mean sequence", mean))
+    }
+    text = markdown_table(
+        ["predictor", *(f"stage {h + 1}" for h in range(cfg.keyframes.horizon)), "mean"],
+        [[name, *values, float(np.mean(values))] for name, values in table.items()],
+    )
     save_results(cfg.output_dir, "evaluation", text, {"similarity": table, "train_seconds": seconds})
     trained = f"trained {cfg.steps} steps in {seconds:.0f} s" if seconds is not None else "re-evaluated"
-    print(f"\n{cfg.task}, {cfg.targets} targets, {trained}, {len(initial)} training demos; fused centred cosine to "
-          f"the real sequence of {len(held_initial)} held-out demos:"
-          f"\n{text}\n\ncheckpoint {checkpoint}")
+    checkpoint = cfg.output_dir / "generator.pt"
+    print(
+        f"\n{cfg.task}, {cfg.targets} targets, {trained}, {len(initial)} training demos; fused centred cosine to "
+        f"the real sequence of {len(held_initial)} held-out demos:"
+        f"\n{text}\n\ncheckpoint {checkpoint}"
+    )
     return {"table": table, "checkpoint": str(checkpoint)}
 
 

@@ -23,6 +23,8 @@ import json
 import time
 from dataclasses import dataclass, field
 
+import kf_lab
+
 import torch
 from tensordict import TensorDict
 from torchrl.checkpoint import Checkpoint, GlobalRNGState
@@ -31,7 +33,6 @@ from torchrl.envs import TransformedEnv
 from torchrl.objectives import SoftUpdate
 from tqdm import tqdm
 
-import kf_lab
 from kf_recipes import factories
 from kf_recipes.commands import recipe_cli
 from kf_recipes.factories import OnlineConfig
@@ -60,8 +61,16 @@ class Run:
     loggers: Loggers
     episodes: EpisodeLog
     started: float
-    progress: dict = field(default_factory=lambda: {"frames": 0, "updates": 0, "episodes": 0, "takeovers": 0,
-                                                    "seconds": 0.0, "offline_done": False})
+    progress: dict = field(
+        default_factory=lambda: {
+            "frames": 0,
+            "updates": 0,
+            "episodes": 0,
+            "takeovers": 0,
+            "seconds": 0.0,
+            "offline_done": False,
+        }
+    )
 
     def save(self) -> None:
         """The checkpoint, then the logs, then ``progress.json`` last: it marks the save complete."""
@@ -86,8 +95,14 @@ class Run:
 
     def evaluate(self) -> dict:
         """The periodic evaluation: ``eval_episodes`` on the run's first held-out seeds."""
-        return evaluate(self.eval_env, self.actor, self.cfg.eval_episodes, factories.evaluation_seeds(self.cfg.seed)[0],
-                        kf_lab.TASKS[self.cfg.task].max_episode_steps, self.eval_weights)
+        return evaluate(
+            self.eval_env,
+            self.actor,
+            self.cfg.eval_episodes,
+            factories.evaluation_seeds(self.cfg.seed)[0],
+            kf_lab.TASKS[self.cfg.task].max_episode_steps,
+            self.eval_weights,
+        )
 
 
 def start_or_resume(cfg: OnlineConfig) -> Run:
@@ -97,8 +112,10 @@ def start_or_resume(cfg: OnlineConfig) -> Run:
     checkpoint_path, settings_path = cfg.output_dir / "checkpoint", cfg.output_dir / "settings.json"
     resuming = cfg.resume and checkpoint_path.exists()
     if resuming and not settings_path.exists():
-        raise ValueError(f"{cfg.output_dir} holds a checkpoint but no settings.json, so nothing shows it was made "
-                         "with these settings: delete it to start afresh or pick another --output-dir")
+        raise ValueError(
+            f"{cfg.output_dir} holds a checkpoint but no settings.json, so nothing shows it was made "
+            "with these settings: delete it to start afresh or pick another --output-dir"
+        )
     if resuming:
         factories.check_resumable(cfg, json.loads(settings_path.read_text()))
     else:
@@ -109,21 +126,42 @@ def start_or_resume(cfg: OnlineConfig) -> Run:
     reward = factories.make_reward(cfg, generator, extra, seed=cfg.seed)
     demo_rows = factories.demo_buffer_rows(demos, encoder, reward, cfg)
     # Capacities fixed by the config, not by --frames, so a run resumed with a larger budget loads its buffers.
-    replay = DemoOnlineReplay(demo_capacity=len(demo_rows) + cfg.online_capacity, online_capacity=cfg.online_capacity,
-                              demo_fraction=cfg.demo_fraction, batch_size=cfg.batch_size)
+    replay = DemoOnlineReplay(
+        demo_capacity=len(demo_rows) + cfg.online_capacity,
+        online_capacity=cfg.online_capacity,
+        demo_fraction=cfg.demo_fraction,
+        batch_size=cfg.batch_size,
+    )
     env = factories.make_env(cfg, encoder, reward, demos.camera_sizes)
     # One robot serves one client: its evaluations run on the training env, between collector batches.
-    eval_env = env if cfg.robot_port is not None else factories.make_evaluation_env(cfg, encoder, generator, extra,
-                                                                                    demos.camera_sizes)
+    eval_env = (
+        env
+        if cfg.robot_port is not None
+        else factories.make_evaluation_env(cfg, encoder, generator, extra, demos.camera_sizes)
+    )
     name = f"{cfg.task}__{cfg.reward}__{cfg.targets}__{cfg.loss}__{cfg.seed}"
-    run = Run(cfg, actor, loss, optimiser, SoftUpdate(loss, tau=cfg.tau), replay, demo_rows,
-              Checkpoint(loss=loss, optimiser=optimiser, replay=replay, rng=GlobalRNGState()), env, eval_env,
-              factories.evaluation_weights(cfg, loss),
-              Loggers(cfg.output_dir, name, factories.settings(cfg) if cfg.wandb else None), EpisodeLog(), 0.0)
+    run = Run(
+        cfg,
+        actor,
+        loss,
+        optimiser,
+        SoftUpdate(loss, tau=cfg.tau),
+        replay,
+        demo_rows,
+        Checkpoint(loss=loss, optimiser=optimiser, replay=replay, rng=GlobalRNGState()),
+        env,
+        eval_env,
+        factories.evaluation_weights(cfg, loss),
+        Loggers(cfg.output_dir, name, factories.settings(cfg) if cfg.wandb else None),
+        EpisodeLog(),
+        0.0,
+    )
     if resuming:
         run.checkpoint.load(checkpoint_path)
         run.progress.update(json.loads((cfg.output_dir / "progress.json").read_text()))
-        print(f"resumed from {checkpoint_path} at {run.progress['frames']} env steps, {run.progress['updates']} updates")
+        print(
+            f"resumed from {checkpoint_path} at {run.progress['frames']} env steps, {run.progress['updates']} updates"
+        )
     else:
         replay.add_demos(demo_rows.exclude("mc_return"))
     if run.progress["frames"] or run.progress["offline_done"]:  # resumed: the figure covers the whole run
@@ -148,9 +186,16 @@ def offline_stage(run: Run) -> None:
             actor_loss, metrics = actor_loss + qvalue_loss, metrics | critic_metrics
         run.step(actor_loss)
     result = run.evaluate()
-    run.loggers.log({"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"],
-                     "train/bc_loss": float(metrics["bc_loss"]), "time/seconds": time.perf_counter() - run.started,
-                     **({"train/calql_loss": float(metrics["calql_loss"])} if "calql_loss" in metrics else {})}, 0)
+    run.loggers.log(
+        {
+            "eval/success_rate": result["success_rate"],
+            "eval/episode_length": result["episode_length"],
+            "train/bc_loss": float(metrics["bc_loss"]),
+            "time/seconds": time.perf_counter() - run.started,
+            **({"train/calql_loss": float(metrics["calql_loss"])} if "calql_loss" in metrics else {}),
+        },
+        0,
+    )
     print(f"after {cfg.offline_updates} offline updates: eval success {result['success_rate']:.2f}")
     run.progress["offline_done"] = True
     run.progress["seconds"] = time.perf_counter() - run.started  # a resumed run's clock includes the offline stage
@@ -163,8 +208,10 @@ def log_batch(run: Run, batch: TensorDict, intervener, takeovers_before: int) ->
     run.progress["frames"] += batch.numel()
     run.episodes.add(batch, run.progress["frames"] - batch.numel(), time.perf_counter() - run.started)
     done = batch["next", "done"].squeeze(-1)
-    row = {"train/intervention_rate": batch["intervened"].float().mean().item(),
-           "time/seconds": time.perf_counter() - run.started}
+    row = {
+        "train/intervention_rate": batch["intervened"].float().mean().item(),
+        "time/seconds": time.perf_counter() - run.started,
+    }
     if done.any():
         row["train/episode_length"] = batch["next", "step_count"][done].float().mean().item()
         row["train/success"] = batch["next", "is_success"][done].float().mean().item()
@@ -184,8 +231,9 @@ def online_stage(run: Run) -> dict:
     policy = InterventionPolicy(run.actor, intervener, low=-bound, high=bound)
     run.env.set_seed(10_000 + 1000 * cfg.seed + progress["frames"])
     remaining = cfg.frames - progress["frames"]
-    collector = Collector(run.env, policy, frames_per_batch=cfg.frames_per_batch,
-                          total_frames=max(remaining, cfg.frames_per_batch))
+    collector = Collector(
+        run.env, policy, frames_per_batch=cfg.frames_per_batch, total_frames=max(remaining, cfg.frames_per_batch)
+    )
     next_eval = (progress["frames"] // cfg.eval_every + 1) * cfg.eval_every
     next_checkpoint = (progress["frames"] // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     bar = tqdm(total=cfg.frames, initial=progress["frames"], desc=f"online ({cfg.reward} reward)")
@@ -201,15 +249,17 @@ def online_stage(run: Run) -> dict:
                     run.loss.q_weight = factories.q_weight_at(progress["frames"], cfg)
                 for _ in range(int(round(cfg.updates_per_frame * batch.numel()))):
                     out = run.update(run.replay.sample())
-                row.update({f"train/{key}": out[key].item() for key in ("loss_qvalue", "bc_loss", "q_policy")
-                            if key in out})
+                row.update(
+                    {f"train/{key}": out[key].item() for key in ("loss_qvalue", "bc_loss", "q_policy") if key in out}
+                )
                 row["train/updates"] = progress["updates"]
                 if progress["frames"] >= next_eval:
                     result = run.evaluate()
                     if run.eval_env is run.env:  # the evaluation moved the robot: the collector starts a new episode
                         collector.reset()
-                    row.update({"eval/success_rate": result["success_rate"],
-                                "eval/episode_length": result["episode_length"]})
+                    row.update(
+                        {"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"]}
+                    )
                     bar.set_postfix(success=result["success_rate"], interventions=row["train/intervention_rate"])
                     next_eval += cfg.eval_every
                 run.loggers.log(row, progress["frames"])
@@ -235,27 +285,43 @@ def finish(run: Run, intervention_reasons: dict) -> dict:
     video = cfg.output_dir / "eval_episode.gif" if cfg.video else None
     result = factories.final_evaluation(cfg, run.eval_env, run.actor, run.eval_weights, video)
     minutes = (time.perf_counter() - run.started) / 60
-    run.loggers.log({"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"]},
-                    progress["frames"])
+    run.loggers.log(
+        {"eval/success_rate": result["success_rate"], "eval/episode_length": result["episode_length"]},
+        progress["frames"],
+    )
     run.eval_env.close()
     if run.env is not run.eval_env:
         run.env.close()
-    summary = {"task": cfg.task, "reward": cfg.reward, "targets": cfg.targets, "loss": cfg.loss,
-               "bc_loss": cfg.bc_loss, "calql_weight": cfg.calql_weight, "q_weight": cfg.q_weight, "seed": cfg.seed,
-               "frames": progress["frames"], "updates": progress["updates"], "minutes": minutes,
-               "final_success_rate": result["success_rate"], "final_episode_length": result["episode_length"],
-               "final_eval_episodes": cfg.final_eval_episodes, "final_failed_episodes": result["failed_episodes"],
-               "intervention_reasons": intervention_reasons}
-    table = markdown_table(["task", "reward", "env steps", "minutes", f"success ({cfg.final_eval_episodes} eval)",
-                            "episode length"],
-                           [[cfg.task, cfg.reward, progress["frames"], minutes, result["success_rate"],
-                             result["episode_length"]]])
+    summary = {
+        "task": cfg.task,
+        "reward": cfg.reward,
+        "targets": cfg.targets,
+        "loss": cfg.loss,
+        "bc_loss": cfg.bc_loss,
+        "calql_weight": cfg.calql_weight,
+        "q_weight": cfg.q_weight,
+        "seed": cfg.seed,
+        "frames": progress["frames"],
+        "updates": progress["updates"],
+        "minutes": minutes,
+        "final_success_rate": result["success_rate"],
+        "final_episode_length": result["episode_length"],
+        "final_eval_episodes": cfg.final_eval_episodes,
+        "final_failed_episodes": result["failed_episodes"],
+        "intervention_reasons": intervention_reasons,
+    }
+    table = markdown_table(
+        ["task", "reward", "env steps", "minutes", f"success ({cfg.final_eval_episodes} eval)", "episode length"],
+        [[cfg.task, cfg.reward, progress["frames"], minutes, result["success_rate"], result["episode_length"]]],
+    )
     save_results(cfg.output_dir, "summary", table, summary)
     (cfg.output_dir / "history.json").write_text(json.dumps(run.loggers.history))
     (cfg.output_dir / "episodes.json").write_text(json.dumps(run.episodes.rows))
     curves = plot_curves(run.loggers.history, cfg.output_dir / "curves.png", f"{cfg.task}, {cfg.reward} reward")
-    print(f"\n{table}\n\nfigure {curves}{f', evaluation video {video}' if video else ''}; logs and checkpoint in "
-          f"{cfg.output_dir}")
+    print(
+        f"\n{table}\n\nfigure {curves}{f', evaluation video {video}' if video else ''}; logs and checkpoint in "
+        f"{cfg.output_dir}"
+    )
     return summary
 
 

@@ -20,6 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import kf_lab
+
 import numpy as np
 import torch
 from scipy.stats import spearmanr
@@ -28,7 +30,6 @@ from torchrl.envs import Compose, GymEnv, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 from tqdm import tqdm
 
-import kf_lab
 from kf_recipes.commands import recipe_cli
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos
@@ -103,8 +104,9 @@ class OffCourseExpert:
 
 def make_env(task: str, encoder: LatentEncoder, reward: KeyframeProgressReward, sizes) -> TransformedEnv:
     env = GymEnv(kf_lab.ENV_IDS[task], image_size=sizes[0], wrist_image_size=sizes[1])
-    env.set_info_dict_reader(default_info_dict_reader(["stage"], spec={"stage": Unbounded(shape=(),
-                                                                                          dtype=torch.int64)}))
+    env.set_info_dict_reader(
+        default_info_dict_reader(["stage"], spec={"stage": Unbounded(shape=(), dtype=torch.int64)})
+    )
     return TransformedEnv(env, Compose(LatentEncoding(encoder, latent_dims=(encoder.latent_dim,) * 2), reward))
 
 
@@ -112,17 +114,25 @@ def rollout(env: TransformedEnv, seed: int, off_course: bool, task: str, reward:
     lab = env.base_env.unwrapped  # the LabEnv: TorchRL's wrappers forward unknown attributes to the Gymnasium env
     expert = OffCourseExpert(lab, task, seed) if off_course else kf_lab.ScriptedExpert(lab, "non_expert", seed=seed)
     env.set_seed(seed)
-    data = env.rollout(lab.task.max_episode_steps,
-                       policy=lambda td: td.set("action", torch.as_tensor(expert.act())),
-                       break_when_any_done=True)
+    data = env.rollout(
+        lab.task.max_episode_steps,
+        policy=lambda td: td.set("action", torch.as_tensor(expert.act())),
+        break_when_any_done=True,
+    )
     progress = data["next", "keyframe_stage"].squeeze(-1).numpy()
     truth = data["next", "stage"].numpy()
     steps = len(progress)
     time_linear = np.floor(reward.horizon * np.arange(1, steps + 1) / steps)
     ceiling = float(reward.bonuses.sum()) + reward.step_penalty * steps  # every bonus, every step's penalty
-    return {"success": bool(lab.task.is_success()), "return": float(data["next", "reward"].sum()),
-            "length": steps, "ceiling": ceiling, "spearman": rank_correlation(progress, truth),
-            "spearman_time_linear": rank_correlation(time_linear, truth), "stages": int(progress[-1])}
+    return {
+        "success": bool(lab.task.is_success()),
+        "return": float(data["next", "reward"].sum()),
+        "length": steps,
+        "ceiling": ceiling,
+        "spearman": rank_correlation(progress, truth),
+        "spearman_time_linear": rank_correlation(time_linear, truth),
+        "stages": int(progress[-1]),
+    }
 
 
 def mean(runs: list[dict], key: str) -> float:
@@ -144,38 +154,72 @@ def main(cfg: Config) -> dict:
         generator, extra = load_generator(path, return_extra=True)
         demos_path = cfg.demos_path or Path(extra["demos"])
         if not demos_path.exists():
-            raise FileNotFoundError(f"{path} was trained on the demos at {demos_path}, which do not exist (moved "
-                                    "since?); pass --demos-path with where they are now")
+            raise FileNotFoundError(
+                f"{path} was trained on the demos at {demos_path}, which do not exist (moved "
+                "since?); pass --demos-path with where they are now"
+            )
         demos = load_demos(demos_path, verify="size")
         sizes = demos.camera_sizes
         overrides = {} if cfg.threshold is None else {"threshold": cfg.threshold}
         reward = KeyframeProgressReward.from_preset(
-            cfg.task, GeneratorTargets(generator, extra["instruction"], seed=cfg.seed),
-            horizon=generator.config.horizon, centre=extra["latent_centre"], **overrides)
+            cfg.task,
+            GeneratorTargets(generator, extra["instruction"], seed=cfg.seed),
+            horizon=generator.config.horizon,
+            centre=extra["latent_centre"],
+            **overrides,
+        )
         env = make_env(cfg.task, encoder, reward, sizes)
-        runs = {kind: [rollout(env, cfg.seed + i, kind == "failing", cfg.task, reward)
-                       for i in tqdm(range(cfg.episodes), desc=f"{name} {kind}")]
-                for kind in ("successful", "failing")}
+        runs = {
+            kind: [
+                rollout(env, cfg.seed + i, kind == "failing", cfg.task, reward)
+                for i in tqdm(range(cfg.episodes), desc=f"{name} {kind}")
+            ]
+            for kind in ("successful", "failing")
+        }
         env.close()
         good = [r for r in runs["successful"] if r["success"]]
         bad = [r for r in runs["failing"] if not r["success"]]
         results[name] = {
-            "spearman": mean(good, "spearman"), "spearman_time_linear": mean(good, "spearman_time_linear"),
-            "return_successful": mean(good, "return"), "ceiling": mean(good, "ceiling"),
+            "spearman": mean(good, "spearman"),
+            "spearman_time_linear": mean(good, "spearman_time_linear"),
+            "return_successful": mean(good, "return"),
+            "ceiling": mean(good, "ceiling"),
             "stages_successful": mean(good, "stages"),
-            "return_failing": mean(bad, "return"), "stages_failing": mean(bad, "stages"),
+            "return_failing": mean(bad, "return"),
+            "stages_failing": mean(bad, "stages"),
             "episodes": {kind: len(v) for kind, v in (("successful", good), ("failing", bad))},
         }
     failure = FAILURES[cfg.task][0]
     table = markdown_table(
-        ["targets", "Spearman (progress vs truth)", "Spearman, time-linear progress (reference)",
-         "return, successful", "ceiling (all bonuses less step penalties)", "stages reached", f"return, {failure}",
-         f"stages reached, {failure}"],
-        [[name, r["spearman"], r["spearman_time_linear"], r["return_successful"], r["ceiling"],
-          r["stages_successful"], r["return_failing"], r["stages_failing"]] for name, r in results.items()])
+        [
+            "targets",
+            "Spearman (progress vs truth)",
+            "Spearman, time-linear progress (reference)",
+            "return, successful",
+            "ceiling (all bonuses less step penalties)",
+            "stages reached",
+            f"return, {failure}",
+            f"stages reached, {failure}",
+        ],
+        [
+            [
+                name,
+                r["spearman"],
+                r["spearman_time_linear"],
+                r["return_successful"],
+                r["ceiling"],
+                r["stages_successful"],
+                r["return_failing"],
+                r["stages_failing"],
+            ]
+            for name, r in results.items()
+        ],
+    )
     save_results(cfg.output_dir, "validation", table, results)
-    print(f"\n{cfg.task}: keyframe reward on held-out rollouts (theta "
-          f"{reward.threshold}, {cfg.episodes} of each kind):\n{table}")
+    print(
+        f"\n{cfg.task}: keyframe reward on held-out rollouts (theta "
+        f"{reward.threshold}, {cfg.episodes} of each kind):\n{table}"
+    )
     return results
 
 

@@ -11,8 +11,19 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ["kf_torchrl.data", "kf_torchrl.distributed", "kf_torchrl.encoders", "kf_torchrl.hil", "kf_torchrl.keyframes", "kf_torchrl.modules",
-            "kf_torchrl.objectives", "kf_torchrl.record", "kf_torchrl.transforms", "kf_lab", "kf_robot"]
+PACKAGES = [
+    "kf_torchrl.data",
+    "kf_torchrl.distributed",
+    "kf_torchrl.encoders",
+    "kf_torchrl.hil",
+    "kf_torchrl.keyframes",
+    "kf_torchrl.modules",
+    "kf_torchrl.objectives",
+    "kf_torchrl.record",
+    "kf_torchrl.transforms",
+    "kf_lab",
+    "kf_robot",
+]
 
 
 def public_classes():
@@ -30,8 +41,23 @@ def test_every_public_class_has_a_runnable_example():
 
 def test_the_api_reference_builds_and_covers_every_public_class(tmp_path):
     pytest.importorskip("pdoc")
-    subprocess.run([sys.executable, "-m", "pdoc", "--docformat", "google", "-o", str(tmp_path), "kf_torchrl",
-                    "kf_lab", "kf_robot"], check=True, capture_output=True, cwd=ROOT)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pdoc",
+            "--docformat",
+            "google",
+            "-o",
+            str(tmp_path),
+            "kf_torchrl",
+            "kf_lab",
+            "kf_robot",
+        ],
+        check=True,
+        capture_output=True,
+        cwd=ROOT,
+    )
     for package, name, _ in public_classes():
         page = tmp_path.joinpath(*package.split(".")).with_suffix(".html")
         assert f'id="{name}"' in page.read_text(), f"{package}.{name} is not in {page.name}"

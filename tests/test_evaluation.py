@@ -23,20 +23,30 @@ class Walk(EnvBase):
     def __init__(self):
         super().__init__()
         self.task = Task()
-        self.observation_spec = Composite(position=Unbounded((1,)), stage=Unbounded((), dtype=torch.int64),
-                                          is_success=Unbounded((), dtype=torch.bool))
+        self.observation_spec = Composite(
+            position=Unbounded((1,)), stage=Unbounded((), dtype=torch.int64), is_success=Unbounded((), dtype=torch.bool)
+        )
         self.action_spec = Bounded(-1, 1, (1,))
         self.seeds = []
 
     def _reset(self, td):
-        return TensorDict(position=torch.zeros(1), stage=torch.zeros((), dtype=torch.int64),
-                          is_success=torch.zeros((), dtype=torch.bool))
+        return TensorDict(
+            position=torch.zeros(1),
+            stage=torch.zeros((), dtype=torch.int64),
+            is_success=torch.zeros((), dtype=torch.bool),
+        )
 
     def _step(self, td):
         position = td["position"] + td["action"]
         success = position[0] >= 2
-        return TensorDict(position=position, stage=position[0].clamp(0, 2).long(), is_success=success,
-                          done=success.reshape(1), terminated=success.reshape(1), reward=torch.zeros(1))
+        return TensorDict(
+            position=position,
+            stage=position[0].clamp(0, 2).long(),
+            is_success=success,
+            done=success.reshape(1),
+            terminated=success.reshape(1),
+            reward=torch.zeros(1),
+        )
 
     def _set_seed(self, seed):
         self.seeds.append(seed)

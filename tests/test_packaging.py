@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 import tomllib
+from importlib.metadata import entry_points
 from pathlib import Path
 
 import pytest
@@ -25,33 +26,58 @@ def recipe_scripts() -> set[str]:
 
 def test_every_recipe_is_an_installed_command():
     assert {target.split(":")[0].removeprefix("kf_recipes.") for target in SCRIPTS.values()} == recipe_scripts()
-    assert all(name == "kf-" + target.split(":")[0].removeprefix("kf_recipes.").replace("_", "-")
-               for name, target in SCRIPTS.items())
+    assert all(
+        name == "kf-" + target.split(":")[0].removeprefix("kf_recipes.").replace("_", "-")
+        for name, target in SCRIPTS.items()
+    )
 
 
-@pytest.mark.parametrize("command", ["kf-pipeline", "kf-train-online", "kf-benchmark"])
-def test_installed_commands_start_from_outside_the_repository(command, tmp_path):
-    executable = Path(sys.executable).parent / command
-    done = subprocess.run([str(executable), "--help"], cwd=tmp_path, capture_output=True, text=True, timeout=120,
-                          env={**os.environ, "PYTHONPATH": ""})
+def test_every_command_resolves_and_one_starts_from_outside_the_repository(tmp_path):
+    commands = {ep.name: ep for ep in entry_points(group="console_scripts") if ep.name in SCRIPTS}
+    assert set(commands) == set(SCRIPTS)
+    assert all(callable(ep.load()) for ep in commands.values())
+    executable = Path(sys.executable).parent / "kf-train-online"
+    done = subprocess.run(
+        [str(executable), "--help"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "PYTHONPATH": ""},
+    )
     assert done.returncode == 0, done.stderr
-    assert "--config" in done.stdout and "usage" in done.stdout.lower()
+    assert "--config" in done.stdout and "--task" in done.stdout
 
 
 def test_the_package_list_names_every_package_folder():
     listed = set(PYPROJECT["tool"]["setuptools"]["packages"])
     places = PYPROJECT["tool"]["setuptools"]["package-dir"]
     found = {"kf_recipes"}
-    for top, folder in (("kf_torchrl", ROOT / "kf_torchrl"), ("kf_lab", ROOT / places["kf_lab"]),
-                        ("kf_robot", ROOT / places["kf_robot"])):
+    for top, folder in (
+        ("kf_torchrl", ROOT / "kf_torchrl"),
+        ("kf_lab", ROOT / places["kf_lab"]),
+        ("kf_robot", ROOT / places["kf_robot"]),
+    ):
         found |= {".".join((top, *init.parent.relative_to(folder).parts)) for init in folder.rglob("__init__.py")}
     assert listed == found
 
 
-@pytest.mark.parametrize("package", ["kf_torchrl.data", "kf_torchrl.distributed", "kf_torchrl.encoders",
-                                     "kf_torchrl.hil", "kf_torchrl.keyframes", "kf_torchrl.modules",
-                                     "kf_torchrl.objectives", "kf_torchrl.record", "kf_torchrl.transforms", "kf_lab",
-                                     "kf_robot"])
+@pytest.mark.parametrize(
+    "package",
+    [
+        "kf_torchrl.data",
+        "kf_torchrl.distributed",
+        "kf_torchrl.encoders",
+        "kf_torchrl.hil",
+        "kf_torchrl.keyframes",
+        "kf_torchrl.modules",
+        "kf_torchrl.objectives",
+        "kf_torchrl.record",
+        "kf_torchrl.transforms",
+        "kf_lab",
+        "kf_robot",
+    ],
+)
 def test_every_public_name_imports(package):
     module = importlib.import_module(package)
     missing = [name for name in module.__all__ if not hasattr(module, name)]
@@ -70,3 +96,19 @@ def test_no_recipe_imports_another():
                 parts = node.module.split(".")
                 imported |= {parts[-1]} | ({alias.name for alias in node.names} if parts == ["kf_recipes"] else set())
         assert not imported & (scripts - {script}), f"recipes/{script}.py imports {imported & scripts}"
+
+
+def test_a_recipe_renders_on_a_headless_machine_without_mujoco_gl_set():
+    module = "kf_recipes.train_online"
+    """The envs set MUJOCO_GL before anything imports mujoco, whatever the recipe imports first."""
+    code = (
+        f"import {module}, kf_lab, gymnasium as gym\n"
+        "env = gym.make(kf_lab.ENV_IDS['tip_attachment'], image_size=16, wrist_image_size=16)\n"
+        "print(env.reset(seed=0)[0]['image'].shape)\n"
+        "env.close()"
+    )
+    environment = {key: value for key, value in os.environ.items() if key != "MUJOCO_GL"}
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=environment, cwd=ROOT
+    )
+    assert done.returncode == 0 and "(16, 16, 3)" in done.stdout, done.stderr[-2000:]

@@ -21,7 +21,8 @@ def test_a_checkpoint_is_fingerprinted_by_its_content_not_its_place(tmp_path):
     with torch.no_grad():
         next(model.parameters()).add_(1e-3)
     assert content_fingerprint(save_checkpoint(model, tmp_path / "d.pt")) != content_fingerprint(
-        save_checkpoint(VQAutoencoder(VQConfig(image_size=16, hidden_channels=(8,))), tmp_path / "e.pt"))
+        save_checkpoint(VQAutoencoder(VQConfig(image_size=16, hidden_channels=(8,))), tmp_path / "e.pt")
+    )
     manifest = tmp_path / "manifest.json"
     manifest.write_text('{"episodes": []}')
     assert fingerprints({"demos": manifest, "encoder": tmp_path / "none.pt"})["encoder"] is None
@@ -31,7 +32,10 @@ def test_settings_differences_and_resume_checks_name_every_difference():
     saved = {"seed": 0, "frames": 100, "intervention": {"tool_patience": 3}, "gone": 1}
     current = {"seed": 0, "frames": 200, "intervention": {"tool_patience": 2}, "new": 2}
     assert settings_differences(saved, current, allowed=("frames",)) == {
-        "gone": (1, None), "intervention": ({"tool_patience": 3}, {"tool_patience": 2}), "new": (None, 2)}
+        "gone": (1, None),
+        "intervention": ({"tool_patience": 3}, {"tool_patience": 2}),
+        "new": (None, 2),
+    }
     with pytest.raises(ValueError, match=r"gone: 1 there, None now, intervention: .*new: None there, 2 now"):
         check_resumable(saved, current, ("frames",), "out")
     check_resumable(saved, current, ("frames", "intervention", "gone", "new"), "out")
@@ -59,8 +63,9 @@ def test_a_generator_fingerprints_alike_with_or_without_its_format_marker(tmp_pa
     from kf_torchrl.modules import GeneratorConfig, KeyframeGenerator, TaskEmbedding, save_generator
 
     torch.manual_seed(0)
-    generator = KeyframeGenerator(GeneratorConfig(horizon=2, latent_dims=(4, 4), width=8, layers=1),
-                                  TaskEmbedding(["open the dish"]))
+    generator = KeyframeGenerator(
+        GeneratorConfig(horizon=2, latent_dims=(4, 4), width=8, layers=1), TaskEmbedding(["open the dish"])
+    )
     marked = save_generator(generator, tmp_path / "generator.pt", extra={"instruction": "open the dish"})
     blob = torch.load(marked, weights_only=True)
     assert blob.pop("format") == "kf_torchrl.keyframe_generator"

@@ -19,7 +19,14 @@ import gymnasium as gym
 from .conventions import ActionScale, Workspace
 from .env import LabEnv
 from .experts import (
-    EXPERT, EXPERT_LEVELS, NON_EXPERT, Episode, ExpertConfig, ScriptedExpert, expert_stage_steps, run_expert_episode,
+    EXPERT,
+    EXPERT_LEVELS,
+    NON_EXPERT,
+    Episode,
+    ExpertConfig,
+    ScriptedExpert,
+    expert_stage_steps,
+    run_expert_episode,
 )
 from .tasks import TASK_NAMES, TASKS, Difficulty, LabTask, make_task
 
@@ -32,9 +39,29 @@ ENV_IDS = {
 
 for _name, _task in TASKS.items():
     if ENV_IDS[_name] not in gym.registry:
-        gym.register(id=ENV_IDS[_name], entry_point="kf_lab.env:LabEnv", kwargs={"task": _name},
-                     max_episode_steps=_task.max_episode_steps)
+        gym.register(
+            id=ENV_IDS[_name],
+            entry_point="kf_lab.env:LabEnv",
+            kwargs={"task": _name},
+            max_episode_steps=_task.max_episode_steps,
+        )
 
-__all__ = ["ENV_IDS", "TASKS", "TASK_NAMES", "ActionScale", "Workspace", "LabEnv", "LabTask", "Difficulty",
-           "make_task", "ScriptedExpert", "ExpertConfig", "EXPERT", "NON_EXPERT", "EXPERT_LEVELS", "Episode",
-           "run_expert_episode", "expert_stage_steps"]
+__all__ = [
+    "ENV_IDS",
+    "TASKS",
+    "TASK_NAMES",
+    "ActionScale",
+    "Workspace",
+    "LabEnv",
+    "LabTask",
+    "Difficulty",
+    "make_task",
+    "ScriptedExpert",
+    "ExpertConfig",
+    "EXPERT",
+    "NON_EXPERT",
+    "EXPERT_LEVELS",
+    "Episode",
+    "run_expert_episode",
+    "expert_stage_steps",
+]

@@ -15,7 +15,9 @@ def check_image_size(name: str, size) -> tuple[int, int]:
     except (TypeError, ValueError, IndexError):
         raise ValueError(f"{name} must be an int or a (height, width) pair, got {size!r}") from None
     if not (1 <= height <= MAX_IMAGE_SIDE and 1 <= width <= MAX_IMAGE_SIDE):
-        raise ValueError(f"{name} {(height, width)} is outside what the renderer gives: 1 to {MAX_IMAGE_SIDE} pixels per side")
+        raise ValueError(
+            f"{name} {(height, width)} is outside what the renderer gives: 1 to {MAX_IMAGE_SIDE} pixels per side"
+        )
     return height, width
 
 

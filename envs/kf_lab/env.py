@@ -12,8 +12,16 @@ import numpy as np
 
 from .cameras import Cameras, check_image_size
 from .conventions import (
-    ACTION_DIM, IMAGE_KEY, OBJECT_STATE_KEY, OBS_MODES, STATE_DIM, STATE_KEY, WRIST_IMAGE_KEY, ActionScale,
-    Workspace, validate_action,
+    ACTION_DIM,
+    IMAGE_KEY,
+    OBJECT_STATE_KEY,
+    OBS_MODES,
+    STATE_DIM,
+    STATE_KEY,
+    WRIST_IMAGE_KEY,
+    ActionScale,
+    Workspace,
+    validate_action,
 )
 from .robot import SimRobot
 from .scene import scene_xml
@@ -51,10 +59,18 @@ class LabEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, task: str | LabTask = "petri_dish_delidding", obs_mode: str = "pixels", image_size=256,
-                 wrist_image_size=128, difficulty=None, action_scale: ActionScale | None = None,
-                 workspace: Workspace | None = None, terminate_on_success: bool = True,
-                 render_mode: str | None = None):
+    def __init__(
+        self,
+        task: str | LabTask = "petri_dish_delidding",
+        obs_mode: str = "pixels",
+        image_size=256,
+        wrist_image_size=128,
+        difficulty=None,
+        action_scale: ActionScale | None = None,
+        workspace: Workspace | None = None,
+        terminate_on_success: bool = True,
+        render_mode: str | None = None,
+    ):
         if obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
         if render_mode not in (None, "rgb_array"):
@@ -70,11 +86,18 @@ class LabEnv(gym.Env):
         self.image_size = check_image_size("image_size", image_size)
         self.wrist_image_size = check_image_size("wrist_image_size", wrist_image_size)
 
-        framebuffer = (max(self.image_size[1], self.wrist_image_size[1]), max(self.image_size[0], self.wrist_image_size[0]))
-        xml = scene_xml(self.task.tool, self.task.objects_xml(), self.task.equalities_xml(), self.task.home, framebuffer)
+        framebuffer = (
+            max(self.image_size[1], self.wrist_image_size[1]),
+            max(self.image_size[0], self.wrist_image_size[0]),
+        )
+        xml = scene_xml(
+            self.task.tool, self.task.objects_xml(), self.task.equalities_xml(), self.task.home, framebuffer
+        )
         self.model = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(self.model)
-        self.robot = SimRobot(self.model, self.data, self.task.tool, action_scale or ActionScale(), workspace or Workspace())
+        self.robot = SimRobot(
+            self.model, self.data, self.task.tool, action_scale or ActionScale(), workspace or Workspace()
+        )
         self.task.bind(self.model, self.data, self.robot)
         self._cameras: Cameras | None = None  # created on first render, in the process that renders
 

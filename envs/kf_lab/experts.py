@@ -72,10 +72,13 @@ class ExpertConfig:
             try:
                 low, high = steps
             except (TypeError, ValueError):
-                raise ValueError(f"ExpertConfig.{name} must be (min, max) with 1 <= min <= max, got {steps!r}") \
-                    from None
-            if not (all(isinstance(n, numbers.Integral) and not isinstance(n, bool) for n in (low, high))
-                    and 1 <= low <= high):
+                raise ValueError(
+                    f"ExpertConfig.{name} must be (min, max) with 1 <= min <= max, got {steps!r}"
+                ) from None
+            if not (
+                all(isinstance(n, numbers.Integral) and not isinstance(n, bool) for n in (low, high))
+                and 1 <= low <= high
+            ):
                 raise ValueError(f"ExpertConfig.{name} must be (min, max) with 1 <= min <= max, got {(low, high)}")
         if not (math.isfinite(self.detour_size) and self.detour_size >= 0):
             raise ValueError(f"ExpertConfig.detour_size must be finite and >= 0, got {self.detour_size}")
@@ -234,8 +237,9 @@ def run_expert_episode(env, expert: ScriptedExpert, seed: int, record: bool = Fa
             frames.append((base.render_camera("front"), base.render_camera("wrist")))
         if terminated or truncated:
             break
-    return Episode(bool(info["is_success"]), len(actions), info, bool(terminated), observations, actions, rewards,
-                   stages, frames)
+    return Episode(
+        bool(info["is_success"]), len(actions), info, bool(terminated), observations, actions, rewards, stages, frames
+    )
 
 
 def expert_stage_steps(task: str, episodes: int = 5, config: ExpertConfig | str = "expert") -> tuple[int, ...]:

@@ -32,12 +32,14 @@ def rpy_to_quat(rpy) -> np.ndarray:
     roll, pitch, yaw = (float(v) / 2 for v in rpy)
     cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
     cy, sy = math.cos(yaw), math.sin(yaw)
-    return np.array([
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ])
+    return np.array(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
+    )
 
 
 class SimRobot:
@@ -51,8 +53,7 @@ class SimRobot:
         workspace: bounds for the commanded pose.
     """
 
-    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, tool: str, scale: ActionScale,
-                 workspace: Workspace):
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, tool: str, scale: ActionScale, workspace: Workspace):
         self.model, self.data, self.tool = model, data, tool
         self.scale, self.workspace = scale, workspace
         self.ee = body_id(model, "ee")
@@ -85,8 +86,9 @@ class SimRobot:
     def apply(self, action: np.ndarray) -> None:
         """Turns a validated, clipped action into the mocap target and tool control (see ``conventions``)."""
         self.previous_tool_state = self.tool_state
-        self.target_pos = np.minimum(np.maximum(self.target_pos + action[:3] * self.scale.translation, self.low),
-                                     self.high)
+        self.target_pos = np.minimum(
+            np.maximum(self.target_pos + action[:3] * self.scale.translation, self.low), self.high
+        )
         rpy = self.target_rpy + action[3:6] * self.scale.rotation
         tilt = self.workspace.max_tilt
         rpy[0] = min(max(rpy[0], -tilt), tilt)

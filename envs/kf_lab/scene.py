@@ -5,8 +5,9 @@ robot-model packages download their assets at run time, which this project may n
 
 Frames: the table top is the plane z = 0. The end effector (body ``ee``, gravity-compensated as a real arm's
 controller would be) is a free body welded to the mocap body ``ee_target``, so a commanded pose is tracked by the
-physics and the wrapper needs no per-substep Python. The ``ee`` frame's origin is the tool centre point (TCP): between the fingertips for the gripper, at the nozzle end for
-the bare pipette and at the tip end for a pipette that carries a tip.
+physics and the wrapper needs no per-substep Python. The ``ee`` frame's origin is the tool centre point (TCP): between
+the fingertips for the gripper, at the nozzle end for the bare pipette and at the tip end for a pipette that carries a
+tip.
 
 Collision geometry is kept simpler than what the cameras see (a petri dish collides as one cylinder, its wall and
 agar are visual only): contacts dominate the physics cost, and a ring of boxes resting on the bench makes dozens.
@@ -85,8 +86,9 @@ def tool_xml(tool: str) -> tuple[str, str]:
     raise ValueError(f"unknown tool {tool!r}; expected one of {TOOLS}")
 
 
-def ring(name: str, pos, inner_radius: float, thickness: float, height: float, rgba: str, classes: str,
-         segments: int = 12) -> str:
+def ring(
+    name: str, pos, inner_radius: float, thickness: float, height: float, rgba: str, classes: str, segments: int = 12
+) -> str:
     """A hollow cylinder (tube wall, slot, rim) as a ring of thin boxes, centred at ``pos`` (its base centre)."""
     x0, y0, z0 = pos
     radius = inner_radius + thickness / 2

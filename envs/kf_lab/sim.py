@@ -35,10 +35,10 @@ def free_joint_qpos_address(model: mujoco.MjModel, body: int) -> int:
 def set_free_body_pose(model, data, body: int, pos, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
     """Places a free body and zeroes its velocity."""
     address = free_joint_qpos_address(model, body)
-    data.qpos[address:address + 3] = pos
-    data.qpos[address + 3:address + 7] = quat
+    data.qpos[address : address + 3] = pos
+    data.qpos[address + 3 : address + 7] = quat
     dof = model.jnt_dofadr[model.body_jntadr[body]]
-    data.qvel[dof:dof + 6] = 0.0
+    data.qvel[dof : dof + 6] = 0.0
 
 
 def tilt(data, body: int) -> float:

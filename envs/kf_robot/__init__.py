@@ -19,14 +19,20 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # the simulated backend renders offsc
 
 import gymnasium as gym
 
+from .backend import RobotBackend, RobotState
 from .cameras import OpenCVCamera
 from .client import RobotClient
 from .env import RESET_PROMPT, RobotEnv, SafetyConfig
 from .protocol import (
-    DEFAULT_PORT, PROTOCOL_VERSION, MotionLimits, ProtocolError, RobotCommandError, RobotConnectionError, RobotError,
+    DEFAULT_PORT,
+    PROTOCOL_VERSION,
+    MotionLimits,
+    ProtocolError,
+    RobotCommandError,
+    RobotConnectionError,
+    RobotError,
     RobotTimeoutError,
 )
-from .backend import RobotBackend, RobotState
 from .server import RobotServer, ServerConfig
 from .simulated import SimulatedRobotBackend
 
@@ -36,7 +42,24 @@ if ROBOT_ENV_ID not in gym.registry:
     # no max_episode_steps here: it depends on the task, a keyword argument; RobotEnv truncates by itself
     gym.register(id=ROBOT_ENV_ID, entry_point="kf_robot.env:RobotEnv")
 
-__all__ = ["ROBOT_ENV_ID", "DEFAULT_PORT", "PROTOCOL_VERSION", "RESET_PROMPT", "RobotEnv", "SafetyConfig",
-           "RobotClient", "RobotServer", "ServerConfig", "RobotBackend", "RobotState", "SimulatedRobotBackend",
-           "OpenCVCamera", "MotionLimits", "ProtocolError", "RobotError", "RobotTimeoutError",
-           "RobotConnectionError", "RobotCommandError"]
+__all__ = [
+    "ROBOT_ENV_ID",
+    "DEFAULT_PORT",
+    "PROTOCOL_VERSION",
+    "RESET_PROMPT",
+    "RobotEnv",
+    "SafetyConfig",
+    "RobotClient",
+    "RobotServer",
+    "ServerConfig",
+    "RobotBackend",
+    "RobotState",
+    "SimulatedRobotBackend",
+    "OpenCVCamera",
+    "MotionLimits",
+    "ProtocolError",
+    "RobotError",
+    "RobotTimeoutError",
+    "RobotConnectionError",
+    "RobotCommandError",
+]

@@ -11,9 +11,10 @@ import threading
 import time
 from collections.abc import Callable
 
+from kf_lab.cameras import check_image_size
+
 import cv2
 import numpy as np
-from kf_lab.cameras import check_image_size
 
 from .protocol import RobotTimeoutError
 
@@ -47,10 +48,10 @@ def to_observation(frame: np.ndarray, size: tuple[int, int], center_crop: bool =
         rows, cols = frame.shape[:2]
         if cols * height > rows * width:  # too wide: keep the middle columns
             keep = max(round(rows * width / height), 1)
-            frame = frame[:, (cols - keep) // 2:(cols - keep) // 2 + keep]
+            frame = frame[:, (cols - keep) // 2 : (cols - keep) // 2 + keep]
         else:  # too tall (or exact): keep the middle rows
             keep = max(round(cols * height / width), 1)
-            frame = frame[(rows - keep) // 2:(rows - keep) // 2 + keep]
+            frame = frame[(rows - keep) // 2 : (rows - keep) // 2 + keep]
     # INTER_AREA averages the pixels a downscale drops, instead of aliasing them away
     frame = cv2.resize(frame, (width, height), interpolation=cv2.INTER_AREA)
     return cv2.cvtColor(frame, cv2.COLOR_GRAY2RGB if frame.ndim == 2 else cv2.COLOR_BGR2RGB)
@@ -89,8 +90,15 @@ class OpenCVCamera:
         >>> camera.close()
     """
 
-    def __init__(self, source: int | str, size, center_crop: bool = True, first_frame_timeout: float = 5.0,
-                 capture_factory: Callable = open_capture, clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        source: int | str,
+        size,
+        center_crop: bool = True,
+        first_frame_timeout: float = 5.0,
+        capture_factory: Callable = open_capture,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.source, self.size = source, check_image_size("size", size)
         self.center_crop, self.first_frame_timeout, self._clock = center_crop, first_frame_timeout, clock
         self._capture = capture_factory(source)

@@ -21,9 +21,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--image-size", type=int, default=256, help="front camera side in pixels")
     parser.add_argument("--wrist-image-size", type=int, default=128, help="wrist camera side in pixels")
     parser.add_argument("--seed", type=int, default=None, help="seed of the first episode")
-    parser.add_argument("--secret-env", default="KF_ROBOT_SECRET",
-                        help="environment variable holding the shared secret (never on the command line, where "
-                             "other users can read it)")
+    parser.add_argument(
+        "--secret-env",
+        default="KF_ROBOT_SECRET",
+        help="environment variable holding the shared secret (never on the command line, where "
+        "other users can read it)",
+    )
     args = parser.parse_args(argv)
     try:
         config = ServerConfig(host=args.host, port=args.port, secret=os.environ.get(args.secret_env) or None)

@@ -8,9 +8,28 @@ import time
 import numpy as np
 
 from .protocol import (
-    DEFAULT_PORT, MAX_REPLY_BYTES, Close, Hello, PartialMessageTimeout, ProtocolError, ReadState, Request, Reset,
-    RobotCommandError, RobotConnectionError, RobotTimeoutError, ServerInfo, StateReply, Step, Stop, parse_hello_reply,
-    parse_reply_kind, parse_state_reply, recv_message, request_header, send_message,
+    DEFAULT_PORT,
+    MAX_REPLY_BYTES,
+    Close,
+    Hello,
+    PartialMessageTimeout,
+    ProtocolError,
+    ReadState,
+    Request,
+    Reset,
+    RobotCommandError,
+    RobotConnectionError,
+    RobotTimeoutError,
+    ServerInfo,
+    StateReply,
+    Step,
+    Stop,
+    parse_hello_reply,
+    parse_reply_kind,
+    parse_state_reply,
+    recv_message,
+    request_header,
+    send_message,
 )
 
 BUSY_RETRY_S = 0.01
@@ -46,8 +65,15 @@ class RobotClient:
         >>> client.close(); server.close(); backend.close()
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, secret: str | None = None,
-                 connect_timeout: float = 5.0, stop_timeout: float = 1.0, max_reply_bytes: int = MAX_REPLY_BYTES):
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = DEFAULT_PORT,
+        secret: str | None = None,
+        connect_timeout: float = 5.0,
+        stop_timeout: float = 1.0,
+        max_reply_bytes: int = MAX_REPLY_BYTES,
+    ):
         self.address, self.stop_timeout, self.max_reply_bytes = (host, port), stop_timeout, max_reply_bytes
         try:
             self._sock: socket.socket | None = socket.create_connection((host, port), timeout=connect_timeout)
@@ -56,8 +82,9 @@ class RobotClient:
         self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._next_id = 0
         try:
-            self.server: ServerInfo = self._request(Hello(secret), connect_timeout,
-                                                  lambda header, payload: parse_hello_reply(header))
+            self.server: ServerInfo = self._request(
+                Hello(secret), connect_timeout, lambda header, payload: parse_hello_reply(header)
+            )
         except RobotCommandError:
             self._drop()  # refused (secret, version): the server closes its end too
             raise
@@ -104,8 +131,7 @@ class RobotClient:
         self._drop()
         closed = isinstance(error, (EOFError, ConnectionResetError, BrokenPipeError))
         reason = "closed the connection" if closed else f"failed ({error})"
-        return RobotConnectionError(f"the robot server at {self.address[0]}:{self.address[1]} {reason} during "
-                                    f"{during}")
+        return RobotConnectionError(f"the robot server at {self.address[0]}:{self.address[1]} {reason} during {during}")
 
     def _send(self, request: Request, request_id: int) -> None:
         if self._sock is None:
@@ -130,8 +156,9 @@ class RobotClient:
                 raise self._lost(during, error) from None
             if kind == "error" and reply_id is None:  # a refusal of the connection itself (busy, bad framing)
                 self._drop()
-                raise RobotConnectionError(f"the robot server refused the connection: {header['code']}: "
-                                           f"{header['message']}")
+                raise RobotConnectionError(
+                    f"the robot server refused the connection: {header['code']}: {header['message']}"
+                )
             if reply_id == request_id:
                 return header, payload
 
@@ -170,6 +197,7 @@ class RobotClient:
             self._await(stop_id, time.monotonic() + self.stop_timeout, "stop")
         except (TimeoutError, RobotConnectionError):
             self._drop()
-            return RobotTimeoutError(f"{what}; stop sent but not confirmed: connection closed, so the server stops "
-                                     f"the robot")
+            return RobotTimeoutError(
+                f"{what}; stop sent but not confirmed: connection closed, so the server stops the robot"
+            )
         return RobotTimeoutError(f"{what}; the robot was stopped")

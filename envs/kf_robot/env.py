@@ -7,13 +7,21 @@ import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
-import gymnasium as gym
-import numpy as np
 from kf_lab import TASKS, ActionScale, Workspace
 from kf_lab.cameras import check_image_size
 from kf_lab.conventions import (
-    ACTION_DIM, CONTROL_HZ, IMAGE_KEY, STATE_DIM, STATE_KEY, WRIST_IMAGE_KEY, validate_action,
+    ACTION_DIM,
+    CONTROL_HZ,
+    IMAGE_KEY,
+    STATE_DIM,
+    STATE_KEY,
+    WRIST_IMAGE_KEY,
+    validate_action,
 )
+
+import gymnasium as gym
+import numpy as np
+
 from kf_torchrl._validation import positive_int
 
 from .client import RobotClient
@@ -135,12 +143,22 @@ class RobotEnv(gym.Env):
 
     metadata = {"render_modes": [], "render_fps": CONTROL_HZ}
 
-    def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, secret: str | None = None,
-                 task: str = "petri_dish_delidding", image_size=None, wrist_image_size=None,
-                 cameras: Mapping | None = None, action_scale: ActionScale | None = None,
-                 safety: SafetyConfig | None = None, reset_prompt: Callable[[str], object] | None = None,
-                 max_episode_steps: int | None = None, terminate_on_success: bool = True,
-                 connect_timeout: float = 5.0):
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = DEFAULT_PORT,
+        secret: str | None = None,
+        task: str = "petri_dish_delidding",
+        image_size=None,
+        wrist_image_size=None,
+        cameras: Mapping | None = None,
+        action_scale: ActionScale | None = None,
+        safety: SafetyConfig | None = None,
+        reset_prompt: Callable[[str], object] | None = None,
+        max_episode_steps: int | None = None,
+        terminate_on_success: bool = True,
+        connect_timeout: float = 5.0,
+    ):
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; expected one of {tuple(TASKS)}")
         self.task = TASKS[task]
@@ -156,8 +174,9 @@ class RobotEnv(gym.Env):
         self.reset_prompt = reset_prompt or input
         self.terminate_on_success = terminate_on_success
         self._server_cameras = tuple(key for key in IMAGE_KEYS if key not in self.local_cameras)
-        self._connection = dict(host=host, port=port, secret=secret, connect_timeout=connect_timeout,
-                                stop_timeout=self.safety.stop_timeout)
+        self._connection = dict(
+            host=host, port=port, secret=secret, connect_timeout=connect_timeout, stop_timeout=self.safety.stop_timeout
+        )
         self.client: RobotClient | None = None
         self._connect()
         try:
@@ -167,10 +186,14 @@ class RobotEnv(gym.Env):
             self.client.close()  # the server serves one client at a time: do not keep it waiting on a dead env
             raise
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
-        self.observation_space = gym.spaces.Dict({
-            STATE_KEY: gym.spaces.Box(-np.inf, np.inf, shape=(STATE_DIM,), dtype=np.float32),
-            **{key: gym.spaces.Box(0, 255, shape=(*self.image_sizes[key], 3), dtype=np.uint8) for key in IMAGE_KEYS},
-        })
+        self.observation_space = gym.spaces.Dict(
+            {
+                STATE_KEY: gym.spaces.Box(-np.inf, np.inf, shape=(STATE_DIM,), dtype=np.float32),
+                **{
+                    key: gym.spaces.Box(0, 255, shape=(*self.image_sizes[key], 3), dtype=np.uint8) for key in IMAGE_KEYS
+                },
+            }
+        )
         self._target = np.zeros(6)  # the commanded pose (x, y, z, roll, pitch, yaw), set from the read-back at reset
         self._steps = 0
         self._needs_reset = True
@@ -182,13 +205,15 @@ class RobotEnv(gym.Env):
         problems = []
         if server.tool is not None and server.tool != self.task.tool:
             problems.append(f"the server's tool is {server.tool!r} but task {self.task.name} uses {self.task.tool!r}")
-        if (limits.max_translation > server.limits.max_translation
-                or limits.max_rotation > server.limits.max_rotation):
-            problems.append(f"safety.limits {limits} exceed the server's {server.limits}, which would refuse the "
-                            f"larger steps")
+        if limits.max_translation > server.limits.max_translation or limits.max_rotation > server.limits.max_rotation:
+            problems.append(
+                f"safety.limits {limits} exceed the server's {server.limits}, which would refuse the larger steps"
+            )
         if missing := [key for key in self._server_cameras if key not in server.cameras]:
-            problems.append(f"the server has no camera {missing} (it has {sorted(server.cameras)}): give a local "
-                            f"camera for it in cameras=")
+            problems.append(
+                f"the server has no camera {missing} (it has {sorted(server.cameras)}): give a local "
+                f"camera for it in cameras="
+            )
         if problems:
             client.close()
             raise ValueError("; ".join(problems))
@@ -205,8 +230,10 @@ class RobotEnv(gym.Env):
         else:
             actual, where = self.client.server.cameras[key], "the server's camera"
         if requested is not None and (wanted := check_image_size(f"{key} size", requested)) != actual:
-            raise ValueError(f"{where} for {key!r} gives {actual[0]} x {actual[1]} images, but {wanted[0]} x "
-                             f"{wanted[1]} was asked for: configure the camera's size, or pass None to take it")
+            raise ValueError(
+                f"{where} for {key!r} gives {actual[0]} x {actual[1]} images, but {wanted[0]} x "
+                f"{wanted[1]} was asked for: configure the camera's size, or pass None to take it"
+            )
         return actual
 
     # --- gym API ----------------------------------------------------------------------------------------------------
@@ -230,8 +257,9 @@ class RobotEnv(gym.Env):
 
     def step(self, action):
         if self._needs_reset:
-            raise RobotError("call reset() before step(): first, and after a watchdog stop, a refused command or a "
-                             "lost connection")
+            raise RobotError(
+                "call reset() before step(): first, and after a watchdog stop, a refused command or a lost connection"
+            )
         action = validate_action(action)  # shape, NaN and inf raise here, before anything is sent
         delta, tool = self._increment(action)
         try:
@@ -285,11 +313,15 @@ class RobotEnv(gym.Env):
             if age > self.safety.frame_timeout:
                 self._needs_reset = True
                 self._halt()
-                raise RobotTimeoutError(f"the {where} frame for {key!r} is {age:.3f} s old, over the "
-                                        f"{self.safety.frame_timeout} s limit; the robot was sent stop")
+                raise RobotTimeoutError(
+                    f"the {where} frame for {key!r} is {age:.3f} s old, over the "
+                    f"{self.safety.frame_timeout} s limit; the robot was sent stop"
+                )
             if image.shape != self.observation_space[key].shape or image.dtype != np.uint8:
-                raise ValueError(f"the {where} for {key!r} gave {image.dtype} {image.shape}, not uint8 "
-                                 f"{self.observation_space[key].shape}")
+                raise ValueError(
+                    f"the {where} for {key!r} gave {image.dtype} {image.shape}, not uint8 "
+                    f"{self.observation_space[key].shape}"
+                )
             observation[key] = image
         return observation
 

@@ -95,8 +95,16 @@ PROPRIO_DIM = 7
 DELTA_DIM = 6
 
 COMMANDS = ("hello", "reset", "step", "state", "stop", "close")
-ERROR_CODES = ("bad_message", "bad_framing", "hello_first", "unauthorised", "version", "busy", "unknown_camera",
-               "backend_error")
+ERROR_CODES = (
+    "bad_message",
+    "bad_framing",
+    "hello_first",
+    "unauthorised",
+    "version",
+    "busy",
+    "unknown_camera",
+    "backend_error",
+)
 NAME_PATTERN = re.compile(r"[a-z][a-z0-9_]{0,31}")
 
 
@@ -220,8 +228,9 @@ def encode_message(header: dict, payloads=()) -> bytes:
     header_bytes = json.dumps(header, allow_nan=False, separators=(",", ":")).encode()
     if len(header_bytes) > MAX_HEADER_BYTES:
         raise ProtocolError(f"header of {len(header_bytes)} bytes exceeds {MAX_HEADER_BYTES}")
-    buffers = [memoryview(np.ascontiguousarray(p)).cast("B") if isinstance(p, np.ndarray) else memoryview(p)
-               for p in payloads]
+    buffers = [
+        memoryview(np.ascontiguousarray(p)).cast("B") if isinstance(p, np.ndarray) else memoryview(p) for p in payloads
+    ]
     payload_bytes = sum(buffer.nbytes for buffer in buffers)
     return b"".join([PREFIX.pack(MAGIC, len(header_bytes), payload_bytes), header_bytes, *buffers])
 
@@ -243,8 +252,11 @@ def _recv_exactly(sock: socket.socket, size: int, deadline: float | None, starte
                 raise PartialMessageTimeout("deadline passed in the middle of a message") from None
             raise TimeoutError("deadline passed while waiting for a message") from None
         if count == 0:
-            raise EOFError("the peer closed the connection mid-message" if started or received
-                           else "the peer closed the connection")
+            raise EOFError(
+                "the peer closed the connection mid-message"
+                if started or received
+                else "the peer closed the connection"
+            )
         received += count
     return buffer
 
@@ -266,12 +278,13 @@ def recv_message(sock: socket.socket, max_message_bytes: int, deadline: float | 
     """
     magic, header_size, payload_size = PREFIX.unpack(_recv_exactly(sock, PREFIX.size, deadline, started=False))
     if magic != MAGIC:
-        raise ProtocolError(f"bad magic {bytes(magic)!r}: the peer does not speak the kf_robot protocol",
-                            "bad_framing")
+        raise ProtocolError(f"bad magic {bytes(magic)!r}: the peer does not speak the kf_robot protocol", "bad_framing")
     if header_size == 0 or header_size > MAX_HEADER_BYTES or header_size + payload_size > max_message_bytes:
-        raise ProtocolError(f"message of {header_size} header bytes and {payload_size} payload bytes exceeds the "
-                            f"limit of {max_message_bytes} bytes (header at most {MAX_HEADER_BYTES})",
-                            "bad_framing")
+        raise ProtocolError(
+            f"message of {header_size} header bytes and {payload_size} payload bytes exceeds the "
+            f"limit of {max_message_bytes} bytes (header at most {MAX_HEADER_BYTES})",
+            "bad_framing",
+        )
     header_bytes = _recv_exactly(sock, header_size, deadline, started=True)
     payload = _recv_exactly(sock, payload_size, deadline, started=True) if payload_size else bytearray()
     return decode_header(bytes(header_bytes)), payload
@@ -509,8 +522,9 @@ def parse_request(header: dict, payload_size: int, limits: MotionLimits) -> tupl
     for axis, value in enumerate(delta):
         limit, unit = (limits.max_translation, "m") if axis < 3 else (limits.max_rotation, "rad")
         if abs(value) > limit:
-            raise ProtocolError(f"step.delta[{axis}] is {value} {unit}, beyond the server's limit of {limit} {unit} "
-                                f"per step")
+            raise ProtocolError(
+                f"step.delta[{axis}] is {value} {unit}, beyond the server's limit of {limit} {unit} per step"
+            )
     tool = _number(header["tool"], "step.tool")
     if not -1.0 <= tool <= 1.0:
         raise ProtocolError(f"step.tool must be in [-1, 1], got {tool}")
@@ -543,9 +557,15 @@ class ServerInfo:
 
 
 def hello_reply_header(request_id: int, info: ServerInfo) -> dict:
-    return {"type": "ok", "id": request_id, "protocol": info.protocol, "can_reset": info.can_reset,
-            "tool": info.tool, "cameras": {name: list(size) for name, size in info.cameras.items()},
-            "limits": {"max_translation": info.limits.max_translation, "max_rotation": info.limits.max_rotation}}
+    return {
+        "type": "ok",
+        "id": request_id,
+        "protocol": info.protocol,
+        "can_reset": info.can_reset,
+        "tool": info.tool,
+        "cameras": {name: list(size) for name, size in info.cameras.items()},
+        "limits": {"max_translation": info.limits.max_translation, "max_rotation": info.limits.max_rotation},
+    }
 
 
 def parse_hello_reply(header: dict) -> ServerInfo:
@@ -561,15 +581,18 @@ def parse_hello_reply(header: dict) -> ServerInfo:
     for name, size in cameras.items():
         if not isinstance(size, list) or len(size) != 2:
             raise ProtocolError(f"hello reply cameras[{name!r}] must be [height, width]")
-        sizes[_name(name, "hello reply camera")] = (_image_side(size[0], "camera height"),
-                                                   _image_side(size[1], "camera width"))
+        sizes[_name(name, "hello reply camera")] = (
+            _image_side(size[0], "camera height"),
+            _image_side(size[1], "camera width"),
+        )
     limits = header["limits"]
     if not isinstance(limits, dict):
         raise ProtocolError("hello reply limits must be an object")
     _check_fields(limits, "hello reply limits", ("max_translation", "max_rotation"))
     try:
-        motion = MotionLimits(_number(limits["max_translation"], "max_translation"),
-                              _number(limits["max_rotation"], "max_rotation"))
+        motion = MotionLimits(
+            _number(limits["max_translation"], "max_translation"), _number(limits["max_rotation"], "max_rotation")
+        )
     except ValueError as error:
         raise ProtocolError(str(error)) from None
     return ServerInfo(protocol, header["can_reset"], tool, sizes, motion)
@@ -611,14 +634,26 @@ def state_reply_message(request_id: int, reply: StateReply) -> tuple[dict, list[
     for name, image in reply.images.items():
         image = np.asarray(image)
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-            raise ProtocolError(f"camera {name!r} must give RGB uint8 (height, width, 3), got {image.dtype} "
-                                f"{image.shape}")
-        images.append({"name": _name(name, "camera"), "height": _image_side(image.shape[0], "height"),
-                       "width": _image_side(image.shape[1], "width")})
+            raise ProtocolError(
+                f"camera {name!r} must give RGB uint8 (height, width, 3), got {image.dtype} {image.shape}"
+            )
+        images.append(
+            {
+                "name": _name(name, "camera"),
+                "height": _image_side(image.shape[0], "height"),
+                "width": _image_side(image.shape[1], "width"),
+            }
+        )
         payloads.append(image)
     ages = {name: _number(float(reply.frame_ages.get(name, 0.0)), f"frame_ages[{name!r}]") for name in reply.images}
-    header = {"type": "ok", "id": request_id, "proprio": proprio.tolist(), "info": check_info(dict(reply.info)),
-              "images": images, "frame_ages": ages}
+    header = {
+        "type": "ok",
+        "id": request_id,
+        "proprio": proprio.tolist(),
+        "info": check_info(dict(reply.info)),
+        "images": images,
+        "frame_ages": ages,
+    }
     return header, payloads
 
 
@@ -663,7 +698,7 @@ def ok_header(request_id: int) -> dict:
 
 def error_header(request_id: int | None, code: str, message: str) -> dict:
     assert code in ERROR_CODES, code
-    return {"type": "error", "id": request_id, "code": code, "message": message[:MAX_TEXT_CHARS * 4]}
+    return {"type": "error", "id": request_id, "code": code, "message": message[: MAX_TEXT_CHARS * 4]}
 
 
 def parse_reply_kind(header: dict) -> tuple[str, int | None]:

@@ -27,9 +27,29 @@ import numpy as np
 
 from .backend import RobotBackend, RobotState
 from .protocol import (
-    DEFAULT_PORT, MAX_REQUEST_BYTES, MAX_TEXT_CHARS, MIN_SECRET_CHARS, PROTOCOL_VERSION, Close, Hello, MotionLimits,
-    ProtocolError, ReadState, Reset, ServerInfo, StateReply, Step, Stop, error_header, hello_reply_header, ok_header,
-    parse_request, recv_message, request_id_of, send_message, state_reply_message,
+    DEFAULT_PORT,
+    MAX_REQUEST_BYTES,
+    MAX_TEXT_CHARS,
+    MIN_SECRET_CHARS,
+    PROTOCOL_VERSION,
+    Close,
+    Hello,
+    MotionLimits,
+    ProtocolError,
+    ReadState,
+    Reset,
+    ServerInfo,
+    StateReply,
+    Step,
+    Stop,
+    error_header,
+    hello_reply_header,
+    ok_header,
+    parse_request,
+    recv_message,
+    request_id_of,
+    send_message,
+    state_reply_message,
 )
 
 
@@ -80,13 +100,17 @@ class ServerConfig:
     def __post_init__(self):
         if not isinstance(self.port, int) or not 0 <= self.port <= 65535:
             raise ValueError(f"ServerConfig.port must be in [0, 65535], got {self.port!r}")
-        if self.secret is not None and not (isinstance(self.secret, str)
-                                            and MIN_SECRET_CHARS <= len(self.secret) <= MAX_TEXT_CHARS):
-            raise ValueError(f"ServerConfig.secret must be a string of {MIN_SECRET_CHARS} to {MAX_TEXT_CHARS} "
-                             f"characters")
+        if self.secret is not None and not (
+            isinstance(self.secret, str) and MIN_SECRET_CHARS <= len(self.secret) <= MAX_TEXT_CHARS
+        ):
+            raise ValueError(
+                f"ServerConfig.secret must be a string of {MIN_SECRET_CHARS} to {MAX_TEXT_CHARS} characters"
+            )
         if self.secret is None and not is_loopback(self.host):
-            raise ValueError(f"binding {self.host or 'every interface'} (not loopback) lets other machines move the "
-                             f"robot: pass a secret of at least {MIN_SECRET_CHARS} characters")
+            raise ValueError(
+                f"binding {self.host or 'every interface'} (not loopback) lets other machines move the "
+                f"robot: pass a secret of at least {MIN_SECRET_CHARS} characters"
+            )
         if not isinstance(self.limits, MotionLimits):
             raise ValueError(f"ServerConfig.limits must be a MotionLimits, got {type(self.limits).__name__}")
         for name in ("idle_stop_s", "hello_timeout_s", "read_timeout_s"):
@@ -169,9 +193,13 @@ class RobotServer:
             raise TypeError(f"backend must be a RobotBackend, got {type(backend).__name__}")
         self.backend, self.config = backend, config or ServerConfig()
         sizes = backend.camera_sizes()
-        self.info = ServerInfo(PROTOCOL_VERSION, bool(backend.can_reset), backend.tool,
-                               {name: tuple(int(side) for side in size) for name, size in sizes.items()},
-                               self.config.limits)
+        self.info = ServerInfo(
+            PROTOCOL_VERSION,
+            bool(backend.can_reset),
+            backend.tool,
+            {name: tuple(int(side) for side in size) for name, size in sizes.items()},
+            self.config.limits,
+        )
         family = socket.AF_INET6 if ":" in self.config.host else socket.AF_INET
         self._listener = socket.create_server((self.config.host, self.config.port), family=family, backlog=4)
         self.host, self.port = self._listener.getsockname()[:2]
@@ -255,8 +283,10 @@ class RobotServer:
                 for name in request.cameras:
                     image = np.asarray(frames[name])
                     if image.shape != (*self.info.cameras[name], 3):
-                        raise ValueError(f"camera {name!r} gave shape {image.shape}, not the declared "
-                                         f"{(*self.info.cameras[name], 3)}")
+                        raise ValueError(
+                            f"camera {name!r} gave shape {image.shape}, not the declared "
+                            f"{(*self.info.cameras[name], 3)}"
+                        )
                     images[name], ages[name] = image, frame_ages.get(name, 0.0)
             return state_reply_message(request_id, StateReply(state.proprio, state.info, images, ages))
         except Exception as error:  # any backend fault: halt, then tell the client what happened
@@ -291,16 +321,18 @@ class _Session:
     def run(self) -> None:
         server, config = self.server, self.server.config
         while True:
-            readable, _, _ = select.select([self.connection, server._listener, server._wake_reader], [], [],
-                                           self._wait_time())
+            readable, _, _ = select.select(
+                [self.connection, server._listener, server._wake_reader], [], [], self._wait_time()
+            )
             if server._wake_reader in readable:
                 return
             if server._listener in readable:
                 self._refuse_second_client()
             if self.connection in readable:
                 try:
-                    header, payload = recv_message(self.connection, MAX_REQUEST_BYTES,
-                                                   time.monotonic() + config.read_timeout_s)
+                    header, payload = recv_message(
+                        self.connection, MAX_REQUEST_BYTES, time.monotonic() + config.read_timeout_s
+                    )
                 except (EOFError, TimeoutError, OSError):
                     return
                 except ProtocolError as error:
@@ -314,8 +346,7 @@ class _Session:
                 now = time.monotonic()
                 if not self.authenticated and now - self.opened_at >= config.hello_timeout_s:
                     return
-                if (self.moving and not server._worker.busy
-                        and now - server._worker.finished_at >= config.idle_stop_s):
+                if self.moving and not server._worker.busy and now - server._worker.finished_at >= config.idle_stop_s:
                     server._safe_stop()  # the client fell silent after a step
                     self.moving = False
 
@@ -357,14 +388,31 @@ class _Session:
             self.send((ok_header(request_id), []))
             return False
         elif unknown := [name for name in request.cameras if name not in server.info.cameras]:
-            self.send((error_header(request_id, "unknown_camera", f"no camera {unknown}; this robot has "
-                                    f"{sorted(server.info.cameras)}"), []))
+            self.send(
+                (
+                    error_header(
+                        request_id,
+                        "unknown_camera",
+                        f"no camera {unknown}; this robot has {sorted(server.info.cameras)}",
+                    ),
+                    [],
+                )
+            )
         elif server._worker.try_submit(lambda: server._execute(request_id, request), self.send):
             if isinstance(request, (Step, Reset)):
                 self.moving = isinstance(request, Step)  # a reset ends at rest; a state read changes nothing
         else:
-            self.send((error_header(request_id, "busy", f"{request.command} refused: a command is still "
-                                    f"running (send one at a time; stop is always accepted)"), []))
+            self.send(
+                (
+                    error_header(
+                        request_id,
+                        "busy",
+                        f"{request.command} refused: a command is still "
+                        f"running (send one at a time; stop is always accepted)",
+                    ),
+                    [],
+                )
+            )
         return True
 
     def _hello(self, request_id: int, request) -> bool:
@@ -373,8 +421,16 @@ class _Session:
             self.send((error_header(request_id, "hello_first", "send hello before any other command"), []))
             return False
         if request.protocol != PROTOCOL_VERSION:
-            self.send((error_header(request_id, "version", f"this server speaks protocol {PROTOCOL_VERSION}, "
-                                    f"the client {request.protocol}"), []))
+            self.send(
+                (
+                    error_header(
+                        request_id,
+                        "version",
+                        f"this server speaks protocol {PROTOCOL_VERSION}, the client {request.protocol}",
+                    ),
+                    [],
+                )
+            )
             return False
         if secret is not None and not hmac.compare_digest((request.secret or "").encode(), secret.encode()):
             self.send((error_header(request_id, "unauthorised", "wrong or missing secret"), []))

@@ -5,10 +5,11 @@ from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
 
-import numpy as np
 from kf_lab import TASK_NAMES, ActionScale, LabEnv, Workspace
 from kf_lab.conventions import IMAGE_KEY, WRIST_IMAGE_KEY
 from kf_lab.robot import rpy_to_quat
+
+import numpy as np
 
 from .backend import RobotBackend, RobotState
 from .protocol import MotionLimits
@@ -43,18 +44,34 @@ class SimulatedRobotBackend(RobotBackend):
 
     can_reset = True
 
-    def __init__(self, task: str = "petri_dish_delidding", image_size=256, wrist_image_size=128,
-                 limits: MotionLimits | None = None, plunger: float = ActionScale().plunger,
-                 workspace: Workspace | None = None, difficulty=None, seed: int | None = None):
+    def __init__(
+        self,
+        task: str = "petri_dish_delidding",
+        image_size=256,
+        wrist_image_size=128,
+        limits: MotionLimits | None = None,
+        plunger: float = ActionScale().plunger,
+        workspace: Workspace | None = None,
+        difficulty=None,
+        seed: int | None = None,
+    ):
         if task not in TASK_NAMES:
             raise ValueError(f"unknown task {task!r}; expected one of {TASK_NAMES}")
         self.limits = limits or MotionLimits()
-        scale = ActionScale(translation=self.limits.max_translation, rotation=self.limits.max_rotation,
-                            plunger=plunger)
+        scale = ActionScale(translation=self.limits.max_translation, rotation=self.limits.max_rotation, plunger=plunger)
         self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kf_robot-sim")
-        self.env = self._call(lambda: LabEnv(task, obs_mode="pixels", image_size=image_size,
-                                             wrist_image_size=wrist_image_size, difficulty=difficulty,
-                                             action_scale=scale, workspace=workspace, terminate_on_success=False))
+        self.env = self._call(
+            lambda: LabEnv(
+                task,
+                obs_mode="pixels",
+                image_size=image_size,
+                wrist_image_size=wrist_image_size,
+                difficulty=difficulty,
+                action_scale=scale,
+                workspace=workspace,
+                terminate_on_success=False,
+            )
+        )
         self.tool = self.env.task.tool
         self._observation: dict = {}
         self._info: dict = {}
@@ -76,8 +93,10 @@ class SimulatedRobotBackend(RobotBackend):
         action[3:6] = np.asarray(delta[3:6]) / self.limits.max_rotation
         action[6] = tool
         if np.any(np.abs(action[:6]) > 1 + 1e-9):  # the lab env would clip it silently: a configuration mismatch
-            raise ValueError(f"delta {np.asarray(delta).tolist()} exceeds this backend's {self.limits}: give the "
-                             f"SimulatedRobotBackend the server's MotionLimits")
+            raise ValueError(
+                f"delta {np.asarray(delta).tolist()} exceeds this backend's {self.limits}: give the "
+                f"SimulatedRobotBackend the server's MotionLimits"
+            )
         self._observation, _, _, _, self._info = self._call(lambda: self.env.step(action))
         return self.read_state()
 

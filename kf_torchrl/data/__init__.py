@@ -4,5 +4,15 @@ from .demos import DemoFormatError, DemoSet, DemoWriter, load_demos, make_episod
 from .replay import DemoOnlineReplay, ExtendCounts
 from .transitions import episode_transitions, monte_carlo_returns, relabel_rewards
 
-__all__ = ["DemoFormatError", "DemoOnlineReplay", "DemoSet", "DemoWriter", "ExtendCounts", "episode_transitions",
-           "load_demos", "make_episode", "monte_carlo_returns", "relabel_rewards"]
+__all__ = [
+    "DemoFormatError",
+    "DemoOnlineReplay",
+    "DemoSet",
+    "DemoWriter",
+    "ExtendCounts",
+    "episode_transitions",
+    "load_demos",
+    "make_episode",
+    "monte_carlo_returns",
+    "relabel_rewards",
+]

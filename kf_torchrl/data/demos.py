@@ -77,10 +77,13 @@ def make_episode(observations: list[dict], actions, rewards, terminated: bool, s
     actions = torch.as_tensor(np.asarray(actions), dtype=torch.float32)
     rewards = torch.as_tensor(np.asarray(rewards), dtype=torch.float32).reshape(-1)
     if steps < 2 or actions.shape[0] != steps - 1 or rewards.shape[0] != steps - 1:
-        raise ValueError(f"an episode needs T + 1 >= 2 observations for T actions and rewards; got {steps} "
-                         f"observations, {actions.shape[0]} actions, {rewards.shape[0]} rewards")
-    episode = TensorDict({key: torch.as_tensor(np.stack([o[key] for o in observations]))
-                          for key in observations[0]}, batch_size=[steps])
+        raise ValueError(
+            f"an episode needs T + 1 >= 2 observations for T actions and rewards; got {steps} "
+            f"observations, {actions.shape[0]} actions, {rewards.shape[0]} rewards"
+        )
+    episode = TensorDict(
+        {key: torch.as_tensor(np.stack([o[key] for o in observations])) for key in observations[0]}, batch_size=[steps]
+    )
     episode["action"] = torch.cat([actions, torch.zeros_like(actions[:1])])
     episode["reward"] = torch.cat([rewards, torch.zeros(1)])
     flags = torch.zeros(steps, dtype=torch.bool)
@@ -96,8 +99,10 @@ def make_episode(observations: list[dict], actions, rewards, terminated: bool, s
 
 def _check_episode(episode: TensorDict) -> None:
     if episode.batch_dims != 1 or episode.batch_size[0] < 2:
-        raise ValueError(f"an episode is a TensorDict with one batch dimension of T + 1 >= 2 rows, got "
-                         f"batch size {tuple(episode.batch_size)}")
+        raise ValueError(
+            f"an episode is a TensorDict with one batch dimension of T + 1 >= 2 rows, got "
+            f"batch size {tuple(episode.batch_size)}"
+        )
     missing = [key for key in REQUIRED_KEYS if key not in episode.keys()]
     if missing:
         raise ValueError(f"episode is missing the keys {missing}")
@@ -109,8 +114,9 @@ def _check_episode(episode: TensorDict) -> None:
 
 
 def _leaf_files(episode_dir: Path, keys) -> dict:
-    return {key: episode_dir.joinpath(*((key,) if isinstance(key, str) else key)).with_suffix(".memmap")
-            for key in keys}
+    return {
+        key: episode_dir.joinpath(*((key,) if isinstance(key, str) else key)).with_suffix(".memmap") for key in keys
+    }
 
 
 def _crc32(path: Path) -> int:
@@ -146,8 +152,9 @@ class DemoWriter:
     def __init__(self, path: str | Path, metadata: dict | None = None, overwrite: bool = False):
         self.path = Path(path)
         if self.path.exists() and not overwrite:
-            raise FileExistsError(f"{self.path} already exists; pass overwrite=True to replace it once the new "
-                                  f"demo set is complete")
+            raise FileExistsError(
+                f"{self.path} already exists; pass overwrite=True to replace it once the new demo set is complete"
+            )
         self.metadata = dict(metadata or {})
         json.dumps(self.metadata)  # fail now, not after hours of recording, if it is not serialisable
         self._partial = self.path.with_name(f".{self.path.name}.partial-{uuid.uuid4().hex[:8]}")
@@ -163,8 +170,12 @@ class DemoWriter:
         keys = {}
         for key, file in _leaf_files(episode_dir, episode.keys(include_nested=True, leaves_only=True)).items():
             value = episode.get(key)
-            keys[json.dumps(key)] = {"shape": list(value.shape), "dtype": str(value.dtype),
-                                     "bytes": file.stat().st_size, "crc32": _crc32(file)}
+            keys[json.dumps(key)] = {
+                "shape": list(value.shape),
+                "dtype": str(value.dtype),
+                "bytes": file.stat().st_size,
+                "crc32": _crc32(file),
+            }
         self._episodes.append({"name": name, "length": int(episode.batch_size[0]), "keys": keys})
 
     def close(self) -> Path:
@@ -235,8 +246,10 @@ class DemoSet:
         trained on these demos must render at these sizes; a ``KeyError`` names what the metadata lacks."""
         missing = [key for key in ("image_size", "wrist_image_size") if key not in self.metadata]
         if missing:
-            raise KeyError(f"the demos at {self.path} do not record {missing} in their metadata; demo sets made by "
-                           "the collect_demos and record_demos recipes do")
+            raise KeyError(
+                f"the demos at {self.path} do not record {missing} in their metadata; demo sets made by "
+                "the collect_demos and record_demos recipes do"
+            )
         return self.metadata["image_size"], self.metadata["wrist_image_size"]
 
     def __len__(self) -> int:
@@ -286,8 +299,10 @@ def load_demos(path: str | Path, min_length: int | None = None, verify: str = "c
             if not file.is_file():
                 raise DemoFormatError(f"{file}: missing ({where}, key {key!r})")
             if file.stat().st_size != expected["bytes"]:
-                raise DemoFormatError(f"{file}: truncated or wrong size, {file.stat().st_size} bytes instead of "
-                                      f"{expected['bytes']} ({where}, key {key!r})")
+                raise DemoFormatError(
+                    f"{file}: truncated or wrong size, {file.stat().st_size} bytes instead of "
+                    f"{expected['bytes']} ({where}, key {key!r})"
+                )
             if verify == "checksum" and _crc32(file) != expected["crc32"]:
                 raise DemoFormatError(f"{file}: corrupt, checksum mismatch ({where}, key {key!r})")
         try:
@@ -295,10 +310,10 @@ def load_demos(path: str | Path, min_length: int | None = None, verify: str = "c
         except Exception as error:  # tensordict raises many kinds here; all mean the same to the user
             raise DemoFormatError(f"{episode_dir}: cannot be read ({where}): {error}") from None
         if int(episode.batch_size[0]) != entry["length"]:
-            raise DemoFormatError(f"{episode_dir}: {episode.batch_size[0]} rows instead of {entry['length']} "
-                                  f"({where})")
+            raise DemoFormatError(f"{episode_dir}: {episode.batch_size[0]} rows instead of {entry['length']} ({where})")
         if min_length is not None and entry["length"] < min_length:
-            raise DemoFormatError(f"{episode_dir}: {entry['length']} rows, fewer than the {min_length} required "
-                                  f"({where})")
+            raise DemoFormatError(
+                f"{episode_dir}: {entry['length']} rows, fewer than the {min_length} required ({where})"
+            )
         episodes.append(episode)
     return DemoSet(path, manifest, episodes)

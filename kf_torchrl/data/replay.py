@@ -57,9 +57,11 @@ def _make_buffer(capacity: int) -> TensorDictReplayBuffer:
 
 def _schema(td: TensorDictBase) -> dict:
     """Per leaf key: the shape of one row and the dtype, which every row of both buffers must share."""
-    return {key: (tuple(getattr(value, "shape", ())[1:]), getattr(value, "dtype", None))
-            for key, value in td.items(include_nested=True, leaves_only=True)
-            if key not in RESERVED_KEYS}
+    return {
+        key: (tuple(getattr(value, "shape", ())[1:]), getattr(value, "dtype", None))
+        for key, value in td.items(include_nested=True, leaves_only=True)
+        if key not in RESERVED_KEYS
+    }
 
 
 class DemoOnlineReplay:
@@ -104,13 +106,24 @@ class DemoOnlineReplay:
         [True, True, True, True, False, False, False, False]
     """
 
-    def __init__(self, demo_capacity: int, online_capacity: int, *, demo_fraction: float = 0.5,
-                 batch_size: int | None = None, intervention_key: NestedKey = "intervened",
-                 interventions_to_online: bool = True):
+    def __init__(
+        self,
+        demo_capacity: int,
+        online_capacity: int,
+        *,
+        demo_fraction: float = 0.5,
+        batch_size: int | None = None,
+        intervention_key: NestedKey = "intervened",
+        interventions_to_online: bool = True,
+    ):
         self.demo_capacity = positive_int("demo_capacity", demo_capacity)
         self.online_capacity = positive_int("online_capacity", online_capacity)
-        if isinstance(demo_fraction, bool) or not isinstance(demo_fraction, (int, float)) \
-                or not math.isfinite(demo_fraction) or not 0 <= demo_fraction <= 1:
+        if (
+            isinstance(demo_fraction, bool)
+            or not isinstance(demo_fraction, (int, float))
+            or not math.isfinite(demo_fraction)
+            or not 0 <= demo_fraction <= 1
+        ):
             raise ValueError(f"demo_fraction must be a number in [0, 1], got {demo_fraction!r}")
         self.demo_fraction = float(demo_fraction)
         self.batch_size = None if batch_size is None else positive_int("batch_size", batch_size)
@@ -135,8 +148,10 @@ class DemoOnlineReplay:
         return self.num_demo + self.num_online
 
     def __repr__(self) -> str:
-        return (f"{type(self).__name__}(demo={self.num_demo}/{self.demo_capacity}, "
-                f"online={self.num_online}/{self.online_capacity}, demo_fraction={self.demo_fraction})")
+        return (
+            f"{type(self).__name__}(demo={self.num_demo}/{self.demo_capacity}, "
+            f"online={self.num_online}/{self.online_capacity}, demo_fraction={self.demo_fraction})"
+        )
 
     # ----------------------------------------------------------------------------------------------- writing
 
@@ -149,8 +164,10 @@ class DemoOnlineReplay:
         """
         self._check_input(td, "add_demos")
         if td.batch_dims != 1:
-            raise ValueError(f"add_demos takes a flat batch of transitions [N], got batch size "
-                             f"{tuple(td.batch_size)}; flatten it with td.reshape(-1)")
+            raise ValueError(
+                f"add_demos takes a flat batch of transitions [N], got batch size "
+                f"{tuple(td.batch_size)}; flatten it with td.reshape(-1)"
+            )
         self._check_schema(td, "add_demos")
         self._check_demo_room(td.batch_size[0])
         self._write(self._demo, td)
@@ -193,13 +210,16 @@ class DemoOnlineReplay:
         flag = flat.get(self.intervention_key)
         rows = flat.batch_size[0]
         if not isinstance(flag, torch.Tensor) or flag.dtype != torch.bool:
-            raise TypeError(f"{self.intervention_key!r} must be a bool tensor, got "
-                            f"{getattr(flag, 'dtype', type(flag).__name__)}")
+            raise TypeError(
+                f"{self.intervention_key!r} must be a bool tensor, got {getattr(flag, 'dtype', type(flag).__name__)}"
+            )
         if flag.shape == (rows, 1):
             flag = flag.squeeze(-1)
         if flag.shape != (rows,):
-            raise ValueError(f"{self.intervention_key!r} must have one flag per row, shape [N] or [N, 1] once "
-                             f"flattened, got {tuple(flag.shape)} for {rows} rows")
+            raise ValueError(
+                f"{self.intervention_key!r} must have one flag per row, shape [N] or [N, 1] once "
+                f"flattened, got {tuple(flag.shape)} for {rows} rows"
+            )
         return flag
 
     def _check_input(self, td, method: str) -> None:
@@ -207,8 +227,10 @@ class DemoOnlineReplay:
             raise TypeError(f"{method} takes a TensorDict, got {type(td).__name__}")
         reserved = [key for key in RESERVED_KEYS if key in td.keys()]
         if reserved:
-            raise ValueError(f"{method}: the entries {reserved} are reserved (TorchRL writes each row's buffer "
-                             f"position to 'index', sample() adds 'from_demo'); drop them with td.exclude(...)")
+            raise ValueError(
+                f"{method}: the entries {reserved} are reserved (TorchRL writes each row's buffer "
+                f"position to 'index', sample() adds 'from_demo'); drop them with td.exclude(...)"
+            )
 
     def _check_schema(self, td: TensorDictBase, method: str) -> None:
         expected = self._stored_schema()
@@ -218,11 +240,16 @@ class DemoOnlineReplay:
         if schema != expected:
             missing = sorted(map(str, expected.keys() - schema.keys()))
             extra = sorted(map(str, schema.keys() - expected.keys()))
-            changed = sorted(f"{key}: {schema[key]} instead of {expected[key]}"
-                             for key in schema.keys() & expected.keys() if schema[key] != expected[key])
-            raise ValueError(f"{method}: the rows do not match those already stored (demo and online rows must "
-                             f"share entries, per-row shapes and dtypes): missing {missing}, unexpected {extra}, "
-                             f"changed {changed}")
+            changed = sorted(
+                f"{key}: {schema[key]} instead of {expected[key]}"
+                for key in schema.keys() & expected.keys()
+                if schema[key] != expected[key]
+            )
+            raise ValueError(
+                f"{method}: the rows do not match those already stored (demo and online rows must "
+                f"share entries, per-row shapes and dtypes): missing {missing}, unexpected {extra}, "
+                f"changed {changed}"
+            )
 
     def _stored_schema(self) -> dict | None:
         for buffer in (self._demo, self._online):
@@ -232,9 +259,11 @@ class DemoOnlineReplay:
 
     def _check_demo_room(self, rows: int) -> None:
         if self.num_demo + rows > self.demo_capacity:
-            raise ValueError(f"adding {rows} demo rows to the {self.num_demo} held would exceed "
-                             f"demo_capacity={self.demo_capacity}; demos are never overwritten, so nothing was "
-                             f"written: build the replay with a larger demo_capacity")
+            raise ValueError(
+                f"adding {rows} demo rows to the {self.num_demo} held would exceed "
+                f"demo_capacity={self.demo_capacity}; demos are never overwritten, so nothing was "
+                f"written: build the replay with a larger demo_capacity"
+            )
 
     @staticmethod
     def _write(buffer: TensorDictReplayBuffer, rows: TensorDictBase) -> None:
@@ -276,32 +305,47 @@ class DemoOnlineReplay:
 
     def _metadata(self) -> dict:
         key = self.intervention_key
-        return {"format": FORMAT, "version": VERSION,
-                "config": {"demo_capacity": self.demo_capacity, "online_capacity": self.online_capacity,
-                           "demo_fraction": self.demo_fraction, "batch_size": self.batch_size,
-                           "intervention_key": key if isinstance(key, str) else list(key),
-                           "interventions_to_online": self.interventions_to_online},
-                "counts": {"demo": self.num_demo, "online": self.num_online}}
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "config": {
+                "demo_capacity": self.demo_capacity,
+                "online_capacity": self.online_capacity,
+                "demo_fraction": self.demo_fraction,
+                "batch_size": self.batch_size,
+                "intervention_key": key if isinstance(key, str) else list(key),
+                "interventions_to_online": self.interventions_to_online,
+            },
+            "counts": {"demo": self.num_demo, "online": self.num_online},
+        }
 
     def _check_metadata(self, metadata, source: str) -> dict:
-        if not isinstance(metadata, dict) or metadata.get("format") != FORMAT \
-                or not isinstance(metadata.get("config"), dict) or not isinstance(metadata.get("counts"), dict):
+        if (
+            not isinstance(metadata, dict)
+            or metadata.get("format") != FORMAT
+            or not isinstance(metadata.get("config"), dict)
+            or not isinstance(metadata.get("counts"), dict)
+        ):
             raise ValueError(f"{source} is not a DemoOnlineReplay save")
         if metadata.get("version") != VERSION:
-            raise ValueError(f"{source} has format version {metadata.get('version')!r}; this build reads "
-                             f"version {VERSION}")
+            raise ValueError(
+                f"{source} has format version {metadata.get('version')!r}; this build reads version {VERSION}"
+            )
         config = metadata["config"]
         for name in ("demo_capacity", "online_capacity"):
             if config[name] != getattr(self, name):
-                raise ValueError(f"{source} was saved with {name}={config[name]} but this replay has "
-                                 f"{name}={getattr(self, name)}; build it with the saved capacities to restore it")
+                raise ValueError(
+                    f"{source} was saved with {name}={config[name]} but this replay has "
+                    f"{name}={getattr(self, name)}; build it with the saved capacities to restore it"
+                )
         return metadata["counts"]
 
-    def _swap_in(self, demo: TensorDictReplayBuffer, online: TensorDictReplayBuffer, counts: dict,
-                 source: str) -> None:
+    def _swap_in(self, demo: TensorDictReplayBuffer, online: TensorDictReplayBuffer, counts: dict, source: str) -> None:
         if (len(demo), len(online)) != (counts["demo"], counts["online"]):
-            raise ValueError(f"{source} is inconsistent: it records {counts['demo']} demo and {counts['online']} "
-                             f"online rows but holds {len(demo)} and {len(online)}")
+            raise ValueError(
+                f"{source} is inconsistent: it records {counts['demo']} demo and {counts['online']} "
+                f"online rows but holds {len(demo)} and {len(online)}"
+            )
         self._demo, self._online = demo, online
 
     def dumps(self, path: str | Path) -> None:

@@ -10,8 +10,9 @@ from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
 
-def episode_transitions(episode: TensorDictBase, observation_keys: Sequence[NestedKey],
-                        intervened: bool = True) -> TensorDict:
+def episode_transitions(
+    episode: TensorDictBase, observation_keys: Sequence[NestedKey], intervened: bool = True
+) -> TensorDict:
     """The ``T`` transitions of a ``T + 1``-row demo episode, in TorchRL's layout.
 
     Row ``t`` holds the observation, ``action`` and (under ``"next"``) the next observation, ``reward``, ``done``
@@ -27,8 +28,11 @@ def episode_transitions(episode: TensorDictBase, observation_keys: Sequence[Nest
         >>> steps.batch_size, steps["next", "proprio"][:, 0].tolist(), steps["next", "terminated"].squeeze(-1).tolist()
         (torch.Size([3]), [1.0, 2.0, 3.0], [False, False, True])
     """
-    missing = [key for key in (*observation_keys, "action", "reward", "is_last", "is_terminal")
-               if key not in episode.keys(True)]
+    missing = [
+        key
+        for key in (*observation_keys, "action", "reward", "is_last", "is_terminal")
+        if key not in episode.keys(True)
+    ]
     if missing:
         raise KeyError(f"the demo episode has no {missing}; it has {sorted(map(str, episode.keys(True, True)))}")
     steps = episode.batch_size[0] - 1
@@ -37,9 +41,14 @@ def episode_transitions(episode: TensorDictBase, observation_keys: Sequence[Nest
     now, later = episode[:-1], episode[1:]
     terminated = later["is_terminal"].bool().reshape(steps, 1)
     next_td = later.select(*observation_keys).to_tensordict()
-    next_td.update({"reward": now["reward"].float().reshape(steps, 1), "terminated": terminated,
-                    "done": later["is_last"].bool().reshape(steps, 1) | terminated,
-                    "truncated": later["is_last"].bool().reshape(steps, 1) & ~terminated})
+    next_td.update(
+        {
+            "reward": now["reward"].float().reshape(steps, 1),
+            "terminated": terminated,
+            "done": later["is_last"].bool().reshape(steps, 1) | terminated,
+            "truncated": later["is_last"].bool().reshape(steps, 1) & ~terminated,
+        }
+    )
     transitions = now.select(*observation_keys, "action").to_tensordict()
     transitions.update({"next": next_td, "intervened": torch.full((steps, 1), intervened)})
     return transitions

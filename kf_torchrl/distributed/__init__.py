@@ -14,5 +14,13 @@ from .actor import ActorConfig, ActorLoop, ActorReport, run_actor
 from .learner import Learner, LearnerComponents, VersionedWeights
 from .ray_learner import launch_learner
 
-__all__ = ["ActorConfig", "ActorLoop", "ActorReport", "Learner", "LearnerComponents", "VersionedWeights",
-           "launch_learner", "run_actor"]
+__all__ = [
+    "ActorConfig",
+    "ActorLoop",
+    "ActorReport",
+    "Learner",
+    "LearnerComponents",
+    "VersionedWeights",
+    "launch_learner",
+    "run_actor",
+]

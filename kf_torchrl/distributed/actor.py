@@ -221,8 +221,15 @@ class ActorLoop:
         (60, 60, 3, 60)
     """
 
-    def __init__(self, env: EnvBase, policy: TensorDictModuleBase, learner, config: ActorConfig | None = None, *,
-                 send_keys: Sequence[NestedKey] | None = None):
+    def __init__(
+        self,
+        env: EnvBase,
+        policy: TensorDictModuleBase,
+        learner,
+        config: ActorConfig | None = None,
+        *,
+        send_keys: Sequence[NestedKey] | None = None,
+    ):
         self.config = config = config or ActorConfig()
         self.policy = policy
         self.weights_module = policy.get_submodule(config.weights_submodule)
@@ -290,11 +297,19 @@ class ActorLoop:
     @property
     def report(self) -> ActorReport:
         """The counters now."""
-        return ActorReport(steps=self._steps, batches=self._batches, delivered=self._delivered,
-                           in_flight=sum(rows.numel() for _, rows in self._in_flight), kept=self._backlog_rows,
-                           dropped=self._dropped, weights_version=self._weights_version,
-                           weight_loads=self._weight_loads, slow_polls=self._slow_polls,
-                           learner_outages=self._outages, learner_reachable=self._reachable)
+        return ActorReport(
+            steps=self._steps,
+            batches=self._batches,
+            delivered=self._delivered,
+            in_flight=sum(rows.numel() for _, rows in self._in_flight),
+            kept=self._backlog_rows,
+            dropped=self._dropped,
+            weights_version=self._weights_version,
+            weight_loads=self._weight_loads,
+            slow_polls=self._slow_polls,
+            learner_outages=self._outages,
+            learner_reachable=self._reachable,
+        )
 
     def close(self) -> None:
         """Shuts the collector down (and closes the env)."""
@@ -320,8 +335,10 @@ class ActorLoop:
     def _trim_backlog(self) -> None:
         excess = self._backlog_rows - self.config.backlog_capacity
         if excess > 0 and not self._drop_warned:
-            log.warning("the robot's backlog is full (%d rows): dropping the oldest transitions; the report counts "
-                        "them", self.config.backlog_capacity)
+            log.warning(
+                "the robot's backlog is full (%d rows): dropping the oldest transitions; the report counts them",
+                self.config.backlog_capacity,
+            )
             self._drop_warned = True
         while excess > 0:
             oldest = self._backlog[0]
@@ -364,23 +381,29 @@ class ActorLoop:
             self._backlog_rows += sum(rows.numel() for rows in returned)
             self._trim_backlog()
         if refusal is not None:
-            raise RuntimeError(f"the learner refused a batch of {refusal[0]} transitions (counted as dropped): "
-                               f"{refusal[1]}") from refusal[1]
+            raise RuntimeError(
+                f"the learner refused a batch of {refusal[0]} transitions (counted as dropped): {refusal[1]}"
+            ) from refusal[1]
         if self._weights_request is not None and self._weights_request.done():
             self._take_weights()
 
     def _contact(self) -> None:
         if not self._reachable:
-            log.warning("the learner is reachable again: sending the %d transitions kept meanwhile",
-                        self._backlog_rows)
+            log.warning("the learner is reachable again: sending the %d transitions kept meanwhile", self._backlog_rows)
         self._reachable = True
 
     def _lost_contact(self, error: BaseException) -> None:
         if self._reachable:
             self._outages += 1
-            log.warning("the learner is gone (%s: %s): acting on weights version %d, keeping transitions on the "
-                        "robot (at most %d rows) and retrying every %d steps", type(error).__name__, error,
-                        self._weights_version, self.config.backlog_capacity, self.config.retry_every)
+            log.warning(
+                "the learner is gone (%s: %s): acting on weights version %d, keeping transitions on the "
+                "robot (at most %d rows) and retrying every %d steps",
+                type(error).__name__,
+                error,
+                self._weights_version,
+                self.config.backlog_capacity,
+                self.config.retry_every,
+            )
         self._reachable = False
         self._retry_at = self._steps + self.config.retry_every
         self._adopt_any_version = True
@@ -399,8 +422,11 @@ class ActorLoop:
             return
         self._slow_polls += 1
         if not self._slow_warned:
-            log.warning("the learner did not answer a weights poll within %.3f s: acting on weights version %d "
-                        "meanwhile", self.config.poll_timeout_s, self._weights_version)
+            log.warning(
+                "the learner did not answer a weights poll within %.3f s: acting on weights version %d meanwhile",
+                self.config.poll_timeout_s,
+                self._weights_version,
+            )
             self._slow_warned = True
 
     def _take_weights(self) -> None:
@@ -420,18 +446,27 @@ class ActorLoop:
     def _load(self, answer: VersionedWeights) -> None:
         expected, received = set(self._params.keys(True, True)), set(answer.weights.keys(True, True))
         if expected != received:
-            raise ValueError(f"the learner's weights do not fit the policy's module {self.config.weights_submodule!r}:"
-                             f" missing {sorted(map(str, expected - received))}, unexpected "
-                             f"{sorted(map(str, received - expected))}")
+            raise ValueError(
+                f"the learner's weights do not fit the policy's module {self.config.weights_submodule!r}:"
+                f" missing {sorted(map(str, expected - received))}, unexpected "
+                f"{sorted(map(str, received - expected))}"
+            )
         with torch.no_grad():
             self._params.update_(answer.weights)
         self._weights_version = answer.version
         self._weight_loads += 1
 
 
-def run_actor(make_env: Callable[[], EnvBase], make_policy: Callable[[EnvBase], TensorDictModuleBase], learner,
-              steps: int, config: ActorConfig | None = None, *, send_keys: Sequence[NestedKey] | None = None,
-              finish_timeout_s: float = 10.0) -> tuple[ActorReport, TensorDictBase | None]:
+def run_actor(
+    make_env: Callable[[], EnvBase],
+    make_policy: Callable[[EnvBase], TensorDictModuleBase],
+    learner,
+    steps: int,
+    config: ActorConfig | None = None,
+    *,
+    send_keys: Sequence[NestedKey] | None = None,
+    finish_timeout_s: float = 10.0,
+) -> tuple[ActorReport, TensorDictBase | None]:
     """The robot side in one call: builds the env and the policy, runs ``steps`` env steps, delivers what it can.
 
     Run it on the robot's computer (the driver, or a Ray task placed there). ``make_policy`` receives the env

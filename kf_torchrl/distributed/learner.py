@@ -145,8 +145,13 @@ class Learner:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._device = next(components.loss.parameters()).device
-        self._checkpoint = Checkpoint(loss=components.loss, optimiser=components.optimiser,
-                                      replay=components.replay, counters=self.counters, rng=GlobalRNGState())
+        self._checkpoint = Checkpoint(
+            loss=components.loss,
+            optimiser=components.optimiser,
+            replay=components.replay,
+            counters=self.counters,
+            rng=GlobalRNGState(),
+        )
         self._publish()
 
     # ----------------------------------------------------------------------------------------------- data in
@@ -162,8 +167,7 @@ class Learner:
 
     def ready(self) -> bool:
         """Whether enough data has arrived for :meth:`update` to update."""
-        return (self.counters["transitions_received"] >= self.min_transitions
-                and len(self.components.replay) > 0)
+        return self.counters["transitions_received"] >= self.min_transitions and len(self.components.replay) > 0
 
     # ----------------------------------------------------------------------------------------------- updates
 
@@ -198,8 +202,14 @@ class Learner:
         self.counters["updates_done"] += 1
         self.last_losses = {key: value.item() for key, value in out.items() if value.numel() == 1}
 
-    def run(self, total_updates: int | None = None, *, updates_per_publish: int = 10,
-            max_updates_per_transition: float | None = None, idle_sleep_s: float = 0.01) -> int:
+    def run(
+        self,
+        total_updates: int | None = None,
+        *,
+        updates_per_publish: int = 10,
+        max_updates_per_transition: float | None = None,
+        idle_sleep_s: float = 0.01,
+    ) -> int:
         """The learner's own loop: updates while data is there, publishing every ``updates_per_publish``.
 
         Waits (``idle_sleep_s`` at a time) while :meth:`ready` is false, and, with ``max_updates_per_transition``
@@ -235,8 +245,7 @@ class Learner:
 
     def _publish(self) -> None:
         # A detached CPU copy, made once per publish: polls hand out this object, never live parameters.
-        weights = TensorDict.from_module(self.components.actor).data.apply(
-            lambda tensor: tensor.to("cpu", copy=True))
+        weights = TensorDict.from_module(self.components.actor).data.apply(lambda tensor: tensor.to("cpu", copy=True))
         self._published = VersionedWeights(self.counters["updates_done"], weights)
 
     def get_weights(self, newer_than: int = -1) -> VersionedWeights | None:
@@ -253,8 +262,14 @@ class Learner:
         """Counters (transitions and batches received, updates done), the weights' version, replay sizes and the
         last update's scalar losses."""
         replay = self.components.replay
-        return {**self.counters, "weights_version": self.weights_version, "replay_rows": len(replay),
-                "demo_rows": replay.num_demo, "online_rows": replay.num_online, "losses": dict(self.last_losses)}
+        return {
+            **self.counters,
+            "weights_version": self.weights_version,
+            "replay_rows": len(replay),
+            "demo_rows": replay.num_demo,
+            "online_rows": replay.num_online,
+            "losses": dict(self.last_losses),
+        }
 
     # ----------------------------------------------------------------------------------------------- checkpoints
 

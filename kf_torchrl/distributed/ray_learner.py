@@ -18,8 +18,15 @@ def require_ray():
     return ray
 
 
-def launch_learner(make_components: Callable[[], LearnerComponents], *, num_cpus: float = 1, num_gpus: float = 0,
-                   max_concurrency: int = 4, resources: dict[str, float] | None = None, **learner_kwargs):
+def launch_learner(
+    make_components: Callable[[], LearnerComponents],
+    *,
+    num_cpus: float = 1,
+    num_gpus: float = 0,
+    max_concurrency: int = 4,
+    resources: dict[str, float] | None = None,
+    **learner_kwargs,
+):
     """Starts a :class:`~kf_torchrl.distributed.Learner` as a Ray actor and returns its handle.
 
     ``make_components`` is pickled to the learner's process and called there. ``max_concurrency`` above 1 makes

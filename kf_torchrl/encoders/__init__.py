@@ -13,7 +13,17 @@ from .quantizers import EMAVectorQuantizer, FiniteScalarQuantizer, usage_from_in
 from .training import TrainHistory, prepare_frames, train_vq
 
 __all__ = [
-    "RUNTIMES", "EMAVectorQuantizer", "FiniteScalarQuantizer", "LatentEncoder", "TrainHistory", "VQAutoencoder",
-    "VQConfig", "load_checkpoint", "make_latent_encoder", "prepare_frames", "save_checkpoint", "train_vq",
+    "RUNTIMES",
+    "EMAVectorQuantizer",
+    "FiniteScalarQuantizer",
+    "LatentEncoder",
+    "TrainHistory",
+    "VQAutoencoder",
+    "VQConfig",
+    "load_checkpoint",
+    "make_latent_encoder",
+    "prepare_frames",
+    "save_checkpoint",
+    "train_vq",
     "usage_from_indices",
 ]

@@ -72,8 +72,9 @@ class VQConfig:
             raise ValueError(f"hidden_channels must be a non-empty tuple of positive ints, got {self.hidden_channels}")
         factor = 2 ** len(self.hidden_channels)
         if self.image_size < factor or self.image_size % factor:
-            raise ValueError(f"image_size ({self.image_size}) must be divisible by 2 ** len(hidden_channels) = "
-                             f"{factor}")
+            raise ValueError(
+                f"image_size ({self.image_size}) must be divisible by 2 ** len(hidden_channels) = {factor}"
+            )
         positive_int("latent_channels", self.latent_channels)
         positive_int("codebook_size", self.codebook_size, minimum=2)
         if not self.fsq_levels or any(level < 2 for level in self.fsq_levels):
@@ -104,14 +105,15 @@ class VQConfig:
     @property
     def latent_dim(self) -> int:
         """D, floats in the flattened latent of one image."""
-        return self.grid_size ** 2 * self.code_dim
+        return self.grid_size**2 * self.code_dim
 
 
 class _ResidualBlock(nn.Module):
     def __init__(self, channels: int):
         super().__init__()
-        self.body = nn.Sequential(nn.SiLU(), nn.Conv2d(channels, channels, 3, padding=1), nn.SiLU(),
-                                  nn.Conv2d(channels, channels, 1))
+        self.body = nn.Sequential(
+            nn.SiLU(), nn.Conv2d(channels, channels, 3, padding=1), nn.SiLU(), nn.Conv2d(channels, channels, 1)
+        )
 
     def forward(self, x):
         return x + self.body(x)
@@ -144,16 +146,22 @@ class VQAutoencoder(nn.Module):
         for hidden in config.hidden_channels:
             layers += [nn.Conv2d(channels, hidden, 4, stride=2, padding=1), nn.SiLU()]
             channels = hidden
-        self.encoder = nn.Sequential(*layers, _ResidualBlock(channels), nn.SiLU(),
-                                     nn.Conv2d(channels, config.code_dim, 1))
+        self.encoder = nn.Sequential(
+            *layers, _ResidualBlock(channels), nn.SiLU(), nn.Conv2d(channels, config.code_dim, 1)
+        )
         layers = [nn.Conv2d(config.code_dim, channels, 3, padding=1), _ResidualBlock(channels)]
         for hidden in reversed((3,) + config.hidden_channels[:-1]):
             layers += [nn.SiLU(), nn.ConvTranspose2d(channels, hidden, 4, stride=2, padding=1)]
             channels = hidden
         self.decoder = nn.Sequential(*layers)
         if config.quantizer == "vq":
-            self.quantizer = EMAVectorQuantizer(config.codebook_size, config.code_dim, config.codebook_decay,
-                                                config.restart_window, config.dead_code_threshold)
+            self.quantizer = EMAVectorQuantizer(
+                config.codebook_size,
+                config.code_dim,
+                config.codebook_decay,
+                config.restart_window,
+                config.dead_code_threshold,
+            )
         else:
             self.quantizer = FiniteScalarQuantizer(config.fsq_levels)
 
@@ -171,8 +179,10 @@ class VQAutoencoder(nn.Module):
             return self.resize(images).float().div_(255)
         if images.is_floating_point():
             if images.ndim != 4 or tuple(images.shape[1:]) != (3, size, size):
-                raise ValueError(f"float images must be [B, 3, {size}, {size}] in [0, 1], got "
-                                 f"{tuple(images.shape)}; pass uint8 [B, H, W, 3] images to have them resized")
+                raise ValueError(
+                    f"float images must be [B, 3, {size}, {size}] in [0, 1], got "
+                    f"{tuple(images.shape)}; pass uint8 [B, H, W, 3] images to have them resized"
+                )
             return images.float()
         raise TypeError(f"images must be uint8 [B, H, W, 3] or float [B, 3, S, S], got dtype {images.dtype}")
 
@@ -184,8 +194,9 @@ class VQAutoencoder(nn.Module):
         anyway, so training and inference see the same pixels.
         """
         if images.dtype != torch.uint8 or images.ndim != 4 or images.shape[-1] != 3:
-            raise ValueError(f"uint8 images must be [B, H, W, 3] (channels last), got {images.dtype} "
-                             f"{tuple(images.shape)}")
+            raise ValueError(
+                f"uint8 images must be [B, H, W, 3] (channels last), got {images.dtype} {tuple(images.shape)}"
+            )
         size = self.config.image_size
         x = images.permute(0, 3, 1, 2)
         if x.shape[-2:] != (size, size):
@@ -224,10 +235,17 @@ class VQAutoencoder(nn.Module):
         raw = self.decoder(quantized)
         reconstruction_loss = F.mse_loss(raw, x * 2 - 1)
         loss = reconstruction_loss + self.config.commitment_weight * commitment
-        return TensorDict({
-            "reconstruction": ((raw.detach() + 1) / 2).clamp(0, 1), "target": x, "indices": indices,
-            "loss": loss, "loss_reconstruction": reconstruction_loss, "loss_commitment": commitment,
-        }, batch_size=[])
+        return TensorDict(
+            {
+                "reconstruction": ((raw.detach() + 1) / 2).clamp(0, 1),
+                "target": x,
+                "indices": indices,
+                "loss": loss,
+                "loss_reconstruction": reconstruction_loss,
+                "loss_commitment": commitment,
+            },
+            batch_size=[],
+        )
 
     @torch.no_grad()
     def codebook_usage(self, images: torch.Tensor) -> dict[str, float]:

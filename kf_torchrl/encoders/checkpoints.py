@@ -22,8 +22,9 @@ def save_checkpoint(model: VQAutoencoder, path: str | Path, extra: dict | None =
         >>> load_checkpoint(path).config == model.config
         True
     """
-    return save_checkpoint_file(path, CHECKPOINT_FORMAT, {"config": asdict(model.config),
-                                                          "state_dict": model.state_dict()}, extra)
+    return save_checkpoint_file(
+        path, CHECKPOINT_FORMAT, {"config": asdict(model.config), "state_dict": model.state_dict()}, extra
+    )
 
 
 def load_checkpoint(path: str | Path, return_extra: bool = False):

@@ -92,8 +92,13 @@ class LatentEncoder(TensorDictModule):
         True
     """
 
-    def __init__(self, autoencoder: VQAutoencoder, in_keys: Sequence = ("image", "wrist_image"),
-                 out_keys: Sequence = ("image_latent", "wrist_image_latent"), runtime: str = "torch"):
+    def __init__(
+        self,
+        autoencoder: VQAutoencoder,
+        in_keys: Sequence = ("image", "wrist_image"),
+        out_keys: Sequence = ("image_latent", "wrist_image_latent"),
+        runtime: str = "torch",
+    ):
         in_keys, out_keys = list(in_keys), list(out_keys)
         if not in_keys or len(in_keys) != len(out_keys):
             raise ValueError(f"need one out_key per in_key, got in_keys={in_keys} and out_keys={out_keys}")
@@ -110,8 +115,11 @@ class LatentEncoder(TensorDictModule):
         return self.autoencoder.latent_dim
 
 
-def make_latent_encoder(autoencoder: VQAutoencoder, in_keys: Sequence = ("image", "wrist_image"),
-                        out_keys: Sequence = ("image_latent", "wrist_image_latent")) -> LatentEncoder:
+def make_latent_encoder(
+    autoencoder: VQAutoencoder,
+    in_keys: Sequence = ("image", "wrist_image"),
+    out_keys: Sequence = ("image_latent", "wrist_image_latent"),
+) -> LatentEncoder:
     """``LatentEncoder(autoencoder, in_keys, out_keys)``; also accepts a checkpoint path for ``autoencoder``.
 
     Examples:

@@ -38,8 +38,9 @@ def export_onnx(autoencoder: VQAutoencoder) -> bytes:
         import onnxruntime  # noqa: F401
         import onnxscript  # noqa: F401  (torch's ONNX exporter needs it)
     except ImportError as error:
-        raise ImportError("runtime='onnxruntime' needs onnxruntime and onnxscript: pip install 'kf_torchrl[onnx]'"
-                          ) from error
+        raise ImportError(
+            "runtime='onnxruntime' needs onnxruntime and onnxscript: pip install 'kf_torchrl[onnx]'"
+        ) from error
     if any(p.device.type != "cpu" for p in autoencoder.parameters()):
         raise ValueError("runtime='onnxruntime' runs on the CPU: give it an auto-encoder on the CPU")
     size = autoencoder.config.image_size
@@ -52,8 +53,13 @@ def export_onnx(autoencoder: VQAutoencoder) -> bytes:
     try:
         with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            program = torch.onnx.export(EncodeAndQuantize(autoencoder).eval(), (example,), input_names=["x"],
-                                        dynamo=True, dynamic_shapes=({0: torch.export.Dim.DYNAMIC},))
+            program = torch.onnx.export(
+                EncodeAndQuantize(autoencoder).eval(),
+                (example,),
+                input_names=["x"],
+                dynamo=True,
+                dynamic_shapes=({0: torch.export.Dim.DYNAMIC},),
+            )
     finally:
         exporter_log.setLevel(level)
     return program.model_proto.SerializeToString()

@@ -47,8 +47,9 @@ class EMAVectorQuantizer(nn.Module):
         (torch.Size([10, 4]), torch.Size([10]), True)
     """
 
-    def __init__(self, num_codes: int, dim: int, decay: float = 0.99, restart_window: int = 25,
-                 dead_code_threshold: float = 1.0):
+    def __init__(
+        self, num_codes: int, dim: int, decay: float = 0.99, restart_window: int = 25, dead_code_threshold: float = 1.0
+    ):
         super().__init__()
         self.num_codes, self.dim, self.decay = num_codes, dim, decay
         self.restart_window, self.dead_code_threshold = restart_window, dead_code_threshold

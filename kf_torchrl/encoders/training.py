@@ -32,7 +32,7 @@ def prepare_frames(model: VQAutoencoder, frames, chunk: int = 256) -> torch.Tens
     for images in sets:
         images = torch.as_tensor(images)
         for start in range(0, images.shape[0], chunk):
-            out.append(model.resize(images[start:start + chunk]).contiguous())
+            out.append(model.resize(images[start : start + chunk]).contiguous())
     return torch.cat(out)
 
 
@@ -64,9 +64,18 @@ class TrainHistory:
         return self.rows[-1]
 
 
-def train_vq(frames, config: VQConfig | None = None, steps: int = 2000, batch_size: int = 64, lr: float = 1e-3,
-             seed: int = 0, log_every: int = 50, logger_callback: Callable[[int, dict], None] | None = None,
-             progress: bool = True, model: VQAutoencoder | None = None) -> tuple[VQAutoencoder, TrainHistory]:
+def train_vq(
+    frames,
+    config: VQConfig | None = None,
+    steps: int = 2000,
+    batch_size: int = 64,
+    lr: float = 1e-3,
+    seed: int = 0,
+    log_every: int = 50,
+    logger_callback: Callable[[int, dict], None] | None = None,
+    progress: bool = True,
+    model: VQAutoencoder | None = None,
+) -> tuple[VQAutoencoder, TrainHistory]:
     """Trains a ``VQAutoencoder`` on uint8 frames of both views with Adam; returns it (eval mode) and the history.
 
     Args:
@@ -113,13 +122,19 @@ def train_vq(frames, config: VQConfig | None = None, steps: int = 2000, batch_si
         restarted += getattr(model.quantizer, "last_restarted", 0)
         if step % log_every == 0 or step == steps:
             count = step - (rows[-1]["step"] if rows else 0)
-            row = {"step": step, **{key: value / count for key, value in sums.items()},
-                   **usage_from_indices(out["indices"], model.config.num_codes), "restarted_codes": restarted,
-                   "lr": schedule.get_last_lr()[0], "seconds": time.perf_counter() - start}
+            row = {
+                "step": step,
+                **{key: value / count for key, value in sums.items()},
+                **usage_from_indices(out["indices"], model.config.num_codes),
+                "restarted_codes": restarted,
+                "lr": schedule.get_last_lr()[0],
+                "seconds": time.perf_counter() - start,
+            }
             rows.append(row)
             sums, restarted = {}, 0
-            bar.set_postfix(recon=f"{row['loss_reconstruction']:.4f}", usage=f"{row['usage']:.2f}",
-                            ppl=f"{row['perplexity']:.0f}")
+            bar.set_postfix(
+                recon=f"{row['loss_reconstruction']:.4f}", usage=f"{row['usage']:.2f}", ppl=f"{row['perplexity']:.0f}"
+            )
             if logger_callback is not None:
                 logger_callback(step, row)
     model.eval()

@@ -1,11 +1,28 @@
 """Human-in-the-loop control: interveners that override a policy (scripted in simulation, teleoperated on a robot)."""
 
 from .devices import (
-    DEFAULT_KEY_MAP, EventQueue, EventSource, GamepadIntervener, KeyboardIntervener, PygameJoystickSource,
-    PynputKeyboardSource, SpaceMouseSource,
+    DEFAULT_KEY_MAP,
+    EventQueue,
+    EventSource,
+    GamepadIntervener,
+    KeyboardIntervener,
+    PygameJoystickSource,
+    PynputKeyboardSource,
+    SpaceMouseSource,
 )
-from .intervention import InterventionConfig, InterventionPolicy, Intervener, ScriptedIntervener
+from .intervention import Intervener, InterventionConfig, InterventionPolicy, ScriptedIntervener
 
-__all__ = ["Intervener", "InterventionPolicy", "InterventionConfig", "ScriptedIntervener", "EventSource",
-           "EventQueue", "KeyboardIntervener", "GamepadIntervener", "DEFAULT_KEY_MAP", "PynputKeyboardSource",
-           "PygameJoystickSource", "SpaceMouseSource"]
+__all__ = [
+    "Intervener",
+    "InterventionPolicy",
+    "InterventionConfig",
+    "ScriptedIntervener",
+    "EventSource",
+    "EventQueue",
+    "KeyboardIntervener",
+    "GamepadIntervener",
+    "DEFAULT_KEY_MAP",
+    "PynputKeyboardSource",
+    "PygameJoystickSource",
+    "SpaceMouseSource",
+]

@@ -60,8 +60,10 @@ def _check_targets(targets: Mapping[str, int], action_dim: int, tool_index: int)
         raise ValueError(f"tool_index must be in [0, {action_dim}), got {tool_index}")
     for what, dim in targets.items():
         if not 0 <= dim < action_dim or dim == tool_index:
-            raise ValueError(f"{what} maps to action index {dim}: it must be in [0, {action_dim}) and not the tool "
-                             f"index {tool_index} (the tool has its own key or button)")
+            raise ValueError(
+                f"{what} maps to action index {dim}: it must be in [0, {action_dim}) and not the tool "
+                f"index {tool_index} (the tool has its own key or button)"
+            )
 
 
 def _import_backend(module: str, user: str, hint: str):
@@ -120,8 +122,16 @@ class _TeleopIntervener(Intervener):
         """The action from the device state, before the tool command is set."""
 
 
-DEFAULT_KEY_MAP = {"w": (0, 1.0), "s": (0, -1.0), "a": (1, 1.0), "d": (1, -1.0), "r": (2, 1.0), "f": (2, -1.0),
-                   "q": (5, 1.0), "e": (5, -1.0)}
+DEFAULT_KEY_MAP = {
+    "w": (0, 1.0),
+    "s": (0, -1.0),
+    "a": (1, 1.0),
+    "d": (1, -1.0),
+    "r": (2, 1.0),
+    "f": (2, -1.0),
+    "q": (5, 1.0),
+    "e": (5, -1.0),
+}
 
 
 class KeyboardIntervener(_TeleopIntervener):
@@ -157,9 +167,16 @@ class KeyboardIntervener(_TeleopIntervener):
         [1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 1.0]
     """
 
-    def __init__(self, source: EventSource | None = None, toggle_key: str = "space", tool_key: str = "g",
-                 key_map: Mapping[str, tuple[int, float]] = DEFAULT_KEY_MAP, action_dim: int = 7,
-                 tool_index: int = 6, action_key: NestedKey = "action"):
+    def __init__(
+        self,
+        source: EventSource | None = None,
+        toggle_key: str = "space",
+        tool_key: str = "g",
+        key_map: Mapping[str, tuple[int, float]] = DEFAULT_KEY_MAP,
+        action_dim: int = 7,
+        tool_index: int = 6,
+        action_key: NestedKey = "action",
+    ):
         if toggle_key == tool_key or {toggle_key, tool_key} & set(key_map):
             raise ValueError(f"toggle_key {toggle_key!r}, tool_key {tool_key!r} and the motion keys must differ")
         _check_targets({f"key {key!r}": dim for key, (dim, _) in key_map.items()}, action_dim, tool_index)
@@ -224,10 +241,17 @@ class GamepadIntervener(_TeleopIntervener):
         [0.0, 0.0, -0.5, 0.0, 0.0, 0.0, -1.0]
     """
 
-    def __init__(self, source: EventSource | None = None,
-                 axis_map: Mapping[int, tuple[int, float]] | None = None, deadzone: float = 0.1,
-                 takeover_button: int = 0, tool_button: int = 1, action_dim: int = 7, tool_index: int = 6,
-                 action_key: NestedKey = "action"):
+    def __init__(
+        self,
+        source: EventSource | None = None,
+        axis_map: Mapping[int, tuple[int, float]] | None = None,
+        deadzone: float = 0.1,
+        takeover_button: int = 0,
+        tool_button: int = 1,
+        action_dim: int = 7,
+        tool_index: int = 6,
+        action_key: NestedKey = "action",
+    ):
         if not 0.0 <= deadzone < 1.0:
             raise ValueError(f"deadzone must be in [0, 1), got {deadzone}")
         if takeover_button == tool_button:
@@ -247,8 +271,9 @@ class GamepadIntervener(_TeleopIntervener):
         if kind == "axis":
             self._axes[index] = float(value)
         elif kind != "button":
-            raise ValueError(f"unknown event kind {kind!r}: expected ('axis', index, value) or "
-                             f"('button', index, pressed)")
+            raise ValueError(
+                f"unknown event kind {kind!r}: expected ('axis', index, value) or ('button', index, pressed)"
+            )
         elif index == self.takeover_button:
             self._in_control = bool(value)
         elif index == self.tool_button and value:
@@ -278,15 +303,17 @@ class PynputKeyboardSource(EventQueue):
 
     def __init__(self):
         super().__init__()
-        keyboard = _import_backend("pynput.keyboard", "KeyboardIntervener without a source",
-                                   "pip install pynput, or pass an event source")
+        keyboard = _import_backend(
+            "pynput.keyboard", "KeyboardIntervener without a source", "pip install pynput, or pass an event source"
+        )
 
         def name(key) -> str:
             char = getattr(key, "char", None)
             return char.lower() if char else getattr(key, "name", str(key))
 
-        self._listener = keyboard.Listener(on_press=lambda key: self.push((name(key), True)),
-                                           on_release=lambda key: self.push((name(key), False)))
+        self._listener = keyboard.Listener(
+            on_press=lambda key: self.push((name(key), True)), on_release=lambda key: self.push((name(key), False))
+        )
         self._listener.start()
 
     def close(self) -> None:
@@ -308,8 +335,9 @@ class _StateSource(abc.ABC):
         axes, buttons = self._read()
         previous = self._buttons + [False] * (len(buttons) - len(self._buttons))
         self._buttons = list(buttons)
-        return ([("axis", index, float(value)) for index, value in enumerate(axes)]
-                + [("button", index, now) for index, (now, was) in enumerate(zip(buttons, previous)) if now != was])
+        return [("axis", index, float(value)) for index, value in enumerate(axes)] + [
+            ("button", index, now) for index, (now, was) in enumerate(zip(buttons, previous)) if now != was
+        ]
 
 
 class PygameJoystickSource(_StateSource):
@@ -328,9 +356,12 @@ class PygameJoystickSource(_StateSource):
 
     def __init__(self, index: int = 0):
         super().__init__()
-        self._pygame = _import_backend("pygame", "GamepadIntervener without a source",
-                                       "pip install pygame (for a 3Dconnexion SpaceMouse, pass "
-                                       "source=SpaceMouseSource(), which needs pip install pyspacemouse)")
+        self._pygame = _import_backend(
+            "pygame",
+            "GamepadIntervener without a source",
+            "pip install pygame (for a 3Dconnexion SpaceMouse, pass "
+            "source=SpaceMouseSource(), which needs pip install pyspacemouse)",
+        )
         self._pygame.init()
         count = self._pygame.joystick.get_count()
         if index >= count:
@@ -341,8 +372,10 @@ class PygameJoystickSource(_StateSource):
     def _read(self) -> tuple[list[float], list[bool]]:
         self._pygame.event.pump()  # pygame refreshes the joystick state only while its events are pumped
         joystick = self._joystick
-        return ([joystick.get_axis(i) for i in range(joystick.get_numaxes())],
-                [bool(joystick.get_button(i)) for i in range(joystick.get_numbuttons())])
+        return (
+            [joystick.get_axis(i) for i in range(joystick.get_numaxes())],
+            [bool(joystick.get_button(i)) for i in range(joystick.get_numbuttons())],
+        )
 
 
 class SpaceMouseSource(_StateSource):
@@ -360,8 +393,10 @@ class SpaceMouseSource(_StateSource):
         super().__init__()
         self._pyspacemouse = _import_backend("pyspacemouse", "SpaceMouseSource", "pip install pyspacemouse")
         if not self._pyspacemouse.open():
-            raise RuntimeError("no 3Dconnexion SpaceMouse could be opened (is it plugged in, and may this user "
-                               "read its hidraw device?)")
+            raise RuntimeError(
+                "no 3Dconnexion SpaceMouse could be opened (is it plugged in, and may this user "
+                "read its hidraw device?)"
+            )
 
     def _read(self) -> tuple[list[float], list[bool]]:
         state = self._pyspacemouse.read()

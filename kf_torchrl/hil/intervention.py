@@ -19,8 +19,10 @@ from .._validation import positive_int
 
 def _check_unbatched(tensordict: TensorDictBase, name: str) -> None:
     if tensordict.batch_dims:
-        raise ValueError(f"{name} steers one env: it needs a tensordict of batch size [], got "
-                         f"{list(tensordict.batch_size)} (use one intervener per env)")
+        raise ValueError(
+            f"{name} steers one env: it needs a tensordict of batch size [], got "
+            f"{list(tensordict.batch_size)} (use one intervener per env)"
+        )
 
 
 class Intervener(abc.ABC):
@@ -92,9 +94,16 @@ class InterventionPolicy(TensorDictModuleBase):
         (1.0, tensor([True]))
     """
 
-    def __init__(self, policy: TensorDictModuleBase, intervener: Intervener, action_key: NestedKey = "action",
-                 intervened_key: NestedKey = "intervened", is_init_key: NestedKey = "is_init",
-                 low: torch.Tensor | None = None, high: torch.Tensor | None = None):
+    def __init__(
+        self,
+        policy: TensorDictModuleBase,
+        intervener: Intervener,
+        action_key: NestedKey = "action",
+        intervened_key: NestedKey = "intervened",
+        is_init_key: NestedKey = "is_init",
+        low: torch.Tensor | None = None,
+        high: torch.Tensor | None = None,
+    ):
         if not TensorDictModuleBase.is_tdmodule_compatible(policy):
             raise TypeError(f"policy must be a TensorDict module with in_keys and out_keys, got {type(policy)}")
         if not isinstance(intervener, Intervener):
@@ -125,8 +134,10 @@ class InterventionPolicy(TensorDictModuleBase):
         if action is not None:
             action = torch.as_tensor(action, dtype=proposed.dtype, device=proposed.device)
             if action.shape != proposed.shape:
-                raise ValueError(f"{type(self.intervener).__name__} returned an action of shape {list(action.shape)}, "
-                                 f"the policy's has shape {list(proposed.shape)}")
+                raise ValueError(
+                    f"{type(self.intervener).__name__} returned an action of shape {list(action.shape)}, "
+                    f"the policy's has shape {list(proposed.shape)}"
+                )
             if not torch.isfinite(action).all():
                 raise ValueError(f"{type(self.intervener).__name__} returned NaN or inf: {action.tolist()}")
             if self.low is not None or self.high is not None:
@@ -251,10 +262,19 @@ class ScriptedIntervener(Intervener):
         Counter({'stall': 1})
     """
 
-    def __init__(self, expert: Callable[[], object], config: InterventionConfig = InterventionConfig(), *,
-                 seed: int | None = None, progress_key: NestedKey = "stage", position_key: NestedKey = "proprio",
-                 position_slice: slice = slice(0, 3), tool_index: int = 6, action_key: NestedKey = "action",
-                 stage_steps: Sequence[int] | None = None):
+    def __init__(
+        self,
+        expert: Callable[[], object],
+        config: InterventionConfig = InterventionConfig(),
+        *,
+        seed: int | None = None,
+        progress_key: NestedKey = "stage",
+        position_key: NestedKey = "proprio",
+        position_slice: slice = slice(0, 3),
+        tool_index: int = 6,
+        action_key: NestedKey = "action",
+        stage_steps: Sequence[int] | None = None,
+    ):
         if not callable(expert):
             raise TypeError(f"expert must be a callable returning an action, got {type(expert)}")
         if not isinstance(config, InterventionConfig):
@@ -265,12 +285,18 @@ class ScriptedIntervener(Intervener):
             for n in stage_steps:
                 positive_int("every entry of stage_steps", n)
         self.expert, self.config = expert, config
-        self.stall_limits = None if stage_steps is None else tuple(
-            max(config.stall_steps, math.ceil(config.stall_factor * n)) for n in stage_steps)
+        self.stall_limits = (
+            None
+            if stage_steps is None
+            else tuple(max(config.stall_steps, math.ceil(config.stall_factor * n)) for n in stage_steps)
+        )
         self.progress_key, self.position_key, self.position_slice = progress_key, position_key, position_slice
         self.tool_index, self.action_key = tool_index, action_key
-        self._box = None if config.workspace_low is None else (torch.tensor(config.workspace_low),
-                                                               torch.tensor(config.workspace_high))
+        self._box = (
+            None
+            if config.workspace_low is None
+            else (torch.tensor(config.workspace_low), torch.tensor(config.workspace_high))
+        )
         self._rng = random.Random(seed)
         self.reasons: Counter[str] = Counter()
         self.reset()
@@ -313,8 +339,10 @@ class ScriptedIntervener(Intervener):
         """Reads the progress scalar; true if it beat this episode's best."""
         value = tensordict.get(self.progress_key, None)
         if value is None:
-            raise KeyError(f"ScriptedIntervener needs the progress entry {self.progress_key!r} (for the lab tasks, "
-                           f"read 'stage' from info with a TorchRL info dict reader)")
+            raise KeyError(
+                f"ScriptedIntervener needs the progress entry {self.progress_key!r} (for the lab tasks, "
+                f"read 'stage' from info with a TorchRL info dict reader)"
+            )
         if value.numel() != 1:
             raise ValueError(f"{self.progress_key!r} must be a scalar of shape [] or [1], got {list(value.shape)}")
         progress, best = float(value.reshape(())), self._best_progress
@@ -327,8 +355,10 @@ class ScriptedIntervener(Intervener):
             position = tensordict.get(self.position_key)[self.position_slice].to(torch.float32).cpu()
             low, high = self._box
             if position.shape != low.shape:
-                raise ValueError(f"{self.position_key!r}[{self.position_slice}] has shape {list(position.shape)}, "
-                                 f"the workspace box has {low.numel()} axes")
+                raise ValueError(
+                    f"{self.position_key!r}[{self.position_slice}] has shape {list(position.shape)}, "
+                    f"the workspace box has {low.numel()} axes"
+                )
             if ((position < low) | (position > high)).any():
                 return "unsafe"
         if expert is not None:
@@ -351,6 +381,8 @@ class ScriptedIntervener(Intervener):
     def _expert_action(self, proposed: torch.Tensor) -> torch.Tensor:
         action = torch.as_tensor(self.expert(), dtype=proposed.dtype, device=proposed.device)
         if action.shape != proposed.shape:
-            raise ValueError(f"the expert returned an action of shape {list(action.shape)}, the policy's has shape "
-                             f"{list(proposed.shape)}")
+            raise ValueError(
+                f"the expert returned an action of shape {list(action.shape)}, the policy's has shape "
+                f"{list(proposed.shape)}"
+            )
         return action

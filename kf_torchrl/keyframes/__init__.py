@@ -1,14 +1,34 @@
 """Keyframe extraction from demonstrations and the metrics that score it against ground-truth milestones."""
 
 from .extraction import (
-    KeyframeConfig, anchor_centric_sequence, composite_feature, extract_keyframes, extract_keyframes_batch,
-    find_peaks, gaussian_smooth, latent_kinematics, select_keyframes, transition_score, uniform_sequence,
+    KeyframeConfig,
+    anchor_centric_sequence,
+    composite_feature,
+    extract_keyframes,
+    extract_keyframes_batch,
+    find_peaks,
+    gaussian_smooth,
+    latent_kinematics,
+    select_keyframes,
+    transition_score,
+    uniform_sequence,
 )
 from .metrics import boundary_f1, core_milestone_recall, milestone_times, stepwise_coverage
 
 __all__ = [
-    "KeyframeConfig", "anchor_centric_sequence", "composite_feature", "extract_keyframes", "extract_keyframes_batch",
-    "find_peaks", "gaussian_smooth", "latent_kinematics", "select_keyframes", "transition_score",
-    "uniform_sequence", "boundary_f1",
-    "core_milestone_recall", "milestone_times", "stepwise_coverage",
+    "KeyframeConfig",
+    "anchor_centric_sequence",
+    "composite_feature",
+    "extract_keyframes",
+    "extract_keyframes_batch",
+    "find_peaks",
+    "gaussian_smooth",
+    "latent_kinematics",
+    "select_keyframes",
+    "transition_score",
+    "uniform_sequence",
+    "boundary_f1",
+    "core_milestone_recall",
+    "milestone_times",
+    "stepwise_coverage",
 ]

@@ -19,7 +19,6 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict
 
-
 SCORES = ("raw", "normalised")
 
 
@@ -76,8 +75,9 @@ class KeyframeConfig:
         if self.num_keyframes < 1:
             raise ValueError(f"num_keyframes must be >= 1, got {self.num_keyframes}")
         if self.horizon < self.num_keyframes + 1:
-            raise ValueError(f"horizon ({self.horizon}) must leave a slot for the final frame after "
-                             f"{self.num_keyframes} keyframes")
+            raise ValueError(
+                f"horizon ({self.horizon}) must leave a slot for the final frame after {self.num_keyframes} keyframes"
+            )
         if not (math.isfinite(self.view_weight) and self.view_weight >= 0):
             raise ValueError(f"view_weight must be finite and >= 0, got {self.view_weight}")
         if not (math.isfinite(self.smoothing_sigma) and self.smoothing_sigma >= 0):
@@ -93,8 +93,9 @@ class KeyframeConfig:
 def composite_feature(front: torch.Tensor, wrist: torch.Tensor, view_weight: float = 1.5) -> torch.Tensor:
     """``concat(front, view_weight * wrist)`` per frame; latents of any shape ``[T, ...]`` are flattened."""
     if front.shape[0] != wrist.shape[0]:
-        raise ValueError(f"front and wrist latents cover different numbers of frames: {front.shape[0]} vs "
-                         f"{wrist.shape[0]}")
+        raise ValueError(
+            f"front and wrist latents cover different numbers of frames: {front.shape[0]} vs {wrist.shape[0]}"
+        )
     return torch.cat([front.flatten(1).float(), view_weight * wrist.flatten(1).float()], dim=1)
 
 
@@ -140,8 +141,9 @@ def transition_score(velocity: torch.Tensor, acceleration: torch.Tensor, score: 
     return torch.maximum(velocity, magnitude)
 
 
-def select_keyframes(velocity: torch.Tensor, acceleration: torch.Tensor, num_keyframes: int,
-                     min_separation: int, score: str = "raw") -> torch.Tensor:
+def select_keyframes(
+    velocity: torch.Tensor, acceleration: torch.Tensor, num_keyframes: int, min_separation: int, score: str = "raw"
+) -> torch.Tensor:
     """Turning-point mining then fixed-budget selection: the ``num_keyframes`` best-scoring peaks, sorted.
 
     Candidates are the peaks of ``v`` and of ``|a|``; they are taken greedily by the transition score
@@ -166,8 +168,9 @@ def select_keyframes(velocity: torch.Tensor, acceleration: torch.Tensor, num_key
     return torch.tensor(sorted(chosen), dtype=torch.long)
 
 
-def anchor_centric_sequence(keyframes: torch.Tensor, length: int, horizon: int, fill: str = "even",
-                            generator: torch.Generator | None = None) -> torch.Tensor:
+def anchor_centric_sequence(
+    keyframes: torch.Tensor, length: int, horizon: int, fill: str = "even", generator: torch.Generator | None = None
+) -> torch.Tensor:
     """``horizon`` distinct sorted frame indices: the keyframes, the final frame, and fillers from the other frames.
 
     Args:
@@ -208,8 +211,12 @@ def uniform_sequence(length: int, horizon: int) -> torch.Tensor:
     return steps.round().long()
 
 
-def extract_keyframes(front: torch.Tensor, wrist: torch.Tensor, config: KeyframeConfig = KeyframeConfig(),
-                      generator: torch.Generator | None = None) -> TensorDict:
+def extract_keyframes(
+    front: torch.Tensor,
+    wrist: torch.Tensor,
+    config: KeyframeConfig = KeyframeConfig(),
+    generator: torch.Generator | None = None,
+) -> TensorDict:
     """Keyframes and the stage-target sequence of one trajectory.
 
     Args:
@@ -238,13 +245,23 @@ def extract_keyframes(front: torch.Tensor, wrist: torch.Tensor, config: Keyframe
     velocity, acceleration = latent_kinematics(feature)
     keyframes = select_keyframes(velocity, acceleration, config.num_keyframes, config.min_separation, config.score)
     sequence = anchor_centric_sequence(keyframes, feature.shape[0], config.horizon, config.fill, generator)
-    return TensorDict({"keyframes": keyframes, "sequence": sequence, "velocity": velocity,
-                       "acceleration": acceleration, "score": transition_score(velocity, acceleration, config.score)})
+    return TensorDict(
+        {
+            "keyframes": keyframes,
+            "sequence": sequence,
+            "velocity": velocity,
+            "acceleration": acceleration,
+            "score": transition_score(velocity, acceleration, config.score),
+        }
+    )
 
 
-def extract_keyframes_batch(fronts: list[torch.Tensor], wrists: list[torch.Tensor],
-                            config: KeyframeConfig = KeyframeConfig(),
-                            generator: torch.Generator | None = None) -> list[TensorDict]:
+def extract_keyframes_batch(
+    fronts: list[torch.Tensor],
+    wrists: list[torch.Tensor],
+    config: KeyframeConfig = KeyframeConfig(),
+    generator: torch.Generator | None = None,
+) -> list[TensorDict]:
     """``extract_keyframes`` over demos of different lengths; raises naming the demo that is too short."""
     if len(fronts) != len(wrists):
         raise ValueError(f"{len(fronts)} front sequences but {len(wrists)} wrist sequences")

@@ -79,8 +79,9 @@ def stepwise_coverage(selected, milestones, tolerance: float) -> float:
         raise ValueError("no milestones: nothing to cover")
     selected = np.asarray(selected, dtype=np.float64).reshape(-1)
     starts = np.concatenate([[-1.0], milestones[:-1]])
-    covered = [np.any((selected > start - tolerance) & (selected <= end + tolerance))
-               for start, end in zip(starts, milestones)]
+    covered = [
+        np.any((selected > start - tolerance) & (selected <= end + tolerance)) for start, end in zip(starts, milestones)
+    ]
     return float(np.mean(covered))
 
 

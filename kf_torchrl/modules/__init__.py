@@ -11,7 +11,21 @@ from .instruction_embedding import SentenceEmbedding, TaskEmbedding
 from .keyframe_generator import GeneratorConfig, KeyframeGenerator
 
 __all__ = [
-    "ConsistencyActor", "EDMConfig", "EnsembleCritic", "EnsembleLinear", "GeneratorConfig", "GeneratorHistory",
-    "GeneratorTargets", "GridPooling", "KeyframeGenerator", "LatentBackbone", "SentenceEmbedding", "TaskEmbedding",
-    "backbone_features", "load_generator", "make_gaussian_actor", "save_generator", "train_generator",
+    "ConsistencyActor",
+    "EDMConfig",
+    "EnsembleCritic",
+    "EnsembleLinear",
+    "GeneratorConfig",
+    "GeneratorHistory",
+    "GeneratorTargets",
+    "GridPooling",
+    "KeyframeGenerator",
+    "LatentBackbone",
+    "SentenceEmbedding",
+    "TaskEmbedding",
+    "backbone_features",
+    "load_generator",
+    "make_gaussian_actor",
+    "save_generator",
+    "train_generator",
 ]

@@ -47,10 +47,16 @@ class LatentBackbone(TensorDictModuleBase):
 
     """
 
-    def __init__(self, latent_keys: Sequence[NestedKey] = ("image_latent", "wrist_image_latent"),
-                 latent_dims: Sequence[int] = (512, 512), proprio_key: NestedKey | None = "proprio",
-                 proprio_dim: int = 7, projection_dim: int = 64, task_vector: torch.Tensor | None = None,
-                 features_key: NestedKey = "observation_features"):
+    def __init__(
+        self,
+        latent_keys: Sequence[NestedKey] = ("image_latent", "wrist_image_latent"),
+        latent_dims: Sequence[int] = (512, 512),
+        proprio_key: NestedKey | None = "proprio",
+        proprio_dim: int = 7,
+        projection_dim: int = 64,
+        task_vector: torch.Tensor | None = None,
+        features_key: NestedKey = "observation_features",
+    ):
         super().__init__()
         if len(latent_keys) != len(latent_dims):
             raise ValueError(f"one size per latent key: got {len(latent_dims)} sizes for {list(latent_keys)}")
@@ -62,11 +68,13 @@ class LatentBackbone(TensorDictModuleBase):
         self.out_keys = [features_key]
         self.projections = nn.ModuleList(
             nn.Sequential(nn.Linear(dim, projection_dim), nn.LayerNorm(projection_dim), nn.Tanh())
-            for dim in latent_dims)
+            for dim in latent_dims
+        )
         task_vector = torch.zeros(0) if task_vector is None else torch.as_tensor(task_vector).float().flatten()
         self.register_buffer("task_vector", task_vector)
-        self.feature_dim = (projection_dim * len(latent_dims) + (proprio_dim if proprio_key is not None else 0)
-                            + task_vector.numel())
+        self.feature_dim = (
+            projection_dim * len(latent_dims) + (proprio_dim if proprio_key is not None else 0) + task_vector.numel()
+        )
 
     def features(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The feature vector ``[*batch, feature_dim]`` of an observation, without writing it."""
@@ -97,14 +105,19 @@ class GridPooling(nn.Module):
     def __init__(self, channels: int, side: int, pool: int = 2):
         super().__init__()
         if min(channels, side, pool) < 1 or side % pool:
-            raise ValueError(f"need channels, side, pool >= 1 and side divisible by pool; got {channels}, {side}, "
-                             f"{pool}")
+            raise ValueError(
+                f"need channels, side, pool >= 1 and side divisible by pool; got {channels}, {side}, {pool}"
+            )
         self.channels, self.side, self.pool = channels, side, pool
         self.out_dim = channels * (side // pool) ** 2
 
     def forward(self, *latents: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:
-        pooled = tuple(nn.functional.avg_pool2d(z.reshape(-1, self.channels, self.side, self.side), self.pool)
-                       .reshape(*z.shape[:-1], self.out_dim) for z in latents)
+        pooled = tuple(
+            nn.functional.avg_pool2d(z.reshape(-1, self.channels, self.side, self.side), self.pool).reshape(
+                *z.shape[:-1], self.out_dim
+            )
+            for z in latents
+        )
         return pooled[0] if len(pooled) == 1 else pooled
 
 

@@ -50,9 +50,9 @@ class EDMConfig:
     def scalings(self, sigma: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``c_skip, c_out, c_in`` at noise level ``sigma``."""
         sd, shifted = self.sigma_data, sigma - self.sigma_min
-        c_skip = sd ** 2 / (shifted ** 2 + sd ** 2)
-        c_out = shifted * sd / (sigma ** 2 + sd ** 2).sqrt()
-        c_in = 1 / (sigma ** 2 + sd ** 2).sqrt()
+        c_skip = sd**2 / (shifted**2 + sd**2)
+        c_out = shifted * sd / (sigma**2 + sd**2).sqrt()
+        c_in = 1 / (sigma**2 + sd**2).sqrt()
         return c_skip, c_out, c_in
 
 
@@ -102,9 +102,17 @@ class ConsistencyActor(TensorDictModuleBase):
         (torch.Size([4, 7]), True, True)
     """
 
-    def __init__(self, backbone: TensorDictModuleBase, action_dim: int, hidden: tuple[int, ...] = (256, 256),
-                 edm: EDMConfig = EDMConfig(), exploration_sigma: float = 0.1, low: float | torch.Tensor = -1.0,
-                 high: float | torch.Tensor = 1.0, action_key: NestedKey = "action"):
+    def __init__(
+        self,
+        backbone: TensorDictModuleBase,
+        action_dim: int,
+        hidden: tuple[int, ...] = (256, 256),
+        edm: EDMConfig = EDMConfig(),
+        exploration_sigma: float = 0.1,
+        low: float | torch.Tensor = -1.0,
+        high: float | torch.Tensor = 1.0,
+        action_key: NestedKey = "action",
+    ):
         super().__init__()
         if action_dim < 1 or not hidden or min(hidden) < 1:
             raise ValueError(f"action_dim and hidden widths must be >= 1, got {action_dim}, {hidden}")
@@ -132,7 +140,8 @@ class ConsistencyActor(TensorDictModuleBase):
     def denoise(self, features: torch.Tensor, noisy_action: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
         """The consistency function ``f(x, sigma)``; ``sigma`` broadcasts as ``[*batch, 1]``."""
         sigma = torch.as_tensor(sigma, dtype=noisy_action.dtype, device=noisy_action.device).expand(
-            *noisy_action.shape[:-1], 1)
+            *noisy_action.shape[:-1], 1
+        )
         c_skip, c_out, c_in = self.edm.scalings(sigma)
         raw = self.head(torch.cat([c_in * noisy_action, self.time(250 * sigma.log()), features], dim=-1))
         return torch.maximum(torch.minimum(c_skip * noisy_action + c_out * raw, self.high), self.low)
@@ -146,10 +155,12 @@ class ConsistencyActor(TensorDictModuleBase):
         explore = exploration_type() == ExplorationType.RANDOM
         shape = (*features.shape[:-1], self.action_dim)
         # the noise follows the features' device and dtype, so the actor runs wherever its inputs live
-        noise = (torch.randn(shape, device=features.device, dtype=features.dtype) if explore
-                 else features.new_zeros(shape))
+        noise = (
+            torch.randn(shape, device=features.device, dtype=features.dtype) if explore else features.new_zeros(shape)
+        )
         action = self.sample(features, noise)
         if explore and self.exploration_sigma > 0:
-            action = torch.maximum(torch.minimum(action + self.exploration_sigma * torch.randn_like(action),
-                                                 self.high), self.low)
+            action = torch.maximum(
+                torch.minimum(action + self.exploration_sigma * torch.randn_like(action), self.high), self.low
+            )
         return tensordict.set(self.out_keys[0], action)

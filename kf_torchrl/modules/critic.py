@@ -71,20 +71,30 @@ class EnsembleCritic(TensorDictModuleBase):
         torch.Size([5, 2])
     """
 
-    def __init__(self, backbone: TensorDictModuleBase, action_dim: int, num_critics: int = 2,
-                 hidden: tuple[int, ...] = (256, 256), action_key: NestedKey = "action",
-                 value_key: NestedKey = "state_action_value"):
+    def __init__(
+        self,
+        backbone: TensorDictModuleBase,
+        action_dim: int,
+        num_critics: int = 2,
+        hidden: tuple[int, ...] = (256, 256),
+        action_key: NestedKey = "action",
+        value_key: NestedKey = "state_action_value",
+    ):
         super().__init__()
         if num_critics < 1 or action_dim < 1 or not hidden or min(hidden) < 1:
-            raise ValueError(f"num_critics, action_dim and hidden widths must be >= 1, got {num_critics}, "
-                             f"{action_dim}, {hidden}")
+            raise ValueError(
+                f"num_critics, action_dim and hidden widths must be >= 1, got {num_critics}, {action_dim}, {hidden}"
+            )
         self.backbone, self.num_critics, self.action_key = backbone, num_critics, action_key
         self.in_keys, self.out_keys = [*backbone.in_keys, action_key], [value_key]
         widths = (backbone.feature_dim + action_dim, *hidden)
         layers = []
         for width_in, width_out in zip(widths[:-1], widths[1:]):
-            layers += [EnsembleLinear(num_critics, width_in, width_out),
-                       nn.LayerNorm(width_out, elementwise_affine=False), nn.ReLU()]
+            layers += [
+                EnsembleLinear(num_critics, width_in, width_out),
+                nn.LayerNorm(width_out, elementwise_affine=False),
+                nn.ReLU(),
+            ]
         self.body = nn.Sequential(*layers, EnsembleLinear(num_critics, widths[-1], 1))
 
     def values(self, features: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

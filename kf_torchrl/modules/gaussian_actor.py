@@ -7,8 +7,13 @@ from torch import nn
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
 
-def make_gaussian_actor(backbone: TensorDictModuleBase, action_dim: int, hidden: tuple[int, ...] = (256, 256),
-                        low: float = -1.0, high: float = 1.0) -> ProbabilisticActor:
+def make_gaussian_actor(
+    backbone: TensorDictModuleBase,
+    action_dim: int,
+    hidden: tuple[int, ...] = (256, 256),
+    low: float = -1.0,
+    high: float = 1.0,
+) -> ProbabilisticActor:
     """A ``ProbabilisticActor`` (TanhNormal in ``[low, high]``) reading ``backbone``'s features.
 
     With it, the online recipe swaps ``ConRFTLoss`` for ``torchrl.objectives.SACLoss`` (HIL-SERL's actor) on the same
@@ -28,9 +33,12 @@ def make_gaussian_actor(backbone: TensorDictModuleBase, action_dim: int, hidden:
     layers = []
     for width_in, width_out in zip(widths[:-1], widths[1:]):
         layers += [nn.Linear(width_in, width_out), nn.SiLU()]
-    head = TensorDictModule(nn.Sequential(*layers, nn.Linear(widths[-1], 2 * action_dim)), backbone.out_keys,
-                            ["params"])
-    network = TensorDictSequential(backbone, head, TensorDictModule(NormalParamExtractor(), ["params"],
-                                                                    ["loc", "scale"]))
-    return ProbabilisticActor(network, in_keys=["loc", "scale"], distribution_class=TanhNormal,
-                              distribution_kwargs={"low": low, "high": high})
+    head = TensorDictModule(
+        nn.Sequential(*layers, nn.Linear(widths[-1], 2 * action_dim)), backbone.out_keys, ["params"]
+    )
+    network = TensorDictSequential(
+        backbone, head, TensorDictModule(NormalParamExtractor(), ["params"], ["loc", "scale"])
+    )
+    return ProbabilisticActor(
+        network, in_keys=["loc", "scale"], distribution_class=TanhNormal, distribution_kwargs={"low": low, "high": high}
+    )

@@ -26,11 +26,21 @@ def save_generator(generator: KeyframeGenerator, path: str | Path, extra: dict |
         >>> loaded.config == config, loaded.instruction_encoder.instructions, extra
         (True, ['go'], {'task': 't'})
     """
-    state = {name: value for name, value in generator.state_dict().items() if not name.startswith(
-        "instruction_encoder._model")}
-    return save_checkpoint_file(path, GENERATOR_FORMAT, {
-        "config": asdict(generator.config), "instruction_encoder": generator.instruction_encoder.spec(),
-        "state_dict": state}, extra)
+    state = {
+        name: value
+        for name, value in generator.state_dict().items()
+        if not name.startswith("instruction_encoder._model")
+    }
+    return save_checkpoint_file(
+        path,
+        GENERATOR_FORMAT,
+        {
+            "config": asdict(generator.config),
+            "instruction_encoder": generator.instruction_encoder.spec(),
+            "state_dict": state,
+        },
+        extra,
+    )
 
 
 def load_generator(path: str | Path, return_extra: bool = False):

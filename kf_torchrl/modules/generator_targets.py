@@ -44,14 +44,22 @@ class GeneratorTargets(TensorDictModuleBase):
         True
     """
 
-    def __init__(self, generator: KeyframeGenerator, instruction: str,
-                 latent_keys: Sequence = ("image_latent", "wrist_image_latent"), instruction_key: str = "instruction",
-                 targets_key: str = "keyframe_targets", samples: int = 16, seed: int | None = None):
+    def __init__(
+        self,
+        generator: KeyframeGenerator,
+        instruction: str,
+        latent_keys: Sequence = ("image_latent", "wrist_image_latent"),
+        instruction_key: str = "instruction",
+        targets_key: str = "keyframe_targets",
+        samples: int = 16,
+        seed: int | None = None,
+    ):
         super().__init__()
         self.samples = positive_int("samples", samples)
         if len(latent_keys) != len(generator.config.latent_dims):
-            raise ValueError(f"{len(latent_keys)} latent keys for a generator of {len(generator.config.latent_dims)} "
-                             f"views")
+            raise ValueError(
+                f"{len(latent_keys)} latent keys for a generator of {len(generator.config.latent_dims)} views"
+            )
         self.generator, self.instruction = generator.eval(), instruction
         self.latent_keys, self.instruction_key, self.targets_key = list(latent_keys), instruction_key, targets_key
         self.in_keys, self.out_keys = list(latent_keys), [(targets_key, key) for key in latent_keys]
@@ -59,16 +67,22 @@ class GeneratorTargets(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
-        initial = torch.cat([tensordict.get(key).reshape(-1, tensordict.get(key).shape[-1]).float()
-                             for key in self.latent_keys], dim=-1)
+        initial = torch.cat(
+            [tensordict.get(key).reshape(-1, tensordict.get(key).shape[-1]).float() for key in self.latent_keys], dim=-1
+        )
         instructions = self._instructions(tensordict, initial.shape[0])
         repeated = initial.repeat_interleave(self.samples, dim=0)
-        sequences = self.generator.sample(repeated, [text for text in instructions for _ in range(self.samples)],
-                                          generator=self._noise)
+        sequences = self.generator.sample(
+            repeated, [text for text in instructions for _ in range(self.samples)], generator=self._noise
+        )
         sequences = sequences.view(initial.shape[0], self.samples, *sequences.shape[1:]).mean(1)
         views = sequences.split(list(self.generator.config.latent_dims), dim=-1)
-        tensordict.set(self.targets_key, TensorDict(
-            {key: view.reshape(*batch, *view.shape[1:]) for key, view in zip(self.latent_keys, views)}, batch))
+        tensordict.set(
+            self.targets_key,
+            TensorDict(
+                {key: view.reshape(*batch, *view.shape[1:]) for key, view in zip(self.latent_keys, views)}, batch
+            ),
+        )
         return tensordict
 
     def _instructions(self, tensordict: TensorDictBase, count: int) -> list[str]:
@@ -85,8 +99,10 @@ class GeneratorTargets(TensorDictModuleBase):
             return [value] * count
         flat = list(_flatten(value))
         if len(flat) != count or not all(isinstance(text, str) for text in flat):
-            raise ValueError(f"{self.instruction_key!r} must hold one string or one string per batch element "
-                             f"({count}), got {value!r}")
+            raise ValueError(
+                f"{self.instruction_key!r} must hold one string or one string per batch element "
+                f"({count}), got {value!r}"
+            )
         return flat
 
 

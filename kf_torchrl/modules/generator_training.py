@@ -38,10 +38,19 @@ class GeneratorHistory:
     seconds: float = 0.0
 
 
-def train_generator(initial: torch.Tensor, targets: torch.Tensor, instructions: Sequence[str],
-                    generator: KeyframeGenerator, steps: int = 3000, batch_size: int = 64, lr: float = 3e-4,
-                    seed: int = 0, log_every: int = 100, progress: bool = True, logger_callback=None
-                    ) -> GeneratorHistory:
+def train_generator(
+    initial: torch.Tensor,
+    targets: torch.Tensor,
+    instructions: Sequence[str],
+    generator: KeyframeGenerator,
+    steps: int = 3000,
+    batch_size: int = 64,
+    lr: float = 3e-4,
+    seed: int = 0,
+    log_every: int = 100,
+    progress: bool = True,
+    logger_callback=None,
+) -> GeneratorHistory:
     """Fits the generator to (initial latents ``[N, D]``, target sequences ``[N, H, D]``, instructions).
 
     Examples:
@@ -54,8 +63,10 @@ def train_generator(initial: torch.Tensor, targets: torch.Tensor, instructions: 
         [2, 4]
     """
     if initial.shape[0] != targets.shape[0] or initial.shape[0] != len(instructions):
-        raise ValueError(f"{initial.shape[0]} initial latents, {targets.shape[0]} sequences and {len(instructions)} "
-                         f"instructions: they must match")
+        raise ValueError(
+            f"{initial.shape[0]} initial latents, {targets.shape[0]} sequences and {len(instructions)} "
+            f"instructions: they must match"
+        )
     for name, value in (("steps", steps), ("batch_size", batch_size), ("log_every", log_every)):
         positive_int(name, value)
     if not (math.isfinite(lr) and lr > 0):

@@ -63,8 +63,11 @@ class GeneratorConfig:
         for name in ("horizon", "width", "layers", "heads", "sampling_steps"):
             positive_int(name, getattr(self, name))
         try:
-            dims = [positive_int("latent_dims", dim) for dim in self.latent_dims] if isinstance(
-                self.latent_dims, (tuple, list)) else []
+            dims = (
+                [positive_int("latent_dims", dim) for dim in self.latent_dims]
+                if isinstance(self.latent_dims, (tuple, list))
+                else []
+            )
         except ValueError:
             dims = []
         if not dims:
@@ -103,10 +106,12 @@ class KeyframeGenerator(nn.Module):
         self.input = nn.Linear(dim, width)
         self.stage_embedding = nn.Parameter(torch.randn(config.horizon, width) * 0.02)
         self.time = nn.Sequential(nn.Linear(64, width), nn.SiLU(), nn.Linear(width, width))
-        self.condition = nn.Sequential(nn.Linear(dim + instruction_encoder.dim, width), nn.SiLU(),
-                                       nn.Linear(width, width))
-        layer = nn.TransformerEncoderLayer(width, config.heads, 2 * width, dropout=0.0, batch_first=True,
-                                           norm_first=True)
+        self.condition = nn.Sequential(
+            nn.Linear(dim + instruction_encoder.dim, width), nn.SiLU(), nn.Linear(width, width)
+        )
+        layer = nn.TransformerEncoderLayer(
+            width, config.heads, 2 * width, dropout=0.0, batch_first=True, norm_first=True
+        )
         self.blocks = nn.TransformerEncoder(layer, config.layers, enable_nested_tensor=False)
         self.output = nn.Sequential(nn.LayerNorm(width), nn.Linear(width, dim))
 
@@ -134,8 +139,9 @@ class KeyframeGenerator(nn.Module):
         frequencies = torch.exp(torch.linspace(0, math.log(1000), 32, device=t.device))
         angles = t[:, None] * frequencies[None] * math.pi
         time = self.time(torch.cat([angles.sin(), angles.cos()], dim=1))
-        condition = self.condition(torch.cat([(initial - self.mean) / self.std,
-                                              self.instruction_encoder(instructions)], dim=1))
+        condition = self.condition(
+            torch.cat([(initial - self.mean) / self.std, self.instruction_encoder(instructions)], dim=1)
+        )
         tokens = self.input(noisy) + self.stage_embedding + (time + condition)[:, None]
         return self.output(self.blocks(tokens))
 
@@ -149,8 +155,13 @@ class KeyframeGenerator(nn.Module):
         return (self.velocity(noisy, t, initial, instructions) - (noise - clean)).pow(2).mean()
 
     @torch.no_grad()
-    def sample(self, initial: torch.Tensor, instructions: Sequence[str], steps: int | None = None,
-               generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample(
+        self,
+        initial: torch.Tensor,
+        instructions: Sequence[str],
+        steps: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
         """Target sequences ``[B, H, D]`` (in latent units) by Euler integration from noise at ``t = 1``."""
         self._check(initial, instructions)
         steps = steps or self.config.sampling_steps

@@ -141,10 +141,21 @@ class ConRFTLoss(LossModule):
     SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0,)
     out_keys = ["loss_actor", "loss_qvalue", "bc_loss", "q_policy", "q_scale", "pred_value", "target_value"]
 
-    def __init__(self, actor_network: ConsistencyActor, qvalue_network: EnsembleCritic | None, *,
-                 bc_weight: float = 0.5, q_weight: float = 1.0, bc_loss: str = "reconstruction",
-                 normalize_q: bool = True, bc_mask_key: NestedKey | None = None, gamma: float = 0.97,
-                 sample_bc: bool = True, calql_weight: float = 0.0, calql_actions: int = 4):
+    def __init__(
+        self,
+        actor_network: ConsistencyActor,
+        qvalue_network: EnsembleCritic | None,
+        *,
+        bc_weight: float = 0.5,
+        q_weight: float = 1.0,
+        bc_loss: str = "reconstruction",
+        normalize_q: bool = True,
+        bc_mask_key: NestedKey | None = None,
+        gamma: float = 0.97,
+        sample_bc: bool = True,
+        calql_weight: float = 0.0,
+        calql_actions: int = 4,
+    ):
         if bc_loss not in BC_LOSSES:
             raise ValueError(f"bc_loss must be one of {BC_LOSSES}, got {bc_loss!r}")
         if bc_weight < 0 or q_weight < 0 or bc_weight + q_weight == 0:
@@ -152,8 +163,9 @@ class ConRFTLoss(LossModule):
         if not 0 <= gamma <= 1:
             raise ValueError(f"gamma must be in [0, 1], got {gamma}")
         if not calql_weight >= 0 or int(calql_actions) != calql_actions or calql_actions < 1:
-            raise ValueError(f"calql_weight must be >= 0 and calql_actions a positive int, got {calql_weight}, "
-                             f"{calql_actions}")
+            raise ValueError(
+                f"calql_weight must be >= 0 and calql_actions a positive int, got {calql_weight}, {calql_actions}"
+            )
         if qvalue_network is None and calql_weight:
             raise ValueError("Cal-QL regularises a critic: without one, calql_weight must be 0")
         if not isinstance(actor_network, ConsistencyActor) or not isinstance(qvalue_network, EnsembleCritic | None):
@@ -176,8 +188,12 @@ class ConRFTLoss(LossModule):
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         if self._value_estimator is not None:
-            self._value_estimator.set_keys(value=self.tensor_keys.state_action_value, reward=self.tensor_keys.reward,
-                                           done=self.tensor_keys.done, terminated=self.tensor_keys.terminated)
+            self._value_estimator.set_keys(
+                value=self.tensor_keys.state_action_value,
+                reward=self.tensor_keys.reward,
+                done=self.tensor_keys.done,
+                terminated=self.tensor_keys.terminated,
+            )
         self._in_keys = None
 
     def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
@@ -185,10 +201,18 @@ class ConRFTLoss(LossModule):
         # estimator needs no value network, as in TorchRL's TD3+BC loss.
         hyperparams.setdefault("gamma", self.gamma)
         dispatch_value_estimator(
-            self, value_type or self.default_value_estimator, supported=self.SUPPORTED_VALUE_ESTIMATORS,
-            tensor_keys={"value": self.tensor_keys.state_action_value, "reward": self.tensor_keys.reward,
-                         "done": self.tensor_keys.done, "terminated": self.tensor_keys.terminated},
-            value_network=None, **hyperparams)
+            self,
+            value_type or self.default_value_estimator,
+            supported=self.SUPPORTED_VALUE_ESTIMATORS,
+            tensor_keys={
+                "value": self.tensor_keys.state_action_value,
+                "reward": self.tensor_keys.reward,
+                "done": self.tensor_keys.done,
+                "terminated": self.tensor_keys.terminated,
+            },
+            value_network=None,
+            **hyperparams,
+        )
 
     @property
     def in_keys(self):
@@ -204,9 +228,16 @@ class ConRFTLoss(LossModule):
         if critic:
             keys.update(self.qvalue_network.backbone.in_keys)
         if bellman:
-            keys.update(("next", k) for k in (*self.actor_network.in_keys, *self.qvalue_network.backbone.in_keys,
-                                              self.tensor_keys.reward, self.tensor_keys.done,
-                                              self.tensor_keys.terminated))
+            keys.update(
+                ("next", k)
+                for k in (
+                    *self.actor_network.in_keys,
+                    *self.qvalue_network.backbone.in_keys,
+                    self.tensor_keys.reward,
+                    self.tensor_keys.done,
+                    self.tensor_keys.terminated,
+                )
+            )
         return sorted({unravel_key(key) for key in keys}, key=str)
 
     @staticmethod
@@ -230,7 +261,7 @@ class ConRFTLoss(LossModule):
         if self.bc_loss == "reconstruction":
             sigma = self.sigmas[torch.randint(len(self.sigmas), (len(action), 1))]
             prediction = actor.denoise(features, action + sigma * noise, sigma)
-            weight = 1 / sigma ** 2 + 1 / self.edm.sigma_data ** 2
+            weight = 1 / sigma**2 + 1 / self.edm.sigma_data**2
             return (weight * (prediction - action) ** 2).mean(-1)
         level = torch.randint(len(self.sigmas) - 1, (len(action), 1))
         low, high = self.sigmas[level], self.sigmas[level + 1]
@@ -239,8 +270,9 @@ class ConRFTLoss(LossModule):
             target = actor.denoise(target_features, action + low * noise, low)
         return ((prediction - target) ** 2).mean(-1) / (high - low).squeeze(-1)
 
-    def _actor_pass(self, tensordict: TensorDictBase, *, next_action: bool, bc: bool, policy_action: bool,
-                    features: bool = False) -> _ActorPass:
+    def _actor_pass(
+        self, tensordict: TensorDictBase, *, next_action: bool, bc: bool, policy_action: bool, features: bool = False
+    ) -> _ActorPass:
         """What the actor computes for a batch, under one swap of its parameters (swaps cost as much as a layer).
 
         The random draws come in a fixed order: the next action's noise, the BC term's noise and level, the policy
@@ -251,8 +283,7 @@ class ConRFTLoss(LossModule):
         with self.actor_network_params.to_module(actor):
             if next_action:  # the Bellman target's a' = pi(s'), without gradient
                 with torch.no_grad():
-                    result.next_action = actor.sample(actor.features(tensordict.get("next")),
-                                                      torch.randn_like(action))
+                    result.next_action = actor.sample(actor.features(tensordict.get("next")), torch.randn_like(action))
             if not (features or bc or policy_action):
                 return result
             result.features = actor.features(tensordict)
@@ -266,7 +297,8 @@ class ConRFTLoss(LossModule):
                 result.policy_action = actor.sample(result.features, torch.randn_like(action))
             if bc and self.sample_bc:
                 per_row = per_row + ((result.policy_action - action) ** 2).mean(-1) * (
-                    1 / self.edm.sigma_max ** 2 + 1 / self.edm.sigma_data ** 2)
+                    1 / self.edm.sigma_max**2 + 1 / self.edm.sigma_data**2
+                )
         if bc and self.bc_mask_key is not None:
             mask = tensordict.get(self.bc_mask_key).reshape(per_row.shape).float()
             result.loss_bc = (per_row * mask).sum() / mask.sum().clamp_min(1)
@@ -274,8 +306,9 @@ class ConRFTLoss(LossModule):
             result.loss_bc = per_row.mean()
         return result
 
-    def actor_loss(self, tensordict: TensorDictBase, *, q_weight: float | None = None
-                   ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def actor_loss(
+        self, tensordict: TensorDictBase, *, q_weight: float | None = None
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The actor loss ``bc_weight * L_BC - q_weight * q_scale * mean Q(s, pi(s))``.
 
         The critic's parameters are detached in the Q term: this loss moves the actor only.
@@ -319,11 +352,15 @@ class ConRFTLoss(LossModule):
             q_policy = critic.values(critic_features, shared.policy_action).mean(-1)
         q_scale = 1 / q_policy.abs().mean().detach().clamp_min(1e-3) if self.normalize_q else torch.ones(())
         loss_actor = self.bc_weight * shared.loss_bc - q_weight * q_scale * q_policy.mean()
-        return loss_actor, {"bc_loss": shared.loss_bc.detach(), "q_policy": q_policy.mean().detach(),
-                            "q_scale": q_scale}
+        return loss_actor, {
+            "bc_loss": shared.loss_bc.detach(),
+            "q_policy": q_policy.mean().detach(),
+            "q_scale": q_scale,
+        }
 
-    def qvalue_loss(self, tensordict: TensorDictBase, *, calql_weight: float | None = None
-                    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def qvalue_loss(
+        self, tensordict: TensorDictBase, *, calql_weight: float | None = None
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The critic loss: every member's Bellman regression, plus ``calql_weight`` times the Cal-QL term.
 
         It writes each row's TD error (max over the members) to the ``priority`` key of ``tensordict``. The actor
@@ -356,12 +393,14 @@ class ConRFTLoss(LossModule):
             (['calql_loss', 'pred_value', 'target_value'], torch.Size([6]))
         """
         if not self.has_critic:
-            raise RuntimeError("this ConRFTLoss has no critic (qvalue_network=None): it has no qvalue_loss; "
-                               "actor_loss is its BC loss")
+            raise RuntimeError(
+                "this ConRFTLoss has no critic (qvalue_network=None): it has no qvalue_loss; actor_loss is its BC loss"
+            )
         calql_weight = self._weight("calql_weight", calql_weight)
         self._check_keys(tensordict, self._keys_for(actor=bool(calql_weight), critic=True, bellman=True))
-        shared = self._actor_pass(tensordict, next_action=True, bc=False, policy_action=False,
-                                  features=bool(calql_weight))
+        shared = self._actor_pass(
+            tensordict, next_action=True, bc=False, policy_action=False, features=bool(calql_weight)
+        )
         loss_qvalue, diagnostics, _ = self._qvalue_terms(tensordict, shared, calql_weight)
         return loss_qvalue, diagnostics
 
@@ -374,9 +413,14 @@ class ConRFTLoss(LossModule):
             with self.target_qvalue_network_params.to_module(critic):
                 next_values = critic.values(critic.features(next_td), shared.next_action)
             pair = torch.randperm(self.num_critics)[:2]
-            target_td = TensorDict({"next": next_td.select(keys.reward, keys.done, keys.terminated).set(
-                keys.state_action_value, next_values[..., pair].min(-1, keepdim=True).values)},
-                tensordict.batch_size)
+            target_td = TensorDict(
+                {
+                    "next": next_td.select(keys.reward, keys.done, keys.terminated).set(
+                        keys.state_action_value, next_values[..., pair].min(-1, keepdim=True).values
+                    )
+                },
+                tensordict.batch_size,
+            )
             target_value = self.value_estimator.value_estimate(target_td).squeeze(-1)
         with self.qvalue_network_params.to_module(critic):
             critic_features = critic.features(tensordict)
@@ -410,19 +454,23 @@ class ConRFTLoss(LossModule):
             return TensorDict({"loss_actor": self.bc_weight * shared.loss_bc, "bc_loss": shared.loss_bc.detach()}, [])
         loss_qvalue, value_diagnostics, critic_features = self._qvalue_terms(tensordict, shared, self.calql_weight)
         loss_actor, actor_diagnostics = self._actor_terms(shared, critic_features.detach(), self.q_weight)
-        return TensorDict({"loss_actor": loss_actor, "loss_qvalue": loss_qvalue, **actor_diagnostics,
-                           **value_diagnostics}, [])
+        return TensorDict(
+            {"loss_actor": loss_actor, "loss_qvalue": loss_qvalue, **actor_diagnostics, **value_diagnostics}, []
+        )
 
     def _calql_term(self, actor_features, critic_features, values, tensordict) -> torch.Tensor:
         """``mean_members(log mean_{a~} exp Q(s, a~) - Q(s, a))`` with policy actions' Q floored at ``mc_return``."""
         actor, critic, n = self.actor_network, self.qvalue_network, self.calql_actions
         if self.tensor_keys.mc_return not in tensordict.keys(True):
-            raise KeyError(f"Cal-QL needs the Monte Carlo return {self.tensor_keys.mc_return!r} in the batch "
-                           "(kf_torchrl.data.monte_carlo_returns)")
+            raise KeyError(
+                f"Cal-QL needs the Monte Carlo return {self.tensor_keys.mc_return!r} in the batch "
+                "(kf_torchrl.data.monte_carlo_returns)"
+            )
         shape = (n, *values.shape[:-1], actor.action_dim)
         with torch.no_grad(), self.actor_network_params.to_module(actor):  # sampled actions carry no gradient
-            policy_actions = actor.sample(actor_features.expand(n, *actor_features.shape),
-                                          torch.randn(shape, device=values.device))
+            policy_actions = actor.sample(
+                actor_features.expand(n, *actor_features.shape), torch.randn(shape, device=values.device)
+            )
             random_actions = actor.low + (actor.high - actor.low) * torch.rand(shape, device=values.device)
         with self.qvalue_network_params.to_module(critic):
             features = critic_features.expand(n, *critic_features.shape)

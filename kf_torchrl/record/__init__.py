@@ -5,5 +5,13 @@ from .loggers import EpisodeLog, Loggers
 from .media import picture_strip, save_picture_strip, save_video
 from .tables import markdown_table, save_results
 
-__all__ = ["EpisodeLog", "Loggers", "markdown_table", "plot_curves", "save_results", "picture_strip",
-           "save_picture_strip", "save_video"]
+__all__ = [
+    "EpisodeLog",
+    "Loggers",
+    "markdown_table",
+    "plot_curves",
+    "save_results",
+    "picture_strip",
+    "save_picture_strip",
+    "save_video",
+]

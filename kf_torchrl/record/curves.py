@@ -10,8 +10,11 @@ import numpy as np
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-PANELS = (("eval/success_rate", "success rate (eval)"), ("train/intervention_rate", "intervention rate"),
-          ("train/episode_length", "episode length"))
+PANELS = (
+    ("eval/success_rate", "success rate (eval)"),
+    ("train/intervention_rate", "intervention rate"),
+    ("train/episode_length", "episode length"),
+)
 
 
 def plot_curves(history: list[dict], path: str | Path, title: str) -> Path:
@@ -34,8 +37,11 @@ def plot_curves(history: list[dict], path: str | Path, title: str) -> Path:
             frames, values = map(np.asarray, zip(*points))
             axis.plot(frames, values, alpha=0.3, label="per batch")
             window = min(10, len(values))
-            axis.plot(frames[window - 1:], np.convolve(values, np.ones(window) / window, mode="valid"),
-                      label=f"mean of {window}")
+            axis.plot(
+                frames[window - 1 :],
+                np.convolve(values, np.ones(window) / window, mode="valid"),
+                label=f"mean of {window}",
+            )
             axis.legend(fontsize=8)
         axis.set_xlabel("env steps")
         axis.set_title(label)

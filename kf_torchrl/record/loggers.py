@@ -28,8 +28,11 @@ class Loggers:
     def __init__(self, output_dir: str | Path, name: str, wandb_config: dict | None = None):
         self.loggers = [CSVLogger(exp_name=name, log_dir=str(output_dir))]
         if wandb_config is not None:
-            self.loggers.append(WandbLogger(exp_name=name, offline=True, save_dir=str(output_dir),
-                                            project="kf_torchrl", config=wandb_config))
+            self.loggers.append(
+                WandbLogger(
+                    exp_name=name, offline=True, save_dir=str(output_dir), project="kf_torchrl", config=wandb_config
+                )
+            )
         self.history: list[dict] = []
 
     def log(self, row: dict, step: int) -> None:
@@ -71,9 +74,16 @@ class EpisodeLog:
             self._steps += end - start
             self._intervened += int(intervened[start:end].sum())
             self._return += float(reward[start:end].sum())
-            self.rows.append({"frames": frames_before + end, "seconds": seconds, "success": bool(success[end - 1]),
-                              "length": self._steps, "intervention_rate": self._intervened / self._steps,
-                              "return": self._return})
+            self.rows.append(
+                {
+                    "frames": frames_before + end,
+                    "seconds": seconds,
+                    "success": bool(success[end - 1]),
+                    "length": self._steps,
+                    "intervention_rate": self._intervened / self._steps,
+                    "return": self._return,
+                }
+            )
             self._steps, self._intervened, self._return, start = 0, 0, 0.0, end
         self._steps += len(done) - start
         self._intervened += int(intervened[start:].sum())

@@ -2,9 +2,22 @@
 
 from .encoding import LatentEncoding
 from .keyframe_reward import (
-    TASK_PRESETS, FixedTargets, KeyframeProgressReward, TargetSource, fused_similarity, geometric_bonuses,
+    TASK_PRESETS,
+    FixedTargets,
+    KeyframeProgressReward,
+    TargetSource,
+    fused_similarity,
+    geometric_bonuses,
 )
 from .sparse_reward import SparseSuccessReward
 
-__all__ = ["LatentEncoding", "KeyframeProgressReward", "FixedTargets", "TargetSource", "TASK_PRESETS",
-           "fused_similarity", "geometric_bonuses", "SparseSuccessReward"]
+__all__ = [
+    "LatentEncoding",
+    "KeyframeProgressReward",
+    "FixedTargets",
+    "TargetSource",
+    "TASK_PRESETS",
+    "fused_similarity",
+    "geometric_bonuses",
+    "SparseSuccessReward",
+]

@@ -156,14 +156,25 @@ class KeyframeProgressReward(Transform):
         (1, 4.298)
     """
 
-    def __init__(self, target_source: TargetSource, horizon: int = 8,
-                 latent_keys: Sequence[NestedKey] = ("image_latent", "wrist_image_latent"),
-                 view_weights: Sequence[float] = (0.5, 0.5), threshold: float = 0.7, step_penalty: float = -0.05,
-                 total_bonus: float = 10.0, ratio: float = 1.3, terminate_on_success: bool = False,
-                 centre: TensorDictBase | dict | None = None, verified_key: NestedKey | None = None,
-                 reward_key: NestedKey = "reward", targets_key: NestedKey = "keyframe_targets",
-                 stage_key: NestedKey = "keyframe_stage", similarity_key: NestedKey = "keyframe_similarity",
-                 success_key: NestedKey = "keyframe_success"):
+    def __init__(
+        self,
+        target_source: TargetSource,
+        horizon: int = 8,
+        latent_keys: Sequence[NestedKey] = ("image_latent", "wrist_image_latent"),
+        view_weights: Sequence[float] = (0.5, 0.5),
+        threshold: float = 0.7,
+        step_penalty: float = -0.05,
+        total_bonus: float = 10.0,
+        ratio: float = 1.3,
+        terminate_on_success: bool = False,
+        centre: TensorDictBase | dict | None = None,
+        verified_key: NestedKey | None = None,
+        reward_key: NestedKey = "reward",
+        targets_key: NestedKey = "keyframe_targets",
+        stage_key: NestedKey = "keyframe_stage",
+        similarity_key: NestedKey = "keyframe_similarity",
+        success_key: NestedKey = "keyframe_success",
+    ):
         latent_keys = list(latent_keys)
         if len(view_weights) != len(latent_keys) or not latent_keys:
             raise ValueError(f"one view weight per latent key: got {len(view_weights)} weights for keys {latent_keys}")
@@ -175,8 +186,9 @@ class KeyframeProgressReward(Transform):
             raise ValueError(f"step_penalty must be finite, got {step_penalty!r}")
         if not callable(target_source):
             raise TypeError(f"target_source must be callable, got {type(target_source).__name__}")
-        super().__init__(in_keys=latent_keys, out_keys=[reward_key, targets_key, stage_key, similarity_key,
-                                                         success_key])
+        super().__init__(
+            in_keys=latent_keys, out_keys=[reward_key, targets_key, stage_key, similarity_key, success_key]
+        )
         self.target_source = target_source
         self.horizon, self.threshold, self.step_penalty = horizon, float(threshold), float(step_penalty)
         self.terminate_on_success, self.verified_key = terminate_on_success, verified_key
@@ -220,11 +232,15 @@ class KeyframeProgressReward(Transform):
         """Computes step t -> t+1 from the state at t (``tensordict``) and the latents at t+1."""
         for key in self.in_keys:
             if key not in next_tensordict.keys(include_nested=True):
-                raise KeyError(f"KeyframeProgressReward needs the latent {key!r}: put the encoding transform before "
-                               f"it, or relabel transitions that carry ('next', {key!r})")
+                raise KeyError(
+                    f"KeyframeProgressReward needs the latent {key!r}: put the encoding transform before "
+                    f"it, or relabel transitions that carry ('next', {key!r})"
+                )
         if self.verified_key is not None and self.verified_key not in next_tensordict.keys(include_nested=True):
-            raise KeyError(f"KeyframeProgressReward(verified_key={self.verified_key!r}) needs that entry in the step's "
-                           f"tensordict (for the lab tasks, read is_success from info)")
+            raise KeyError(
+                f"KeyframeProgressReward(verified_key={self.verified_key!r}) needs that entry in the step's "
+                f"tensordict (for the lab tasks, read is_success from info)"
+            )
         targets, stage = tensordict.get(self.targets_key), tensordict.get(self.stage_key)
         similarity = self.similarity(next_tensordict, targets, stage)
         advance = (similarity >= self.threshold) & (stage < self.horizon)
@@ -277,26 +293,32 @@ class KeyframeProgressReward(Transform):
         targets = self.target_source(tensordict_reset.copy()).get(self.targets_key, None)
         self._check_targets(targets, tensordict_reset)
         stage = torch.zeros(*batch, 1, dtype=torch.long)
-        return TensorDict({
-            self.targets_key: targets,
-            self.stage_key: stage,
-            self.similarity_key: self.similarity(tensordict_reset, targets, stage),
-            self.success_key: torch.zeros(*batch, 1, dtype=torch.bool),
-        }, batch)
+        return TensorDict(
+            {
+                self.targets_key: targets,
+                self.stage_key: stage,
+                self.similarity_key: self.similarity(tensordict_reset, targets, stage),
+                self.success_key: torch.zeros(*batch, 1, dtype=torch.bool),
+            },
+            batch,
+        )
 
     def _check_targets(self, targets: TensorDictBase, tensordict_reset: TensorDictBase) -> None:
         batch = tuple(tensordict_reset.batch_size)
         for key in self.in_keys:
             if key not in tensordict_reset.keys(include_nested=True):
-                raise KeyError(f"KeyframeProgressReward needs the latent {key!r} at reset: put the encoding "
-                               f"transform before it")
+                raise KeyError(
+                    f"KeyframeProgressReward needs the latent {key!r} at reset: put the encoding transform before it"
+                )
             latent = tensordict_reset.get(key)
             expected = (*batch, self.horizon, latent.shape[-1])
             target = None if targets is None else targets.get(key, None)
             if target is None or tuple(target.shape) != expected:
                 got = None if target is None else tuple(target.shape)
-                raise ValueError(f"the target source gave targets of shape {got} for {key!r}; expected {expected} "
-                                 f"(batch, H, latent size)")
+                raise ValueError(
+                    f"the target source gave targets of shape {got} for {key!r}; expected {expected} "
+                    f"(batch, H, latent size)"
+                )
 
     # --- specs ------------------------------------------------------------------------------------------------
     def _state_spec(self, observation_spec: Composite) -> Composite:
@@ -304,16 +326,21 @@ class KeyframeProgressReward(Transform):
         targets = Composite(shape=batch)
         for key in self.in_keys:
             if key not in observation_spec.keys(include_nested=True):
-                raise KeyError(f"KeyframeProgressReward needs the latent {key!r} in the observation spec: put the "
-                               f"encoding transform before it")
+                raise KeyError(
+                    f"KeyframeProgressReward needs the latent {key!r} in the observation spec: put the "
+                    f"encoding transform before it"
+                )
             dim = observation_spec[key].shape[-1]
             targets[key] = Unbounded(shape=(*batch, self.horizon, dim), dtype=torch.float32)
-        return Composite({
-            self.targets_key: targets,
-            self.stage_key: Unbounded(shape=(*batch, 1), dtype=torch.long),
-            self.similarity_key: Unbounded(shape=(*batch, 1), dtype=torch.float32),
-            self.success_key: Categorical(2, shape=(*batch, 1), dtype=torch.bool),
-        }, shape=batch)
+        return Composite(
+            {
+                self.targets_key: targets,
+                self.stage_key: Unbounded(shape=(*batch, 1), dtype=torch.long),
+                self.similarity_key: Unbounded(shape=(*batch, 1), dtype=torch.float32),
+                self.success_key: Categorical(2, shape=(*batch, 1), dtype=torch.bool),
+            },
+            shape=batch,
+        )
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         observation_spec.update(self._state_spec(observation_spec))

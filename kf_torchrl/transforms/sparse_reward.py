@@ -31,8 +31,13 @@ class SparseSuccessReward(Transform):
         9.949999809265137
     """
 
-    def __init__(self, success_key: NestedKey = "is_success", step_penalty: float = -0.05,
-                 success_bonus: float = 10.0, reward_key: NestedKey = "reward"):
+    def __init__(
+        self,
+        success_key: NestedKey = "is_success",
+        step_penalty: float = -0.05,
+        success_bonus: float = 10.0,
+        reward_key: NestedKey = "reward",
+    ):
         if not (math.isfinite(step_penalty) and math.isfinite(success_bonus)):
             raise ValueError(f"step_penalty and success_bonus must be finite, got {step_penalty}, {success_bonus}")
         super().__init__(in_keys=[success_key], out_keys=[reward_key])
@@ -41,8 +46,10 @@ class SparseSuccessReward(Transform):
 
     def _reward(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self.success_key not in next_tensordict.keys(include_nested=True):
-            raise KeyError(f"SparseSuccessReward needs {self.success_key!r} in the step's tensordict (for the lab "
-                           f"tasks, read it from info with a TorchRL info dict reader)")
+            raise KeyError(
+                f"SparseSuccessReward needs {self.success_key!r} in the step's tensordict (for the lab "
+                f"tasks, read it from info with a TorchRL info dict reader)"
+            )
         success = next_tensordict.get(self.success_key).to(torch.float32)
         reward = self.step_penalty + self.success_bonus * success
         shape = next_tensordict.get(self.reward_key).shape if self.reward_key in next_tensordict.keys() else None

@@ -10,11 +10,21 @@ from kf_torchrl.data import DemoFormatError, DemoWriter, load_demos, make_episod
 
 def episode(steps=6, seed=0, terminated=True):
     rng = np.random.default_rng(seed)
-    observations = [{"image": rng.integers(0, 255, (8, 8, 3), dtype=np.uint8),
-                     "wrist_image": rng.integers(0, 255, (4, 4, 3), dtype=np.uint8),
-                     "proprio": rng.normal(size=7).astype(np.float32)} for _ in range(steps + 1)]
-    return make_episode(observations, rng.uniform(-1, 1, (steps, 7)), rng.normal(size=steps), terminated,
-                        stages=np.minimum(np.arange(steps + 1) // 2, 3))
+    observations = [
+        {
+            "image": rng.integers(0, 255, (8, 8, 3), dtype=np.uint8),
+            "wrist_image": rng.integers(0, 255, (4, 4, 3), dtype=np.uint8),
+            "proprio": rng.normal(size=7).astype(np.float32),
+        }
+        for _ in range(steps + 1)
+    ]
+    return make_episode(
+        observations,
+        rng.uniform(-1, 1, (steps, 7)),
+        rng.normal(size=steps),
+        terminated,
+        stages=np.minimum(np.arange(steps + 1) // 2, 3),
+    )
 
 
 def write(path, episodes, **kwargs):

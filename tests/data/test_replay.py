@@ -12,8 +12,9 @@ DEMO = 1000  # demo rows carry markers >= DEMO, online rows markers below it
 
 def rows(start, n, intervened=None, flag_shape=None):
     """``n`` transitions whose ``marker`` entry is ``start, start + 1, ...``, to tell every row apart."""
-    td = TensorDict({"marker": torch.arange(start, start + n), "obs": torch.randn(n, 3),
-                     "next": {"obs": torch.randn(n, 3)}}, [n])
+    td = TensorDict(
+        {"marker": torch.arange(start, start + n), "obs": torch.randn(n, 3), "next": {"obs": torch.randn(n, 3)}}, [n]
+    )
     if intervened is not None:
         flag = torch.as_tensor(intervened, dtype=torch.bool).expand(n).clone()
         td["intervened"] = flag.reshape(flag_shape or (n,))
@@ -32,8 +33,9 @@ def filled(demo_capacity=50, online_capacity=40, **kwargs):
     return replay
 
 
-@pytest.mark.parametrize("fraction, batch_size, n_demo", [(0.5, 256, 128), (0.25, 256, 64), (1.0, 32, 32),
-                                                          (0.0, 32, 0), (0.5, 7, 4)])
+@pytest.mark.parametrize(
+    "fraction, batch_size, n_demo", [(0.5, 256, 128), (0.25, 256, 64), (1.0, 32, 32), (0.0, 32, 0), (0.5, 7, 4)]
+)
 def test_sample_mixes_exact_proportions_demo_rows_first(fraction, batch_size, n_demo):
     replay = DemoOnlineReplay(50, 40, demo_fraction=fraction)
     replay.add_demos(rows(DEMO, 20))
@@ -213,9 +215,19 @@ def _checkpoint(tmp_path, replay):
     return Checkpoint(replay=replay).save(tmp_path / "ckpt")
 
 
-@pytest.mark.parametrize("kwargs", [{"demo_fraction": -0.1}, {"demo_fraction": 1.5}, {"demo_fraction": math.nan},
-                                    {"demo_capacity": 0}, {"online_capacity": 0}, {"online_capacity": 2.5},
-                                    {"demo_capacity": True}, {"batch_size": 0}])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"demo_fraction": -0.1},
+        {"demo_fraction": 1.5},
+        {"demo_fraction": math.nan},
+        {"demo_capacity": 0},
+        {"online_capacity": 0},
+        {"online_capacity": 2.5},
+        {"demo_capacity": True},
+        {"batch_size": 0},
+    ],
+)
 def test_bad_arguments_are_refused(kwargs):
     arguments = {"demo_capacity": 10, "online_capacity": 10} | kwargs
     with pytest.raises(ValueError, match=next(iter(kwargs))):

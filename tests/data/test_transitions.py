@@ -37,8 +37,9 @@ def test_transitions_pair_each_observation_with_the_next_and_the_episode_flags()
 
 def test_relabelled_demo_earns_the_budget_minus_penalties_when_it_hits_every_target():
     episode, targets = keyframe_episode()
-    reward = KeyframeProgressReward(FixedTargets(TensorDict({"z": targets}, [])), horizon=H, latent_keys=("z",),
-                                    view_weights=(1.0,), threshold=0.99)
+    reward = KeyframeProgressReward(
+        FixedTargets(TensorDict({"z": targets}, [])), horizon=H, latent_keys=("z",), view_weights=(1.0,), threshold=0.99
+    )
     relabelled = relabel_rewards(episode_transitions(episode, ["z"]), reward, ["z"])
     steps = relabelled.batch_size[0]
     assert relabelled["next", "keyframe_stage"].squeeze(-1).tolist() == [0, 1, 2, 3, 3, 3][:steps]

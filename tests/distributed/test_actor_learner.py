@@ -9,6 +9,7 @@ from functools import partial
 from pathlib import Path
 
 import kf_lab
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -24,8 +25,12 @@ from kf_torchrl.objectives import ConRFTLoss
 
 TASK = "petri_dish_delidding"
 OBJECT_STATE_DIM = 9  # petri dish de-lidding's object_state in kf_lab's state mode
-SENT = ("proprio", "object_state", "action",
-        *(("next", key) for key in ("proprio", "object_state", "reward", "done", "terminated")))
+SENT = (
+    "proprio",
+    "object_state",
+    "action",
+    *(("next", key) for key in ("proprio", "object_state", "reward", "done", "terminated")),
+)
 
 
 def backbone():
@@ -44,9 +49,13 @@ def make_components(seed=0, online_capacity=1000):
     torch.manual_seed(seed)
     actor = make_actor()
     loss = ConRFTLoss(actor, EnsembleCritic(backbone(), kf_lab.conventions.ACTION_DIM, hidden=(16,)))
-    return LearnerComponents(loss, torch.optim.Adam(loss.parameters(), lr=1e-2),
-                             DemoOnlineReplay(demo_capacity=16, online_capacity=online_capacity, batch_size=16),
-                             actor, SoftUpdate(loss, tau=0.1))
+    return LearnerComponents(
+        loss,
+        torch.optim.Adam(loss.parameters(), lr=1e-2),
+        DemoOnlineReplay(demo_capacity=16, online_capacity=online_capacity, batch_size=16),
+        actor,
+        SoftUpdate(loss, tau=0.1),
+    )
 
 
 def make_env(seed=0):
@@ -56,11 +65,22 @@ def make_env(seed=0):
 
 
 def transitions(n, intervened=False):
-    return TensorDict({"proprio": torch.randn(n, 7), "object_state": torch.randn(n, OBJECT_STATE_DIM),
-                       "action": torch.rand(n, 7) * 2 - 1, "intervened": torch.full((n, 1), intervened), "next": {
-                           "proprio": torch.randn(n, 7), "object_state": torch.randn(n, OBJECT_STATE_DIM),
-                           "reward": torch.randn(n, 1), "done": torch.zeros(n, 1, dtype=torch.bool),
-                           "terminated": torch.zeros(n, 1, dtype=torch.bool)}}, [n])
+    return TensorDict(
+        {
+            "proprio": torch.randn(n, 7),
+            "object_state": torch.randn(n, OBJECT_STATE_DIM),
+            "action": torch.rand(n, 7) * 2 - 1,
+            "intervened": torch.full((n, 1), intervened),
+            "next": {
+                "proprio": torch.randn(n, 7),
+                "object_state": torch.randn(n, OBJECT_STATE_DIM),
+                "reward": torch.randn(n, 1),
+                "done": torch.zeros(n, 1, dtype=torch.bool),
+                "terminated": torch.zeros(n, 1, dtype=torch.bool),
+            },
+        },
+        [n],
+    )
 
 
 def params_of(module):
@@ -129,8 +149,14 @@ def test_run_keeps_to_its_update_to_data_ratio():
     learner = Learner(make_components)
     learner.add_transitions(transitions(8))  # received before the run: not counted against its ratio
     updates = []
-    thread = threading.Thread(target=lambda: updates.append(learner.run(  # daemon: a failed test must not hang
-        total_updates=6, updates_per_publish=4, max_updates_per_transition=0.5)), daemon=True)
+    thread = threading.Thread(
+        target=lambda: updates.append(
+            learner.run(  # daemon: a failed test must not hang
+                total_updates=6, updates_per_publish=4, max_updates_per_transition=0.5
+            )
+        ),
+        daemon=True,
+    )
     thread.start()
     learner.add_transitions(transitions(6))  # allows 3 updates
     deadline = time.monotonic() + 10
@@ -156,8 +182,11 @@ def test_checkpoint_restores_weights_counters_and_replay(tmp_path):
     restored.restore(tmp_path / "learner")
     assert restored.get_weights(newer_than=3).version == 4
     assert_same(restored.get_weights().weights, learner.get_weights().weights)
-    assert {key: restored.stats()[key] for key in ("transitions_received", "updates_done", "online_rows")} == \
-           {"transitions_received": 24, "updates_done": 4, "online_rows": 24}
+    assert {key: restored.stats()[key] for key in ("transitions_received", "updates_done", "online_rows")} == {
+        "transitions_received": 24,
+        "updates_done": 4,
+        "online_rows": 24,
+    }
     assert restored.update(1) == 1 and restored.weights_version == 5
 
 
@@ -203,8 +232,13 @@ def ray_cluster():
     ray = pytest.importorskip("ray")
     # "local": a cluster of our own, never one another run on this machine started.
     path = os.pathsep.join(filter(None, [str(Path(__file__).parent), os.environ.get("PYTHONPATH")]))
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {"PYTHONPATH": path}})
+    ray.init(
+        address="local",
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        runtime_env={"env_vars": {"PYTHONPATH": path}},
+    )
     yield ray
     ray.shutdown()
 
@@ -243,8 +277,9 @@ def test_robot_keeps_acting_on_its_last_weights_when_the_learner_stalls_then_die
     learner = launch_learner(make_components, min_transitions=0, max_concurrency=1)
     ray.get(learner.stats.remote())  # started: a poll from now on is answered at once
     actor = make_actor(seed=4)
-    config = ActorConfig(frames_per_batch=20, poll_every=20, poll_timeout_s=2.0, max_in_flight=2,
-                         backlog_capacity=100, retry_every=40)
+    config = ActorConfig(
+        frames_per_batch=20, poll_every=20, poll_timeout_s=2.0, max_in_flight=2, backlog_capacity=100, retry_every=40
+    )
     caplog.set_level(logging.WARNING, logger="kf_torchrl.distributed")
     with ActorLoop(make_env(), actor, learner, config, send_keys=SENT) as loop:
         loop.run(40)

@@ -8,8 +8,16 @@ import torch
 from tensordict import TensorDict
 
 from kf_torchrl.encoders import (
-    EMAVectorQuantizer, LatentEncoder, VQAutoencoder, VQConfig, load_checkpoint, make_latent_encoder,
-    prepare_frames, save_checkpoint, train_vq, usage_from_indices,
+    EMAVectorQuantizer,
+    LatentEncoder,
+    VQAutoencoder,
+    VQConfig,
+    load_checkpoint,
+    make_latent_encoder,
+    prepare_frames,
+    save_checkpoint,
+    train_vq,
+    usage_from_indices,
 )
 
 TINY = dict(image_size=32, hidden_channels=(16, 32), latent_channels=4, codebook_size=32)
@@ -24,7 +32,7 @@ def squares(count: int = 16, size: int = 32, side: int = 10, seed: int = 0) -> t
     images = torch.full((count, size, size, 3), 90, dtype=torch.uint8)
     for i in range(count):
         y, x = torch.randint(0, size - side, (2,), generator=generator).tolist()
-        images[i, y:y + side, x:x + side] = torch.randint(0, 256, (3,), generator=generator).to(torch.uint8)
+        images[i, y : y + side, x : x + side] = torch.randint(0, 256, (3,), generator=generator).to(torch.uint8)
     return images
 
 
@@ -60,8 +68,7 @@ def test_training_reconstructs_much_better_than_at_initialisation(quantizer):
     config = VQConfig(**TINY, quantizer=quantizer, fsq_levels=(5, 5, 5))
     torch.manual_seed(0)
     before = VQAutoencoder(config).eval()(images)["loss_reconstruction"].item()
-    model, history = train_vq(images, config, steps=300, batch_size=16, lr=3e-3, seed=0, log_every=100,
-                              progress=False)
+    model, history = train_vq(images, config, steps=300, batch_size=16, lr=3e-3, seed=0, log_every=100, progress=False)
     after = model(images)["loss_reconstruction"].item()
     assert after < 0.2 * before, (before, after)
     assert [row["step"] for row in history.rows] == [100, 200, 300]
@@ -122,8 +129,10 @@ def test_checkpoint_round_trip_gives_identical_latents(tmp_path, quantizer):
 def test_inference_sees_the_pixels_training_was_given():
     # train_vq learns from prepare_frames' stored uint8 frames; encoding raw frames must resize them identically.
     model = VQAutoencoder(VQConfig(**TINY))
-    raw = [torch.randint(0, 256, (4, 96, 96, 3), dtype=torch.uint8), torch.randint(0, 256, (3, 48, 48, 3),
-                                                                                    dtype=torch.uint8)]
+    raw = [
+        torch.randint(0, 256, (4, 96, 96, 3), dtype=torch.uint8),
+        torch.randint(0, 256, (3, 48, 48, 3), dtype=torch.uint8),
+    ]
     stored = prepare_frames(model, raw)
     assert stored.dtype == torch.uint8 and stored.shape == (7, 3, 32, 32)
     assert torch.equal(torch.cat([model.preprocess(x) for x in raw]), stored.float() / 255)
@@ -136,9 +145,13 @@ def test_latent_encoder_writes_both_views_for_any_batch_shape():
     encoder.train()  # frozen means frozen, whatever mode it is put in
     dim = model.latent_dim
     for batch in ([5], [2, 3]):
-        td = TensorDict({"image": torch.randint(0, 256, (*batch, 48, 48, 3), dtype=torch.uint8),
-                         "wrist_image": torch.randint(0, 256, (*batch, 24, 24, 3), dtype=torch.uint8)},
-                        batch_size=batch)
+        td = TensorDict(
+            {
+                "image": torch.randint(0, 256, (*batch, 48, 48, 3), dtype=torch.uint8),
+                "wrist_image": torch.randint(0, 256, (*batch, 24, 24, 3), dtype=torch.uint8),
+            },
+            batch_size=batch,
+        )
         out = encoder(td)
         assert out["image_latent"].shape == (*batch, dim) and out["wrist_image_latent"].shape == (*batch, dim)
         assert not out["image_latent"].requires_grad and out["image_latent"].dtype == torch.float32
@@ -174,28 +187,36 @@ def test_onnx_runtime_gives_torchs_latents_and_survives_copies(quantizer):
         LatentEncoder(model, runtime="tensorrt")
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(quantizer="pq"), "quantizer must be one of"),
-    (dict(image_size=50), "divisible"),
-    (dict(hidden_channels=()), "hidden_channels"),
-    (dict(codebook_size=1), "codebook_size"),
-    (dict(fsq_levels=(8, 1)), "fsq_levels"),
-    (dict(commitment_weight=-1.0), "commitment_weight"),
-    (dict(codebook_decay=1.0), "codebook_decay"),
-    (dict(restart_window=-1), "restart_window"),
-    (dict(dead_code_threshold=0.0), "dead_code_threshold"),
-    (dict(latent_channels=0), "latent_channels"),
-    (dict(latent_channels=2.5), "latent_channels must be a positive int"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(quantizer="pq"), "quantizer must be one of"),
+        (dict(image_size=50), "divisible"),
+        (dict(hidden_channels=()), "hidden_channels"),
+        (dict(codebook_size=1), "codebook_size"),
+        (dict(fsq_levels=(8, 1)), "fsq_levels"),
+        (dict(commitment_weight=-1.0), "commitment_weight"),
+        (dict(codebook_decay=1.0), "codebook_decay"),
+        (dict(restart_window=-1), "restart_window"),
+        (dict(dead_code_threshold=0.0), "dead_code_threshold"),
+        (dict(latent_channels=0), "latent_channels"),
+        (dict(latent_channels=2.5), "latent_channels must be a positive int"),
+    ],
+)
 def test_bad_config_values_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
         VQConfig(**{**TINY, **kwargs})
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(steps=0), "steps must be a positive int, got 0"), (dict(batch_size=2.0), "batch_size must be a positive int"),
-    (dict(log_every=-1), "log_every must be a positive int"), (dict(lr=float("nan")), "lr must be finite"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(steps=0), "steps must be a positive int, got 0"),
+        (dict(batch_size=2.0), "batch_size must be a positive int"),
+        (dict(log_every=-1), "log_every must be a positive int"),
+        (dict(lr=float("nan")), "lr must be finite"),
+    ],
+)
 def test_bad_training_settings_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
         train_vq(squares(2), VQConfig(**TINY), progress=False, **kwargs)

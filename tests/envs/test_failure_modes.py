@@ -1,6 +1,7 @@
 """Every failure mode of every lab task can be produced by hand-made actions, and raises its flag."""
 
 import kf_lab
+
 import numpy as np
 import pytest
 
@@ -23,7 +24,7 @@ def drive(env, target, steps, speed=1.0, tool=0.0):
 
 
 def flags(info):
-    return {key[len("failure_"):] for key, value in info.items() if key.startswith("failure_") and value}
+    return {key[len("failure_") :] for key, value in info.items() if key.startswith("failure_") and value}
 
 
 def grasp_from_above(env, point, height=0.04):
@@ -142,6 +143,10 @@ def test_tip_slips_off_after_a_partial_press():
 @pytest.mark.parametrize("task", kf_lab.TASK_NAMES)
 def test_every_failure_mode_is_tested(task):
     tested = {name for name in globals() if name.startswith("test_")}
-    prefix = {"petri_dish_delidding": "petri", "centrifuge_tube_loading": "centrifuge",
-              "liquid_transfer": "liquid", "tip_attachment": "tip"}[task]
+    prefix = {
+        "petri_dish_delidding": "petri",
+        "centrifuge_tube_loading": "centrifuge",
+        "liquid_transfer": "liquid",
+        "tip_attachment": "tip",
+    }[task]
     assert sum(name.startswith(f"test_{prefix}_") for name in tested) >= len(kf_lab.TASKS[task].failure_modes)

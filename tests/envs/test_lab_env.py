@@ -1,7 +1,8 @@
 """The kf_lab task suite: specs, experts, rendering, bad inputs. Parametrised over every registered task."""
 
-import gymnasium as gym
 import kf_lab
+
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -128,11 +129,16 @@ def test_bad_inputs_raise_clear_errors():
         kf_lab.make_task(TASKS[0], kf_lab.Difficulty())
 
 
-@pytest.mark.parametrize("value, message", [
-    (-1, "must be finite and >= 0, got -1"), (float("nan"), "must be finite and >= 0, got nan"),
-    (float("inf"), "must be finite and >= 0, got inf"), (True, "must be a number, got True"),
-    ("0.03", "must be a number, got '0.03'"),
-])
+@pytest.mark.parametrize(
+    "value, message",
+    [
+        (-1, "must be finite and >= 0, got -1"),
+        (float("nan"), "must be finite and >= 0, got nan"),
+        (float("inf"), "must be finite and >= 0, got inf"),
+        (True, "must be a number, got True"),
+        ("0.03", "must be a number, got '0.03'"),
+    ],
+)
 def test_difficulty_checks_numbers_of_any_type(value, message):
     with pytest.raises(ValueError, match=f"object_range {message}"):
         kf_lab.Difficulty(object_range=value)
@@ -141,27 +147,38 @@ def test_difficulty_checks_numbers_of_any_type(value, message):
     assert kf_lab.Difficulty(object_range=0).object_range == 0  # an int in range is fine
 
 
-@pytest.mark.parametrize("field, value, message", [
-    ("gain", float("nan"), "gain must be finite and > 0"), ("gain", float("inf"), "gain must be finite and > 0"),
-    ("gain", 0.0, "gain must be finite and > 0"), ("detour_size", float("inf"), "detour_size must be finite"),
-    ("detour_size", float("nan"), "detour_size must be finite"), ("detour_size", -0.01, "detour_size must be finite"),
-    ("noise", float("nan"), "noise must be in"), ("pause_prob", float("nan"), "pause_prob must be a probability"),
-    ("gain", True, "gain must be a number"), ("pause_steps", (2.5, 4), "pause_steps must be"),
-    ("detour_steps", (2,), "detour_steps must be"),
-])
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("gain", float("nan"), "gain must be finite and > 0"),
+        ("gain", float("inf"), "gain must be finite and > 0"),
+        ("gain", 0.0, "gain must be finite and > 0"),
+        ("detour_size", float("inf"), "detour_size must be finite"),
+        ("detour_size", float("nan"), "detour_size must be finite"),
+        ("detour_size", -0.01, "detour_size must be finite"),
+        ("noise", float("nan"), "noise must be in"),
+        ("pause_prob", float("nan"), "pause_prob must be a probability"),
+        ("gain", True, "gain must be a number"),
+        ("pause_steps", (2.5, 4), "pause_steps must be"),
+        ("detour_steps", (2,), "detour_steps must be"),
+    ],
+)
 def test_expert_config_rejects_non_finite_and_out_of_range_values(field, value, message):
     with pytest.raises(ValueError, match=f"ExpertConfig.{message}"):
         kf_lab.ExpertConfig(**{field: value})
 
 
-@pytest.mark.parametrize("low, high, message", [
-    ((0,), (0.2, 0.2, 0.3), "Workspace.low must be 3 finite numbers"),
-    ((-0.2, -0.2, 0.0), (0.2, 0.2, 0.3, 0.4), "Workspace.high must be 3 finite numbers"),
-    ((float("nan"), -0.2, 0.0), (0.2, 0.2, 0.3), "Workspace.low must be 3 finite numbers"),
-    ((-0.2, -0.2, 0.0), (0.2, float("inf"), 0.3), "Workspace.high must be 3 finite numbers"),
-    ((-0.2, -0.2, "a"), (0.2, 0.2, 0.3), "Workspace.low must be 3 finite numbers"),
-    ((-0.2, -0.2, 0.3), (0.2, 0.2, 0.3), "must be below high"),
-])
+@pytest.mark.parametrize(
+    "low, high, message",
+    [
+        ((0,), (0.2, 0.2, 0.3), "Workspace.low must be 3 finite numbers"),
+        ((-0.2, -0.2, 0.0), (0.2, 0.2, 0.3, 0.4), "Workspace.high must be 3 finite numbers"),
+        ((float("nan"), -0.2, 0.0), (0.2, 0.2, 0.3), "Workspace.low must be 3 finite numbers"),
+        ((-0.2, -0.2, 0.0), (0.2, float("inf"), 0.3), "Workspace.high must be 3 finite numbers"),
+        ((-0.2, -0.2, "a"), (0.2, 0.2, 0.3), "Workspace.low must be 3 finite numbers"),
+        ((-0.2, -0.2, 0.3), (0.2, 0.2, 0.3), "must be below high"),
+    ],
+)
 def test_workspace_rejects_bad_bounds(low, high, message):
     with pytest.raises(ValueError, match=message):
         kf_lab.Workspace(low=low, high=high)

@@ -7,7 +7,12 @@ import torch
 from tensordict import TensorDict
 
 from kf_torchrl.hil import (
-    DEFAULT_KEY_MAP, EventQueue, GamepadIntervener, KeyboardIntervener, PygameJoystickSource, PynputKeyboardSource,
+    DEFAULT_KEY_MAP,
+    EventQueue,
+    GamepadIntervener,
+    KeyboardIntervener,
+    PygameJoystickSource,
+    PynputKeyboardSource,
     SpaceMouseSource,
 )
 
@@ -54,8 +59,9 @@ def test_keyboard_motion_follows_held_keys_and_opposite_keys_cancel():
 
 
 def test_toggle_key_starts_and_ends_a_takeover_and_key_repeat_is_ignored():
-    keyboard = KeyboardIntervener(ScriptedSource(
-        [], press("space"), press("space"), release("space"), press("space") + release("space")))
+    keyboard = KeyboardIntervener(
+        ScriptedSource([], press("space"), press("space"), release("space"), press("space") + release("space"))
+    )
     assert keyboard(step()) is None
     assert keyboard(step()) is not None
     assert keyboard(step()) is not None  # a repeated press of the held key does not toggle back
@@ -65,8 +71,9 @@ def test_toggle_key_starts_and_ends_a_takeover_and_key_repeat_is_ignored():
 
 
 def test_tool_toggle_starts_from_the_policy_command():
-    keyboard = KeyboardIntervener(ScriptedSource(
-        press("g") + release("g"), press("space"), press("g") + release("g"), [], press("g")))
+    keyboard = KeyboardIntervener(
+        ScriptedSource(press("g") + release("g"), press("space"), press("g") + release("g"), [], press("g"))
+    )
     assert keyboard(step(tool=0.7)) is None  # a tool press while the policy drives is ignored
     assert keyboard(step(tool=0.7))[6].item() == pytest.approx(0.7)  # taking over keeps the grip as it is
     assert keyboard(step(tool=0.7))[6].item() == -1.0
@@ -99,8 +106,14 @@ def test_keyboard_rejects_bad_configuration():
 
 
 def test_gamepad_deadzone_scale_and_sign():
-    events = [("button", 0, True), ("axis", 0, 0.05), ("axis", 1, 0.55), ("axis", 2, -1.0), ("axis", 3, 0.6),
-              ("axis", 4, 0.6)]
+    events = [
+        ("button", 0, True),
+        ("axis", 0, 0.05),
+        ("axis", 1, 0.55),
+        ("axis", 2, -1.0),
+        ("axis", 3, 0.6),
+        ("axis", 4, 0.6),
+    ]
     axis_map = {0: (0, 1.0), 1: (1, 1.0), 2: (2, -0.5), 3: (3, 4.0), 4: (4, 1.0), 5: (4, 1.0)}
     gamepad = GamepadIntervener(ScriptedSource(events, [("axis", 5, 0.6)]), axis_map=axis_map, deadzone=0.1)
     action = gamepad(step())
@@ -110,8 +123,9 @@ def test_gamepad_deadzone_scale_and_sign():
 
 
 def test_gamepad_takeover_button_is_held_for_control():
-    gamepad = GamepadIntervener(ScriptedSource(
-        [("axis", 0, 1.0)], [("button", 0, True)], [], [("button", 0, False)], [("button", 0, True)]))
+    gamepad = GamepadIntervener(
+        ScriptedSource([("axis", 0, 1.0)], [("button", 0, True)], [], [("button", 0, False)], [("button", 0, True)])
+    )
     assert gamepad(step()) is None  # axes move, but the button is not held
     assert gamepad(step())[0].item() == 1.0
     assert gamepad(step())[0].item() == 1.0
@@ -121,8 +135,9 @@ def test_gamepad_takeover_button_is_held_for_control():
 
 
 def test_gamepad_tool_button_toggles_and_reset_counts_a_held_takeover_anew():
-    gamepad = GamepadIntervener(ScriptedSource(
-        [("button", 0, True)], [("button", 1, True)], [("button", 1, False)], [("button", 1, True)]))
+    gamepad = GamepadIntervener(
+        ScriptedSource([("button", 0, True)], [("button", 1, True)], [("button", 1, False)], [("button", 1, True)])
+    )
     assert [gamepad(step(tool=-1.0))[6].item() for _ in range(4)] == [-1.0, 1.0, 1.0, -1.0]
     gamepad.reset()
     assert (gamepad.takeovers, gamepad.intervened_steps) == (0, 0)
@@ -142,11 +157,14 @@ def test_gamepad_rejects_bad_events_and_configuration():
         GamepadIntervener(EventQueue(), axis_map={0: (0, float("nan"))})
 
 
-@pytest.mark.parametrize("build, module, hint", [
-    (KeyboardIntervener, "pynput", "pip install pynput"),
-    (GamepadIntervener, "pygame", "pip install pygame"),
-    (SpaceMouseSource, "pyspacemouse", "pip install pyspacemouse"),
-])
+@pytest.mark.parametrize(
+    "build, module, hint",
+    [
+        (KeyboardIntervener, "pynput", "pip install pynput"),
+        (GamepadIntervener, "pygame", "pip install pygame"),
+        (SpaceMouseSource, "pyspacemouse", "pip install pyspacemouse"),
+    ],
+)
 def test_missing_backend_names_the_install_command(monkeypatch, build, module, hint):
     monkeypatch.setitem(sys.modules, module, None)  # makes `import module` fail
     monkeypatch.delitem(sys.modules, f"{module}.keyboard", raising=False)
@@ -187,10 +205,14 @@ def test_pynput_source_names_keys_and_queues_events(monkeypatch):
 
 def test_spacemouse_source_turns_its_state_into_gamepad_events(monkeypatch):
     State = namedtuple("State", ["t", "x", "y", "z", "roll", "pitch", "yaw", "buttons"])
-    states = [State(0.0, 0.5, 0.0, 0.0, 0.0, 0.0, -0.5, [1, 0]), State(0.1, 0.5, 0.0, 0.0, 0.0, 0.0, -0.5, [1, 0]),
-              State(0.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [0, 0])]
-    monkeypatch.setitem(sys.modules, "pyspacemouse", types.SimpleNamespace(open=lambda: True,
-                                                                           read=lambda: states.pop(0)))
+    states = [
+        State(0.0, 0.5, 0.0, 0.0, 0.0, 0.0, -0.5, [1, 0]),
+        State(0.1, 0.5, 0.0, 0.0, 0.0, 0.0, -0.5, [1, 0]),
+        State(0.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [0, 0]),
+    ]
+    monkeypatch.setitem(
+        sys.modules, "pyspacemouse", types.SimpleNamespace(open=lambda: True, read=lambda: states.pop(0))
+    )
     source = SpaceMouseSource()
     events = source.poll()
     assert events[:6] == [("axis", 0, 0.5)] + [("axis", i, 0.0) for i in range(1, 5)] + [("axis", 5, -0.5)]

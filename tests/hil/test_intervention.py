@@ -6,7 +6,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from kf_torchrl.hil import InterventionConfig, InterventionPolicy, Intervener, ScriptedIntervener
+from kf_torchrl.hil import Intervener, InterventionConfig, InterventionPolicy, ScriptedIntervener
 
 EXPERT = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
 
@@ -16,8 +16,7 @@ class StageEnv(EnvBase):
 
     def __init__(self):
         super().__init__()
-        self.observation_spec = Composite(proprio=Unbounded(shape=(7,)),
-                                          stage=Unbounded(shape=(1,), dtype=torch.int64))
+        self.observation_spec = Composite(proprio=Unbounded(shape=(7,)), stage=Unbounded(shape=(1,), dtype=torch.int64))
         self.action_spec = Bounded(-1.0, 1.0, shape=(7,))
         self.reward_spec = Unbounded(shape=(1,))
 
@@ -124,8 +123,9 @@ def test_env_rollout_stores_the_executed_action_and_resets_per_episode():
     env = TransformedEnv(StageEnv(), InitTracker())
     check_env_specs(env, seed=0)
     intervener = EveryThird()
-    policy = InterventionPolicy(zero_policy(), intervener, low=env.action_spec.space.low,
-                                high=env.action_spec.space.high)
+    policy = InterventionPolicy(
+        zero_policy(), intervener, low=env.action_spec.space.low, high=env.action_spec.space.high
+    )
     data = env.rollout(20, policy=policy, break_when_any_done=False)
     intervened = data["intervened"].squeeze(-1)
     # three episodes (8 + 8 + 4 steps), each overriding its steps 2 and 5
@@ -150,8 +150,7 @@ def test_scripted_expert_in_a_rollout_takes_over_after_a_stall_and_hands_back_on
 def make_step(stage=0, position=(0.0, 0.0, 0.1), tool=0.0):
     action = torch.zeros(7)
     action[6] = tool
-    return TensorDict(stage=torch.tensor([stage]), proprio=torch.tensor([*position, 0.0, 0.0, 0.0, 0.0]),
-                      action=action)
+    return TensorDict(stage=torch.tensor([stage]), proprio=torch.tensor([*position, 0.0, 0.0, 0.0, 0.0]), action=action)
 
 
 def pattern(intervener, steps):
@@ -239,8 +238,13 @@ def test_max_takeovers_caps_each_episode_and_reset_renews_it():
 
 def test_intervention_probability_sets_the_rate_reproducibly():
     assert not any(pattern(scripted(stall_steps=1, intervention_probability=0.0), [make_step()] * 100))
-    runs = [pattern(scripted(seed=3, stall_steps=1, takeover_steps=1, max_takeovers=100,
-                             intervention_probability=0.5), [make_step()] * 200) for _ in range(2)]
+    runs = [
+        pattern(
+            scripted(seed=3, stall_steps=1, takeover_steps=1, max_takeovers=100, intervention_probability=0.5),
+            [make_step()] * 200,
+        )
+        for _ in range(2)
+    ]
     assert runs[0] == runs[1]
     assert 0 < sum(runs[0]) < 100
 
@@ -260,9 +264,13 @@ def test_a_declined_trigger_gives_the_policy_another_stall_steps():
 
 
 def test_reasons_count_every_rule_over_the_lifetime():
-    intervener = ScriptedIntervener(lambda: [0.0] * 6 + [1.0], InterventionConfig(
-        stall_steps=2, takeover_steps=1, tool_patience=1, workspace_low=(-1, -1, -1), workspace_high=(1, 1, 1)),
-        seed=0)
+    intervener = ScriptedIntervener(
+        lambda: [0.0] * 6 + [1.0],
+        InterventionConfig(
+            stall_steps=2, takeover_steps=1, tool_patience=1, workspace_low=(-1, -1, -1), workspace_high=(1, 1, 1)
+        ),
+        seed=0,
+    )
     intervener(make_step(position=(2.0, 0.0, 0.0)))
     intervener.reset()
     intervener(make_step(tool=-1.0))
@@ -271,13 +279,23 @@ def test_reasons_count_every_rule_over_the_lifetime():
     assert intervener.reasons == {"unsafe": 1, "tool": 1, "stall": 1}
 
 
-@pytest.mark.parametrize("bad", [
-    {"stall_steps": 0}, {"takeover_steps": 2.5}, {"tool_patience": 0}, {"stall_factor": 0.0},
-    {"max_takeovers": True}, {"intervention_probability": -0.1},
-    {"intervention_probability": float("nan")}, {"tool_tolerance": 0.0}, {"tool_tolerance": float("inf")},
-    {"workspace_low": (0, 0, 0)}, {"workspace_low": (0, 0, 1), "workspace_high": (1, 1, 1)},
-    {"workspace_low": (0, 0), "workspace_high": (1, 1, 1)},
-])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"stall_steps": 0},
+        {"takeover_steps": 2.5},
+        {"tool_patience": 0},
+        {"stall_factor": 0.0},
+        {"max_takeovers": True},
+        {"intervention_probability": -0.1},
+        {"intervention_probability": float("nan")},
+        {"tool_tolerance": 0.0},
+        {"tool_tolerance": float("inf")},
+        {"workspace_low": (0, 0, 0)},
+        {"workspace_low": (0, 0, 1), "workspace_high": (1, 1, 1)},
+        {"workspace_low": (0, 0), "workspace_high": (1, 1, 1)},
+    ],
+)
 def test_config_validation(bad):
     with pytest.raises(ValueError):
         InterventionConfig(**bad)

@@ -4,8 +4,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from kf_torchrl.keyframes import (
-    KeyframeConfig, anchor_centric_sequence, composite_feature, extract_keyframes, extract_keyframes_batch,
-    find_peaks, gaussian_smooth, latent_kinematics, select_keyframes, uniform_sequence,
+    KeyframeConfig,
+    anchor_centric_sequence,
+    composite_feature,
+    extract_keyframes,
+    extract_keyframes_batch,
+    find_peaks,
+    gaussian_smooth,
+    latent_kinematics,
+    select_keyframes,
+    uniform_sequence,
 )
 
 
@@ -41,8 +49,9 @@ def test_batch_of_different_lengths_and_short_demo_error():
 @given(length=st.integers(8, 200), horizon=st.integers(2, 8), data=st.data())
 def test_anchor_centric_sequence_is_h_distinct_sorted_with_final(length, horizon, data):
     count = data.draw(st.integers(1, horizon - 1))
-    keyframes = torch.tensor(data.draw(st.lists(st.integers(0, length - 1), min_size=count, max_size=count,
-                                                unique=True)))
+    keyframes = torch.tensor(
+        data.draw(st.lists(st.integers(0, length - 1), min_size=count, max_size=count, unique=True))
+    )
     for fill in ("even", "random"):
         sequence = anchor_centric_sequence(keyframes, length, horizon, fill, torch.Generator().manual_seed(0))
         assert sequence.numel() == horizon
@@ -87,10 +96,16 @@ def test_bad_inputs():
         uniform_sequence(8, 8)
 
 
-@pytest.mark.parametrize("field, value", [
-    ("num_keyframes", 2.5), ("num_keyframes", True), ("horizon", 8.0), ("min_separation", 2.5),
-    ("min_separation", "3"),
-])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("num_keyframes", 2.5),
+        ("num_keyframes", True),
+        ("horizon", 8.0),
+        ("min_separation", 2.5),
+        ("min_separation", "3"),
+    ],
+)
 def test_config_integer_fields_must_be_ints(field, value):
     with pytest.raises(ValueError, match=f"{field} must be an int, got {value!r}"):
         KeyframeConfig(**{field: value})

@@ -28,8 +28,13 @@ def make_actor(seed=0, **kwargs):
 
 def observations(batch=4, seed=0):
     generator = torch.Generator().manual_seed(seed)
-    return TensorDict({"z": torch.randn(batch, LATENT, generator=generator),
-                       "proprio": torch.randn(batch, PROPRIO, generator=generator)}, [batch])
+    return TensorDict(
+        {
+            "z": torch.randn(batch, LATENT, generator=generator),
+            "proprio": torch.randn(batch, PROPRIO, generator=generator),
+        },
+        [batch],
+    )
 
 
 # ---------------------------------------------------------------------------------------------- EDMConfig
@@ -54,7 +59,7 @@ def test_scalings_at_sigma_min_are_the_identity():
     edm = EDMConfig()
     c_skip, c_out, c_in = edm.scalings(torch.tensor(edm.sigma_min))
     assert c_skip.item() == 1.0 and c_out.item() == 0.0
-    assert c_in.item() == pytest.approx(1 / math.sqrt(edm.sigma_min ** 2 + edm.sigma_data ** 2))
+    assert c_in.item() == pytest.approx(1 / math.sqrt(edm.sigma_min**2 + edm.sigma_data**2))
     # far from sigma_min the skip connection vanishes and the network output dominates
     c_skip, c_out, _ = edm.scalings(torch.tensor(edm.sigma_max))
     assert c_skip.item() < 1e-4 and c_out.item() == pytest.approx(edm.sigma_data, rel=1e-3)
@@ -162,8 +167,15 @@ def vla_backbone():
 
 
 def vla_observations(batch=3):
-    return TensorDict({"observation": {"image": torch.randint(0, 256, (batch, 8, 8, 3), dtype=torch.uint8),
-                                       "state": torch.randn(batch, 5)}}, [batch])
+    return TensorDict(
+        {
+            "observation": {
+                "image": torch.randint(0, 256, (batch, 8, 8, 3), dtype=torch.uint8),
+                "state": torch.randn(batch, 5),
+            }
+        },
+        [batch],
+    )
 
 
 def test_actor_runs_on_a_custom_backbone_with_vla_keys():
@@ -197,8 +209,12 @@ def test_actor_in_a_torchrl_rollout():
     env = ContinuousActionVecMockEnv()
     env.set_seed(0)
     torch.manual_seed(0)
-    actor = ConsistencyActor(LatentBackbone(("observation",), (7,), None, projection_dim=8), action_dim=7,
-                             hidden=(16,), exploration_sigma=0.2)
+    actor = ConsistencyActor(
+        LatentBackbone(("observation",), (7,), None, projection_dim=8),
+        action_dim=7,
+        hidden=(16,),
+        exploration_sigma=0.2,
+    )
     with set_exploration_type(ExplorationType.RANDOM):
         rollout = env.rollout(5, actor)
     assert rollout["action"].shape == (5, 7)
@@ -210,27 +226,33 @@ def test_actor_in_a_torchrl_rollout():
 # ---------------------------------------------------------------------------------------------- bad inputs
 
 
-@pytest.mark.parametrize("kwargs", [
-    {"action_dim": 0},
-    {"exploration_sigma": -0.1},
-    {"exploration_sigma": float("nan")},
-    {"low": 1.0, "high": 1.0},
-    {"low": torch.zeros(ACTION), "high": torch.cat([torch.ones(ACTION - 1), torch.zeros(1)])},
-    {"hidden": ()},
-])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"action_dim": 0},
+        {"exploration_sigma": -0.1},
+        {"exploration_sigma": float("nan")},
+        {"low": 1.0, "high": 1.0},
+        {"low": torch.zeros(ACTION), "high": torch.cat([torch.ones(ACTION - 1), torch.zeros(1)])},
+        {"hidden": ()},
+    ],
+)
 def test_actor_rejects_bad_arguments(kwargs):
     kwargs = {"action_dim": ACTION, **kwargs}
     with pytest.raises(ValueError):
         ConsistencyActor(latent_backbone(), **kwargs)
 
 
-@pytest.mark.parametrize("kwargs", [
-    {"sigma_min": 80.0, "sigma_max": 80.0},
-    {"sigma_min": 1.0, "sigma_max": 0.5},
-    {"sigma_min": 0.0},
-    {"levels": 1},
-    {"rho": 0.0},
-])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"sigma_min": 80.0, "sigma_max": 80.0},
+        {"sigma_min": 1.0, "sigma_max": 0.5},
+        {"sigma_min": 0.0},
+        {"levels": 1},
+        {"rho": 0.0},
+    ],
+)
 def test_edm_config_rejects_bad_values(kwargs):
     with pytest.raises(ValueError):
         EDMConfig(**kwargs)

@@ -19,8 +19,13 @@ def make_critic(num_critics=3, seed=0, **kwargs):
 
 def inputs(*batch, seed=0):
     generator = torch.Generator().manual_seed(seed)
-    return TensorDict({"z": torch.randn(*batch, LATENT, generator=generator),
-                       "action": torch.rand(*batch, ACTION, generator=generator) * 2 - 1}, list(batch))
+    return TensorDict(
+        {
+            "z": torch.randn(*batch, LATENT, generator=generator),
+            "action": torch.rand(*batch, ACTION, generator=generator) * 2 - 1,
+        },
+        list(batch),
+    )
 
 
 def test_output_is_one_value_per_member():
@@ -71,7 +76,7 @@ def test_ensemble_linear_equals_a_loop_of_linear_layers():
     assert out.shape == (4, 2, 6, 3)
     torch.testing.assert_close(out, expected)
     # the initialisation is nn.Linear's, per member: uniform within 1/sqrt(in)
-    assert layer.weight.abs().max() <= 1 / 5 ** 0.5
+    assert layer.weight.abs().max() <= 1 / 5**0.5
 
 
 def test_critic_gradients_reach_every_member_and_the_backbone():
@@ -92,8 +97,9 @@ def test_latent_backbone_concatenates_projections_proprio_and_task_vector():
     backbone = LatentBackbone(("front", "wrist"), (16, 10), "proprio", 7, projection_dim=8, task_vector=task)
     assert backbone.feature_dim == 8 + 8 + 7 + 4
     assert backbone.in_keys == ["front", "wrist", "proprio"]
-    td = TensorDict({"front": torch.randn(2, 3, 16), "wrist": torch.randn(2, 3, 10),
-                     "proprio": torch.randn(2, 3, 7)}, [2, 3])
+    td = TensorDict(
+        {"front": torch.randn(2, 3, 16), "wrist": torch.randn(2, 3, 10), "proprio": torch.randn(2, 3, 7)}, [2, 3]
+    )
     features = backbone(td)["observation_features"]
     assert features.shape == (2, 3, backbone.feature_dim)
     assert torch.equal(features[..., 16:23], td["proprio"])
@@ -115,12 +121,15 @@ def test_backbone_features_leaves_the_tensordict_untouched():
     assert features.shape == (3, 5) and set(td.keys()) == {"z"}
 
 
-@pytest.mark.parametrize("args, kwargs", [
-    ((("a", "b"), (16,)), {}),
-    ((("a",), (0,)), {}),
-    ((("a",), (16,)), {"projection_dim": 0}),
-    ((("a",), (16,), "proprio", 0), {}),
-])
+@pytest.mark.parametrize(
+    "args, kwargs",
+    [
+        ((("a", "b"), (16,)), {}),
+        ((("a",), (0,)), {}),
+        ((("a",), (16,)), {"projection_dim": 0}),
+        ((("a",), (16,), "proprio", 0), {}),
+    ],
+)
 def test_latent_backbone_rejects_bad_arguments(args, kwargs):
     with pytest.raises(ValueError):
         LatentBackbone(*args, **kwargs)

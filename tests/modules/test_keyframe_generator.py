@@ -3,7 +3,12 @@ import torch
 from tensordict import NonTensorStack, TensorDict
 
 from kf_torchrl.modules import (
-    GeneratorConfig, GeneratorTargets, KeyframeGenerator, TaskEmbedding, load_generator, save_generator,
+    GeneratorConfig,
+    GeneratorTargets,
+    KeyframeGenerator,
+    TaskEmbedding,
+    load_generator,
+    save_generator,
     train_generator,
 )
 
@@ -29,8 +34,9 @@ def make(seed=0):
 def test_trains_and_samples_the_conditional_structure():
     initial, targets, instructions = synthetic()
     generator = make()
-    history = train_generator(initial, targets, instructions, generator, steps=600, batch_size=32, lr=3e-3,
-                              log_every=100, progress=False)
+    history = train_generator(
+        initial, targets, instructions, generator, steps=600, batch_size=32, lr=3e-3, log_every=100, progress=False
+    )
     assert history.rows[-1]["loss"] < 0.5 * history.rows[0]["loss"]
     test_initial, test_targets, test_instructions = synthetic(32, seed=1)
     samples = generator.sample(test_initial, test_instructions, generator=torch.Generator().manual_seed(0))
@@ -54,7 +60,6 @@ def test_target_source_module_writes_per_view_targets_for_any_batch(tmp_path):
     torch.testing.assert_close(again["keyframe_targets"], out["keyframe_targets"])
 
 
-
 def test_target_source_reads_the_instructions_of_each_batch_element():
     generator = make()
     reset = TensorDict({"image_latent": torch.rand(2, 4), "wrist_image_latent": torch.rand(2, 2)}, [2])
@@ -73,10 +78,21 @@ def test_target_source_reads_the_instructions_of_each_batch_element():
     with pytest.raises(ValueError, match="one string per batch element"):
         targets("left", torch.zeros(2))
 
-@pytest.mark.parametrize("field, value", [
-    ("heads", 0), ("heads", -2), ("heads", 2.0), ("width", 0), ("layers", 0), ("layers", True), ("horizon", 0),
-    ("horizon", 1.5), ("sampling_steps", 0),
-])
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("heads", 0),
+        ("heads", -2),
+        ("heads", 2.0),
+        ("width", 0),
+        ("layers", 0),
+        ("layers", True),
+        ("horizon", 0),
+        ("horizon", 1.5),
+        ("sampling_steps", 0),
+    ],
+)
 def test_config_rejects_non_positive_or_non_int_sizes(field, value):
     with pytest.raises(ValueError, match=f"{field} must be a positive int, got {value!r}"):
         GeneratorConfig(**{field: value})
@@ -116,15 +132,21 @@ def test_checkpoints_carry_the_generator_marker_and_files_without_it_still_load(
     assert marked["format"] == GENERATOR_FORMAT
     assert set(marked) == {"format", "config", "instruction_encoder", "state_dict", "extra"}
     # a file as generators were saved without the marker: the same dict less "format"
-    unmarked = {"config": asdict(generator.config), "instruction_encoder": generator.instruction_encoder.spec(),
-                "state_dict": generator.state_dict(), "extra": {"task": "t"}}
+    unmarked = {
+        "config": asdict(generator.config),
+        "instruction_encoder": generator.instruction_encoder.spec(),
+        "state_dict": generator.state_dict(),
+        "extra": {"task": "t"},
+    }
     torch.save(unmarked, tmp_path / "unmarked.pt")
     assert fingerprint_content(marked).keys() == unmarked.keys()
     loaded, extra = load_generator(tmp_path / "unmarked.pt", return_extra=True)
     assert extra == {"task": "t"}
     noise = [torch.Generator().manual_seed(0) for _ in range(2)]
-    torch.testing.assert_close(loaded.sample(initial, ["left"] * 8, generator=noise[0]),
-                               load_generator(tmp_path / "marked.pt").sample(initial, ["left"] * 8, generator=noise[1]))
+    torch.testing.assert_close(
+        loaded.sample(initial, ["left"] * 8, generator=noise[0]),
+        load_generator(tmp_path / "marked.pt").sample(initial, ["left"] * 8, generator=noise[1]),
+    )
     torch.save({**unmarked, "other": 1}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="not a kf_torchrl.keyframe_generator checkpoint"):
         load_generator(tmp_path / "other.pt")
@@ -132,19 +154,27 @@ def test_checkpoints_carry_the_generator_marker_and_files_without_it_still_load(
         load_generator(tmp_path / "missing.pt")
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(samples=0), "samples must be a positive int, got 0"),
-    (dict(samples=1.5), "samples must be a positive int, got 1.5"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(samples=0), "samples must be a positive int, got 0"),
+        (dict(samples=1.5), "samples must be a positive int, got 1.5"),
+    ],
+)
 def test_target_source_rejects_bad_sample_counts(kwargs, match):
     with pytest.raises(ValueError, match=match):
         GeneratorTargets(make(), "left", **kwargs)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(steps=0), "steps must be a positive int"), (dict(batch_size=0), "batch_size must be a positive int"),
-    (dict(log_every=True), "log_every must be a positive int"), (dict(lr=0.0), "lr must be finite and > 0"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(steps=0), "steps must be a positive int"),
+        (dict(batch_size=0), "batch_size must be a positive int"),
+        (dict(log_every=True), "log_every must be a positive int"),
+        (dict(lr=0.0), "lr must be finite and > 0"),
+    ],
+)
 def test_training_rejects_bad_settings(kwargs, match):
     initial, targets, instructions = synthetic(4)
     with pytest.raises(ValueError, match=match):

@@ -12,7 +12,6 @@ from torchrl.objectives import SoftUpdate
 from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
 from kf_torchrl.objectives import ConRFTLoss
 
-
 LATENT, ACTION, BATCH = 8, 2, 8
 # The critic's body for hidden=(16,) is [EnsembleLinear, LayerNorm, ReLU, EnsembleLinear]: its output layer's
 # parameters are these leaves of the (target_)qvalue_network_params TensorDictParams (see `.keys(True, True)`).
@@ -43,11 +42,19 @@ def make_batch(batch=BATCH, seed=0, terminated=(), truncated=()):
     term[list(terminated)] = True
     done = term.clone()
     done[list(truncated)] = True
-    return TensorDict({
-        "z": torch.randn(batch, LATENT, generator=generator),
-        "action": torch.rand(batch, ACTION, generator=generator) * 2 - 1,
-        "next": {"z": torch.randn(batch, LATENT, generator=generator),
-                 "reward": torch.randn(batch, 1, generator=generator), "done": done, "terminated": term}}, [batch])
+    return TensorDict(
+        {
+            "z": torch.randn(batch, LATENT, generator=generator),
+            "action": torch.rand(batch, ACTION, generator=generator) * 2 - 1,
+            "next": {
+                "z": torch.randn(batch, LATENT, generator=generator),
+                "reward": torch.randn(batch, 1, generator=generator),
+                "done": done,
+                "terminated": term,
+            },
+        },
+        [batch],
+    )
 
 
 def set_constant_output(params, values):
@@ -272,19 +279,32 @@ def test_the_loss_runs_on_the_device_of_its_modules(bc_loss):
 def train_on_bimodal_demos(bc_loss, steps=400, seed=0):
     """BC only on a constant observation whose demo actions are +0.8 or -0.8; returns 200 one-step samples."""
     torch.manual_seed(seed)
-    one_dim = lambda: LatentBackbone(("obs",), (1,), None, projection_dim=8)
+
+    def one_dim():
+        return LatentBackbone(("obs",), (1,), None, projection_dim=8)
+
     actor = ConsistencyActor(one_dim(), 1, hidden=(64, 64), exploration_sigma=0.0)
-    loss = ConRFTLoss(actor, EnsembleCritic(one_dim(), 1, hidden=(8,)), bc_weight=1.0, q_weight=0.0, sample_bc=False,
-                      bc_loss=bc_loss)
+    loss = ConRFTLoss(
+        actor, EnsembleCritic(one_dim(), 1, hidden=(8,)), bc_weight=1.0, q_weight=0.0, sample_bc=False, bc_loss=bc_loss
+    )
     updater = SoftUpdate(loss, tau=0.05)  # the EMA target of consistency training (mu = 0.95)
     optimiser = torch.optim.Adam(trainable(loss.actor_network_params), lr=1e-3)
     batch = 128
     demos = torch.full((batch, 1), 0.8)
-    demos[batch // 2:] = -0.8
-    td = TensorDict({"obs": torch.ones(batch, 1), "action": demos, "next": {
-        "obs": torch.ones(batch, 1), "reward": torch.zeros(batch, 1),
-        "done": torch.zeros(batch, 1, dtype=torch.bool), "terminated": torch.zeros(batch, 1, dtype=torch.bool)}},
-        [batch])
+    demos[batch // 2 :] = -0.8
+    td = TensorDict(
+        {
+            "obs": torch.ones(batch, 1),
+            "action": demos,
+            "next": {
+                "obs": torch.ones(batch, 1),
+                "reward": torch.zeros(batch, 1),
+                "done": torch.zeros(batch, 1, dtype=torch.bool),
+                "terminated": torch.zeros(batch, 1, dtype=torch.bool),
+            },
+        },
+        [batch],
+    )
     for _ in range(steps):
         out = loss(td)
         optimiser.zero_grad()
@@ -300,9 +320,11 @@ def test_bimodal_demos_reconstruction_collapses_consistency_spreads_over_both_mo
     reconstruction = train_on_bimodal_demos("reconstruction")
     consistency = train_on_bimodal_demos("consistency")
     for name, samples in (("reconstruction", reconstruction), ("consistency", consistency)):
-        print(f"{name}: |a| > 0.4 in {(samples.abs() > 0.4).float().mean():.3f}, a > 0.4 in "
-              f"{(samples > 0.4).float().mean():.3f}, a < -0.4 in {(samples < -0.4).float().mean():.3f}, "
-              f"std {samples.std():.3f}")
+        print(
+            f"{name}: |a| > 0.4 in {(samples.abs() > 0.4).float().mean():.3f}, a > 0.4 in "
+            f"{(samples > 0.4).float().mean():.3f}, a < -0.4 in {(samples < -0.4).float().mean():.3f}, "
+            f"std {samples.std():.3f}"
+        )
     # the reconstruction loss regresses to the mean of the demos (0): nearly every sample is near 0
     assert (reconstruction.abs() > 0.4).float().mean() < 0.05
     assert (reconstruction.abs() < 0.2).float().mean() > 0.9
@@ -316,14 +338,17 @@ def test_bimodal_demos_reconstruction_collapses_consistency_spreads_over_both_mo
 # ---------------------------------------------------------------------------------------------- bad arguments
 
 
-@pytest.mark.parametrize("kwargs", [
-    {"bc_loss": "l2"},
-    {"bc_weight": -0.1},
-    {"q_weight": -1.0},
-    {"bc_weight": 0.0, "q_weight": 0.0},
-    {"gamma": 1.5},
-    {"gamma": -0.1},
-])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"bc_loss": "l2"},
+        {"bc_weight": -0.1},
+        {"q_weight": -1.0},
+        {"bc_weight": 0.0, "q_weight": 0.0},
+        {"gamma": 1.5},
+        {"gamma": -0.1},
+    ],
+)
 def test_rejects_bad_hyperparameters(kwargs):
     with pytest.raises(ValueError):
         make_loss(**kwargs)
@@ -356,7 +381,7 @@ def test_sample_bc_adds_the_one_step_samples_weighted_imitation_error():
     torch.randint(len(without.sigmas), (BATCH, 1))  # BC noise level
     with without.actor_network_params.to_module(actor):
         sample = actor.sample(actor.features(batch), torch.randn_like(batch["action"]))
-    expected = ((sample - batch["action"]) ** 2).mean(-1).mean() * (1 / edm.sigma_max ** 2 + 1 / edm.sigma_data ** 2)
+    expected = ((sample - batch["action"]) ** 2).mean(-1).mean() * (1 / edm.sigma_max**2 + 1 / edm.sigma_data**2)
     torch.testing.assert_close(added - plain, expected.detach(), rtol=1e-4, atol=1e-6)
 
 
@@ -423,8 +448,9 @@ def test_calql_adds_a_term_that_pushes_sampled_actions_down_and_data_actions_up(
     with params.to_module(critic):
         shifted = critic.values(features, batch["action"])
         term(shifted).backward()
-    torch.testing.assert_close(params.get(OUTPUT_BIAS).grad, torch.zeros_like(params.get(OUTPUT_BIAS)), atol=1e-5,
-                               rtol=0)
+    torch.testing.assert_close(
+        params.get(OUTPUT_BIAS).grad, torch.zeros_like(params.get(OUTPUT_BIAS)), atol=1e-5, rtol=0
+    )
 
 
 def critic_parts(loss, batch):

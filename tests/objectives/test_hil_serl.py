@@ -18,18 +18,30 @@ def make_loss(cls, alpha_init):
     def backbone():
         return LatentBackbone(("z",), (LATENT,), None, projection_dim=4)
 
-    return cls(make_gaussian_actor(backbone(), ACTION, hidden=(16,)),
-               EnsembleCritic(backbone(), ACTION, num_critics=1, hidden=(16,)), num_qvalue_nets=2,
-               alpha_init=alpha_init, target_entropy=-ACTION / 2)
+    return cls(
+        make_gaussian_actor(backbone(), ACTION, hidden=(16,)),
+        EnsembleCritic(backbone(), ACTION, num_critics=1, hidden=(16,)),
+        num_qvalue_nets=2,
+        alpha_init=alpha_init,
+        target_entropy=-ACTION / 2,
+    )
 
 
 def batch():
     generator = torch.Generator().manual_seed(1)
-    return TensorDict({
-        "z": torch.randn(BATCH, LATENT, generator=generator), "action": torch.rand(BATCH, ACTION) * 2 - 1,
-        "next": {"z": torch.randn(BATCH, LATENT, generator=generator), "reward": torch.randn(BATCH, 1),
-                 "done": torch.zeros(BATCH, 1, dtype=torch.bool),
-                 "terminated": torch.zeros(BATCH, 1, dtype=torch.bool)}}, [BATCH])
+    return TensorDict(
+        {
+            "z": torch.randn(BATCH, LATENT, generator=generator),
+            "action": torch.rand(BATCH, ACTION) * 2 - 1,
+            "next": {
+                "z": torch.randn(BATCH, LATENT, generator=generator),
+                "reward": torch.randn(BATCH, 1),
+                "done": torch.zeros(BATCH, 1, dtype=torch.bool),
+                "terminated": torch.zeros(BATCH, 1, dtype=torch.bool),
+            },
+        },
+        [BATCH],
+    )
 
 
 def target(loss):

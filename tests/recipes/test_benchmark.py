@@ -21,30 +21,63 @@ def benchmark(recipe):
 def tiny_sweep(benchmark, recipe, tmp_path, **kwargs):
     """A sweep on the smoke budget with toy-sized demos, encoder and generators."""
     pipeline = recipe("pipeline")
-    kwargs = {"tasks": (TASK,), "budget": "smoke", "workers": 1, "artefacts_dir": tmp_path / "artefacts",
-              "output_dir": tmp_path / "benchmark", **kwargs}
-    return benchmark.Config(pipeline=pipeline.Config(demos=2, image_size=48, wrist_image_size=32, encoder_steps=5,
-                                                     generator_steps=5, holdout_demos=1), **kwargs)
+    kwargs = {
+        "tasks": (TASK,),
+        "budget": "smoke",
+        "workers": 1,
+        "artefacts_dir": tmp_path / "artefacts",
+        "output_dir": tmp_path / "benchmark",
+        **kwargs,
+    }
+    return benchmark.Config(
+        pipeline=pipeline.Config(
+            demos=2, image_size=48, wrist_image_size=32, encoder_steps=5, generator_steps=5, holdout_demos=1
+        ),
+        **kwargs,
+    )
 
 
 def test_each_method_is_a_config_of_the_one_online_recipe(benchmark, tmp_path):
     cfg = benchmark.Config(workers=1, output_dir=tmp_path)
     configs = {method: benchmark.run_config(cfg, TASK, method, 3) for method in benchmark.METHODS}
     assert {(c.reward, c.loss, c.targets, c.demo_fraction) for c in configs.values()} == {
-        ("keyframe", "conrft", "keyframes", 0.5), ("keyframe", "conrft", "uniform", 0.5),
-        ("sparse", "conrft", "keyframes", 0.5), ("sparse", "sac", "keyframes", 0.5), ("sparse", "bc", "keyframes", 1.0),
-        ("keyframe_verified", "conrft", "keyframes", 0.5)}
+        ("keyframe", "conrft", "keyframes", 0.5),
+        ("keyframe", "conrft", "uniform", 0.5),
+        ("sparse", "conrft", "keyframes", 0.5),
+        ("sparse", "sac", "keyframes", 0.5),
+        ("sparse", "bc", "keyframes", 1.0),
+        ("keyframe_verified", "conrft", "keyframes", 0.5),
+    }
     assert set(cfg.methods) == set(benchmark.METHODS) - {"ours_verified"}  # the default sweep: Table I's methods
-    shared = {"frames", "offline_updates", "seed", "intervener", "intervention", "batch_size", "hidden", "pool",
-              "final_eval_episodes", "run_dir"}
+    shared = {
+        "frames",
+        "offline_updates",
+        "seed",
+        "intervener",
+        "intervention",
+        "batch_size",
+        "hidden",
+        "pool",
+        "final_eval_episodes",
+        "run_dir",
+    }
     for config in configs.values():  # same budget, seeds, interventions, networks and demos for every method
         assert {key: getattr(config, key) for key in shared} == {key: getattr(configs["ours"], key) for key in shared}
     assert len({config.output_dir for config in configs.values()}) == len(configs)
     assert benchmark.run_config(benchmark.Config(workers=1, q_weight=0.1), TASK, "ours", 0).q_weight == 0.1
 
 
-@pytest.mark.parametrize("kwargs", [{"tasks": ("nope",)}, {"methods": ()}, {"methods": ("dagger",)},
-                                    {"budget": "huge"}, {"workers": 0}, {"seeds": (1, 1)}])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"tasks": ("nope",)},
+        {"methods": ()},
+        {"methods": ("dagger",)},
+        {"budget": "huge"},
+        {"workers": 0},
+        {"seeds": (1, 1)},
+    ],
+)
 def test_rejects_bad_selections(benchmark, kwargs):
     with pytest.raises(ValueError):
         benchmark.Config(**kwargs)
@@ -53,17 +86,22 @@ def test_rejects_bad_selections(benchmark, kwargs):
 def test_running_average_and_steps_to_goal(benchmark):
     np.testing.assert_allclose(benchmark.running_average([1, 0, 1, 1], window=2), [1, 0.5, 0.5, 1])
     np.testing.assert_allclose(benchmark.running_average([0, 1, 1]), [0, 0.5, 2 / 3])
-    history = [{"frames": 0, "eval/success_rate": 0.5}, {"frames": 100, "train/x": 1},
-               {"frames": 200, "eval/success_rate": 0.8}, {"frames": 300, "eval/success_rate": 0.6},
-               {"frames": 300, "eval/success_rate": 1.0}]  # the last row is the final evaluation
+    history = [
+        {"frames": 0, "eval/success_rate": 0.5},
+        {"frames": 100, "train/x": 1},
+        {"frames": 200, "eval/success_rate": 0.8},
+        {"frames": 300, "eval/success_rate": 0.6},
+        {"frames": 300, "eval/success_rate": 1.0},
+    ]  # the last row is the final evaluation
     evaluations = benchmark.periodic_evaluations(history)
     assert evaluations == [(0, 0.5), (200, 0.8), (300, 0.6)]
     assert benchmark.steps_to_goal(evaluations) == 200
     assert benchmark.steps_to_goal(evaluations[:1]) is None
 
     # two seeds logged at other times: their mean and range on the minutes both cover
-    minutes, mean, low, high = benchmark.seed_band([(np.array([0.0, 2.0, 4.0]), np.array([0.0, 1.0, 1.0])),
-                                                    (np.array([1.0, 3.0]), np.array([0.0, 0.0]))], points=3)
+    minutes, mean, low, high = benchmark.seed_band(
+        [(np.array([0.0, 2.0, 4.0]), np.array([0.0, 1.0, 1.0])), (np.array([1.0, 3.0]), np.array([0.0, 0.0]))], points=3
+    )
     np.testing.assert_allclose(minutes, [1, 2, 3])
     np.testing.assert_allclose(mean, [0.25, 0.5, 0.5])
     np.testing.assert_allclose(low, [0, 0, 0])
@@ -74,8 +112,15 @@ def test_table_gives_the_spread_over_seeds_of_the_mean_over_tasks(benchmark, tmp
     tasks = ("petri_dish_delidding", "tip_attachment")
     cfg = benchmark.Config(tasks=tasks, methods=("ours",), seeds=(0, 1, 2), workers=1, output_dir=tmp_path)
     rates = {(tasks[0], 0): 1.0, (tasks[1], 0): 0.0, (tasks[0], 1): 0.6, (tasks[1], 1): 0.2, (tasks[0], 2): 0.9}
-    results = {(task, "ours", seed): {"final_success_rate": rate, "evaluations": [[0, rate]], "steps_to_goal": None,
-                                      "episodes": []} for (task, seed), rate in rates.items()}
+    results = {
+        (task, "ours", seed): {
+            "final_success_rate": rate,
+            "evaluations": [[0, rate]],
+            "steps_to_goal": None,
+            "episodes": [],
+        }
+        for (task, seed), rate in rates.items()
+    }
     text = benchmark.write_table(cfg, results).read_text()
     assert f"| {tasks[0]} | 0.83 ± 0.21 |" in text  # seeds 0, 1, 2
     assert "Return of the training episodes" not in text  # no run logged its episodes' returns
@@ -85,13 +130,23 @@ def test_table_gives_the_spread_over_seeds_of_the_mean_over_tasks(benchmark, tmp
 
 
 def test_table_gives_the_return_of_successful_and_failed_training_episodes(benchmark, tmp_path):
-    cfg = benchmark.Config(tasks=(TASK,), methods=("ours", "hil_conrft", "hg_dagger"), seeds=(0, 1), workers=1,
-                           output_dir=tmp_path)
-    episodes = {("ours", 0): [(True, 8.0), (False, 5.0)], ("ours", 1): [(True, 6.0), (False, 2.0), (False, 2.0)],
-                ("hil_conrft", 0): [(False, -6.0)]}
-    results = {(TASK, method, seed): {"final_success_rate": 0.5, "evaluations": [[0, 0.5]], "steps_to_goal": None,
-                                      "episodes": [{"success": success, "return": value} for success, value in rows]}
-               for (method, seed), rows in episodes.items()}
+    cfg = benchmark.Config(
+        tasks=(TASK,), methods=("ours", "hil_conrft", "hg_dagger"), seeds=(0, 1), workers=1, output_dir=tmp_path
+    )
+    episodes = {
+        ("ours", 0): [(True, 8.0), (False, 5.0)],
+        ("ours", 1): [(True, 6.0), (False, 2.0), (False, 2.0)],
+        ("hil_conrft", 0): [(False, -6.0)],
+    }
+    results = {
+        (TASK, method, seed): {
+            "final_success_rate": 0.5,
+            "evaluations": [[0, 0.5]],
+            "steps_to_goal": None,
+            "episodes": [{"success": success, "return": value} for success, value in rows],
+        }
+        for (method, seed), rows in episodes.items()
+    }
     # HG-DAgger's seed 0 predates episodes logging their return; its seed 1 was resumed from such a run
     results[TASK, "hg_dagger", 0] = results[TASK, "ours", 0] | {"episodes": [{"success": True}]}
     resumed = [{"success": True}, *results[TASK, "ours", 0]["episodes"]]
@@ -103,19 +158,29 @@ def test_table_gives_the_return_of_successful_and_failed_training_episodes(bench
 
 
 def test_table_gives_where_the_failed_final_episodes_stopped(benchmark, tmp_path):
-    cfg = benchmark.Config(tasks=(TASK,), methods=("ours", "hil_conrft", "hg_dagger"), seeds=(0, 1), workers=1,
-                           output_dir=tmp_path)
+    cfg = benchmark.Config(
+        tasks=(TASK,), methods=("ours", "hil_conrft", "hg_dagger"), seeds=(0, 1), workers=1, output_dir=tmp_path
+    )
     lift, grasp = {"stage": "Lift", "failure_modes": []}, {"stage": "Grasp", "failure_modes": ["missed_grasp"]}
     failed = {("ours", 0): [lift, grasp], ("ours", 1): [lift], ("hil_conrft", 0): [], ("hil_conrft", 1): [lift]}
-    results = {(TASK, method, seed): {"final_success_rate": 0.5, "evaluations": [[0, 0.5]], "steps_to_goal": None,
-                                      "episodes": [], "final_failed_episodes": episodes}
-               for (method, seed), episodes in failed.items()}
+    results = {
+        (TASK, method, seed): {
+            "final_success_rate": 0.5,
+            "evaluations": [[0, 0.5]],
+            "steps_to_goal": None,
+            "episodes": [],
+            "final_failed_episodes": episodes,
+        }
+        for (method, seed), episodes in failed.items()
+    }
     results[TASK, "hg_dagger", 0] = results[TASK, "ours", 0] | {"final_failed_episodes": []}
-    results[TASK, "hg_dagger", 1] = {key: value for key, value in results[TASK, "ours", 1].items()
-                                     if key != "final_failed_episodes"}  # made before evaluations recorded them
+    results[TASK, "hg_dagger", 1] = {
+        key: value for key, value in results[TASK, "ours", 1].items() if key != "final_failed_episodes"
+    }  # made before evaluations recorded them
     text = benchmark.write_table(cfg, results).read_text().split("Where the failed episodes")[1]
-    assert (f"| {TASK} | Lift 2, Grasp 1; missed_grasp 1 | Lift 1; no failure mode flagged | none failed (seed 0) |"
-            in text)
+    assert (
+        f"| {TASK} | Lift 2, Grasp 1; missed_grasp 1 | Lift 1; no failure mode flagged | none failed (seed 0) |" in text
+    )
     # and runs that recorded none leave the table out
     for run in results.values():
         run.pop("final_failed_episodes", None)
@@ -124,13 +189,21 @@ def test_table_gives_where_the_failed_final_episodes_stopped(benchmark, tmp_path
 
 def test_ours_is_paired_with_each_method_by_task_and_seed(benchmark, tmp_path):
     tasks = ("petri_dish_delidding", "tip_attachment")
-    cfg = benchmark.Config(tasks=tasks, methods=("ours", "hil_conrft", "hg_dagger"), seeds=(0, 1), workers=1,
-                           output_dir=tmp_path)
+    cfg = benchmark.Config(
+        tasks=tasks, methods=("ours", "hil_conrft", "hg_dagger"), seeds=(0, 1), workers=1, output_dir=tmp_path
+    )
     ours = {(tasks[0], 0): 0.9, (tasks[1], 0): 0.1, (tasks[0], 1): 0.5, (tasks[1], 1): 0.2}
     sparse = {(tasks[0], 0): 0.7, (tasks[1], 0): 0.1, (tasks[0], 1): 0.6}  # seed 1 of tip attachment unfinished
-    results = {(task, method, seed): {"final_success_rate": rate, "evaluations": [[0, rate]], "steps_to_goal": None,
-                                      "episodes": []}
-               for method, rates in (("ours", ours), ("hil_conrft", sparse)) for (task, seed), rate in rates.items()}
+    results = {
+        (task, method, seed): {
+            "final_success_rate": rate,
+            "evaluations": [[0, rate]],
+            "steps_to_goal": None,
+            "episodes": [],
+        }
+        for method, rates in (("ours", ours), ("hil_conrft", sparse))
+        for (task, seed), rate in rates.items()
+    }
     # three pairs: ahead (0.9 vs 0.7), level (0.1 vs 0.1), behind (0.5 vs 0.6); one untied pair of two ahead: p 3/4
     assert benchmark.paired_comparison(results, "hil_conrft") == pytest.approx((1, 1, 1, (0.2 - 0.1) / 3, 0.75))
     text = benchmark.write_table(cfg, results).read_text()
@@ -146,16 +219,19 @@ def test_ours_is_paired_with_each_method_by_task_and_seed(benchmark, tmp_path):
 
 
 def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_path, monkeypatch):
-    cfg = benchmark.Config(methods=("ours", "hil_conrft"), seeds=(0, 1), workers=2, output_dir=tmp_path,
-                           report_only=True)
+    cfg = benchmark.Config(
+        methods=("ours", "hil_conrft"), seeds=(0, 1), workers=2, output_dir=tmp_path, report_only=True
+    )
     config = benchmark.run_config(cfg, TASK, "ours", 1)
     config.output_dir.mkdir(parents=True)
     (config.output_dir / "settings.json").write_text(json.dumps(benchmark.factories.settings(config)))
     (config.output_dir / "summary.json").write_text(json.dumps({"frames": config.frames, "final_success_rate": 0.7}))
-    (config.output_dir / "history.json").write_text(json.dumps([{"frames": 0, "eval/success_rate": 0.5},
-                                                                {"frames": config.frames, "eval/success_rate": 0.7}]))
-    (config.output_dir / "episodes.json").write_text(json.dumps(
-        [{"seconds": 1.0, "success": 1, "intervention_rate": 0.1, "length": 50}]))
+    (config.output_dir / "history.json").write_text(
+        json.dumps([{"frames": 0, "eval/success_rate": 0.5}, {"frames": config.frames, "eval/success_rate": 0.7}])
+    )
+    (config.output_dir / "episodes.json").write_text(
+        json.dumps([{"seconds": 1.0, "success": 1, "intervention_rate": 0.1, "length": 50}])
+    )
     started = []
     monkeypatch.setattr(benchmark, "execute", lambda cfg, jobs: started.extend(jobs) or [])
     results = benchmark.main(cfg)
@@ -168,12 +244,20 @@ def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_
     kept = tmp_path / "kept"
     benchmark.main(dataclasses.replace(cfg, keep_dir=kept))
     assert sorted(path.name for path in kept.rglob("*") if path.is_file()) == sorted(
-        ["table.md", "table.json", "learning_curves.png", *benchmark.RUN_RECORDS])
+        ["table.md", "table.json", "learning_curves.png", *benchmark.RUN_RECORDS]
+    )
     benchmark.main(dataclasses.replace(cfg, output_dir=kept))
     assert (kept / "table.md").read_text() == table
     # and a sweep on a new machine (an empty output_dir) counts the kept run as finished: nothing is run again
-    cfg = dataclasses.replace(cfg, tasks=(TASK,), methods=("ours",), seeds=(1,), output_dir=tmp_path / "new_machine",
-                              keep_dir=kept, report_only=False)
+    cfg = dataclasses.replace(
+        cfg,
+        tasks=(TASK,),
+        methods=("ours",),
+        seeds=(1,),
+        output_dir=tmp_path / "new_machine",
+        keep_dir=kept,
+        report_only=False,
+    )
     assert list(benchmark.main(cfg)) == [(TASK, "ours", 1)] and not started
     assert f"| {TASK} | 0.70 |" in (tmp_path / "new_machine" / "table.md").read_text()
     with pytest.raises(ValueError, match="keep_dir must differ"):
@@ -182,8 +266,13 @@ def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_
 
 def test_runs_of_one_task_that_read_other_inputs_are_an_error_not_a_table(benchmark, tmp_path):
     same = {"demos": "d1", "encoder": "e1", "generator_keyframes": "g1"}
-    benchmark.check_same_inputs({(TASK, "ours", 0): same, (TASK, "ours_wo_ke", 0): {**same, "generator_uniform": "u1"},
-                                 ("other_task", "ours", 0): {**same, "encoder": "e2"}})  # other tasks, own artefacts
+    benchmark.check_same_inputs(
+        {
+            (TASK, "ours", 0): same,
+            (TASK, "ours_wo_ke", 0): {**same, "generator_uniform": "u1"},
+            ("other_task", "ours", 0): {**same, "encoder": "e2"},
+        }
+    )  # other tasks, own artefacts
     with pytest.raises(ValueError, match=f"{TASK}/ours/1 read another encoder than {TASK}/ours/0"):
         benchmark.check_same_inputs({(TASK, "ours", 0): same, (TASK, "ours", 1): {**same, "encoder": "e2"}})
     # and the sweep checks the runs it tabulates: two finished runs whose encoders differ
@@ -223,12 +312,13 @@ def test_a_finished_run_made_with_other_settings_is_an_error_not_a_result(benchm
 
 @pytest.mark.slow
 def test_sweep_runs_every_method_writes_table_and_figure_and_resumes_only_what_is_unfinished(
-        benchmark, recipe, tmp_path, monkeypatch):
+    benchmark, recipe, tmp_path, monkeypatch
+):
     cfg = tiny_sweep(benchmark, recipe, tmp_path)
     calls, real_run = [], benchmark.run_recipe
 
     def interrupted_run(name, settings, config_file):  # the HG-DAgger run fails (its command exits non-zero) in
-        calls.append(Path(settings["output_dir"]))      # the first invocation
+        calls.append(Path(settings["output_dir"]))  # the first invocation
         if "hg_dagger" in settings["output_dir"] and len(calls) <= len(cfg.methods):
             raise RuntimeError("recipe train_online failed (exit code 1)")
         return real_run(name, settings, config_file)
@@ -251,16 +341,25 @@ def test_sweep_runs_every_method_writes_table_and_figure_and_resumes_only_what_i
     # pipeline --prepare-only on the sweep's artefacts skips every stage (all on disk) and returns what the runs
     # recorded: how artefacts made again are compared with a kept sweep's before it is continued
     pipeline = recipe("pipeline")
-    fingerprints = pipeline.main(dataclasses.replace(cfg.pipeline, task=TASK, output_dir=cfg.artefacts_dir / TASK,
-                                                     generators=("keyframes", "uniform"), prepare_only=True))
+    fingerprints = pipeline.main(
+        dataclasses.replace(
+            cfg.pipeline,
+            task=TASK,
+            output_dir=cfg.artefacts_dir / TASK,
+            generators=("keyframes", "uniform"),
+            prepare_only=True,
+        )
+    )
     assert not (cfg.artefacts_dir / TASK / "online").exists()
     for method in ("ours", "ours_wo_ke"):
         settings = benchmark.run_config(cfg, TASK, method, 0).output_dir / "settings.json"
         assert json.loads(settings.read_text())["inputs"].items() <= fingerprints.items()
     # Ours w/o KE differs from Ours in the reward's targets only: its actor reads the keyframe generator's task
     # vector, not the uniform generator's own (different) embedding of the same instruction.
-    inputs = {method: benchmark.factories.load_inputs(benchmark.run_config(cfg, TASK, method, 0))
-              for method in ("ours", "ours_wo_ke")}
+    inputs = {
+        method: benchmark.factories.load_inputs(benchmark.run_config(cfg, TASK, method, 0))
+        for method in ("ours", "ours_wo_ke")
+    }
     (_, _, extra, _, task_vector), (_, uniform, _, _, ablation_vector) = inputs["ours"], inputs["ours_wo_ke"]
     assert torch.equal(task_vector, ablation_vector)
     with torch.no_grad():
@@ -282,5 +381,6 @@ def test_ray_workers_run_the_sweep(benchmark, recipe, tmp_path):
     cfg = tiny_sweep(benchmark, recipe, tmp_path, methods=("ours", "hil_serl"), workers=2)
     results = benchmark.main(cfg)
     assert sorted(key[1] for key in results) == ["hil_serl", "ours"]
-    assert all((cfg.output_dir / "runs" / TASK / method / "seed0" / "summary.json").exists()
-               for method in ("ours", "hil_serl"))
+    assert all(
+        (cfg.output_dir / "runs" / TASK / method / "seed0" / "summary.json").exists() for method in ("ours", "hil_serl")
+    )

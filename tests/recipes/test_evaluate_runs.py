@@ -10,24 +10,37 @@ TASK = "tip_attachment"  # the shortest episodes
 
 
 @pytest.mark.slow
-def test_a_run_without_the_record_gets_the_failed_episodes_its_final_evaluation_had(recipe, tmp_path,
-                                                                                    monkeypatch):
+def test_a_run_without_the_record_gets_the_failed_episodes_its_final_evaluation_had(recipe, tmp_path, monkeypatch):
     benchmark, pipeline, evaluate_runs = recipe("benchmark"), recipe("pipeline"), recipe("evaluate_runs")
     methods = ("ours", "hil_serl")  # EMA weights, and SAC's own
-    sweep = benchmark.Config(tasks=(TASK,), methods=methods, budget="smoke", workers=1, threads=2,
-                             artefacts_dir=tmp_path / "artefacts", output_dir=tmp_path / "benchmark",
-                             pipeline=pipeline.Config(demos=2, image_size=48, wrist_image_size=32, encoder_steps=5,
-                                                      generator_steps=5, holdout_demos=1))
+    sweep = benchmark.Config(
+        tasks=(TASK,),
+        methods=methods,
+        budget="smoke",
+        workers=1,
+        threads=2,
+        artefacts_dir=tmp_path / "artefacts",
+        output_dir=tmp_path / "benchmark",
+        pipeline=pipeline.Config(
+            demos=2, image_size=48, wrist_image_size=32, encoder_steps=5, generator_steps=5, holdout_demos=1
+        ),
+    )
     benchmark.main(sweep)
     paths = {method: benchmark.run_config(sweep, TASK, method, 0).output_dir / "summary.json" for method in methods}
     made = {method: json.loads(path.read_text()) for method, path in paths.items()}
     assert any(summary["final_failed_episodes"] for summary in made.values())  # toy policies fail
     for method, path in paths.items():  # as the runs made before the record was kept
-        path.write_text(json.dumps({key: value for key, value in made[method].items()
-                                    if key != "final_failed_episodes"}))
+        path.write_text(
+            json.dumps({key: value for key, value in made[method].items() if key != "final_failed_episodes"})
+        )
 
-    cfg = evaluate_runs.Config(tasks=(TASK,), methods=(*methods, "hg_dagger"), budget="smoke",
-                               artefacts_dir=sweep.artefacts_dir, output_dir=sweep.output_dir)
+    cfg = evaluate_runs.Config(
+        tasks=(TASK,),
+        methods=(*methods, "hg_dagger"),
+        budget="smoke",
+        artefacts_dir=sweep.artefacts_dir,
+        output_dir=sweep.output_dir,
+    )
     threads, evaluated_with = torch.get_num_threads(), []
     final_evaluation = evaluate_runs.factories.final_evaluation
 

@@ -4,8 +4,10 @@ import json
 import os
 import signal
 
-import imageio.v3 as iio
 import kf_lab
+from kf_robot import RobotError, RobotServer, ServerConfig, SimulatedRobotBackend
+
+import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
@@ -13,8 +15,6 @@ from tensordict import TensorDict
 from torchrl.checkpoint import Checkpoint, GlobalRNGState
 from torchrl.envs.utils import check_env_specs
 from torchrl.objectives import SoftUpdate
-
-from kf_robot import RobotError, RobotServer, ServerConfig, SimulatedRobotBackend
 
 from kf_recipes import factories
 from kf_torchrl.data import DemoOnlineReplay
@@ -33,11 +33,20 @@ def learner(seed):
 
 
 def transitions(n, intervened):
-    return TensorDict({"z": torch.randn(n, 6), "action": torch.rand(n, 2) * 2 - 1,
-                       "intervened": torch.full((n, 1), intervened), "next": {
-                           "z": torch.randn(n, 6), "reward": torch.randn(n, 1),
-                           "done": torch.zeros(n, 1, dtype=torch.bool),
-                           "terminated": torch.zeros(n, 1, dtype=torch.bool)}}, [n])
+    return TensorDict(
+        {
+            "z": torch.randn(n, 6),
+            "action": torch.rand(n, 2) * 2 - 1,
+            "intervened": torch.full((n, 1), intervened),
+            "next": {
+                "z": torch.randn(n, 6),
+                "reward": torch.randn(n, 1),
+                "done": torch.zeros(n, 1, dtype=torch.bool),
+                "terminated": torch.zeros(n, 1, dtype=torch.bool),
+            },
+        },
+        [n],
+    )
 
 
 def step(loss, optimiser, replay, updater):
@@ -58,7 +67,8 @@ def test_checkpoint_restores_networks_optimiser_buffers_and_rng_so_training_cont
 
     restored = learner(1)  # different initial weights: everything must come from the checkpoint
     Checkpoint(loss=restored[0], optimiser=restored[1], replay=restored[2], rng=GlobalRNGState()).load(
-        tmp_path / "ckpt")
+        tmp_path / "ckpt"
+    )
     assert (restored[2].num_demo, restored[2].num_online) == (replay.num_demo, replay.num_online) == (20, 32)
     original_state = {k: v.clone() for k, v in loss.state_dict().items()}
     for k, v in restored[0].state_dict().items():
@@ -87,22 +97,36 @@ def test_a_resumed_run_must_keep_its_settings_but_may_change_its_budget(recipe, 
     online = recipe("train_online")
     cfg = factories.OnlineConfig(run_dir=tmp_path / "run", output_dir=tmp_path / "out")
     saved = factories.settings(cfg)
-    factories.check_resumable(factories.OnlineConfig(run_dir=tmp_path / "run" / ".." / "run", output_dir=tmp_path / "moved",
-                                         frames=24_000, threads=1, encoder_runtime="onnxruntime", resume=True), saved)
+    factories.check_resumable(
+        factories.OnlineConfig(
+            run_dir=tmp_path / "run" / ".." / "run",
+            output_dir=tmp_path / "moved",
+            frames=24_000,
+            threads=1,
+            encoder_runtime="onnxruntime",
+            resume=True,
+        ),
+        saved,
+    )
     with pytest.raises(ValueError, match="encoder_runtime must be one of"):
         factories.OnlineConfig(encoder_runtime="tensorrt")
     with pytest.raises(ValueError, match=r"reward: 'keyframe' there, 'sparse' now"):
         factories.check_resumable(factories.OnlineConfig(run_dir=tmp_path / "run", reward="sparse"), saved)
     with pytest.raises(ValueError, match="intervention"):  # nested settings count too
-        factories.check_resumable(factories.OnlineConfig(run_dir=tmp_path / "run", intervention=factories.InterventionConfig(
-            tool_patience=2)), saved)
+        factories.check_resumable(
+            factories.OnlineConfig(
+                run_dir=tmp_path / "run", intervention=factories.InterventionConfig(tool_patience=2)
+            ),
+            saved,
+        )
     # what the run reads is checked by content: artefacts moved, or made again where their checkpoints record other
     # paths, resume; other weights or other metadata do not
     model = VQAutoencoder(VQConfig(image_size=16, hidden_channels=(8,)))
     encoder = save_checkpoint(model, tmp_path / "run" / "encoder" / "encoder.pt", extra={"demos_path": "run/demos"})
     saved = factories.settings(cfg)
-    moved = save_checkpoint(model, tmp_path / "moved_run" / "encoder" / "encoder.pt",
-                            extra={"demos_path": "/elsewhere/demos"})
+    moved = save_checkpoint(
+        model, tmp_path / "moved_run" / "encoder" / "encoder.pt", extra={"demos_path": "/elsewhere/demos"}
+    )
     assert moved.read_bytes() != encoder.read_bytes()
     factories.check_resumable(factories.OnlineConfig(run_dir=tmp_path / "moved_run"), saved)
     save_checkpoint(model, moved, extra={"demos_path": "run/demos", "seed": 1})
@@ -116,11 +140,15 @@ def test_a_resumed_run_must_keep_its_settings_but_may_change_its_budget(recipe, 
     factories.check_resumable(cfg, saved, check_inputs=False)
     (tmp_path / "old" / "checkpoint").mkdir(parents=True)  # a run from before settings.json: not resumed blindly
     with pytest.raises(ValueError, match="no settings.json"):
-        online.main(factories.OnlineConfig(run_dir=tmp_path / "run", output_dir=tmp_path / "old", resume=True, wandb=False))
+        online.main(
+            factories.OnlineConfig(run_dir=tmp_path / "run", output_dir=tmp_path / "old", resume=True, wandb=False)
+        )
 
 
 def test_interveners_by_name():
-    assert isinstance(factories.make_intervener(factories.OnlineConfig(intervener="none"), env=None), factories.NoIntervention)
+    assert isinstance(
+        factories.make_intervener(factories.OnlineConfig(intervener="none"), env=None), factories.NoIntervention
+    )
     with pytest.raises(ValueError, match="intervener must be one of"):
         factories.OnlineConfig(intervener="joystick")
     try:
@@ -143,8 +171,9 @@ def test_the_recipe_env_declares_every_key_it_writes():
         env.close()
 
 
-@pytest.mark.parametrize("kwargs", [{"generators": ("uniform",)}, {"generators": ("keyframes", "random")},
-                                    {"encoder_threads": 0}])
+@pytest.mark.parametrize(
+    "kwargs", [{"generators": ("uniform",)}, {"generators": ("keyframes", "random")}, {"encoder_threads": 0}]
+)
 def test_pipeline_rejects_bad_settings(recipe, kwargs):
     with pytest.raises(ValueError):
         recipe("pipeline").Config(**kwargs)
@@ -154,17 +183,39 @@ def test_pipeline_rejects_bad_settings(recipe, kwargs):
 def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, monkeypatch):
     """Demos -> encoder -> generator -> online HIL-ConRFT -> evaluation, at toy sizes, then a resumed run."""
     pipeline, online = recipe("pipeline"), recipe("train_online")
-    small = dict(frames=200, frames_per_batch=50, offline_updates=5, batch_size=32, hidden=(32, 32), eval_every=100,
-                 eval_episodes=1, final_eval_episodes=1, checkpoint_every=100, wandb=False, threads=1)
-    summary = pipeline.main(pipeline.Config(
-        demos=2, image_size=48, wrist_image_size=32, encoder_steps=20, generator_steps=10, holdout_demos=1,
-        online=factories.OnlineConfig(**small, calql_weight=1.0), output_dir=tmp_path / "run"))
+    small = dict(
+        frames=200,
+        frames_per_batch=50,
+        offline_updates=5,
+        batch_size=32,
+        hidden=(32, 32),
+        eval_every=100,
+        eval_episodes=1,
+        final_eval_episodes=1,
+        checkpoint_every=100,
+        wandb=False,
+        threads=1,
+    )
+    summary = pipeline.main(
+        pipeline.Config(
+            demos=2,
+            image_size=48,
+            wrist_image_size=32,
+            encoder_steps=20,
+            generator_steps=10,
+            holdout_demos=1,
+            online=factories.OnlineConfig(**small, calql_weight=1.0),
+            output_dir=tmp_path / "run",
+        )
+    )
     assert summary["frames"] == 200 and 0.0 <= summary["final_success_rate"] <= 1.0
     task = kf_lab.TASKS["petri_dish_delidding"]  # each failed evaluation episode: its stage and latched failures
     failed = summary["final_failed_episodes"]
     assert len(failed) == round((1 - summary["final_success_rate"]) * summary["final_eval_episodes"])
-    assert all(row["stage"] in (*task.stages, "done") and set(row["failure_modes"]) <= set(task.failure_modes)
-               for row in failed)
+    assert all(
+        row["stage"] in (*task.stages, "done") and set(row["failure_modes"]) <= set(task.failure_modes)
+        for row in failed
+    )
     out = tmp_path / "run" / "online"
     assert (out / "curves.png").stat().st_size > 0
     video = iio.imread(out / "eval_episode.gif")  # the first final-evaluation episode, front above wrist view
@@ -178,15 +229,39 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
 
     # A second invocation with a larger budget resumes: it continues from 200 steps and stores every new step,
     # here with the encoder in ONNX Runtime (a change of how, not what, it computes).
-    resumed = online.main(factories.OnlineConfig(**{**small, "frames": 300}, calql_weight=1.0, run_dir=tmp_path / "run",
-                                        output_dir=out, resume=True, encoder_runtime="onnxruntime"))
+    resumed = online.main(
+        factories.OnlineConfig(
+            **{**small, "frames": 300},
+            calql_weight=1.0,
+            run_dir=tmp_path / "run",
+            output_dir=out,
+            resume=True,
+            encoder_runtime="onnxruntime",
+        )
+    )
     assert resumed["frames"] == 300
     with pytest.raises(ValueError, match="other settings"):  # resuming it as another method is refused
-        online.main(factories.OnlineConfig(**{**small, "frames": 400}, calql_weight=1.0, run_dir=tmp_path / "run",
-                                  output_dir=out, resume=True, reward="sparse"))
+        online.main(
+            factories.OnlineConfig(
+                **{**small, "frames": 400},
+                calql_weight=1.0,
+                run_dir=tmp_path / "run",
+                output_dir=out,
+                resume=True,
+                reward="sparse",
+            )
+        )
     with pytest.raises(ValueError, match="pick another --output-dir"):  # nor an encoder other than the one there
-        pipeline.prepare(pipeline.Config(demos=2, image_size=48, wrist_image_size=32, encoder_steps=20,
-                                         encoder=VQConfig(hidden_channels=(16, 32, 32)), output_dir=tmp_path / "run"))
+        pipeline.prepare(
+            pipeline.Config(
+                demos=2,
+                image_size=48,
+                wrist_image_size=32,
+                encoder_steps=20,
+                encoder=VQConfig(hidden_channels=(16, 32, 32)),
+                output_dir=tmp_path / "run",
+            )
+        )
     replay = DemoOnlineReplay(demo_capacity=1, online_capacity=1)
     progress = json.loads((out / "progress.json").read_text())
     assert progress["frames"] == 300
@@ -202,8 +277,15 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
     backend = SimulatedRobotBackend(image_size=48, wrist_image_size=32)
     server = RobotServer(backend, ServerConfig(port=0)).start()
     try:
-        robot = online.main(factories.OnlineConfig(**{**small, "frames": 100}, robot_port=server.port, intervener="none",
-                                          run_dir=tmp_path / "run", output_dir=tmp_path / "robot"))
+        robot = online.main(
+            factories.OnlineConfig(
+                **{**small, "frames": 100},
+                robot_port=server.port,
+                intervener="none",
+                run_dir=tmp_path / "run",
+                output_dir=tmp_path / "robot",
+            )
+        )
     finally:
         server.close()
         backend.close()
@@ -226,8 +308,15 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
     server = RobotServer(backend, ServerConfig(port=0)).start()
     try:
         with pytest.raises(RobotError):
-            online.main(factories.OnlineConfig(**{**small, "frames": 1000, "eval_every": 1000}, robot_port=server.port,
-                                      intervener="none", run_dir=tmp_path / "run", output_dir=tmp_path / "dying"))
+            online.main(
+                factories.OnlineConfig(
+                    **{**small, "frames": 1000, "eval_every": 1000},
+                    robot_port=server.port,
+                    intervener="none",
+                    run_dir=tmp_path / "run",
+                    output_dir=tmp_path / "dying",
+                )
+            )
     finally:
         server.close()
         backend.close()
@@ -245,8 +334,13 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
     q_weight_at, handler = factories.q_weight_at, signal.getsignal(signal.SIGTERM)
     monkeypatch.setattr(factories, "q_weight_at", stopped_at)
     with pytest.raises(SystemExit):
-        online.main(factories.OnlineConfig(**{**small, "frames": 1000, "eval_every": 1000}, run_dir=tmp_path / "run",
-                                  output_dir=tmp_path / "stopped"))
+        online.main(
+            factories.OnlineConfig(
+                **{**small, "frames": 1000, "eval_every": 1000},
+                run_dir=tmp_path / "run",
+                output_dir=tmp_path / "stopped",
+            )
+        )
     monkeypatch.setattr(factories, "q_weight_at", q_weight_at)
     assert signal.getsignal(signal.SIGTERM) is handler
     progress = json.loads((tmp_path / "stopped" / "progress.json").read_text())
@@ -254,18 +348,29 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
     assert progress["frames"] == meta["counts"]["online"] == 100
 
     # Swapping the loss is one config change: HIL-SERL's SAC on the same observations, with the sparse reward.
-    sac = online.main(factories.OnlineConfig(**{**small, "frames": 100}, loss="sac", reward="sparse",
-                                    run_dir=tmp_path / "run", output_dir=tmp_path / "sac"))
+    sac = online.main(
+        factories.OnlineConfig(
+            **{**small, "frames": 100},
+            loss="sac",
+            reward="sparse",
+            run_dir=tmp_path / "run",
+            output_dir=tmp_path / "sac",
+        )
+    )
     assert sac["loss"] == "sac" and sac["frames"] == 100
 
     # The keyframe reward with the env's success completing the stages (not the paper's): a demo that succeeds
     # earns the whole bonus, however many of its targets it matched.
     verified = factories.OnlineConfig(**small, reward="keyframe_verified", run_dir=tmp_path / "run")
     encoder, generator, extra, demos, _ = factories.load_inputs(verified)
-    rows = factories.demo_buffer_rows(demos, encoder, factories.make_reward(verified, generator, extra, seed=0), verified)
+    rows = factories.demo_buffer_rows(
+        demos, encoder, factories.make_reward(verified, generator, extra, seed=0), verified
+    )
     ends = (rows["next", "done"].reshape(-1).nonzero().flatten() + 1).tolist()
-    episodes = [(rows[start:end]["next", "reward"].sum().item(), end - start,
-                 rows[end - 1]["next", "terminated"].item()) for start, end in zip([0, *ends[:-1]], ends)]
+    episodes = [
+        (rows[start:end]["next", "reward"].sum().item(), end - start, rows[end - 1]["next", "terminated"].item())
+        for start, end in zip([0, *ends[:-1]], ends)
+    ]
     assert len(episodes) == 2 and any(terminated for *_, terminated in episodes)
     for total, length, terminated in episodes:
         if terminated:
@@ -274,8 +379,11 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
     # The actor/learner split of the recipe (the learner in a Ray process) on the same inputs: the learner keeps
     # to the recipe's update-to-data ratio however fast it is.
     split = recipe("train_actor_learner")
-    result = split.main(split.Config(online=factories.OnlineConfig(**small, run_dir=tmp_path / "run"), frames=100,
-                                     output_dir=tmp_path / "split"))
+    result = split.main(
+        split.Config(
+            online=factories.OnlineConfig(**small, run_dir=tmp_path / "run"), frames=100, output_dir=tmp_path / "split"
+        )
+    )
     assert result["frames"] == result["delivered"] == 100
     assert small["offline_updates"] <= result["learner_updates"] <= small["offline_updates"] + 100
     assert 0.0 <= result["final_success_rate"] <= 1.0

@@ -14,8 +14,11 @@ from kf_torchrl.modules import load_generator
 @pytest.mark.slow
 def test_scripted_rollout(tmp_path, recipe):
     rollout = recipe("scripted_rollout")
-    results = rollout.main(rollout.Config(tasks=("petri_dish_delidding",), episodes=2, image_size=48,
-                                          wrist_image_size=32, output_dir=tmp_path))
+    results = rollout.main(
+        rollout.Config(
+            tasks=("petri_dish_delidding",), episodes=2, image_size=48, wrist_image_size=32, output_dir=tmp_path
+        )
+    )
     assert results["petri_dish_delidding"]["expert"]["success_rate"] == 1.0
     assert (tmp_path / "petri_dish_delidding_strip.png").stat().st_size > 0
     assert (tmp_path / "petri_dish_delidding.gif").stat().st_size > 0
@@ -38,8 +41,9 @@ def test_collect_demos_stores_loadable_labelled_demos(tmp_path, recipe):
 
 def test_camera_sizes_names_what_the_demos_lack(tmp_path):
     with DemoWriter(tmp_path / "demos", metadata={"task": "toy", "image_size": 32}) as writer:
-        writer.add_episode(make_episode([{"proprio": np.zeros(7, np.float32)}] * 3, np.zeros((2, 7)), np.zeros(2),
-                                        terminated=True))
+        writer.add_episode(
+            make_episode([{"proprio": np.zeros(7, np.float32)}] * 3, np.zeros((2, 7)), np.zeros(2), terminated=True)
+        )
     with pytest.raises(KeyError, match="wrist_image_size"):
         load_demos(tmp_path / "demos").camera_sizes
 
@@ -62,8 +66,17 @@ def test_train_encoder_gives_the_same_weights_again(tmp_path, recipe):
 @pytest.mark.slow
 def test_calibrate_difficulty(tmp_path, recipe):
     calibrate = recipe("calibrate_difficulty")
-    results = calibrate.main(calibrate.Config(tasks=("tip_attachment",), noise_levels=(0.0,), expert_episodes=2,
-                                              demos=2, bc_steps=20, eval_episodes=2, output_dir=tmp_path))
+    results = calibrate.main(
+        calibrate.Config(
+            tasks=("tip_attachment",),
+            noise_levels=(0.0,),
+            expert_episodes=2,
+            demos=2,
+            bc_steps=20,
+            eval_episodes=2,
+            output_dir=tmp_path,
+        )
+    )
     assert results["tip_attachment"]["expert@0"] == 1.0
     assert 0.0 <= results["tip_attachment"]["BC (2 demos)"] <= 1.0
     assert (tmp_path / "calibration.md").read_text().startswith("| task |")
@@ -73,41 +86,81 @@ def test_calibrate_difficulty(tmp_path, recipe):
 def test_keyframe_pipeline_end_to_end(tmp_path, recipe):
     """Demos -> encoder -> keyframe table -> generator -> reward validation, at toy sizes."""
     table = recipe("keyframe_table")
-    results = table.main(table.Config(tasks=("petri_dish_delidding",), seeds=(0,), demos=3, image_size=48,
-                                      wrist_image_size=32, encoder_steps=30, output_dir=tmp_path / "keyframes"))
+    results = table.main(
+        table.Config(
+            tasks=("petri_dish_delidding",),
+            seeds=(0,),
+            demos=3,
+            image_size=48,
+            wrist_image_size=32,
+            encoder_steps=30,
+            output_dir=tmp_path / "keyframes",
+        )
+    )
     methods = results["petri_dish_delidding"]
-    assert set(methods) == {"w/ KE", "w/ KE, normalised score", "w/o KE"} and 0 <= methods["w/ KE"]["core_recall@2"] <= 1
+    assert (
+        set(methods) == {"w/ KE", "w/ KE, normalised score", "w/o KE"} and 0 <= methods["w/ KE"]["core_recall@2"] <= 1
+    )
     assert (tmp_path / "keyframes" / "petri_dish_delidding.png").stat().st_size > 0
     run = tmp_path / "keyframes" / "petri_dish_delidding" / "seed0"
 
     generator = recipe("train_generator")
-    evaluation = generator.main(generator.Config(
-        demos_path=run / "demos", encoder_path=run / "encoder" / "encoder.pt", steps=20, width=32, layers=1,
-        holdout_demos=2, output_dir=tmp_path / "generator" / "petri_dish_delidding" / "keyframes"))
+    evaluation = generator.main(
+        generator.Config(
+            demos_path=run / "demos",
+            encoder_path=run / "encoder" / "encoder.pt",
+            steps=20,
+            width=32,
+            layers=1,
+            holdout_demos=2,
+            output_dir=tmp_path / "generator" / "petri_dish_delidding" / "keyframes",
+        )
+    )
     assert set(evaluation["table"]) == {"generator", "nearest demo", "mean sequence"}
     assert all(len(values) == 8 for values in evaluation["table"].values())
     # trained again in a process whose global RNG is elsewhere: the same weights (what lets a kept one be rebuilt);
     # a sibling folder, so the held-out demos collected above are reused
     _ = torch.manual_seed(12345)
     trained = tmp_path / "generator" / "petri_dish_delidding"
-    generator.main(generator.Config(
-        demos_path=run / "demos", encoder_path=run / "encoder" / "encoder.pt", steps=20, width=32, layers=1,
-        holdout_demos=2, output_dir=trained / "keyframes_again"))
-    first, again = (load_generator(trained / folder / "generator.pt").state_dict()
-                    for folder in ("keyframes", "keyframes_again"))
+    generator.main(
+        generator.Config(
+            demos_path=run / "demos",
+            encoder_path=run / "encoder" / "encoder.pt",
+            steps=20,
+            width=32,
+            layers=1,
+            holdout_demos=2,
+            output_dir=trained / "keyframes_again",
+        )
+    )
+    first, again = (
+        load_generator(trained / folder / "generator.pt").state_dict() for folder in ("keyframes", "keyframes_again")
+    )
     assert first.keys() == again.keys() and all(torch.equal(first[name], again[name]) for name in first)
 
     validate = recipe("validate_reward")
-    validation = validate.main(validate.Config(encoder_path=run / "encoder" / "encoder.pt",
-                                               generators=("keyframes",), generator_root=tmp_path / "generator",
-                                               episodes=1, output_dir=tmp_path / "reward"))
+    validation = validate.main(
+        validate.Config(
+            encoder_path=run / "encoder" / "encoder.pt",
+            generators=("keyframes",),
+            generator_root=tmp_path / "generator",
+            episodes=1,
+            output_dir=tmp_path / "reward",
+        )
+    )
     row = validation["keyframes"]
     assert row["episodes"]["successful"] == 1 and row["return_successful"] <= 10.0
     assert 0 < row["spearman_time_linear"] <= 1  # time and the true stage both only grow along a success
     assert (tmp_path / "reward" / "validation.md").read_text().startswith("| targets |")
     with pytest.raises(FileNotFoundError, match="--demos-path"):  # demos moved since the generator was trained
-        validate.main(validate.Config(encoder_path=run / "encoder" / "encoder.pt", generators=("keyframes",),
-                                      generator_root=tmp_path / "generator", demos_path=tmp_path / "moved"))
+        validate.main(
+            validate.Config(
+                encoder_path=run / "encoder" / "encoder.pt",
+                generators=("keyframes",),
+                generator_root=tmp_path / "generator",
+                demos_path=tmp_path / "moved",
+            )
+        )
 
 
 def test_a_recorded_config_starts_a_recipe_again(tmp_path):
@@ -115,9 +168,14 @@ def test_a_recorded_config_starts_a_recipe_again(tmp_path):
     later flags override it; a setting the recipe does not have is an error."""
     from kf_recipes import commands, factories
 
-    config = factories.OnlineConfig(task="tip_attachment", frames=123, hidden=(16, 16), run_dir=tmp_path / "run",
-                                    output_dir=tmp_path / "out", intervention=factories.InterventionConfig(
-                                        tool_patience=2))
+    config = factories.OnlineConfig(
+        task="tip_attachment",
+        frames=123,
+        hidden=(16, 16),
+        run_dir=tmp_path / "run",
+        output_dir=tmp_path / "out",
+        intervention=factories.InterventionConfig(tool_patience=2),
+    )
     path = tmp_path / "settings.json"
     path.write_text(json.dumps(factories.settings(config, inputs=False) | {"inputs": {"demos": "abc"}}))
     again = commands.parse(factories.OnlineConfig, ["--config", str(path)])

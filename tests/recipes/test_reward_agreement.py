@@ -12,14 +12,28 @@ TASK = "tip_attachment"  # the shortest episodes
 @pytest.mark.slow
 def test_scores_a_finished_runs_episodes_at_every_threshold(recipe, tmp_path):
     benchmark, pipeline, agreement = recipe("benchmark"), recipe("pipeline"), recipe("reward_agreement")
-    sweep = benchmark.Config(tasks=(TASK,), methods=("ours",), budget="smoke", workers=1,
-                             artefacts_dir=tmp_path / "artefacts", output_dir=tmp_path / "benchmark",
-                             pipeline=pipeline.Config(demos=2, image_size=48, wrist_image_size=32, encoder_steps=5,
-                                                      generator_steps=5, holdout_demos=1))
+    sweep = benchmark.Config(
+        tasks=(TASK,),
+        methods=("ours",),
+        budget="smoke",
+        workers=1,
+        artefacts_dir=tmp_path / "artefacts",
+        output_dir=tmp_path / "benchmark",
+        pipeline=pipeline.Config(
+            demos=2, image_size=48, wrist_image_size=32, encoder_steps=5, generator_steps=5, holdout_demos=1
+        ),
+    )
     benchmark.main(sweep)
-    cfg = agreement.Config(task=TASK, method="ours", budget="smoke", sweep_dir=sweep.output_dir,
-                           artefacts_dir=sweep.artefacts_dir, thresholds=(0.3, 0.95), episodes=3,
-                           output_dir=tmp_path / "agreement")
+    cfg = agreement.Config(
+        task=TASK,
+        method="ours",
+        budget="smoke",
+        sweep_dir=sweep.output_dir,
+        artefacts_dir=sweep.artefacts_dir,
+        thresholds=(0.3, 0.95),
+        episodes=3,
+        output_dir=tmp_path / "agreement",
+    )
     assert cfg.thresholds == (0.3, 0.8, 0.95)  # the task's preset is added
     results = agreement.main(cfg)
 
@@ -31,8 +45,9 @@ def test_scores_a_finished_runs_episodes_at_every_threshold(recipe, tmp_path):
     assert (np.diff(stages, axis=0) <= 0).all()
     # The verified success pays a success the whole bonus and changes nothing for a failure.
     for theta in cfg.thresholds:
-        for ok, plain, verified in zip(results["success"], rows[theta]["keyframe"]["episodes"],
-                                       rows[theta]["verified"]["episodes"]):
+        for ok, plain, verified in zip(
+            results["success"], rows[theta]["keyframe"]["episodes"], rows[theta]["verified"]["episodes"]
+        ):
             assert verified["bonus"] == pytest.approx(10.0 if ok else plain["bonus"], abs=1e-4)
         assert all(0 <= row["bonus"] <= 10 + 1e-4 for row in rows[theta]["keyframe"]["episodes"])
 
@@ -44,8 +59,15 @@ def test_scores_a_finished_runs_episodes_at_every_threshold(recipe, tmp_path):
     assert (cfg.output_dir / "agreement.png").stat().st_size > 0
 
     with pytest.raises(FileNotFoundError, match="run the benchmark first"):  # a method that never ran here
-        agreement.main(agreement.Config(task=TASK, method="hil_conrft", budget="smoke", sweep_dir=sweep.output_dir,
-                                        artefacts_dir=sweep.artefacts_dir))
+        agreement.main(
+            agreement.Config(
+                task=TASK,
+                method="hil_conrft",
+                budget="smoke",
+                sweep_dir=sweep.output_dir,
+                artefacts_dir=sweep.artefacts_dir,
+            )
+        )
 
 
 def test_rejects_bad_settings(recipe):

@@ -11,8 +11,10 @@ def test_loggers_write_csv_and_keep_every_row(tmp_path):
     loggers = Loggers(tmp_path, "run")
     loggers.log({"train/success": 0.5, "eval/success_rate": 1.0}, step=100)
     loggers.log({"train/success": 0.25}, step=200)
-    assert loggers.history == [{"frames": 100, "train/success": 0.5, "eval/success_rate": 1.0},
-                               {"frames": 200, "train/success": 0.25}]
+    assert loggers.history == [
+        {"frames": 100, "train/success": 0.5, "eval/success_rate": 1.0},
+        {"frames": 200, "train/success": 0.25},
+    ]
     csv = next(tmp_path.rglob("train/success.csv")).read_text().split()
     assert [row.split(",") for row in csv] == [["100", "0.5"], ["200", "0.25"]]
 
@@ -22,22 +24,30 @@ def test_episode_log_keeps_episodes_that_span_collector_batches():
 
     def batch(done, success, intervened, reward):
         n = len(done)
-        return TensorDict({"intervened": torch.tensor(intervened).reshape(n, 1), "next": {
-            "done": torch.tensor(done).reshape(n, 1), "is_success": torch.tensor(success).reshape(n, 1),
-            "reward": torch.tensor(reward).reshape(n, 1)}}, [n])
+        return TensorDict(
+            {
+                "intervened": torch.tensor(intervened).reshape(n, 1),
+                "next": {
+                    "done": torch.tensor(done).reshape(n, 1),
+                    "is_success": torch.tensor(success).reshape(n, 1),
+                    "reward": torch.tensor(reward).reshape(n, 1),
+                },
+            },
+            [n],
+        )
 
     # episode 1: 3 steps (2 intervened) ending in the first batch; episode 2: 5 steps over both batches, a success
     log.add(batch([0, 0, 1, 0], [0, 0, 0, 0], [1, 1, 0, 1], [-0.5, 1.0, -0.5, 2.0]), frames_before=0, seconds=1.0)
     log.add(batch([0, 0, 0, 1], [0, 0, 0, 1], [0, 0, 1, 1], [-0.5, -0.5, 0.5, 4.0]), frames_before=4, seconds=2.0)
     assert log.rows == [
         {"frames": 3, "seconds": 1.0, "success": False, "length": 3, "intervention_rate": 2 / 3, "return": 0.0},
-        {"frames": 8, "seconds": 2.0, "success": True, "length": 5, "intervention_rate": 3 / 5, "return": 5.5}]
-
-
+        {"frames": 8, "seconds": 2.0, "success": True, "length": 5, "intervention_rate": 3 / 5, "return": 5.5},
+    ]
 
 
 def test_plot_curves_draws_every_panel(tmp_path):
-    history = [{"frames": 100 * i, "train/intervention_rate": 1 / i, "train/episode_length": 50.0 + i}
-               for i in range(1, 13)] + [{"frames": 1200, "eval/success_rate": 0.5}]
+    history = [
+        {"frames": 100 * i, "train/intervention_rate": 1 / i, "train/episode_length": 50.0 + i} for i in range(1, 13)
+    ] + [{"frames": 1200, "eval/success_rate": 0.5}]
     image = matplotlib.image.imread(plot_curves(history, tmp_path / "curves.png", "toy"))
     assert image.shape[1] > image.shape[0] > 100 and image.std() > 0

@@ -7,10 +7,10 @@ Imported by the test files rather than kept in a ``conftest.py``: under ``--doct
 import threading
 import time
 
+from kf_robot import RobotBackend, RobotServer, RobotState, ServerConfig, SimulatedRobotBackend
+
 import numpy as np
 import pytest
-
-from kf_robot import RobotBackend, RobotServer, RobotState, ServerConfig, SimulatedRobotBackend
 
 TASK = "petri_dish_delidding"
 IMAGE_SIZE, WRIST_IMAGE_SIZE = (48, 64), (32, 32)

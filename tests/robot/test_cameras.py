@@ -3,11 +3,11 @@
 import threading
 import time
 
-import numpy as np
-import pytest
-
 from kf_robot import OpenCVCamera, RobotTimeoutError
 from kf_robot.cameras import to_observation
+
+import numpy as np
+import pytest
 
 
 class FakeCapture:
@@ -122,4 +122,3 @@ def test_close_stops_the_thread_and_releases_the_capture(open_camera):
 def test_bad_sizes_are_refused():
     with pytest.raises(ValueError, match="size must be an int or a"):
         OpenCVCamera(0, "large", capture_factory=lambda source: FakeCapture([]))
-

@@ -3,19 +3,26 @@ the client-side clipping, the watchdog, lost servers, human resets and stopping 
 
 import time
 
-import gymnasium as gym
 import kf_lab
+import kf_robot
+from kf_robot import (
+    RESET_PROMPT,
+    MotionLimits,
+    OpenCVCamera,
+    RobotConnectionError,
+    RobotEnv,
+    RobotError,
+    RobotTimeoutError,
+    SafetyConfig,
+)
+
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 from torchrl.envs import GymEnv
 from torchrl.envs.utils import check_env_specs
 
-import kf_robot
-from kf_robot import (
-    RESET_PROMPT, MotionLimits, OpenCVCamera, RobotConnectionError, RobotEnv, RobotError, RobotTimeoutError,
-    SafetyConfig,
-)
 from robot_fixtures import bare_arm, faulty_backend, serve  # noqa: F401  (fixtures)
 
 TASK = "petri_dish_delidding"
@@ -95,15 +102,19 @@ def test_out_of_range_commands_reach_the_backend_clipped(faulty_backend, serve, 
 
 def test_the_per_step_limit_caps_a_large_action_scale(faulty_backend, serve, robot_env):
     backend = faulty_backend()
-    env = robot_env(serve(backend).port, action_scale=kf_lab.ActionScale(translation=0.05, rotation=0.3),
-                    safety=SafetyConfig(limits=MotionLimits(0.015, 0.08)))
+    env = robot_env(
+        serve(backend).port,
+        action_scale=kf_lab.ActionScale(translation=0.05, rotation=0.3),
+        safety=SafetyConfig(limits=MotionLimits(0.015, 0.08)),
+    )
     env.reset(seed=0)
     env.step(action(1, -1, 0.2, 1, 0, 0, 0))
     np.testing.assert_allclose(backend.commands[0][0], [0.015, -0.015, 0.01, 0.08, 0, 0], atol=1e-6)
 
 
-@pytest.mark.parametrize("bad", [action(np.nan, 0, 0, 0, 0, 0, 0), action(0, 0, 0, 0, 0, 0, np.inf),
-                                 np.zeros(6, np.float32)])
+@pytest.mark.parametrize(
+    "bad", [action(np.nan, 0, 0, 0, 0, 0, 0), action(0, 0, 0, 0, 0, 0, np.inf), np.zeros(6, np.float32)]
+)
 def test_nan_inf_and_wrong_shapes_raise_before_anything_is_sent(faulty_backend, serve, robot_env, bad):
     backend = faulty_backend()
     env = robot_env(serve(backend).port)
@@ -260,12 +271,15 @@ def test_close_and_ctrl_c_send_stop_first(faulty_backend, serve, robot_env):
     env.close()  # twice is fine
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    (dict(task="tip_attachment"), "the server's tool is 'gripper' but task tip_attachment uses 'pipette'"),
-    (dict(image_size=256), r"gives 48 x 64 images, but 256 x 256 was asked for"),
-    (dict(safety=SafetyConfig(limits=MotionLimits(0.05, 0.1))), r"exceed the server's"),
-    (dict(cameras={"top_image": None}), r"cameras may only give"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(task="tip_attachment"), "the server's tool is 'gripper' but task tip_attachment uses 'pipette'"),
+        (dict(image_size=256), r"gives 48 x 64 images, but 256 x 256 was asked for"),
+        (dict(safety=SafetyConfig(limits=MotionLimits(0.05, 0.1))), r"exceed the server's"),
+        (dict(cameras={"top_image": None}), r"cameras may only give"),
+    ],
+)
 def test_mismatched_configurations_are_refused_and_free_the_server(faulty_backend, serve, kwargs, message):
     server = serve(faulty_backend())
     with pytest.raises(ValueError, match=message):
@@ -278,4 +292,3 @@ def test_safety_config_validates():
         SafetyConfig(workspace=((0, 0, 0), (1, 1, 1)))
     with pytest.raises(ValueError, match="SafetyConfig.response_timeout must be a positive number"):
         SafetyConfig(response_timeout=float("inf"))
-

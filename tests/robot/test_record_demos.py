@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from kf_torchrl.data import load_demos
+
 from robot_fixtures import bare_arm, serve  # noqa: F401  (fixtures)
 
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
@@ -40,12 +41,19 @@ END = [("enter", True), ("enter", False)]
 
 def test_keyboard_demos_from_the_lab_env_are_stored_in_the_demo_format(record_demos, tmp_path):
     device = ScriptedDevice(
-        [], [], TAKE_OVER + [("w", True), ("g", True)],  # waits two polls, takes over: +x, gripper toggled closed
-        [("g", False)], [], [], [("w", False)] + END,  # 4 steps of +x, then a still step that ends the demo
-        TAKE_OVER + [("r", True)], [("r", False)] + END,  # the second demo: one step up, one still
+        [],
+        [],
+        TAKE_OVER + [("w", True), ("g", True)],  # waits two polls, takes over: +x, gripper toggled closed
+        [("g", False)],
+        [],
+        [],
+        [("w", False)] + END,  # 4 steps of +x, then a still step that ends the demo
+        TAKE_OVER + [("r", True)],
+        [("r", False)] + END,  # the second demo: one step up, one still
     )
-    cfg = record_demos.Config(demos=2, image_size=32, wrist_image_size=24, keep_failures=True, realtime=False,
-                              output=tmp_path / "demos")
+    cfg = record_demos.Config(
+        demos=2, image_size=32, wrist_image_size=24, keep_failures=True, realtime=False, output=tmp_path / "demos"
+    )
     path = record_demos.main(cfg, source=device, ask=lambda question: pytest.fail(f"asked {question!r}"))
     demos = load_demos(path)
     assert len(demos) == 2 and demos.lengths == [6, 3]
@@ -63,15 +71,15 @@ def test_keyboard_demos_from_the_lab_env_are_stored_in_the_demo_format(record_de
 
 def test_failed_demos_are_dropped_unless_kept(record_demos, tmp_path):
     device = ScriptedDevice(TAKE_OVER, END, TAKE_OVER, END)
-    cfg = record_demos.Config(demos=1, max_attempts=2, image_size=16, wrist_image_size=16, realtime=False,
-                              output=tmp_path / "demos")
+    cfg = record_demos.Config(
+        demos=1, max_attempts=2, image_size=16, wrist_image_size=16, realtime=False, output=tmp_path / "demos"
+    )
     with pytest.raises(RuntimeError, match="only 0 of 1 demos were kept in 2 attempts; nothing was written"):
         record_demos.main(cfg, source=device)
     assert not (tmp_path / "demos").exists()
 
 
-def test_on_a_robot_without_info_the_demonstrator_says_whether_it_succeeded(record_demos, tmp_path, bare_arm,
-                                                                            serve):
+def test_on_a_robot_without_info_the_demonstrator_says_whether_it_succeeded(record_demos, tmp_path, bare_arm, serve):
     questions = []
 
     def ask(question):
@@ -79,8 +87,9 @@ def test_on_a_robot_without_info_the_demonstrator_says_whether_it_succeeded(reco
         return "y" if question == record_demos.SUCCESS_QUESTION else ""
 
     device = ScriptedDevice(TAKE_OVER + [("a", True)], [("a", False)] + END)
-    cfg = record_demos.Config(env="robot", port=serve(bare_arm).port, demos=1, realtime=False,
-                              output=tmp_path / "demos")
+    cfg = record_demos.Config(
+        env="robot", port=serve(bare_arm).port, demos=1, realtime=False, output=tmp_path / "demos"
+    )
     demos = load_demos(record_demos.main(cfg, source=device, ask=ask))
     assert questions == ["reset the scene, then press Enter", record_demos.SUCCESS_QUESTION]
     episode = demos[0]

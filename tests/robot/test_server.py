@@ -11,14 +11,22 @@ import subprocess
 import sys
 import time
 
+from kf_robot import RobotClient, RobotCommandError, RobotConnectionError, RobotState, ServerConfig, cli, server
+from kf_robot.protocol import (
+    MAGIC,
+    MAX_REQUEST_BYTES,
+    PREFIX,
+    MotionLimits,
+    RobotTimeoutError,
+    Step,
+    recv_message,
+    request_header,
+    send_message,
+)
+
 import numpy as np
 import pytest
 
-from kf_robot import RobotClient, RobotCommandError, RobotConnectionError, RobotState, ServerConfig, cli, server
-from kf_robot.protocol import (
-    MAGIC, MAX_REQUEST_BYTES, PREFIX, MotionLimits, RobotTimeoutError, Step, recv_message, request_header,
-    send_message,
-)
 from robot_fixtures import bare_arm, faulty_backend, serve  # noqa: F401  (fixtures)
 
 SECRET = "correct-horse-battery-staple"
@@ -53,15 +61,18 @@ class RawClient:
         self.sock.close()
 
 
-@pytest.mark.parametrize("config, message", [
-    (dict(host="0.0.0.0"), "not loopback.*pass a secret"),
-    (dict(host="192.168.1.20"), "not loopback.*pass a secret"),
-    (dict(host=""), "every interface"),
-    (dict(host="0.0.0.0", secret="short"), "secret must be a string of 16 to 256 characters"),
-    (dict(port=70000), "port must be in"),
-    (dict(idle_stop_s=0), "idle_stop_s must be a positive number"),
-    (dict(limits=(0.01, 0.1)), "limits must be a MotionLimits"),
-])
+@pytest.mark.parametrize(
+    "config, message",
+    [
+        (dict(host="0.0.0.0"), "not loopback.*pass a secret"),
+        (dict(host="192.168.1.20"), "not loopback.*pass a secret"),
+        (dict(host=""), "every interface"),
+        (dict(host="0.0.0.0", secret="short"), "secret must be a string of 16 to 256 characters"),
+        (dict(port=70000), "port must be in"),
+        (dict(idle_stop_s=0), "idle_stop_s must be a positive number"),
+        (dict(limits=(0.01, 0.1)), "limits must be a MotionLimits"),
+    ],
+)
 def test_the_server_refuses_to_start_unsafely(config, message):
     with pytest.raises(ValueError, match=message):
         ServerConfig(**config)
@@ -98,15 +109,18 @@ def test_a_protocol_version_mismatch_is_refused(faulty_backend, serve):
     assert raw.is_closed_by_server()
 
 
-@pytest.mark.parametrize("text", [
-    b'{"type": "step", "id": 1, "delta": [0.01, 0, 0, 0, 0, NaN], "tool": 0, "cameras": []}',
-    b'{"type": "step", "id": 1, "delta": [0.5, 0, 0, 0, 0, 0], "tool": 0, "cameras": []}',
-    b'{"type": "step", "id": 1, "delta": ["0.01", 0, 0, 0, 0, 0], "tool": 0, "cameras": []}',
-    b'{"type": "step", "id": 1, "delta": [0.01, 0, 0, 0, 0], "tool": 0, "cameras": []}',
-    b'{"type": "step", "id": 1, "delta": [0.01, 0, 0, 0, 0, 0], "tool": 0, "cameras": [], "force": 1}',
-    b'{"type": "step", "id": 1, "delta": [0.01, 0, 0, 0, 0, 0], "tool": 3, "cameras": []}',
-    b'not json at all',
-])
+@pytest.mark.parametrize(
+    "text",
+    [
+        b'{"type": "step", "id": 1, "delta": [0.01, 0, 0, 0, 0, NaN], "tool": 0, "cameras": []}',
+        b'{"type": "step", "id": 1, "delta": [0.5, 0, 0, 0, 0, 0], "tool": 0, "cameras": []}',
+        b'{"type": "step", "id": 1, "delta": ["0.01", 0, 0, 0, 0, 0], "tool": 0, "cameras": []}',
+        b'{"type": "step", "id": 1, "delta": [0.01, 0, 0, 0, 0], "tool": 0, "cameras": []}',
+        b'{"type": "step", "id": 1, "delta": [0.01, 0, 0, 0, 0, 0], "tool": 0, "cameras": [], "force": 1}',
+        b'{"type": "step", "id": 1, "delta": [0.01, 0, 0, 0, 0, 0], "tool": 3, "cameras": []}',
+        b"not json at all",
+    ],
+)
 def test_a_bad_message_gets_an_error_reply_and_no_motion(faulty_backend, serve, text):
     backend = faulty_backend()
     raw = RawClient(serve(backend).port)
@@ -224,15 +238,30 @@ def test_a_client_past_its_deadline_stops_the_robot_and_drops_the_late_reply(fau
 
 def test_the_command_line_server_prints_its_port_and_serves(tmp_path):
     env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONUNBUFFERED": "1"}
-    process = subprocess.Popen([sys.executable, "-m", "kf_robot.server", "--task", "tip_attachment", "--port", "0",
-                                "--image-size", "16", "--wrist-image-size", "16"], stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True, env=env)
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "kf_robot.server",
+            "--task",
+            "tip_attachment",
+            "--port",
+            "0",
+            "--image-size",
+            "16",
+            "--wrist-image-size",
+            "16",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         line = process.stdout.readline()
         port = int(re.search(r"listening on 127\.0\.0\.1:(\d+)$", line.strip()).group(1))
         client = RobotClient(port=port)
-        assert client.server.tool == "pipette" and client.server.cameras == {"image": (16, 16),
-                                                                             "wrist_image": (16, 16)}
+        assert client.server.tool == "pipette" and client.server.cameras == {"image": (16, 16), "wrist_image": (16, 16)}
         client.close()
     finally:
         process.send_signal(signal.SIGINT)
@@ -268,7 +297,6 @@ def test_the_server_speaks_the_motion_limits_it_enforces(faulty_backend, serve):
 @pytest.mark.parametrize("module", ["backend", "server", "simulated", "cli"])
 def test_examples_in_the_server_docstrings_run(module):
     assert doctest.testmod(importlib.import_module(f"kf_robot.{module}")).failed == 0
-
 
 
 def test_a_simulated_backend_with_smaller_limits_than_its_server_refuses_instead_of_clipping(faulty_backend, serve):

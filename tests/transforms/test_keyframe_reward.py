@@ -3,6 +3,7 @@
 import functools
 
 import kf_lab
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -26,8 +27,11 @@ def pooled(image):
 
 
 def encoding():
-    module = TensorDictModule(lambda front, wrist: (pooled(front), pooled(wrist)), ["image", "wrist_image"],
-                              ["image_latent", "wrist_image_latent"])
+    module = TensorDictModule(
+        lambda front, wrist: (pooled(front), pooled(wrist)),
+        ["image", "wrist_image"],
+        ["image_latent", "wrist_image_latent"],
+    )
     return LatentEncoding(module, latent_dims=(DIM, DIM))
 
 
@@ -90,8 +94,12 @@ def test_online_and_offline_relabelling_agree_exactly():
     for key in ("reward", "keyframe_stage", "keyframe_similarity", "keyframe_success"):
         stored["next", key] = torch.zeros_like(stored["next", key])
     # a replay buffer whose sampling transform is the env's reward transform relabels what it returns
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(100), transform=env.transform[-1].clone(),
-                                    sampler=SamplerWithoutReplacement(), batch_size=30)
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(100),
+        transform=env.transform[-1].clone(),
+        sampler=SamplerWithoutReplacement(),
+        batch_size=30,
+    )
     buffer.extend(stored)
     sample = buffer.sample()
     relabelled = sample[torch.argsort(sample["index"])]
@@ -110,6 +118,7 @@ def test_inside_a_collector():
 def test_reward_sums_to_budget_minus_penalties_when_every_target_is_hit():
     targets = random_targets()
     transform = KeyframeProgressReward(FixedTargets(targets), horizon=H, threshold=0.999)
+
     # a trajectory that waits two steps, then reaches each target in turn, then stays at the goal
     def frame(h):
         return {key: targets[key][h] if h >= 0 else torch.full((DIM,), 0.5) - targets[key][0] for key in targets.keys()}
@@ -135,8 +144,10 @@ def test_a_verified_success_completes_the_remaining_stages():
     # reaches target 0, then stays away unverified
     state = transform._reset(TensorDict(), TensorDict({key: value.expand(2, DIM) for key, value in away.items()}, [2]))
     rewards = []
-    for latents, verified in (({key: targets[key][0].expand(2, DIM) for key in targets.keys()}, [False, False]),
-                              ({key: value.expand(2, DIM) for key, value in away.items()}, [True, False])):
+    for latents, verified in (
+        ({key: targets[key][0].expand(2, DIM) for key in targets.keys()}, [False, False]),
+        ({key: value.expand(2, DIM) for key, value in away.items()}, [True, False]),
+    ):
         step = TensorDict({**latents, "is_success": torch.tensor(verified), "reward": torch.zeros(2, 1)}, [2])
         state = transform._step(state, step)
         rewards.append(state["reward"].squeeze(-1))
@@ -190,8 +201,11 @@ def test_fixed_targets_move_with_to():
 
 
 def test_the_centre_moves_with_to():
-    transform = KeyframeProgressReward(FixedTargets(random_targets()), horizon=H,
-                                       centre={key: torch.zeros(DIM) for key in ("image_latent", "wrist_image_latent")})
+    transform = KeyframeProgressReward(
+        FixedTargets(random_targets()),
+        horizon=H,
+        centre={key: torch.zeros(DIM) for key in ("image_latent", "wrist_image_latent")},
+    )
     transform.to(torch.float64)
     assert all(value.dtype == torch.float64 for value in transform.centre.values())
     assert not transform.state_dict().keys() - {"view_weights", "bonuses"}  # still not in the state dict
@@ -201,15 +215,21 @@ def test_centring_changes_what_counts_as_similar():
     targets = TensorDict({"z": torch.tensor([[1.0, 1.0, 0.0]])})
     latent = TensorDict({"z": torch.tensor([1.0, 0.9, 0.1])})
     plain = KeyframeProgressReward(FixedTargets(targets), horizon=1, latent_keys=("z",), view_weights=(1.0,))
-    centred = KeyframeProgressReward(FixedTargets(targets), horizon=1, latent_keys=("z",), view_weights=(1.0,),
-                                     centre={"z": torch.tensor([0.9, 0.9, 0.0])})
+    centred = KeyframeProgressReward(
+        FixedTargets(targets),
+        horizon=1,
+        latent_keys=("z",),
+        view_weights=(1.0,),
+        centre={"z": torch.tensor([0.9, 0.9, 0.0])},
+    )
     stage = torch.zeros(1, dtype=torch.long)
     assert plain.similarity(latent, targets, stage).item() > 0.95
     # relative to the shared offset, latent and target point 60 degrees apart: (0.1, 0, 0.1) vs (0.1, 0.1, 0)
     assert centred.similarity(latent, targets, stage).item() == pytest.approx(0.5)
     with pytest.raises(ValueError, match="centre has no entry"):
-        KeyframeProgressReward(FixedTargets(targets), horizon=1, latent_keys=("z",), view_weights=(1.0,),
-                               centre={"other": torch.zeros(3)})
+        KeyframeProgressReward(
+            FixedTargets(targets), horizon=1, latent_keys=("z",), view_weights=(1.0,), centre={"other": torch.zeros(3)}
+        )
 
 
 def test_partial_reset_asks_the_target_source_only_for_the_envs_being_reset():

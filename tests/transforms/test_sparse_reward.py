@@ -1,4 +1,5 @@
 import kf_lab
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -12,8 +13,9 @@ from kf_torchrl.transforms import SparseSuccessReward
 
 def test_in_a_lab_env_with_the_success_flag_read_from_info():
     env = GymEnv(kf_lab.ENV_IDS["tip_attachment"], obs_mode="state")
-    env.set_info_dict_reader(default_info_dict_reader(
-        ["is_success"], spec={"is_success": Categorical(2, shape=(), dtype=torch.bool)}))
+    env.set_info_dict_reader(
+        default_info_dict_reader(["is_success"], spec={"is_success": Categorical(2, shape=(), dtype=torch.bool)})
+    )
     env = TransformedEnv(env, SparseSuccessReward())
     check_env_specs(env, seed=0)
     rollout = env.rollout(4)
@@ -21,8 +23,9 @@ def test_in_a_lab_env_with_the_success_flag_read_from_info():
 
 
 def test_relabels_stored_transitions_and_rejects_missing_success():
-    transitions = TensorDict({"next": {"is_success": torch.tensor([False, True, False]),
-                                       "reward": torch.zeros(3)}}, [3])
+    transitions = TensorDict(
+        {"next": {"is_success": torch.tensor([False, True, False]), "reward": torch.zeros(3)}}, [3]
+    )
     SparseSuccessReward(step_penalty=-1.0, success_bonus=5.0)(transitions)
     assert transitions["next", "reward"].tolist() == [-1.0, 4.0, -1.0]
     with pytest.raises(KeyError, match="is_success"):

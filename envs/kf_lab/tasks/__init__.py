@@ -9,8 +9,7 @@ from .petri_dish import PetriDishDelidding, PetriDishDifficulty
 from .tip_attachment import TipAttachment, TipAttachmentDifficulty
 
 TASKS: dict[str, type[LabTask]] = {
-    task.name: task
-    for task in (PetriDishDelidding, CentrifugeTubeLoading, LiquidTransfer, TipAttachment)
+    task.name: task for task in (PetriDishDelidding, CentrifugeTubeLoading, LiquidTransfer, TipAttachment)
 }
 TASK_NAMES = tuple(TASKS)
 
@@ -22,7 +21,19 @@ def make_task(name: str, difficulty: Difficulty | None = None) -> LabTask:
     return TASKS[name](difficulty)
 
 
-__all__ = ["TASKS", "TASK_NAMES", "Difficulty", "LabTask", "Plan", "make_task", "PetriDishDelidding",
-           "PetriDishDifficulty",
-           "TipAttachment", "TipAttachmentDifficulty", "LiquidTransfer", "LiquidTransferDifficulty",
-           "CentrifugeTubeLoading", "CentrifugeTubeDifficulty"]
+__all__ = [
+    "TASKS",
+    "TASK_NAMES",
+    "Difficulty",
+    "LabTask",
+    "Plan",
+    "make_task",
+    "PetriDishDelidding",
+    "PetriDishDifficulty",
+    "TipAttachment",
+    "TipAttachmentDifficulty",
+    "LiquidTransfer",
+    "LiquidTransferDifficulty",
+    "CentrifugeTubeLoading",
+    "CentrifugeTubeDifficulty",
+]

@@ -29,8 +29,9 @@ SLIP_TILT = 0.15  # a carried tube twisted this far in the fingers by the slot's
 ENTRY_CHAMFER = 0.001  # how much further than the slot's clearance off its axis a tube may enter, guided by the edge
 
 
-def _square_hole(name: str, centre, half_width: float, thickness: float, z_low: float, z_high: float, rgba: str,
-                 classes: str) -> str:
+def _square_hole(
+    name: str, centre, half_width: float, thickness: float, z_low: float, z_high: float, rgba: str, classes: str
+) -> str:
     """Four boxes around a square hole (a rack hole or a slot), in a pinwheel so that they do not overlap."""
     x0, y0 = centre[0], centre[1]
     half_height = (z_high - z_low) / 2
@@ -101,8 +102,16 @@ class CentrifugeTubeLoading(LabTask):
         rack_plate = "0.25 0.45 0.8 1"
         # Rack: the base plate and the frame of the tube's hole collide; the top plate, posts, the other holes and
         # a second (decorative) tube are visual only.
-        rack_hole = _square_hole("rack_hole", (0, 0), hole_half_width, 0.008, RACK_TOP_Z - 0.01, RACK_TOP_Z,
-                                 "0 0 0 0", f'{FIXTURE} mass="0.005"')
+        rack_hole = _square_hole(
+            "rack_hole",
+            (0, 0),
+            hole_half_width,
+            0.008,
+            RACK_TOP_Z - 0.01,
+            RACK_TOP_Z,
+            "0 0 0 0",
+            f'{FIXTURE} mass="0.005"',
+        )
         holes = "\n".join(
             f'<geom name="rack_hole_mark_{i}" type="cylinder" pos="0 {y} {RACK_TOP_Z + 0.0003}" size="0.0085 0.0003"'
             f' rgba="0.08 0.1 0.15 1" {VISUAL} mass="0"/>'
@@ -114,8 +123,9 @@ class CentrifugeTubeLoading(LabTask):
         deck_walls = _square_hole("slot_wall", (sx, sy), slot_half_width, 0.018, 0.0, DECK_Z, "0 0 0 0", FIXTURE)
         deck_back_y0 = sy + slot_half_width + 0.018
         deck_back_half = (HOUSING_RADIUS - 0.005 - deck_back_y0) / 2
-        rim = ring("rim", (0, 0, DECK_Z), HOUSING_RADIUS - 0.005, 0.005, RIM_TOP_Z - DECK_Z, "0.35 0.37 0.42 1",
-                   FIXTURE, 12)
+        rim = ring(
+            "rim", (0, 0, DECK_Z), HOUSING_RADIUS - 0.005, 0.005, RIM_TOP_Z - DECK_Z, "0.35 0.37 0.42 1", FIXTURE, 12
+        )
         slot_marks = "\n".join(
             f'<geom name="rotor_slot_{i}" type="cylinder" pos="{-sy * np.sin(a):.5f} {sy * np.cos(a):.5f} '
             f'{DECK_Z + 0.0012}" size="{slot_half_width:.5f} 0.0003" rgba="0.1 0.1 0.12 1" {VISUAL}/>'
@@ -163,8 +173,9 @@ class CentrifugeTubeLoading(LabTask):
         super().bind(model, data, robot)
         self.tube, self.rack = body_id(model, "tube"), body_id(model, "rack")
         self.grasp = Attachment(model, data, "grasp")
-        self.tool_geoms = np.concatenate([geom_ids(model, "finger_left"), geom_ids(model, "finger_right"),
-                                          geom_ids(model, "palm")])
+        self.tool_geoms = np.concatenate(
+            [geom_ids(model, "finger_left"), geom_ids(model, "finger_right"), geom_ids(model, "palm")]
+        )
         self.tube_geoms = geom_ids(model, "tube")
         self.rim_geoms = geom_ids(model, "rim")
         self.deck_geoms = np.concatenate([geom_ids(model, "slot_wall"), geom_ids(model, "slot_deck")])
@@ -203,8 +214,9 @@ class CentrifugeTubeLoading(LabTask):
         axis = self._tube_axis()
         along = float(offset @ axis)
         radial = float(np.linalg.norm(offset - along * axis))
-        return bool(radial <= tolerance and GRASP_BAND[0] <= along <= GRASP_BAND[1]
-                    and tilt(self.data, self.tube) < FALLEN_TILT)
+        return bool(
+            radial <= tolerance and GRASP_BAND[0] <= along <= GRASP_BAND[1] and tilt(self.data, self.tube) < FALLEN_TILT
+        )
 
     def _bottom_in_slot_mouth(self, bottom: np.ndarray) -> bool:
         """Whether the tube's bottom is below the slot's top, inside the slot (a release there drops it in)."""
@@ -236,8 +248,11 @@ class CentrifugeTubeLoading(LabTask):
         if self.grasp.active and self._carrying_into_centrifuge():
             self.flag("rim_collision")
             self._release()  # the impact knocks the tube out of the fingers
-        elif (self.grasp.active and tilt(self.data, self.tube) > self.grasp_tilt + SLIP_TILT
-              and self._bottom_in_slot_mouth(self._tube_bottom())):
+        elif (
+            self.grasp.active
+            and tilt(self.data, self.tube) > self.grasp_tilt + SLIP_TILT
+            and self._bottom_in_slot_mouth(self._tube_bottom())
+        ):
             # Jammed in the slot (pulled sideways while inside): the weld would twist the tube ever further, a real
             # tube slips out of the fingers. (In the rack the twist only lasts until the tube is lifted clear.)
             self._release()
@@ -247,18 +262,19 @@ class CentrifugeTubeLoading(LabTask):
         """Whether the carried tube hits the rim or lands on the slot's top, or the fingers hit the centrifuge."""
         model, data = self.model, self.data
         if in_contact(model, data, self.tool_geoms, self.centrifuge_geoms) or in_contact(
-                model, data, self.tube_geoms, self.rim_geoms):
+            model, data, self.tube_geoms, self.rim_geoms
+        ):
             return True
         if data.ncon == 0:
             return False
-        g1, g2 = data.contact.geom1[:data.ncon], data.contact.geom2[:data.ncon]
+        g1, g2 = data.contact.geom1[: data.ncon], data.contact.geom2[: data.ncon]
         deck = (self._is_tube[g1] & self._is_deck[g2]) | (self._is_deck[g1] & self._is_tube[g2])
         if not deck.any():
             return False
         # Resting on the slot's top: a vertical contact normal while the bottom is at the top (the soft contact
         # lets it sink a few millimetres). A sideways normal is the tube brushing the slot's edge or walls.
         bottom = self._tube_bottom()
-        if bottom[2] > DECK_Z - 0.005 and np.any(np.abs(data.contact.frame[:data.ncon, 2][deck]) > 0.5):
+        if bottom[2] > DECK_Z - 0.005 and np.any(np.abs(data.contact.frame[: data.ncon, 2][deck]) > 0.5):
             return True
         # Entering the slot off its axis: in one fast step the soft contacts would let the slot's edge push the
         # tube aside (twisting it in the fingers) instead of stopping it, so judge the entry by where the fingers
@@ -285,29 +301,48 @@ class CentrifugeTubeLoading(LabTask):
     # --- ground truth -----------------------------------------------------------------------------------------
     def _tube_in_slot(self) -> bool:
         bottom = self._tube_bottom()
-        return bool(not self.grasp.active and bottom[2] < DECK_Z - self.difficulty.min_insert_depth
-                    and self._off_slot(bottom) <= self.slot_half_width and tilt(self.data, self.tube) < 0.2)
+        return bool(
+            not self.grasp.active
+            and bottom[2] < DECK_Z - self.difficulty.min_insert_depth
+            and self._off_slot(bottom) <= self.slot_half_width
+            and tilt(self.data, self.tube) < 0.2
+        )
 
     def stage_done(self, index: int) -> bool:
         if index == 0:  # Approach: open gripper around the tube, in the grasp zone
-            return bool(not self.grasp.active and self.robot.tool_state < 0.3
-                        and self._tube_in_grasp_zone(1.5 * self.difficulty.grasp_tolerance))
+            return bool(
+                not self.grasp.active
+                and self.robot.tool_state < 0.3
+                and self._tube_in_grasp_zone(1.5 * self.difficulty.grasp_tolerance)
+            )
         bottom = self._tube_bottom()
         if index == 1:  # Pick: held and lifted clear of the rack
             return bool(self.grasp.active and bottom[2] > self.data.xpos[self.rack][2] + RACK_TOP_Z + 0.005)
         if index == 2:  # Align: held above the slot
-            return bool(self.grasp.active and bottom[2] > DECK_Z
-                        and self._off_slot(bottom) <= self.difficulty.align_tolerance)
+            return bool(
+                self.grasp.active and bottom[2] > DECK_Z and self._off_slot(bottom) <= self.difficulty.align_tolerance
+            )
         return self._tube_in_slot()  # Insert
 
     def is_success(self) -> bool:
         # Strict: a tube that was knocked loose on the rim and happened to fall into the slot does not count.
-        return (self.stage >= len(self.stages) and self._tube_in_slot() and not self.failures["rim_collision"]
-                and self.rack_push() <= self.difficulty.max_base_push)
+        return (
+            self.stage >= len(self.stages)
+            and self._tube_in_slot()
+            and not self.failures["rim_collision"]
+            and self.rack_push() <= self.difficulty.max_base_push
+        )
 
     def object_state(self) -> np.ndarray:
-        return np.concatenate([self.data.xpos[self.tube], self._tube_axis(), self.slot, self.data.xpos[self.rack],
-                               [float(self.grasp.active)]]).astype(np.float32)
+        return np.concatenate(
+            [
+                self.data.xpos[self.tube],
+                self._tube_axis(),
+                self.slot,
+                self.data.xpos[self.rack],
+                [float(self.grasp.active)],
+            ]
+        ).astype(np.float32)
 
     def expert_plan(self) -> Plan:
         tcp, tube = self.robot.tcp_pos, self.data.xpos[self.tube].copy()
@@ -324,8 +359,11 @@ class CentrifugeTubeLoading(LabTask):
                     return Plan(np.array([*tcp[:2], hover_z]), -1.0)  # rise before moving sideways
                 return Plan(np.array([*grasp_point[:2], hover_z]), -1.0)
             # Close only from an open gripper: closing is detected when the closure crosses the tube's width.
-            if (abs(tcp[2] - grasp_point[2]) > 0.003 or off_axis > 0.6 * self.difficulty.grasp_tolerance
-                    or self.robot.tool_state > 0.5):
+            if (
+                abs(tcp[2] - grasp_point[2]) > 0.003
+                or off_axis > 0.6 * self.difficulty.grasp_tolerance
+                or self.robot.tool_state > 0.5
+            ):
                 return Plan(grasp_point, -1.0, speed=0.6)
             return Plan(grasp_point, 1.0)
 

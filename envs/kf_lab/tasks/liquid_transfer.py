@@ -135,7 +135,7 @@ class LiquidTransfer(LabTask):
         self.empty_tip_rgba = model.geom_rgba[self.tip_geom].copy()
         self.tool_geoms = np.concatenate([geom_ids(model, "tip"), geom_ids(model, "nozzle")])
         self.wall_geoms = np.concatenate([geom_ids(model, "tube_wall"), geom_ids(model, "tube_floor")])
-        self.column_area = math.pi * self.difficulty.opening_radius ** 2
+        self.column_area = math.pi * self.difficulty.opening_radius**2
 
     def reset_objects(self, rng) -> None:
         d = self.difficulty
@@ -166,8 +166,10 @@ class LiquidTransfer(LabTask):
 
     def _over_dish(self, tip) -> bool:
         height = tip[2] - DISH_FLOOR_Z
-        return (math.hypot(tip[0] - self.dish_pos[0], tip[1] - self.dish_pos[1]) <= self.difficulty.dish_radius
-                and 0.0 <= height <= self.difficulty.dispense_height)
+        return (
+            math.hypot(tip[0] - self.dish_pos[0], tip[1] - self.dish_pos[1]) <= self.difficulty.dish_radius
+            and 0.0 <= height <= self.difficulty.dispense_height
+        )
 
     def _move_liquid(self, tip) -> None:
         """Turns the plunger's travel since the last processed position into moved liquid.
@@ -223,8 +225,7 @@ class LiquidTransfer(LabTask):
         tip = self.robot.tcp_pos
         self._move_liquid(tip)
         lateral = self._tube_lateral(tip)
-        if (self.previous_tip_z > TUBE_RIM_Z >= tip[2]
-                and self.difficulty.align_tolerance < lateral < MISALIGN_RADIUS):
+        if self.previous_tip_z > TUBE_RIM_Z >= tip[2] and self.difficulty.align_tolerance < lateral < MISALIGN_RADIUS:
             self.flag("misaligned_opening")
         if in_contact(self.model, self.data, self.tool_geoms, self.wall_geoms):
             self.flag("tube_wall_hit")
@@ -252,8 +253,12 @@ class LiquidTransfer(LabTask):
         """Tube position (3), dish position (3), then the volumes in the tube (as a fraction of its volume at
         reset), the tip, the dish and spilled (as fractions of the target volume)."""
         target = self.difficulty.target_volume
-        volumes = [self.tube_volume / TUBE_VOLUME, self.tip_volume / target, self.dish_volume / target,
-                   self.spilled_volume / target]
+        volumes = [
+            self.tube_volume / TUBE_VOLUME,
+            self.tip_volume / target,
+            self.dish_volume / target,
+            self.spilled_volume / target,
+        ]
         return np.concatenate([self.tube_pos, self.dish_pos, volumes]).astype(np.float32)
 
     def expert_plan(self) -> Plan:

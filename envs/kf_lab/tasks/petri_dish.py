@@ -59,7 +59,9 @@ class PetriDishDelidding(LabTask):
 
     def objects_xml(self) -> str:
         x, y, _ = DISH_CENTRE
-        wall = ring("dish_wall", (0, 0, 0.003), BASE_RADIUS - WALL, WALL, WALL_HEIGHT - 0.003, "0.75 0.85 0.9 0.7", VISUAL, 16)
+        wall = ring(
+            "dish_wall", (0, 0, 0.003), BASE_RADIUS - WALL, WALL, WALL_HEIGHT - 0.003, "0.75 0.85 0.9 0.7", VISUAL, 16
+        )
         mat = DISH_CENTRE + MAT_OFFSET
         return f"""
     <geom name="mat" type="box" pos="{mat[0]} {mat[1]} 0.0005" size="0.035 0.035 0.0005" rgba="0.2 0.6 0.3 1" {VISUAL}/>
@@ -83,8 +85,9 @@ class PetriDishDelidding(LabTask):
         self.lid, self.base = body_id(model, "lid"), body_id(model, "dish_base")
         self.mat_geom = geom_ids(model, "mat")[0]
         self.grasp = Attachment(model, data, "grasp")
-        self.tool_geoms = np.concatenate([geom_ids(model, "finger_left"), geom_ids(model, "finger_right"),
-                                          geom_ids(model, "palm")])
+        self.tool_geoms = np.concatenate(
+            [geom_ids(model, "finger_left"), geom_ids(model, "finger_right"), geom_ids(model, "palm")]
+        )
         self.base_geoms = geom_ids(model, "dish_base")
         self.lid_geoms = geom_ids(model, "lid")
 
@@ -102,8 +105,10 @@ class PetriDishDelidding(LabTask):
     # --- dynamics ---------------------------------------------------------------------------------------------
     def _lid_in_grasp_zone(self) -> bool:
         offset = self.data.xpos[self.lid] - self.robot.tcp_pos
-        return bool(np.linalg.norm(offset[:2]) <= self.difficulty.grasp_tolerance
-                    and abs(offset[2]) <= self.difficulty.grasp_tolerance)
+        return bool(
+            np.linalg.norm(offset[:2]) <= self.difficulty.grasp_tolerance
+            and abs(offset[2]) <= self.difficulty.grasp_tolerance
+        )
 
     def before_physics(self) -> None:
         robot, closing = self.robot, self.robot.tool_command > LID_CLOSURE
@@ -130,7 +135,8 @@ class PetriDishDelidding(LabTask):
         if self.grasp.active and 0.01 < apart < BASE_RADIUS + LID_RADIUS and height < self.difficulty.min_lift:
             self.flag("insufficient_lift")
         touching = in_contact(self.model, self.data, self.tool_geoms, self.base_geoms) or (
-            self.grasp.active and self.lifted and in_contact(self.model, self.data, self.lid_geoms, self.base_geoms))
+            self.grasp.active and self.lifted and in_contact(self.model, self.data, self.lid_geoms, self.base_geoms)
+        )
         if touching or self.base_push() > 0.003:
             self.flag("base_collision")
 
@@ -140,16 +146,22 @@ class PetriDishDelidding(LabTask):
     # --- ground truth -----------------------------------------------------------------------------------------
     def _lid_on_mat(self) -> bool:
         lid = self.data.xpos[self.lid]
-        return bool(not self.grasp.active
-                    and np.linalg.norm(lid[:2] - self.target[:2]) <= self.difficulty.place_tolerance
-                    and lid[2] < TABLE_REST_Z + 0.004 and tilt(self.data, self.lid) < 0.3)
+        return bool(
+            not self.grasp.active
+            and np.linalg.norm(lid[:2] - self.target[:2]) <= self.difficulty.place_tolerance
+            and lid[2] < TABLE_REST_Z + 0.004
+            and tilt(self.data, self.lid) < 0.3
+        )
 
     def stage_done(self, index: int) -> bool:
         lid, tcp = self.data.xpos[self.lid], self.robot.tcp_pos
         if index == 0:  # Reach: open gripper around the lid's rim
-            return bool(not self.grasp.active and self.robot.tool_state < 0.3
-                        and np.linalg.norm(tcp[:2] - lid[:2]) <= 1.5 * self.difficulty.grasp_tolerance
-                        and tcp[2] < lid[2] + 0.015)
+            return bool(
+                not self.grasp.active
+                and self.robot.tool_state < 0.3
+                and np.linalg.norm(tcp[:2] - lid[:2]) <= 1.5 * self.difficulty.grasp_tolerance
+                and tcp[2] < lid[2] + 0.015
+            )
         if index == 1:  # Grasp
             return self.grasp.active
         if index == 2:  # Lift
@@ -157,11 +169,14 @@ class PetriDishDelidding(LabTask):
         return self._lid_on_mat()  # Relocate
 
     def is_success(self) -> bool:
-        return self.stage >= len(self.stages) and self._lid_on_mat() and self.base_push() <= self.difficulty.max_base_push
+        return (
+            self.stage >= len(self.stages) and self._lid_on_mat() and self.base_push() <= self.difficulty.max_base_push
+        )
 
     def object_state(self) -> np.ndarray:
-        return np.concatenate([self.data.xpos[self.lid], self.data.xpos[self.base], self.target[:2],
-                               [float(self.grasp.active)]]).astype(np.float32)
+        return np.concatenate(
+            [self.data.xpos[self.lid], self.data.xpos[self.base], self.target[:2], [float(self.grasp.active)]]
+        ).astype(np.float32)
 
     def expert_plan(self) -> Plan:
         lid, tcp = self.data.xpos[self.lid].copy(), self.robot.tcp_pos

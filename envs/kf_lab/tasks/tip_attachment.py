@@ -54,8 +54,11 @@ LIFT_MARGIN = 0.01
 
 def _hole_offsets() -> list[np.ndarray]:
     """Horizontal offsets of the rack holes from the box centre, column-major."""
-    return [np.array([(c - (TIP_COLUMNS - 1) / 2) * TIP_PITCH, (r - (TIP_ROWS - 1) / 2) * TIP_PITCH, 0.0])
-            for c in range(TIP_COLUMNS) for r in range(TIP_ROWS)]
+    return [
+        np.array([(c - (TIP_COLUMNS - 1) / 2) * TIP_PITCH, (r - (TIP_ROWS - 1) / 2) * TIP_PITCH, 0.0])
+        for c in range(TIP_COLUMNS)
+        for r in range(TIP_ROWS)
+    ]
 
 
 TARGET_OFFSET = _hole_offsets()[TARGET_HOLE[0] * TIP_ROWS + TARGET_HOLE[1]]
@@ -87,8 +90,10 @@ class TipAttachmentDifficulty(Difficulty):
     def __post_init__(self):
         super().__post_init__()
         if not self.min_grip_depth < self.seat_depth < self.max_depth < TIP_PROTRUSION:
-            raise ValueError("TipAttachmentDifficulty needs min_grip_depth < seat_depth < max_depth < "
-                             f"{TIP_PROTRUSION} (the tip's protrusion above the rack)")
+            raise ValueError(
+                "TipAttachmentDifficulty needs min_grip_depth < seat_depth < max_depth < "
+                f"{TIP_PROTRUSION} (the tip's protrusion above the rack)"
+            )
         if self.align_tolerance >= CONTACT_RADIUS:
             raise ValueError(f"TipAttachmentDifficulty.align_tolerance must be below {CONTACT_RADIUS}")
 
@@ -127,7 +132,8 @@ class TipAttachment(LabTask):
                 f'<geom name="rack_tip_{i}" type="cylinder" pos="{ox:.4f} {oy:.4f} {BOX_TOP + TIP_PROTRUSION / 2}" '
                 f'size="{TIP_TOP_RADIUS} {TIP_PROTRUSION / 2}" rgba="{tip_rgba}" {VISUAL}/>\n'
                 f'      <geom name="rack_collar_{i}" type="cylinder" pos="{ox:.4f} {oy:.4f} {BOX_TOP + COLLAR_HALF_HEIGHT}" '
-                f'size="0.004 {COLLAR_HALF_HEIGHT}" rgba="{tip_rgba}" {VISUAL}/>')
+                f'size="0.004 {COLLAR_HALF_HEIGHT}" rgba="{tip_rgba}" {VISUAL}/>'
+            )
         racked_xml = "\n      ".join(racked)
         collar_z = -TIP_PROTRUSION + COLLAR_HALF_HEIGHT
         return f"""
@@ -175,8 +181,12 @@ class TipAttachment(LabTask):
     def tip_in_rack(self) -> bool:
         """Whether the (unattached) tip hangs upright in its hole, so it can be pressed onto."""
         offset = self.data.xpos[self.tip] - self.hole
-        return bool(not self.seat.active and np.linalg.norm(offset[:2]) < 0.002 and abs(offset[2]) < 0.003
-                    and tilt(self.data, self.tip) < 0.2)
+        return bool(
+            not self.seat.active
+            and np.linalg.norm(offset[:2]) < 0.002
+            and abs(offset[2]) < 0.003
+            and tilt(self.data, self.tip) < 0.2
+        )
 
     def tip_bottom_z(self) -> float:
         """Height of the tip's lower end."""
@@ -240,8 +250,9 @@ class TipAttachment(LabTask):
     def stage_done(self, index: int) -> bool:
         if index == 0:  # Approach: centred just above the tip's opening (or already in it)
             height = -self.depth()
-            close_above = (self.tip_in_rack() and self.lateral_error() <= self.difficulty.align_tolerance
-                           and 0 <= height <= 0.01)
+            close_above = (
+                self.tip_in_rack() and self.lateral_error() <= self.difficulty.align_tolerance and 0 <= height <= 0.01
+            )
             return bool(close_above or self.press == "engaged" or self.seated)
         if index == 1:  # Insert
             return self.seated
@@ -252,8 +263,12 @@ class TipAttachment(LabTask):
 
     def object_state(self) -> np.ndarray:
         """Tip opening position (3), box centre (3), insertion depth, attached, loosely attached, press blocked."""
-        return np.concatenate([self.data.xpos[self.tip], self.model.body_pos[self.box], [
-            self.depth(), float(self.seat.active), float(self.loose), float(self.press == "blocked")]]
+        return np.concatenate(
+            [
+                self.data.xpos[self.tip],
+                self.model.body_pos[self.box],
+                [self.depth(), float(self.seat.active), float(self.loose), float(self.press == "blocked")],
+            ]
         ).astype(np.float32)
 
     def expert_plan(self) -> Plan:
