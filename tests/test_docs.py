@@ -34,6 +34,14 @@ def public_classes():
                 yield package, name, getattr(module, name)
 
 
+@pytest.mark.parametrize("package", PACKAGES)
+def test_every_public_name_imports(package):
+    """What user code imports from each package today (its ``__all__``) is there."""
+    module = importlib.import_module(package)
+    missing = [name for name in module.__all__ if not hasattr(module, name)]
+    assert module.__all__ and not missing
+
+
 def test_every_public_class_has_a_runnable_example():
     missing = [f"{package}.{name}" for package, name, cls in public_classes() if ">>>" not in (cls.__doc__ or "")]
     assert not missing, f"public classes without an Examples: block: {missing}"

@@ -1,17 +1,14 @@
 """The installed package: every recipe is a command that starts from any folder, the package list in
-pyproject.toml names every package folder, every public name the package exports imports, and no recipe imports
+pyproject.toml names every package folder, and no recipe imports
 another (they share modules beside them, and start each other as commands)."""
 
 import ast
-import importlib
 import os
 import subprocess
 import sys
 import tomllib
 from importlib.metadata import entry_points
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
@@ -60,28 +57,6 @@ def test_the_package_list_names_every_package_folder():
     ):
         found |= {".".join((top, *init.parent.relative_to(folder).parts)) for init in folder.rglob("__init__.py")}
     assert listed == found
-
-
-@pytest.mark.parametrize(
-    "package",
-    [
-        "kf_torchrl.data",
-        "kf_torchrl.distributed",
-        "kf_torchrl.encoders",
-        "kf_torchrl.hil",
-        "kf_torchrl.keyframes",
-        "kf_torchrl.modules",
-        "kf_torchrl.objectives",
-        "kf_torchrl.record",
-        "kf_torchrl.transforms",
-        "kf_lab",
-        "kf_robot",
-    ],
-)
-def test_every_public_name_imports(package):
-    module = importlib.import_module(package)
-    missing = [name for name in module.__all__ if not hasattr(module, name)]
-    assert module.__all__ and not missing
 
 
 def test_no_recipe_imports_another():
