@@ -61,6 +61,13 @@ STORED = (
     "intervened",
     *(("next", key) for key in (*OBSERVATION, "reward", "done", "terminated", "truncated")),
 )
+# What the replay keeps besides STORED when the learner observes the reward machine's state: the stage at t and
+# t + 1 (the backbones' inputs) and what CRM relabels from (the similarities to all H targets, the stored success,
+# the verification). Only then: runs without it keep today's replay, so their checkpoints stay loadable.
+STAGE_STORED = (
+    "keyframe_stage",
+    *(("next", key) for key in ("keyframe_stage", "keyframe_similarities", "keyframe_success")),
+)
 
 
 @dataclass
@@ -77,6 +84,19 @@ class OnlineConfig:
     (-0.05 per step, +10 on success)"""
     targets: str = "keyframes"
     """what the keyframe reward's generator was trained on: keyframes (w/ KE) or uniform (w/o KE, the ablation)"""
+    stage_observation: bool = False
+    """the actor's and critic's backbones also read the keyframe reward's stage (keyframe_stage, one-hot of H + 1):
+    the reward machine's state as an observation (Icarte et al., JAIR 2022), without which the reward is not Markov
+    in the learner's inputs; needs a keyframe reward. Off: the first benchmark protocol's inputs"""
+    crm: bool = False
+    """counterfactual relabelling (CRM): every sampled training batch's rows are relabelled under a machine state
+    drawn uniformly from 0..H (stage, reward and next stage as KeyframeProgressReward.relabel_machine_state gives
+    them; same batch size and cost); needs --stage-observation"""
+    episode_rule: bool = False
+    """the paper's episode rule: an episode ends once all H stages are completed (terminate_on_success) or on a
+    verification; in simulation the env's own success ends it, playing the person's verdict. Needs a keyframe reward.
+    Training episodes only: evaluations in simulation end on the env's success or time limit. Off: episodes end on
+    the env's success or the time limit only (the first benchmark protocol)"""
     loss: str = "conrft"
     """conrft (consistency actor, ConRFTLoss); bc (the same actor, BC term only: HG-DAgger's learner, use with
     --demo-fraction 1 so it learns from demos and corrections); sac (TanhNormal actor, HILSERLLoss: HIL-SERL's SAC)"""
@@ -185,6 +205,12 @@ class OnlineConfig:
                 "the scripted intervener needs the simulator: with --robot-port pass --intervener "
                 "keyboard, gamepad or none"
             )
+        if (self.stage_observation or self.episode_rule) and self.reward == "sparse":
+            raise ValueError("stage_observation and episode_rule need a keyframe reward, not --reward sparse")
+        if self.crm and not self.stage_observation:
+            raise ValueError("crm relabels the stage the learner observes: it needs --stage-observation")
+        if self.crm and self.calql_weight:
+            raise ValueError("crm relabels rewards, but Cal-QL's Monte Carlo returns are the visited stages' ones")
         if self.calql_weight and self.loss != "conrft":
             raise ValueError(f"Cal-QL regularises ConRFT's critic: calql_weight needs --loss conrft, not {self.loss}")
         self.run_dir = self.run_dir or Path("outputs/pipeline") / self.task
@@ -261,7 +287,9 @@ def load_inputs(cfg: OnlineConfig):
     return encoder, generator, extra, demos, task_vector
 
 
-def make_reward(cfg: OnlineConfig, generator, extra: dict, seed: int):
+def make_reward(cfg: OnlineConfig, generator, extra: dict, seed: int, episode_rule: bool | None = None):
+    """The run's reward transform; ``episode_rule`` (default ``cfg.episode_rule``) ends episodes once all H stages
+    are completed."""
     if cfg.reward == "sparse":
         return SparseSuccessReward(success_key="is_success")
     return KeyframeProgressReward.from_preset(
@@ -270,6 +298,7 @@ def make_reward(cfg: OnlineConfig, generator, extra: dict, seed: int):
         horizon=generator.config.horizon,
         centre=extra["latent_centre"],
         verified_key="is_success" if cfg.reward == "keyframe_verified" else None,
+        terminate_on_success=cfg.episode_rule if episode_rule is None else episode_rule,
     )
 
 
@@ -315,17 +344,33 @@ def make_evaluation_env(
     cfg: OnlineConfig, encoder: LatentEncoder, generator, extra: dict, sizes: tuple[int, int]
 ) -> TransformedEnv:
     """The env a run evaluates on: the training env's, with the reward's targets drawn from their own stream (seed
-    + 1; they change no action). The online recipes and ``evaluate_runs.py`` share it."""
-    return make_env(cfg, encoder, make_reward(cfg, generator, extra, seed=cfg.seed + 1), sizes)
+    + 1; they change no action, except through the stage a learner with ``stage_observation`` sees). Its episodes
+    end on the env's success or time limit, never on the reward's stages: the evaluation measures the env's success.
+    The online recipes and ``evaluate_runs.py`` share it."""
+    reward = make_reward(cfg, generator, extra, seed=cfg.seed + 1, episode_rule=False)
+    return make_env(cfg, encoder, reward, sizes)
 
 
-def make_learner(cfg: OnlineConfig, encoder: LatentEncoder, task_vector: torch.Tensor):
+def stored_keys(cfg: OnlineConfig) -> tuple:
+    """What the replay keeps of each transition: ``STORED``, and ``STAGE_STORED`` (with ``is_success`` for the
+    verified rule) when the learner observes the stage."""
+    if not cfg.stage_observation:
+        return STORED
+    return STORED + STAGE_STORED + ((("next", "is_success"),) if cfg.reward == "keyframe_verified" else ())
+
+
+def make_learner(cfg: OnlineConfig, encoder: LatentEncoder, task_vector: torch.Tensor, horizon: int = 0):
     """The actor and its loss (``ConRFTLoss``, with or without a critic, or ``HILSERLLoss``) on the same backbone
-    and widths."""
+    and widths; with ``stage_observation`` the backbones read ``keyframe_stage`` (``horizon``: the reward's H)."""
     dim = make_pooling(cfg, encoder).module.out_dim
+    if cfg.stage_observation and horizon < 1:
+        raise ValueError("stage_observation: make_learner needs the keyframe reward's horizon H")
+    stage = {"stage_key": "keyframe_stage", "num_stages": horizon + 1} if cfg.stage_observation else {}
 
     def backbone():
-        return LatentBackbone(POOLED, (dim, dim), "proprio", kf_lab.conventions.STATE_DIM, task_vector=task_vector)
+        return LatentBackbone(
+            POOLED, (dim, dim), "proprio", kf_lab.conventions.STATE_DIM, task_vector=task_vector, **stage
+        )
 
     action_dim = kf_lab.conventions.ACTION_DIM
     if cfg.loss == "sac":
@@ -372,7 +417,9 @@ def demo_buffer_rows(demos, encoder: LatentEncoder, reward, cfg: OnlineConfig) -
         transitions = episode_transitions(episode, (*OBSERVATION, *VIEWS))
         if cfg.reward != "keyframe":  # the reward reads success; demos succeed where they terminate
             transitions["next", "is_success"] = transitions["next", "terminated"].clone()
-        rows.append(monte_carlo_returns(relabel_rewards(transitions, reward, VIEWS).select(*STORED), cfg.gamma))
+        rows.append(
+            monte_carlo_returns(relabel_rewards(transitions, reward, VIEWS).select(*stored_keys(cfg)), cfg.gamma)
+        )
     return torch.cat(rows)
 
 

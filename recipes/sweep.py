@@ -143,8 +143,8 @@ def final_actor(config: OnlineConfig):
     # its actor's encoder and task vector must be the ones it trained with
     factories.check_resumable(config, json.loads((config.output_dir / "settings.json").read_text()))
     inputs = factories.load_inputs(config)
-    encoder, _, _, _, task_vector = inputs
-    actor, loss = factories.make_learner(config, encoder, task_vector)
+    encoder, generator, _, _, task_vector = inputs
+    actor, loss = factories.make_learner(config, encoder, task_vector, generator.config.horizon)
     Checkpoint(loss=loss).load(config.output_dir / "checkpoint", components=["loss"])
     with warnings.catch_warnings():  # "no target network updater": none is needed, nothing is trained here
         warnings.filterwarnings("ignore", message="No target network updater")

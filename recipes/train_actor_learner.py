@@ -74,6 +74,8 @@ class Config:
         positive_int("frames", self.frames)
         positive_int("updates_per_publish", self.updates_per_publish)
         positive_int("min_transitions", self.min_transitions, minimum=0)
+        if self.online.crm:  # the Ray learner samples its batches itself (kf_torchrl.distributed.Learner)
+            raise ValueError("crm is not supported by the actor/learner split yet: use train_online")
         self.output_dir = self.output_dir or (
             Path("outputs/actor_learner") / self.online.task / f"{self.online.reward}_seed{self.online.seed}"
         )
@@ -87,7 +89,7 @@ def make_learner_components(cfg: OnlineConfig, device: str) -> LearnerComponents
     """Runs in the learner's process: train_online's networks, loss, optimiser and replay, with the demos."""
     torch.manual_seed(cfg.seed)
     encoder, generator, extra, demos, task_vector = factories.load_inputs(cfg)
-    actor, loss = factories.make_learner(cfg, encoder, task_vector)
+    actor, loss = factories.make_learner(cfg, encoder, task_vector, generator.config.horizon)
     loss = loss.to(device)
     replay_rows = factories.demo_buffer_rows(
         demos, encoder, factories.make_reward(cfg, generator, extra, seed=cfg.seed), cfg
@@ -111,7 +113,7 @@ def make_robot(cfg: OnlineConfig):
     sizes = demos.camera_sizes
     env = factories.make_env(cfg, encoder, factories.make_reward(cfg, generator, extra, seed=cfg.seed), sizes)
     env.set_seed(10_000 + 1000 * cfg.seed)
-    actor, _ = factories.make_learner(cfg, encoder, task_vector)  # its weights come from the learner
+    actor, _ = factories.make_learner(cfg, encoder, task_vector, generator.config.horizon)  # weights: the learner's
     intervener = factories.make_intervener(cfg, env)
     bound = torch.ones(kf_lab.conventions.ACTION_DIM)
     policy = InterventionPolicy(actor, intervener, low=-bound, high=bound)
@@ -148,7 +150,7 @@ def act(cfg: Config, learner, env, policy, episodes: EpisodeLog):
     loggers = Loggers(online.output_dir, name, factories.settings(online) if online.wandb else None)
     started = time.perf_counter()
     actor_config = replace(cfg.actor, weights_submodule="policy")
-    with ActorLoop(env, policy, learner, actor_config, send_keys=factories.STORED) as loop:
+    with ActorLoop(env, policy, learner, actor_config, send_keys=factories.stored_keys(online)) as loop:
         while loop.report.steps < cfg.frames:
             batch = loop.step().reshape(-1)
             report = loop.report

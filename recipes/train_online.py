@@ -80,9 +80,15 @@ class Run:
         (out / "episodes.json").write_text(json.dumps(self.episodes.rows))
         (out / "progress.json").write_text(json.dumps(self.progress))
 
+    def relabel(self, batch: TensorDict) -> TensorDict:
+        """With ``crm``, the batch's rows relabelled under machine states drawn uniformly (the reward transform's
+        ``relabel_machine_state``); else the batch as sampled."""
+        return self.env.transform[-1].relabel_machine_state(batch) if self.cfg.crm else batch
+
     def update(self, batch: TensorDict) -> TensorDict:
-        """One gradient step on every ``loss_*`` of the loss, and the target networks' soft update."""
-        out = self.loss(batch)
+        """One gradient step on every ``loss_*`` of the loss (on the batch ``relabel`` gives), and the target
+        networks' soft update."""
+        out = self.loss(self.relabel(batch))
         self.step(sum(value for key, value in out.items() if key.startswith("loss_")))
         return out
 
@@ -121,7 +127,7 @@ def start_or_resume(cfg: OnlineConfig) -> Run:
     else:
         settings_path.write_text(json.dumps(factories.settings(cfg), indent=1))
     encoder, generator, extra, demos, task_vector = factories.load_inputs(cfg)
-    actor, loss = factories.make_learner(cfg, encoder, task_vector)
+    actor, loss = factories.make_learner(cfg, encoder, task_vector, generator.config.horizon)
     optimiser = torch.optim.Adam(loss.parameters(), lr=cfg.lr, fused=True)
     reward = factories.make_reward(cfg, generator, extra, seed=cfg.seed)
     demo_rows = factories.demo_buffer_rows(demos, encoder, reward, cfg)
@@ -179,7 +185,7 @@ def offline_stage(run: Run) -> None:
         return
     rows = run.demo_rows.set("from_demo", torch.ones(len(run.demo_rows), dtype=torch.bool))
     for _ in tqdm(range(cfg.offline_updates), desc="offline (demos)"):  # with mc_return, which Cal-QL reads
-        batch = rows[torch.randint(len(rows), (cfg.batch_size,))]
+        batch = run.relabel(rows[torch.randint(len(rows), (cfg.batch_size,))])
         actor_loss, metrics = loss.actor_loss(batch, q_weight=0.0)  # the BC term alone
         if loss.has_critic:
             qvalue_loss, critic_metrics = loss.qvalue_loss(batch, calql_weight=cfg.calql_weight)
@@ -242,7 +248,7 @@ def online_stage(run: Run) -> dict:
         try:
             for batch in collector if remaining > 0 else []:
                 batch = batch.reshape(-1)
-                run.replay.extend(batch.select(*factories.STORED))
+                run.replay.extend(batch.select(*factories.stored_keys(cfg)))
                 bar.update(batch.numel())
                 row = log_batch(run, batch, intervener, takeovers_before)
                 if cfg.loss == "conrft":  # the Q weight's warm-up schedule

@@ -56,7 +56,8 @@ def episode_transitions(
 
 def relabel_rewards(transitions: TensorDictBase, reward: Transform, reset_keys: Sequence[NestedKey]) -> TensorDict:
     """Replays one episode's transitions through an env reward transform, step by step, and returns them with its
-    rewards (and any episode state it writes) under ``"next"``.
+    rewards (and any episode state it writes) under ``"next"``, and that state at t on each row, as a collector
+    gives it.
 
     This is how demos get exactly the reward an online episode through the same transform would earn: the
     transform is reset on the first observation (``reset_keys`` of row 0; e.g. the generator samples the
@@ -74,10 +75,14 @@ def relabel_rewards(transitions: TensorDictBase, reward: Transform, reset_keys: 
         [-0.05000000074505806, 9.949999809265137]
     """
     state = reward._reset(TensorDict(), transitions[0].select(*reset_keys).to_tensordict())
+    # The transform's episode state (e.g. keyframe_stage): each row carries it at t too, as a collector's rows do,
+    # so a learner that observes it (or relabels under another state) finds it in the demo rows.
+    state_keys = list(state.exclude(*reset_keys).keys())
     rows = []
     for t in range(transitions.batch_size[0]):
         row = transitions[t].to_tensordict()
         current = state.update(row.exclude("next"))
+        row.update(current.select(*state_keys).clone())
         next_td = reward._step(current, row["next"].clone())
         row["next"] = next_td
         rows.append(row)

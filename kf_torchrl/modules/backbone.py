@@ -34,6 +34,10 @@ class LatentBackbone(TensorDictModuleBase):
         task_vector: a fixed instruction embedding (e.g. ``TaskEmbedding`` or ``SentenceEmbedding`` of the task's
             instruction), appended to every feature vector; ``None`` for none.
         features_key: where the features are written.
+        stage_key: optional key of a reward machine's state (``KeyframeProgressReward``'s ``keyframe_stage``,
+            ``[*batch, 1]`` integers), appended as a one-hot of ``num_stages`` entries: the reward depends on the
+            stage, so a critic that does not see it is asked to fit a function of what it cannot observe.
+        num_stages: the one-hot's size (H + 1 for H targets); indices beyond it are clamped to the last.
 
     Examples:
         >>> import torch
@@ -44,7 +48,10 @@ class LatentBackbone(TensorDictModuleBase):
         ...                 [3])
         >>> backbone(td)["observation_features"].shape, backbone.feature_dim
         (torch.Size([3, 27]), 27)
-
+        >>> staged = LatentBackbone(("front",), (16,), None, projection_dim=8, stage_key="keyframe_stage", num_stages=3)
+        >>> td["keyframe_stage"] = torch.tensor([[0], [2], [5]])
+        >>> staged(td)["observation_features"][:, -3:].tolist(), staged.in_keys
+        ([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0]], ['front', 'keyframe_stage'])
     """
 
     def __init__(
@@ -56,15 +63,23 @@ class LatentBackbone(TensorDictModuleBase):
         projection_dim: int = 64,
         task_vector: torch.Tensor | None = None,
         features_key: NestedKey = "observation_features",
+        stage_key: NestedKey | None = None,
+        num_stages: int = 0,
     ):
         super().__init__()
         if len(latent_keys) != len(latent_dims):
             raise ValueError(f"one size per latent key: got {len(latent_dims)} sizes for {list(latent_keys)}")
         if projection_dim < 1 or any(d < 1 for d in latent_dims) or (proprio_key is not None and proprio_dim < 1):
             raise ValueError("latent_dims, proprio_dim and projection_dim must be >= 1")
+        if (stage_key is None) != (num_stages == 0) or num_stages < 0:
+            raise ValueError(
+                f"a stage key needs num_stages >= 1 and num_stages a stage key; got {stage_key!r}, {num_stages}"
+            )
         self.latent_keys = list(latent_keys)
         self.proprio_key = proprio_key
+        self.stage_key, self.num_stages = stage_key, num_stages
         self.in_keys = self.latent_keys + ([proprio_key] if proprio_key is not None else [])
+        self.in_keys += [stage_key] if stage_key is not None else []
         self.out_keys = [features_key]
         self.projections = nn.ModuleList(
             nn.Sequential(nn.Linear(dim, projection_dim), nn.LayerNorm(projection_dim), nn.Tanh())
@@ -73,7 +88,10 @@ class LatentBackbone(TensorDictModuleBase):
         task_vector = torch.zeros(0) if task_vector is None else torch.as_tensor(task_vector).float().flatten()
         self.register_buffer("task_vector", task_vector)
         self.feature_dim = (
-            projection_dim * len(latent_dims) + (proprio_dim if proprio_key is not None else 0) + task_vector.numel()
+            projection_dim * len(latent_dims)
+            + (proprio_dim if proprio_key is not None else 0)
+            + task_vector.numel()
+            + num_stages
         )
 
     def features(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -83,6 +101,9 @@ class LatentBackbone(TensorDictModuleBase):
             parts.append(tensordict.get(self.proprio_key).float())
         if self.task_vector.numel():
             parts.append(self.task_vector.expand(*parts[0].shape[:-1], -1))
+        if self.stage_key is not None:
+            stage = tensordict.get(self.stage_key).squeeze(-1).long().clamp(0, self.num_stages - 1)
+            parts.append(nn.functional.one_hot(stage, self.num_stages).to(parts[0].dtype))
         return torch.cat(parts, dim=-1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

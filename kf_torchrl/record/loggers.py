@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import torch
 from tensordict import TensorDictBase
 from torchrl.record.loggers import CSVLogger, WandbLogger
 
@@ -45,8 +46,14 @@ class Loggers:
 
 class EpisodeLog:
     """One row per finished training episode: success, length, share of intervened steps, return, env steps and
-    seconds at its end. An episode may span collector batches. The return shows how far a reward agrees with
-    success: what it pays the failed episodes against the successful ones.
+    seconds at its end, and what ended it. An episode may span collector batches. The return shows how far a reward
+    agrees with success: what it pays the failed episodes against the successful ones.
+
+    ``ended_by`` is ``"success"`` where the env's ``is_success`` is set on the last step (the verification: in
+    simulation the env's success plays the person's verdict), ``"stages"`` where the keyframe reward completed all
+    its stages (``keyframe_success``) without it and the episode terminated there (the paper's episode rule),
+    ``"time_limit"`` otherwise. Batches without ``keyframe_success`` (the sparse reward) end by success or time
+    limit only.
 
     Args:
         rows: rows logged before (a resumed run's).
@@ -59,8 +66,10 @@ class EpisodeLog:
         ...     "done": done, "is_success": done.clone(), "reward": torch.ones(3, 1)}}, [3])
         >>> log = EpisodeLog()
         >>> log.add(batch, frames_before=0, seconds=1.0)
-        >>> log.rows
-        [{'frames': 2, 'seconds': 1.0, 'success': True, 'length': 2, 'intervention_rate': 0.5, 'return': 2.0}]
+        >>> log.rows[0]["success"], log.rows[0]["length"], log.rows[0]["return"], log.rows[0]["ended_by"]
+        (True, 2, 2.0, 'success')
+        >>> list(log.rows[0])
+        ['frames', 'seconds', 'success', 'length', 'intervention_rate', 'return', 'ended_by']
     """
 
     def __init__(self, rows: list[dict] | None = None):
@@ -70,6 +79,12 @@ class EpisodeLog:
         """Adds the episodes that end in ``batch`` (a flat collector batch) and carries the unfinished one over."""
         done, success = batch["next", "done"].reshape(-1), batch["next", "is_success"].reshape(-1)
         intervened, reward, start = batch["intervened"].reshape(-1), batch["next", "reward"].reshape(-1), 0
+        stages = batch.get(("next", "keyframe_success"), None)
+        stages = torch.zeros_like(done) if stages is None else stages.reshape(-1)
+        # Completed stages ended the episode only if it terminated there: without the episode rule the stage
+        # success latches and the episode runs on to the time limit, which ended it.
+        terminated = batch.get(("next", "terminated"), None)
+        stages = stages if terminated is None else stages & terminated.reshape(-1)
         for end in (done.nonzero().flatten() + 1).tolist():
             self._steps += end - start
             self._intervened += int(intervened[start:end].sum())
@@ -82,6 +97,7 @@ class EpisodeLog:
                     "length": self._steps,
                     "intervention_rate": self._intervened / self._steps,
                     "return": self._return,
+                    "ended_by": "success" if success[end - 1] else "stages" if stages[end - 1] else "time_limit",
                 }
             )
             self._steps, self._intervened, self._return, start = 0, 0, 0.0, end

@@ -6,6 +6,11 @@ with ``theta``; the stage advances by one when it is reached, and the reward is 
 ``G(n) = r_1 q^(n-1)`` of the stage just completed (the bonuses sum to ``total_bonus``). Completing all H stages is
 success; optionally (``verified_key``, not the paper's rule) a success verified outside the reward completes them too.
 
+The transform is a reward machine (Icarte et al., "Reward Machines", JAIR 2022) whose state is the stage ``M_t``:
+it also writes the similarity of every observation to all H targets (``keyframe_similarities``), from which the
+reward and next stage of a stored transition follow for any machine state, not only the one visited
+(``counterfactual``, ``relabel_machine_state``: their counterfactual relabelling, CRM).
+
 The episode state (targets, stage, last similarity, success) lives in the tensordict and is declared in the specs,
 as TorchRL's stateful transforms do, so it survives partial resets of batched envs, is carried by collectors into
 replay buffers, and ``forward`` on a stored transition recomputes its reward exactly as it was computed online.
@@ -141,6 +146,9 @@ class KeyframeProgressReward(Transform):
             forgoes their bonuses, and the reward pays it less than a failure that matched them all.
         reward_key: where the reward is written (it replaces the env's reward).
         targets_key, stage_key, similarity_key, success_key: where the episode state is kept.
+        similarities_key: where the fused similarity of the observation to every one of the H targets is written
+            (``[*batch, H]``; ``similarity_key`` holds the one of them the stage selects); it is what
+            ``counterfactual`` reads, so a stored transition can be relabelled under any machine state.
 
     Examples:
         >>> import torch
@@ -154,6 +162,14 @@ class KeyframeProgressReward(Transform):
         >>> out = reward._step(state, step)
         >>> out["keyframe_stage"].item(), round(out["reward"].item(), 3)
         (1, 4.298)
+        >>> out["keyframe_similarities"].tolist()  # to target 0 and target 1
+        [1.0, 0.0]
+        >>> stored = TensorDict({"keyframe_stage": torch.tensor([0]), "next": out}, [])
+        >>> crm = reward.counterfactual(stored)  # the same step, had the episode been at stage m = 0, 1, 2
+        >>> crm["next", "keyframe_stage"].squeeze(-1).tolist()
+        [1, 1, 2]
+        >>> [round(r, 3) for r in crm["next", "reward"].flatten().tolist()]
+        [4.298, -0.05, -0.05]
     """
 
     def __init__(
@@ -174,6 +190,7 @@ class KeyframeProgressReward(Transform):
         stage_key: NestedKey = "keyframe_stage",
         similarity_key: NestedKey = "keyframe_similarity",
         success_key: NestedKey = "keyframe_success",
+        similarities_key: NestedKey = "keyframe_similarities",
     ):
         latent_keys = list(latent_keys)
         if len(view_weights) != len(latent_keys) or not latent_keys:
@@ -187,13 +204,14 @@ class KeyframeProgressReward(Transform):
         if not callable(target_source):
             raise TypeError(f"target_source must be callable, got {type(target_source).__name__}")
         super().__init__(
-            in_keys=latent_keys, out_keys=[reward_key, targets_key, stage_key, similarity_key, success_key]
+            in_keys=latent_keys,
+            out_keys=[reward_key, targets_key, stage_key, similarity_key, success_key, similarities_key],
         )
         self.target_source = target_source
         self.horizon, self.threshold, self.step_penalty = horizon, float(threshold), float(step_penalty)
         self.terminate_on_success, self.verified_key = terminate_on_success, verified_key
         self.reward_key, self.targets_key, self.stage_key = reward_key, targets_key, stage_key
-        self.similarity_key, self.success_key = similarity_key, success_key
+        self.similarity_key, self.success_key, self.similarities_key = similarity_key, success_key, similarities_key
         self.register_buffer("view_weights", torch.tensor(view_weights, dtype=torch.float32))
         self.register_buffer("bonuses", geometric_bonuses(horizon, total_bonus, ratio))
         if centre is not None:
@@ -228,8 +246,12 @@ class KeyframeProgressReward(Transform):
         latents = {key: latents.get(key) for key in self.in_keys}
         return fused_similarity(latents, current, self.in_keys, self.view_weights, self.centre).unsqueeze(-1)
 
-    def _progress(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        """Computes step t -> t+1 from the state at t (``tensordict``) and the latents at t+1."""
+    def similarities(self, latents: TensorDictBase, targets: TensorDictBase) -> torch.Tensor:
+        """``S(h)`` for every target h = 1..H: ``[*batch, H]`` (H cosines per view, no more)."""
+        latents = {key: latents.get(key).unsqueeze(-2) for key in self.in_keys}  # against [*batch, H, D]
+        return fused_similarity(latents, targets, self.in_keys, self.view_weights, self.centre)
+
+    def _check_step(self, next_tensordict: TensorDictBase) -> None:
         for key in self.in_keys:
             if key not in next_tensordict.keys(include_nested=True):
                 raise KeyError(
@@ -241,28 +263,104 @@ class KeyframeProgressReward(Transform):
                 f"KeyframeProgressReward(verified_key={self.verified_key!r}) needs that entry in the step's "
                 f"tensordict (for the lab tasks, read is_success from info)"
             )
-        targets, stage = tensordict.get(self.targets_key), tensordict.get(self.stage_key)
-        similarity = self.similarity(next_tensordict, targets, stage)
+
+    def _machine(self, stage: torch.Tensor, similarities: torch.Tensor, verified: torch.Tensor | None):
+        """The machine's transition from ``stage`` (``[*batch, 1]``) given the next observation's similarities
+        to every target: (reward, next stage, success, similarity to the stage's target). Elementwise, so the
+        online step and the counterfactual relabelling (any broadcast of ``stage``) compute the same floats."""
+        index = stage.clamp(max=self.horizon - 1)
+        similarity = similarities.expand(*index.shape[:-1], self.horizon).gather(-1, index)
         advance = (similarity >= self.threshold) & (stage < self.horizon)
         new_stage = stage + advance.long()
         bonus = torch.where(advance, self.bonuses[(new_stage - 1).clamp(min=0)], torch.zeros_like(similarity))
-        if self.verified_key is not None:
-            verified = next_tensordict.get(self.verified_key).reshape(stage.shape).bool() & (new_stage < self.horizon)
+        if verified is not None:
+            verified = verified.reshape(*similarities.shape[:-1], 1).bool() & (new_stage < self.horizon)
             # remaining[n]: the bonuses still unpaid once n stages are done, n = 0..H
             remaining = torch.cat([self.bonuses.flip(0).cumsum(0).flip(0), self.bonuses.new_zeros(1)])
             bonus = torch.where(verified, bonus + remaining[new_stage], bonus)
             new_stage = torch.where(verified, torch.full_like(new_stage, self.horizon), new_stage)
-        success = new_stage >= self.horizon
-        next_tensordict.set(self.reward_key, (self.step_penalty + bonus).to(torch.float32))
+        reward = (self.step_penalty + bonus).to(torch.float32)
+        return reward, new_stage, new_stage >= self.horizon, similarity
+
+    def _progress(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        """Computes step t -> t+1 from the state at t (``tensordict``) and the latents at t+1."""
+        self._check_step(next_tensordict)
+        targets, stage = tensordict.get(self.targets_key), tensordict.get(self.stage_key)
+        similarities = self.similarities(next_tensordict, targets)
+        verified = None if self.verified_key is None else next_tensordict.get(self.verified_key)
+        reward, new_stage, success, similarity = self._machine(stage, similarities, verified)
+        next_tensordict.set(self.reward_key, reward)
         next_tensordict.set(self.targets_key, targets)
         next_tensordict.set(self.stage_key, new_stage)
         next_tensordict.set(self.similarity_key, similarity)
+        next_tensordict.set(self.similarities_key, similarities)
         next_tensordict.set(self.success_key, success)
         if self.terminate_on_success:
             for key in ("terminated", "done"):
                 if key in next_tensordict.keys():
                     next_tensordict.set(key, next_tensordict.get(key) | success)
         return next_tensordict
+
+    # --- counterfactual relabelling (CRM) ---------------------------------------------------------------------
+    def counterfactual(self, tensordict: TensorDictBase) -> TensorDict:
+        """The stored transition(s) relabelled under every machine state: a TensorDict of batch ``[H + 1, *batch]``
+        whose row m holds ``stage_key`` = m and, under ``"next"``, the reward, stage, success and similarity the
+        transition would have had from stage m (with ``terminate_on_success``, also ``terminated`` and ``done``).
+
+        Reads only ``("next", similarities_key)`` (and ``("next", verified_key)``; with ``terminate_on_success``
+        the stored ``terminated``, ``done`` and ``success_key``): no latents, no targets. For the visited state
+        (m = the stored stage) it equals what the transform computed online, bit for bit.
+        """
+        batch = tensordict.batch_size
+        stages = torch.arange(self.horizon + 1).reshape(-1, *(1,) * len(batch), 1).expand(-1, *batch, 1)
+        expanded = tensordict.expand(self.horizon + 1, *batch)
+        return self._relabelled(expanded, stages.clone(), batch=(self.horizon + 1, *batch))
+
+    def relabel_machine_state(
+        self, tensordict: TensorDictBase, stage: torch.Tensor | None = None, generator: torch.Generator | None = None
+    ) -> TensorDictBase:
+        """CRM on a replay batch, one machine state per row: sets ``stage_key`` to ``stage`` (``[*batch, 1]``;
+        default drawn uniformly from 0..H, so a batch covers the machine states without bias at the cost of one
+        transition per row) and the row's next stage, reward and success to the counterfactual ones. In place;
+        returns ``tensordict``.
+
+        Examples:
+            >>> targets = TensorDict({"z": torch.eye(4)[:2]}, [])
+            >>> reward = KeyframeProgressReward(FixedTargets(targets), horizon=2, latent_keys=("z",),
+            ...                                 view_weights=(1.0,), threshold=0.9)
+            >>> batch = TensorDict({"keyframe_stage": torch.zeros(2, 1, dtype=torch.long),
+            ...                     "next": {"keyframe_similarities": torch.tensor([[1.0, 0.0], [0.0, 1.0]])}}, [2])
+            >>> out = reward.relabel_machine_state(batch, stage=torch.tensor([[0], [1]]))
+            >>> out["next", "keyframe_stage"].flatten().tolist(), out["next", "keyframe_success"].flatten().tolist()
+            ([1, 2], [False, True])
+        """
+        if stage is None:
+            shape = (*tensordict.batch_size, 1)
+            stage = torch.randint(self.horizon + 1, shape, generator=generator, device=tensordict.device)
+        relabelled = self._relabelled(tensordict, stage.long(), batch=tensordict.batch_size)
+        tensordict.set(self.stage_key, relabelled.get(self.stage_key))
+        for key, value in relabelled.get("next").items():
+            tensordict.set(("next", key), value)
+        return tensordict
+
+    def _relabelled(self, tensordict: TensorDictBase, stage: torch.Tensor, batch) -> TensorDict:
+        next_td = tensordict.get("next")
+        if self.similarities_key not in next_td.keys(include_nested=True):
+            raise KeyError(
+                f"counterfactual relabelling reads ('next', {self.similarities_key!r}): store it in the replay"
+            )
+        verified = None if self.verified_key is None else next_td.get(self.verified_key)
+        reward, new_stage, success, similarity = self._machine(stage, next_td.get(self.similarities_key), verified)
+        out = {self.reward_key: reward, self.stage_key: new_stage, self.success_key: success}
+        out[self.similarity_key] = similarity
+        if self.terminate_on_success:
+            # What the env itself ended is the stored end less the machine's own; an env termination on the very
+            # step the visited machine state completed is attributed to the machine (exact for the visited state).
+            terminated, done = next_td.get("terminated"), next_td.get("done")
+            env_end = terminated & ~next_td.get(self.success_key)
+            out["terminated"] = env_end | success
+            out["done"] = out["terminated"] | (done & ~terminated)
+        return TensorDict({self.stage_key: stage, "next": out}, batch)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         return self._progress(tensordict, next_tensordict)
@@ -273,7 +371,7 @@ class KeyframeProgressReward(Transform):
         return tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        keys = (self.targets_key, self.stage_key, self.similarity_key, self.success_key)
+        keys = (self.targets_key, self.stage_key, self.similarity_key, self.similarities_key, self.success_key)
         reset = tensordict.get("_reset", None) if tensordict is not None else None
         if reset is None or self.stage_key not in tensordict.keys():
             tensordict_reset.update(self._new_episodes(tensordict_reset))
@@ -293,11 +391,13 @@ class KeyframeProgressReward(Transform):
         targets = self.target_source(tensordict_reset.copy()).get(self.targets_key, None)
         self._check_targets(targets, tensordict_reset)
         stage = torch.zeros(*batch, 1, dtype=torch.long)
+        similarities = self.similarities(tensordict_reset, targets)
         return TensorDict(
             {
                 self.targets_key: targets,
                 self.stage_key: stage,
-                self.similarity_key: self.similarity(tensordict_reset, targets, stage),
+                self.similarity_key: similarities[..., :1],
+                self.similarities_key: similarities,
                 self.success_key: torch.zeros(*batch, 1, dtype=torch.bool),
             },
             batch,
@@ -337,6 +437,7 @@ class KeyframeProgressReward(Transform):
                 self.targets_key: targets,
                 self.stage_key: Unbounded(shape=(*batch, 1), dtype=torch.long),
                 self.similarity_key: Unbounded(shape=(*batch, 1), dtype=torch.float32),
+                self.similarities_key: Unbounded(shape=(*batch, self.horizon), dtype=torch.float32),
                 self.success_key: Categorical(2, shape=(*batch, 1), dtype=torch.bool),
             },
             shape=batch,

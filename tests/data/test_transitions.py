@@ -45,6 +45,10 @@ def test_relabelled_demo_earns_the_budget_minus_penalties_when_it_hits_every_tar
     assert relabelled["next", "keyframe_stage"].squeeze(-1).tolist() == [0, 1, 2, 3, 3, 3][:steps]
     assert relabelled["next", "reward"].sum().item() == pytest.approx(10.0 - 0.05 * steps, abs=1e-5)
     assert relabelled["next", "keyframe_success"][-1].item()
+    # each row also carries the episode state at t, as a collector's rows do: the learner may observe the stage
+    stages = relabelled["keyframe_stage"].squeeze(-1).tolist()
+    assert stages == [0, *relabelled["next", "keyframe_stage"].squeeze(-1).tolist()[:-1]]
+    assert relabelled["next", "keyframe_similarities"].shape == (steps, H)
 
 
 def test_missing_keys_and_empty_episodes_are_errors():

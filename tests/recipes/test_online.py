@@ -21,6 +21,7 @@ from kf_torchrl.data import DemoOnlineReplay
 from kf_torchrl.encoders import LatentEncoder, VQAutoencoder, VQConfig, save_checkpoint
 from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
 from kf_torchrl.objectives import ConRFTLoss
+from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward
 
 
 def learner(seed):
@@ -169,6 +170,41 @@ def test_the_recipe_env_declares_every_key_it_writes():
         assert env.rollout(3)["next", "is_success"].shape == (3, *env.observation_spec["is_success"].shape)
     finally:
         env.close()
+
+
+def test_the_stage_observation_reaches_the_learner_through_declared_specs():
+    """With ``stage_observation`` (and the episode rule) the recipe env declares the stage and the similarities to
+    every target, the actor's and critic's backbones read the stage, and the replay keeps what CRM relabels from."""
+    encoder = LatentEncoder(VQAutoencoder(VQConfig(image_size=16, hidden_channels=(8, 8), latent_channels=4)))
+    cfg = factories.OnlineConfig(stage_observation=True, crm=True, episode_rule=True)
+    horizon, dim = 3, encoder.latent_dim
+    targets = FixedTargets({key: torch.rand(horizon, dim) for key in factories.VIEWS})
+    reward = KeyframeProgressReward.from_preset(
+        cfg.task, targets, horizon=horizon, terminate_on_success=cfg.episode_rule
+    )
+    env = factories.make_env(cfg, encoder, reward, sizes=(16, 16))
+    actor, loss = factories.make_learner(cfg, encoder, torch.zeros(4), horizon)
+    try:
+        check_env_specs(env, seed=0)
+        assert env.observation_spec["keyframe_similarities"].shape[-1] == horizon
+        rollout = env.rollout(3, actor)
+    finally:
+        env.close()
+    for backbone in (actor.backbone, loss.qvalue_network.backbone):
+        assert "keyframe_stage" in backbone.in_keys and backbone.num_stages == horizon + 1
+    rollout["intervened"] = torch.zeros(3, 1, dtype=torch.bool)  # what InterventionPolicy adds in the recipe
+    stored = rollout.select(*factories.stored_keys(cfg))
+    assert stored["next", "keyframe_similarities"].shape == (3, horizon) and "keyframe_stage" in stored.keys()
+    relabelled = reward.relabel_machine_state(stored.clone(), stage=torch.full((3, 1), horizon))
+    assert (relabelled["next", "keyframe_success"]).all() and (relabelled["next", "terminated"]).all()
+    assert factories.stored_keys(factories.OnlineConfig()) == factories.STORED  # defaults: today's replay
+    for bad in (
+        {"crm": True},
+        {"stage_observation": True, "reward": "sparse"},
+        {"episode_rule": True, "reward": "sparse"},
+    ):
+        with pytest.raises(ValueError):
+            factories.OnlineConfig(**bad)
 
 
 @pytest.mark.parametrize(
@@ -358,6 +394,23 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
         )
     )
     assert sac["loss"] == "sac" and sac["frames"] == 100
+
+    # The reward machine's options together: the learner observes the stage, trains on CRM-relabelled batches, and
+    # episodes end when all H stages are completed (or on the env's success); episodes.json says what ended each.
+    staged = online.main(
+        factories.OnlineConfig(
+            **{**small, "frames": 100},
+            stage_observation=True,
+            crm=True,
+            episode_rule=True,
+            run_dir=tmp_path / "run",
+            output_dir=tmp_path / "staged",
+        )
+    )
+    assert staged["frames"] == 100
+    ended = [row["ended_by"] for row in json.loads((tmp_path / "staged" / "episodes.json").read_text())]
+    assert set(ended) <= {"stages", "success", "time_limit"}
+    assert all(row["ended_by"] in ("success", "time_limit") for row in json.loads((out / "episodes.json").read_text()))
 
     # The keyframe reward with the env's success completing the stages (not the paper's): a demo that succeeds
     # earns the whole bonus, however many of its targets it matched.

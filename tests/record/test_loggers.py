@@ -40,9 +40,36 @@ def test_episode_log_keeps_episodes_that_span_collector_batches():
     log.add(batch([0, 0, 1, 0], [0, 0, 0, 0], [1, 1, 0, 1], [-0.5, 1.0, -0.5, 2.0]), frames_before=0, seconds=1.0)
     log.add(batch([0, 0, 0, 1], [0, 0, 0, 1], [0, 0, 1, 1], [-0.5, -0.5, 0.5, 4.0]), frames_before=4, seconds=2.0)
     assert log.rows == [
-        {"frames": 3, "seconds": 1.0, "success": False, "length": 3, "intervention_rate": 2 / 3, "return": 0.0},
-        {"frames": 8, "seconds": 2.0, "success": True, "length": 5, "intervention_rate": 3 / 5, "return": 5.5},
+        {"frames": 3, "seconds": 1.0, "success": False, "length": 3, "intervention_rate": 2 / 3, "return": 0.0}
+        | {"ended_by": "time_limit"},
+        {"frames": 8, "seconds": 2.0, "success": True, "length": 5, "intervention_rate": 3 / 5, "return": 5.5}
+        | {"ended_by": "success"},
     ]
+
+
+def test_episode_log_records_what_ended_each_episode():
+    """The env's success (the verification) first, then the keyframe reward's completed stages where they ended the
+    episode (terminated: the episode rule), else the time limit (also for stages completed earlier, without it)."""
+    log = EpisodeLog()
+    done, success, stages = [0, 1, 1, 1, 1], [0, 0, 1, 0, 0], [0, 1, 1, 0, 1]
+    terminated = [0, 1, 1, 0, 0]
+    batch = TensorDict(
+        {
+            "intervened": torch.zeros(5, 1, dtype=torch.bool),
+            "next": {
+                "done": torch.tensor(done, dtype=torch.bool).reshape(5, 1),
+                "terminated": torch.tensor(terminated, dtype=torch.bool).reshape(5, 1),
+                "is_success": torch.tensor(success, dtype=torch.bool).reshape(5, 1),
+                "keyframe_success": torch.tensor(stages, dtype=torch.bool).reshape(5, 1),
+                "reward": torch.zeros(5, 1),
+            },
+        },
+        [5],
+    )
+    log.add(batch, frames_before=0, seconds=0.0)
+    assert [row["ended_by"] for row in log.rows] == ["stages", "success", "time_limit", "time_limit"]
+    log.add(batch.exclude(("next", "terminated")), frames_before=5, seconds=0.0)  # no terminated: stages suffice
+    assert [row["ended_by"] for row in log.rows[4:]] == ["stages", "success", "time_limit", "stages"]
 
 
 def test_plot_curves_draws_every_panel(tmp_path):

@@ -247,3 +247,91 @@ def test_partial_reset_asks_the_target_source_only_for_the_envs_being_reset():
     env.reset(td)
     assert sizes == [3, 1]
     env.close()
+
+
+def assert_counterfactual_matches_online(transform, online):
+    """Row m = the visited stage of ``transform.counterfactual`` is the online transition, bit for bit."""
+    crm = transform.counterfactual(online)
+    assert crm.batch_size == (H + 1, *online.batch_size)
+    visited = online["keyframe_stage"].unsqueeze(0)  # [1, *batch, 1]: the machine state the rollout was in
+    keys = ["reward", "keyframe_stage", "keyframe_success", "keyframe_similarity"]
+    keys += ["terminated", "done"] if transform.terminate_on_success else []
+    for key in keys:
+        value = crm["next", key]
+        picked = value.gather(0, visited.expand(1, *value.shape[1:])).squeeze(0)
+        torch.testing.assert_close(picked, online["next", key], rtol=0, atol=0, msg=key)
+    torch.testing.assert_close(crm["keyframe_stage"][:, ..., 0].flatten(1)[:, 0], torch.arange(H + 1))
+
+
+@pytest.mark.parametrize("batched", [False, True])
+@pytest.mark.parametrize("kwargs", [{}, {"terminate_on_success": True}])
+def test_counterfactual_relabelling_agrees_with_the_online_reward_for_the_visited_state(batched, kwargs):
+    make = functools.partial(lab_env, threshold=0.8, **kwargs)
+    env = SerialEnv(2, make) if batched else make()
+    online = env.rollout(30, break_when_any_done=False)
+    env.close()
+    assert online["next", "keyframe_stage"].max() > 0 and online["keyframe_stage"].min() == 0
+    assert online["next", "keyframe_similarities"].shape == (*online.batch_size, H)
+    transform = reward(threshold=0.8, **kwargs)
+    assert_counterfactual_matches_online(transform, online)
+    # one machine state per row (CRM on a replay batch): with the visited states, the stored labels come back
+    relabelled = transform.relabel_machine_state(online.clone(), stage=online["keyframe_stage"].clone())
+    for key in ("reward", "keyframe_stage", "keyframe_success"):
+        torch.testing.assert_close(relabelled["next", key], online["next", key], rtol=0, atol=0)
+    drawn = transform.relabel_machine_state(online.clone(), generator=torch.Generator().manual_seed(0))
+    assert set(drawn["keyframe_stage"].unique().tolist()) == set(range(H + 1))  # every machine state is drawn
+    assert (drawn["next", "keyframe_stage"] >= drawn["keyframe_stage"]).all()
+
+
+def test_counterfactual_applies_the_verified_rule_and_reads_only_the_stored_similarities():
+    transform = reward(threshold=0.999, verified_key="is_success")
+    similarities = torch.zeros(2, H)  # no target is reached; row 1 is a verified success
+    batch = TensorDict(
+        {"keyframe_stage": torch.zeros(2, 1, dtype=torch.long), "next": {"keyframe_similarities": similarities}}, [2]
+    )
+    batch["next", "is_success"] = torch.tensor([[False], [True]])
+    crm = transform.counterfactual(batch)
+    bonuses = geometric_bonuses(H)
+    assert crm["next", "keyframe_stage"][:, 1].flatten().tolist() == [H] * (H + 1)
+    # from stage m a verified success pays the bonuses of stages m + 1..H; from stage H nothing is left
+    expected = [bonuses[m:].sum().item() - 0.05 for m in range(H + 1)]
+    assert crm["next", "reward"][:, 1].flatten().tolist() == pytest.approx(expected, abs=1e-6)
+    assert crm["next", "reward"][:, 0].flatten().tolist() == pytest.approx([-0.05] * (H + 1))
+    with pytest.raises(KeyError, match="keyframe_similarities"):
+        transform.counterfactual(batch.exclude(("next", "keyframe_similarities")))
+
+
+@pytest.mark.parametrize("where", ["single", "serial", "parallel"])
+def test_the_episode_rule_ends_episodes_when_all_stages_are_completed(where):
+    # theta = -0.9: every step completes a stage, so episodes end after exactly H steps, then start again
+    make = functools.partial(lab_env, threshold=-0.9, terminate_on_success=True)
+    env = {"single": make, "serial": lambda: SerialEnv(2, make), "parallel": lambda: ParallelEnv(2, make)}[where]()
+    try:
+        td = env.rollout(2 * H + 1, break_when_any_done=False)
+    finally:
+        env.close()
+    done, stage = td["next", "done"].squeeze(-1), td["next", "keyframe_stage"].squeeze(-1)
+    if where == "single":
+        done, stage = done.unsqueeze(0), stage.unsqueeze(0)
+    expected_done = [step % H == H - 1 for step in range(2 * H + 1)]
+    assert done.tolist() == [expected_done] * done.shape[0]
+    assert (stage[:, H - 1] == H).all() and (
+        td["next", "terminated"].squeeze(-1) == td["next", "done"].squeeze(-1)
+    ).all()
+    # after the automatic reset the next episode starts again from stage 0
+    first_of_second = td["keyframe_stage"].squeeze(-1)
+    assert (first_of_second.reshape(-1, 2 * H + 1)[:, H] == 0).all()
+
+
+def test_the_episode_rule_keeps_the_envs_own_end():
+    """The env's success (in simulation the human's verification) ends the episode whatever the stage."""
+    transform = reward(threshold=0.999, terminate_on_success=True)
+    targets = random_targets()
+    away = {key: torch.full((DIM,), 0.5) - targets[key][0] for key in targets.keys()}
+    state = transform._reset(TensorDict(), TensorDict(away))
+    for env_end in (False, True):
+        step = TensorDict(
+            {**away, "reward": torch.zeros(1), "done": torch.tensor([env_end]), "terminated": torch.tensor([env_end])}
+        )
+        out = transform._step(state.clone(), step)
+        assert out["keyframe_stage"].item() == 0 and out["terminated"].item() == out["done"].item() == env_end
