@@ -258,11 +258,13 @@ def settings(cfg: OnlineConfig, inputs: bool = True) -> dict:
     return json.loads(json.dumps(values, default=str))
 
 
-def check_resumable(cfg: OnlineConfig, saved: dict, check_inputs: bool = True) -> None:
+def check_resumable(cfg: OnlineConfig, saved: dict, check_inputs: bool = True, current: dict | None = None) -> None:
     """Raises ``ValueError`` if ``cfg`` differs from a run's saved settings beyond ``RESUMABLE_CHANGES``, or (with
-    ``check_inputs``) read other inputs than those ``run_dir`` holds now (unchecked inputs are not hashed)."""
+    ``check_inputs``) read other inputs than those ``run_dir`` holds now (unchecked inputs are not hashed).
+    ``current``: ``settings(cfg, inputs=check_inputs)`` where the caller has it already (hashing costs I/O)."""
     allowed = RESUMABLE_CHANGES + (() if check_inputs else ("inputs",))
-    runs.check_resumable(saved, settings(cfg, inputs=check_inputs), allowed, cfg.output_dir)
+    current = settings(cfg, inputs=check_inputs) if current is None else current
+    runs.check_resumable(saved, current, allowed, cfg.output_dir)
 
 
 def generator_path(run_dir: Path, targets: str) -> Path:

@@ -122,10 +122,11 @@ def start_or_resume(cfg: OnlineConfig) -> Run:
             f"{cfg.output_dir} holds a checkpoint but no settings.json, so nothing shows it was made "
             "with these settings: delete it to start afresh or pick another --output-dir"
         )
+    recorded = factories.settings(cfg)  # hashes the inputs once: the check, settings.json and wandb read it
     if resuming:
-        factories.check_resumable(cfg, json.loads(settings_path.read_text()))
+        factories.check_resumable(cfg, json.loads(settings_path.read_text()), current=recorded)
     else:
-        settings_path.write_text(json.dumps(factories.settings(cfg), indent=1))
+        settings_path.write_text(json.dumps(recorded, indent=1))
     encoder, generator, extra, demos, task_vector = factories.load_inputs(cfg)
     actor, loss = factories.make_learner(cfg, encoder, task_vector, generator.config.horizon)
     optimiser = torch.optim.Adam(loss.parameters(), lr=cfg.lr, fused=True)
@@ -158,7 +159,7 @@ def start_or_resume(cfg: OnlineConfig) -> Run:
         env,
         eval_env,
         factories.evaluation_weights(cfg, loss),
-        Loggers(cfg.output_dir, name, factories.settings(cfg) if cfg.wandb else None),
+        Loggers(cfg.output_dir, name, recorded if cfg.wandb else None),
         EpisodeLog(),
         0.0,
     )
