@@ -1,6 +1,6 @@
 """How well the keyframe reward tells a trained policy's successes from its failures, threshold by threshold.
 
-The reward validation (``validate_reward.py``) scores scripted failures. A policy in training fails in its own ways,
+The reward benchmark (``reward_benchmark.py``) scores scripted failures. A policy in training fails in its own ways,
 and in the benchmark a quarter to a third of the failed training episodes on three tasks were paid the whole stage
 bonus (docs/reward.md). This recipe takes a finished benchmark run, rolls its actor out
 on held-out seeds as it collects (with exploration noise, no interventions: the policy's own failures), keeps each
@@ -31,7 +31,6 @@ import kf_lab
 import matplotlib
 import numpy as np
 import torch
-from scipy.stats import mannwhitneyu
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
@@ -40,6 +39,7 @@ from kf_recipes.commands import recipe_cli
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import relabel_rewards
 from kf_torchrl.record import markdown_table, save_results
+from kf_torchrl.reward_metrics import success_auc
 from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward
 from kf_torchrl.transforms.keyframe_reward import TASK_PRESETS
 
@@ -154,13 +154,6 @@ def score(episode, task: str, theta: float, centre, verified: bool) -> dict:
     }
 
 
-def auc(successes: list[float], failures: list[float]) -> float:
-    """P(a success's bonus > a failure's), ties counting half; NaN without both kinds."""
-    if not successes or not failures:
-        return float("nan")
-    return float(mannwhitneyu(successes, failures).statistic / (len(successes) * len(failures)))
-
-
 def agreement(cfg: Config, episodes: list, centre) -> dict:
     """Per theta, with and without the verified success: the bonus of successes and failures and how they split."""
     success = [bool(episode["next", "is_success"].any()) for episode in episodes]
@@ -176,7 +169,7 @@ def agreement(cfg: Config, episodes: list, centre) -> dict:
                 "bonus_failed": mean(lost, "bonus"),
                 "failed_paid_in_full": mean(lost, "complete"),
                 "successful_all_stages": mean(won, "complete"),
-                "auc": auc([row["bonus"] for row in won], [row["bonus"] for row in lost]),
+                "auc": success_auc([row["bonus"] for row in won], [row["bonus"] for row in lost]),
                 "episodes": scored,
             }
     return {"success": success, "thresholds": by_theta}

@@ -27,7 +27,7 @@ from kf_recipes.commands import recipe_cli, run_recipe
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
-from kf_torchrl.keyframes import KeyframeConfig, extract_keyframes, uniform_sequence
+from kf_torchrl.keyframes import TARGET_KINDS, KeyframeConfig, demo_sequences
 from kf_torchrl.modules import (
     GeneratorConfig,
     GeneratorTargets,
@@ -81,29 +81,13 @@ class Config:
     def __post_init__(self):
         if self.task not in kf_lab.TASK_NAMES:
             raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
-        if self.targets not in ("keyframes", "uniform"):
-            raise ValueError(f"targets must be 'keyframes' or 'uniform', got {self.targets!r}")
+        if self.targets not in TARGET_KINDS:
+            raise ValueError(f"targets must be one of {TARGET_KINDS}, got {self.targets!r}")
         positive_int("holdout_demos", self.holdout_demos)
         run = Path("outputs/keyframes") / self.task / "seed0"
         self.demos_path = self.demos_path or run / "demos"
         self.encoder_path = self.encoder_path or run / "encoder" / "encoder.pt"
         self.output_dir = self.output_dir or Path("outputs/generator") / self.task / self.targets
-
-
-def demo_examples(demos, encoder: LatentEncoder, cfg: Config) -> tuple[torch.Tensor, torch.Tensor]:
-    """Initial latents ``[N, D]`` and target-sequence latents ``[N, H, D]`` (views concatenated) of every demo."""
-    initial, targets = [], []
-    for episode in demos:
-        latents = encoder(episode.select("image", "wrist_image").to_tensordict())
-        length = latents.batch_size[0]
-        if cfg.targets == "keyframes":
-            frames = extract_keyframes(latents[VIEWS[0]], latents[VIEWS[1]], cfg.keyframes)["sequence"]
-        else:
-            frames = uniform_sequence(length, cfg.keyframes.horizon)
-        both = torch.cat([latents[view] for view in VIEWS], dim=-1)
-        initial.append(both[0])
-        targets.append(both[frames])
-    return torch.stack(initial), torch.stack(targets)
 
 
 def train_or_load(cfg: Config, initial, targets, instruction: str, dims: list[int], centre: torch.Tensor):
@@ -170,12 +154,14 @@ def main(cfg: Config) -> dict:
     demos = load_demos(cfg.demos_path, min_length=cfg.keyframes.horizon + 1)
     encoder = LatentEncoder(load_checkpoint(cfg.encoder_path))
     instruction = demos.metadata["instruction"]
-    initial, targets = demo_examples(demos, encoder, cfg)
+    initial, targets = demo_sequences(demos, encoder, cfg.targets, cfg.keyframes, VIEWS)
     dims = [encoder.latent_dim] * len(VIEWS)
     centre = torch.cat([initial, targets.flatten(0, 1)]).mean(0)
     generator, seconds = train_or_load(cfg, initial, targets, instruction, dims, centre)
 
-    held_initial, held_targets = demo_examples(load_demos(held_out_demos(cfg, demos)), encoder, cfg)
+    held_initial, held_targets = demo_sequences(
+        load_demos(held_out_demos(cfg, demos)), encoder, cfg.targets, cfg.keyframes, VIEWS
+    )
     # The same call the reward makes at every reset, averaged samples included.
     generated = GeneratorTargets(generator, instruction, seed=cfg.seed)(
         TensorDict(dict(zip(VIEWS, held_initial.split(dims, -1))), [len(held_initial)])

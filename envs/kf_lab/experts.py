@@ -99,6 +99,10 @@ class ScriptedExpert:
         config: an ``ExpertConfig`` or a level name, ``"expert"`` or ``"non_expert"`` (the default demonstrator).
         seed: seed of the imperfection noise.
 
+    Attributes:
+        target_offset: a displacement (metres, world frame) added to every plan target, zero by default: how an
+            operator who misjudges where an object is, is scripted (the reward benchmark's misaligned rollouts).
+
     Examples:
         >>> import gymnasium as gym, kf_lab
         >>> env = gym.make("kf_lab/PetriDishDelidding-v0", obs_mode="state")
@@ -119,6 +123,7 @@ class ScriptedExpert:
             config = EXPERT_LEVELS[config]
         self.env = env.unwrapped
         self.config = config
+        self.target_offset = np.zeros(3)
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> None:
@@ -146,7 +151,7 @@ class ScriptedExpert:
             self._detour_left = int(self.rng.integers(cfg.detour_steps[0], cfg.detour_steps[1] + 1))
             self._detour = self.rng.uniform(-cfg.detour_size, cfg.detour_size, size=3)
             self._detour[2] = abs(self._detour[2])  # detours go up or sideways, never into the bench
-        target = plan.target
+        target = plan.target + self.target_offset
         if self._detour_left > 0:
             self._detour_left -= 1
             target = target + self._detour

@@ -1,4 +1,5 @@
-"""Keyframe extraction from demonstrations and the metrics that score it against ground-truth milestones."""
+"""Keyframe extraction from demonstrations, the demos' stage-target sequences, and the metrics that score the
+keyframes against ground-truth milestones."""
 
 from .extraction import (
     KeyframeConfig,
@@ -14,11 +15,14 @@ from .extraction import (
     uniform_sequence,
 )
 from .metrics import boundary_f1, core_milestone_recall, milestone_times, stepwise_coverage
+from .sequences import TARGET_KINDS, demo_sequences
 
 __all__ = [
+    "TARGET_KINDS",
     "KeyframeConfig",
     "anchor_centric_sequence",
     "composite_feature",
+    "demo_sequences",
     "extract_keyframes",
     "extract_keyframes_batch",
     "find_peaks",

@@ -1,4 +1,5 @@
-"""TensorDict modules: the diffusion keyframe generator, the observation backbone, the consistency actor, the critic."""
+"""TensorDict modules: the diffusion keyframe generator, the observation backbone, the consistency actor, the critic,
+the success classifier."""
 
 from .backbone import GridPooling, LatentBackbone, backbone_features
 from .consistency_actor import ConsistencyActor, EDMConfig
@@ -9,6 +10,7 @@ from .generator_targets import GeneratorTargets
 from .generator_training import GeneratorHistory, train_generator
 from .instruction_embedding import SentenceEmbedding, TaskEmbedding
 from .keyframe_generator import GeneratorConfig, KeyframeGenerator
+from .success_classifier import SuccessClassifier, demo_end_labels, train_success_classifier
 
 __all__ = [
     "ConsistencyActor",
@@ -22,10 +24,13 @@ __all__ = [
     "KeyframeGenerator",
     "LatentBackbone",
     "SentenceEmbedding",
+    "SuccessClassifier",
     "TaskEmbedding",
     "backbone_features",
+    "demo_end_labels",
     "load_generator",
     "make_gaussian_actor",
     "save_generator",
     "train_generator",
+    "train_success_classifier",
 ]

@@ -138,30 +138,6 @@ def test_keyframe_pipeline_end_to_end(tmp_path, recipe):
     )
     assert first.keys() == again.keys() and all(torch.equal(first[name], again[name]) for name in first)
 
-    validate = recipe("validate_reward")
-    validation = validate.main(
-        validate.Config(
-            encoder_path=run / "encoder" / "encoder.pt",
-            generators=("keyframes",),
-            generator_root=tmp_path / "generator",
-            episodes=1,
-            output_dir=tmp_path / "reward",
-        )
-    )
-    row = validation["keyframes"]
-    assert row["episodes"]["successful"] == 1 and row["return_successful"] <= 10.0
-    assert 0 < row["spearman_time_linear"] <= 1  # time and the true stage both only grow along a success
-    assert (tmp_path / "reward" / "validation.md").read_text().startswith("| targets |")
-    with pytest.raises(FileNotFoundError, match="--demos-path"):  # demos moved since the generator was trained
-        validate.main(
-            validate.Config(
-                encoder_path=run / "encoder" / "encoder.pt",
-                generators=("keyframes",),
-                generator_root=tmp_path / "generator",
-                demos_path=tmp_path / "moved",
-            )
-        )
-
 
 def test_a_recorded_config_starts_a_recipe_again(tmp_path):
     """``--config`` reads a config (a run's settings.json among them, less what it records beside the settings);

@@ -1,0 +1,511 @@
+"""The reward benchmark: how well each progress reward follows the true stage and tells success from failure.
+
+Held-out rollouts of each lab task (seeds from 60000: new object positions, the same ones for every kind): the
+scripted non-expert's successes, and the same demonstrator taken off course into each of the task's failure modes
+(``FAILURES``), which run to the time limit. Each rollout is recorded once (both cameras at the demos' sizes, the
+simulator's stage and failure flags; ``rollouts.pt``, reused while the settings match) and every reward scores the
+same frames, from the images alone (the simulator's state never enters a reward):
+
+- ``paper``: ``KeyframeProgressReward`` as the paper has it: the task preset's view weights and theta, targets from
+  the keyframe generator (w/ KE);
+- ``paper w/o KE``: the same with the generator trained on uniform sequences;
+- ``paper, mean sequence``: the same with the demos' mean keyframe sequence as every episode's targets (the
+  baseline the generator has to beat);
+- ``clock``: a progress index that counts only time (``clock_progress`` over the demos' mean length);
+- ``success classifier``: ``SuccessClassifier`` on the frozen latents, trained on the demos' last frames against
+  their other frames (as HIL-SERL and LeRobot train theirs); progress jumps to H, the whole bonus, the first time
+  P(success) >= 0.5, as a classifier-rewarded episode ends there.
+
+Per reward: Spearman of its progress against the true stage (mean over the successful rollouts); the AUC of success
+against failure of the episode return and of the stage bonus alone (failures run to the time limit, so the return
+also counts length); the false-completion rate (failed rollouts that reach all H stages); the share of successes
+that do; the encoding and reward time per step beside the env's own (physics and rendering). Then a table per
+failure mode, a figure of progress against time for a success and each failure mode, and the goal of issue 30
+(Spearman >= 0.9, false completion <= 5 %, bonus AUC >= 0.95, ahead of the clock and the classifier on Spearman and
+false completion), met or not, per keyframe reward.
+
+Run: ``.venv/bin/python recipes/reward_benchmark.py --tasks petri_dish_delidding`` on the artefacts of
+``recipes/pipeline.py --task T --prepare-only --generators keyframes uniform`` (``--artefacts-dir``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import kf_lab
+
+import matplotlib
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tqdm import tqdm
+
+from kf_recipes.commands import recipe_cli
+from kf_recipes.factories import generator_path
+from kf_torchrl._validation import positive_int
+from kf_torchrl.data import load_demos, relabel_rewards
+from kf_torchrl.encoders import LatentEncoder, load_checkpoint
+from kf_torchrl.keyframes import demo_sequences
+from kf_torchrl.modules import (
+    GeneratorTargets,
+    SuccessClassifier,
+    demo_end_labels,
+    load_generator,
+    train_success_classifier,
+)
+from kf_torchrl.record import markdown_table, save_results
+from kf_torchrl.reward_metrics import clock_progress, rank_correlation, stage_rewards, success_auc
+from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward, geometric_bonuses
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+VIEWS = ("image_latent", "wrist_image_latent")
+IMAGES = ("image", "wrist_image")
+
+
+@dataclass(frozen=True)
+class FailureMode:
+    """How the scripted demonstrator is taken off course.
+
+    ``tool``: once stage ``stage`` has lasted ``delay`` steps, the tool action is held at ``value`` (a release or a
+    press too early); ``up``: from then on it moves straight up instead (a skipped step); ``stall``: from then on it
+    holds still, the tool as it is (the episode runs out of time); ``offset``: from the first step it aims ``value``
+    metres beside every target along x (a misjudged position). The expert's plans wait to be aligned before they
+    grasp or descend, so on three tasks an offset leaves it hovering beside the object (no failure flag, the time
+    runs out); on tip attachment it presses off-centre, where the nozzle misses the opening (6 of the first 10
+    held-out seeds raise ``misalignment``). ``flags`` in the results says which
+    flags each kind raised.
+    """
+
+    name: str
+    kind: str
+    stage: int = 0
+    delay: int = 0
+    value: float = 0.0
+
+    def __post_init__(self):
+        if self.kind not in ("tool", "up", "stall", "offset"):
+            raise ValueError(f"unknown failure kind {self.kind!r}")
+
+
+FAILURES = {
+    "petri_dish_delidding": (
+        FailureMode("premature_release", "tool", stage=3, delay=2, value=-1.0),
+        FailureMode("misjudged_position", "offset", value=0.015),
+        FailureMode("stall_while_lifting", "stall", stage=2, delay=2),
+    ),
+    "centrifuge_tube_loading": (
+        FailureMode("early_drop", "tool", stage=2, delay=3, value=-1.0),
+        FailureMode("misjudged_position", "offset", value=0.015),
+        FailureMode("stall_before_insertion", "stall", stage=2, delay=3),
+    ),
+    "liquid_transfer": (
+        FailureMode("early_dispense", "tool", stage=3, delay=1, value=1.0),
+        FailureMode("misjudged_position", "offset", value=0.018),
+        FailureMode("stall_before_spraying", "stall", stage=2, delay=2),
+    ),
+    "tip_attachment": (
+        FailureMode("skipped_insertion", "up", stage=1),
+        FailureMode("misjudged_position", "offset", value=0.004),
+        FailureMode("stall_during_insertion", "stall", stage=1),
+    ),
+}
+
+
+@dataclass
+class Config:
+    """The reward benchmark on held-out scripted rollouts."""
+
+    tasks: tuple[str, ...] = tuple(kf_lab.TASK_NAMES)
+    """lab tasks"""
+    artefacts_dir: Path = Path("outputs/pipeline")
+    """where each task's demos, encoder and generators are (<artefacts-dir>/<task>)"""
+    episodes: int = 10
+    """held-out rollouts of each kind (successes, each failure mode); rollouts of a kind that end the other way
+    (a failure that still succeeds) are left out and counted"""
+    seed: int = 60_000
+    """first held-out seed"""
+    classifier_steps: int = 500
+    """training steps of the success classifier"""
+    end_frames: int = 5
+    """last frames of each demo labelled success for the classifier"""
+    output_dir: Path = Path("outputs/reward_benchmark")
+    """tables, figures and the recorded rollouts go to <output-dir>/<task>"""
+    threads: int = 1
+    """torch CPU threads"""
+
+    def __post_init__(self):
+        unknown = set(self.tasks) - set(kf_lab.TASK_NAMES)
+        if unknown or not self.tasks:
+            raise ValueError(f"tasks must be among {kf_lab.TASK_NAMES}, got {self.tasks}")
+        for name in ("episodes", "classifier_steps", "end_frames"):
+            positive_int(name, getattr(self, name))
+
+
+class OffCourseExpert(kf_lab.ScriptedExpert):
+    """The scripted non-expert, taken off course in ``mode`` (``None``: on course)."""
+
+    def __init__(self, env, mode: FailureMode | None, seed: int):
+        super().__init__(env, "non_expert", seed=seed)
+        self.mode, self.steps_in_stage = mode, 0
+        if mode is not None and mode.kind == "offset":
+            self.target_offset = np.array([mode.value, 0.0, 0.0])
+
+    def act(self) -> np.ndarray:
+        action, mode, task = super().act(), self.mode, self.env.task
+        if mode is None or mode.kind == "offset":
+            return action
+        self.steps_in_stage += task.stage == mode.stage
+        if task.stage >= mode.stage and self.steps_in_stage > mode.delay:
+            if mode.kind == "tool":
+                action[6] = mode.value
+            elif mode.kind == "up":
+                action[:6] = (0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+            else:
+                action[:6] = 0.0
+        return action
+
+
+def record_rollout(env, mode: FailureMode | None, seed: int) -> dict:
+    """One rollout's frames ``[T + 1]``, true stages ``[T + 1]``, success, failure flags and env seconds per step."""
+    expert = OffCourseExpert(env, mode, seed)
+    obs, info = env.reset(seed=seed)
+    frames, stages, seconds = [obs], [int(info["stage"])], 0.0
+    for _ in range(env.task.max_episode_steps):
+        action = expert.act()
+        start = time.perf_counter()
+        obs, _, terminated, truncated, info = env.step(action)
+        seconds += time.perf_counter() - start
+        frames.append(obs)
+        stages.append(int(info["stage"]))
+        if terminated or truncated:
+            break
+    images = TensorDict({key: torch.as_tensor(np.stack([f[key] for f in frames])) for key in IMAGES}, [len(frames)])
+    return {
+        "kind": "success" if mode is None else mode.name,
+        "seed": seed,
+        "success": bool(info["is_success"]),
+        "frames": images,
+        "stage": torch.tensor(stages),
+        "flags": sorted(key[len("failure_") :] for key, value in info.items() if key.startswith("failure_") and value),
+        "env_seconds_per_step": seconds / (len(frames) - 1),
+    }
+
+
+def record_rollouts(cfg: Config, task: str, sizes) -> tuple[list[dict], dict]:
+    """The task's held-out rollouts, recorded once and reused while the settings match; and how many of each kind
+    ended the other way (left out)."""
+    settings = {"task": task, "episodes": cfg.episodes, "seed": cfg.seed, "sizes": list(sizes)}
+    settings["failures"] = [vars(mode) for mode in FAILURES[task]]
+    path = cfg.output_dir / task / "rollouts.pt"
+    if path.exists():
+        saved = torch.load(path, weights_only=False)
+        if saved["settings"] == settings:
+            return saved["rollouts"], saved["left_out"]
+    env = kf_lab.LabEnv(task, image_size=sizes[0], wrist_image_size=sizes[1])
+    rollouts, left_out = [], {}
+    for mode in (None, *FAILURES[task]):
+        kind = "success" if mode is None else mode.name
+        for i in tqdm(range(cfg.episodes), desc=f"{task} rollouts: {kind}"):
+            rollout = record_rollout(env, mode, cfg.seed + i)
+            if rollout["success"] == (mode is None):
+                rollouts.append(rollout)
+            else:
+                left_out[kind] = left_out.get(kind, 0) + 1
+    env.close()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"settings": settings, "rollouts": rollouts, "left_out": left_out}, path)
+    return rollouts, left_out
+
+
+def keyframe_progress(latents: TensorDict, reward: KeyframeProgressReward) -> tuple[torch.Tensor, float]:
+    """The reward's stage after each step of one rollout's latents ``[T + 1]``, and its seconds per step."""
+    steps = latents.batch_size[0] - 1
+    zeros = torch.zeros(steps, 1, dtype=torch.bool)
+    following = latents[1:].clone()
+    following.update({"reward": torch.zeros(steps, 1), "done": zeros, "terminated": zeros})
+    transitions = latents[:-1].clone().set("next", following)
+    start = time.perf_counter()
+    out = relabel_rewards(transitions, reward, VIEWS)
+    seconds = (time.perf_counter() - start) / steps
+    progress = out["next", reward.stage_key].reshape(-1)
+    paid = stage_rewards(progress, reward.bonuses, reward.step_penalty)
+    if not torch.allclose(out["next", "reward"].reshape(-1), paid, atol=1e-4):  # the scoring must be the reward's
+        raise RuntimeError("stage_rewards does not reproduce what KeyframeProgressReward paid")
+    return progress, seconds
+
+
+def encode(encoder: LatentEncoder, rollouts: list[dict]) -> tuple[list[TensorDict], float]:
+    """Every rollout's latents, and the encoder's seconds per step (both views, one frame at a time, as online)."""
+    with torch.no_grad():
+        latents = [encoder(rollout["frames"].clone()).select(*VIEWS) for rollout in rollouts]
+        frames = rollouts[0]["frames"][:30]
+        start = time.perf_counter()
+        for t in range(frames.batch_size[0]):
+            encoder(frames[t : t + 1].clone())
+    return latents, (time.perf_counter() - start) / frames.batch_size[0]
+
+
+@dataclass
+class Artefacts:
+    """What the rewards of one task are built from."""
+
+    encoder: LatentEncoder
+    generators: dict  # target kind -> (generator, extra)
+    demos: object
+    demo_latents: list[TensorDict] = field(default_factory=list)
+
+
+def load_artefacts(cfg: Config, task: str) -> Artefacts:
+    run = cfg.artefacts_dir / task
+    encoder = LatentEncoder(load_checkpoint(run / "encoder" / "encoder.pt"))
+    generators = {
+        kind: load_generator(generator_path(run, kind), return_extra=True) for kind in ("keyframes", "uniform")
+    }
+    demos = load_demos(run / "demos", verify="size")
+    with torch.no_grad():
+        demo_latents = [encoder(episode.select(*IMAGES).to_tensordict()).select(*VIEWS) for episode in demos]
+    return Artefacts(encoder, generators, demos, demo_latents)
+
+
+def keyframe_rewards(cfg: Config, task: str, artefacts: Artefacts) -> dict:
+    """The keyframe rewards compared: name -> a function making a fresh transform (its target source seeded)."""
+    generator, extra = artefacts.generators["keyframes"]
+    centre, horizon = extra["latent_centre"], generator.config.horizon
+    _, sequences = demo_sequences(artefacts.demos, artefacts.encoder, "keyframes", latent_keys=VIEWS)
+    mean = dict(zip(VIEWS, sequences.mean(0).split([artefacts.encoder.latent_dim] * len(VIEWS), dim=-1)))
+
+    def preset(source):
+        return KeyframeProgressReward.from_preset(task, source, horizon=horizon, centre=centre)
+
+    def generated(kind):
+        model, info = artefacts.generators[kind]
+        return lambda: preset(GeneratorTargets(model, info["instruction"], seed=cfg.seed))
+
+    return {
+        "paper": generated("keyframes"),
+        "paper w/o KE": generated("uniform"),
+        "paper, mean sequence": lambda: preset(FixedTargets(mean)),
+    }
+
+
+def classifier_progress(cfg: Config, artefacts: Artefacts, latents: list[TensorDict], horizon: int):
+    """The success classifier trained on the demos, and its progress (0, then H once it fires) per rollout."""
+    frames = torch.cat(artefacts.demo_latents)
+    labels = demo_end_labels(artefacts.demos.lengths, cfg.end_frames)
+    classifier = SuccessClassifier([artefacts.encoder.latent_dim] * len(VIEWS), VIEWS)
+    train_success_classifier(classifier, frames, labels, steps=cfg.classifier_steps, seed=0)
+    progress, seconds = [], 0.0
+    with torch.no_grad():
+        for rollout in latents:
+            start = time.perf_counter()
+            fired = classifier(rollout[1:].clone())["success_logit"].reshape(-1) >= 0  # P(success) >= 0.5
+            seconds += (time.perf_counter() - start) / (rollout.batch_size[0] - 1)
+            progress.append(horizon * fired.long().cummax(0).values)
+    return progress, seconds / len(latents)
+
+
+def measures(rollouts: list[dict], progress: list[torch.Tensor], bonuses, penalty: float) -> dict:
+    """The benchmark's columns for one reward's progress over the rollouts, overall and per failure mode."""
+    horizon = len(bonuses)
+    scored = []
+    for rollout, stages in zip(rollouts, progress):
+        rewards = stage_rewards(stages, bonuses, penalty)
+        scored.append(
+            {
+                "kind": rollout["kind"],
+                "success": rollout["success"],
+                "spearman": rank_correlation(stages.numpy(), rollout["stage"][1:].numpy()),
+                "return": float(rewards.sum()),
+                "bonus": float(rewards.sum() - penalty * len(rewards)),
+                "stages": int(stages[-1]),
+                "complete": int(stages[-1]) == horizon,
+            }
+        )
+    won = [row for row in scored if row["success"]]
+    lost = [row for row in scored if not row["success"]]
+    kinds = dict.fromkeys(row["kind"] for row in lost)
+    return {
+        "spearman": mean(won, "spearman"),
+        "auc_return": success_auc([r["return"] for r in won], [r["return"] for r in lost]),
+        "auc_bonus": success_auc([r["bonus"] for r in won], [r["bonus"] for r in lost]),
+        "false_completion": mean(lost, "complete"),
+        "success_completion": mean(won, "complete"),
+        "bonus_success": mean(won, "bonus"),
+        "modes": {
+            kind: {
+                "bonus": mean([r for r in lost if r["kind"] == kind], "bonus"),
+                "stages": mean([r for r in lost if r["kind"] == kind], "stages"),
+                "false_completion": mean([r for r in lost if r["kind"] == kind], "complete"),
+            }
+            for kind in kinds
+        },
+        "episodes": scored,
+    }
+
+
+def mean(rows: list[dict], key: str) -> float:
+    """The mean of one measure over rows; NaN where there are none."""
+    return float(np.mean([row[key] for row in rows])) if rows else float("nan")
+
+
+def goal(rows: dict, name: str) -> dict:
+    """Issue 30's goal for one keyframe reward, criterion by criterion (against the clock and the classifier)."""
+    row, peers = rows[name], (rows["clock"], rows["success classifier"])
+    return {
+        "Spearman >= 0.9": row["spearman"] >= 0.9,
+        "false completion <= 5%": row["false_completion"] <= 0.05,
+        "bonus AUC >= 0.95": row["auc_bonus"] >= 0.95,
+        "Spearman above clock and classifier": all(row["spearman"] > peer["spearman"] for peer in peers),
+        "false completion below clock and classifier": all(
+            row["false_completion"] < peer["false_completion"] or row["false_completion"] == 0 for peer in peers
+        ),
+    }
+
+
+def plot(task: str, rollouts: list[dict], progress: dict, horizon: int, path: Path) -> None:
+    """Progress against time under each reward (and the true stage), for one success and each failure mode."""
+    shown = {}
+    for i, rollout in enumerate(rollouts):
+        shown.setdefault(rollout["kind"], i)
+    panels = {"true stage": [rollouts[i]["stage"][1:] for i in range(len(rollouts))], **progress}
+    figure, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.0), sharex=True)
+    for axis, (name, series) in zip(axes, panels.items()):
+        for kind, i in shown.items():
+            axis.step(range(1, len(series[i]) + 1), series[i], where="post", label=kind, lw=1.4 if i else 2.2)
+        top = len(kf_lab.TASKS[task].stages) if name == "true stage" else horizon
+        axis.set(title=name, xlabel="step", ylim=(-0.3, top + 0.3))
+    axes[0].set_ylabel("stage")
+    axes[-1].legend(fontsize=7, loc="lower right")
+    figure.suptitle(f"{task}: progress on held-out rollouts (seed {rollouts[0]['seed']} of each kind)", fontsize=10)
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+
+
+def tables(rows: dict, goals: dict) -> str:
+    """The task's tables: the measures per reward, the stage bonus per failure mode, the goal per keyframe reward."""
+    main = markdown_table(
+        [
+            "reward",
+            "Spearman (successes)",
+            "AUC, return",
+            "AUC, stage bonus",
+            "false completion",
+            "successes completing",
+            "bonus, success",
+            "encode + reward ms / step",
+        ],
+        [
+            [
+                name,
+                row["spearman"],
+                row["auc_return"],
+                row["auc_bonus"],
+                row["false_completion"],
+                row["success_completion"],
+                row["bonus_success"],
+                f"{1000 * row['seconds_per_step']:.2f}",
+            ]
+            for name, row in rows.items()
+        ],
+    )
+    kinds = list(next(iter(rows.values()))["modes"])
+    modes = markdown_table(
+        ["reward", *(f"{kind}: bonus / complete" for kind in kinds)],
+        [
+            [name, *(f"{row['modes'][k]['bonus']:.2f} / {row['modes'][k]['false_completion']:.2f}" for k in kinds)]
+            for name, row in rows.items()
+        ],
+    )
+    criteria = list(next(iter(goals.values())))
+    met = markdown_table(
+        ["reward", *criteria], [[name, *("yes" if ok else "no" for ok in g.values())] for name, g in goals.items()]
+    )
+    return f"{main}\n\nStage bonus (of 10) and false completion by failure mode:\n\n{modes}\n\nGoal:\n\n{met}"
+
+
+def benchmark_task(cfg: Config, task: str) -> dict:
+    artefacts = load_artefacts(cfg, task)
+    rollouts, left_out = record_rollouts(cfg, task, artefacts.demos.camera_sizes)
+    latents, encode_seconds = encode(artefacts.encoder, rollouts)
+    bonuses, penalty = geometric_bonuses(8), -0.05
+    progress, seconds = {}, {}
+    for name, make_reward in keyframe_rewards(cfg, task, artefacts).items():
+        reward = make_reward()
+        bonuses, penalty = reward.bonuses, reward.step_penalty
+        scored = [keyframe_progress(rollout, reward) for rollout in tqdm(latents, desc=f"{task} {name}")]
+        progress[name] = [stages for stages, _ in scored]
+        seconds[name] = encode_seconds + float(np.mean([s for _, s in scored]))
+    length = float(np.mean(artefacts.demos.lengths)) - 1
+    progress["clock"] = [clock_progress(len(r) - 1, len(bonuses), length) for r in latents]
+    seconds["clock"] = 0.0
+    progress["success classifier"], seconds["success classifier"] = classifier_progress(
+        cfg, artefacts, latents, len(bonuses)
+    )
+    seconds["success classifier"] += encode_seconds
+    rows = {
+        name: measures(rollouts, series, bonuses, penalty) | {"seconds_per_step": seconds[name]}
+        for name, series in progress.items()
+    }
+    goals = {name: goal(rows, name) for name in rows if name not in ("clock", "success classifier")}
+    env_seconds = float(np.mean([r["env_seconds_per_step"] for r in rollouts]))
+    counts = {kind: sum(r["kind"] == kind for r in rollouts) for kind in dict.fromkeys(r["kind"] for r in rollouts)}
+    flags = {kind: sorted({f for r in rollouts if r["kind"] == kind for f in r["flags"]}) for kind in counts}
+    text = (
+        f"{task}: {counts} held-out rollouts (seeds from {cfg.seed}; left out, ended the other way: {left_out}); "
+        f"failure flags raised: {flags}; env step (physics and rendering) {1000 * env_seconds:.1f} ms\n\n"
+        + tables(rows, goals)
+    )
+    out = cfg.output_dir / task
+    save_results(
+        out,
+        "benchmark",
+        text,
+        {
+            "rows": rows,
+            "goals": goals,
+            "counts": counts,
+            "left_out": left_out,
+            "flags": flags,
+            "env_seconds_per_step": env_seconds,
+        },
+    )
+    plot(task, rollouts, progress, len(bonuses), out / "benchmark.png")
+    print(f"\n{text}\n\n{out / 'benchmark.md'}, {out / 'benchmark.png'}")
+    return {"rows": rows, "goals": goals}
+
+
+def main(cfg: Config) -> dict:
+    torch.set_num_threads(cfg.threads)
+    results = {task: benchmark_task(cfg, task) for task in cfg.tasks}
+    if len(cfg.tasks) > 1:
+        summary = markdown_table(
+            ["task", "reward", "Spearman", "AUC, stage bonus", "false completion", "goal criteria met"],
+            [
+                [
+                    task,
+                    name,
+                    row["spearman"],
+                    row["auc_bonus"],
+                    row["false_completion"],
+                    f"{sum(result['goals'][name].values())} / 5" if name in result["goals"] else "",
+                ]
+                for task, result in results.items()
+                for name, row in result["rows"].items()
+            ],
+        )
+        save_results(cfg.output_dir, "summary", summary, {t: r["goals"] for t, r in results.items()})
+        print(f"\n{summary}\n\n{cfg.output_dir / 'summary.md'}")
+    return results
+
+
+def cli() -> None:
+    recipe_cli(main, Config)
+
+
+if __name__ == "__main__":
+    cli()

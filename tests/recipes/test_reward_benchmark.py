@@ -1,0 +1,84 @@
+"""The reward benchmark at toy size: rollouts of every kind recorded once, every reward scored on them, the goal
+judged; and the pieces it is made of."""
+
+import json
+
+import kf_lab
+
+import pytest
+import torch
+
+TASK = "tip_attachment"  # the shortest episodes
+
+
+@pytest.fixture
+def reward_benchmark(recipe):
+    return recipe("reward_benchmark")
+
+
+def test_every_failure_mode_fails_and_the_on_course_expert_succeeds(reward_benchmark):
+    """On state observations (no rendering): the off-course demonstrator never succeeds, the one on course does,
+    and the failure modes named after a task's flags raise them."""
+    for task, modes in reward_benchmark.FAILURES.items():
+        env = kf_lab.LabEnv(task, obs_mode="state")
+        for mode in (None, *modes):
+            rollout = run_state_rollout(reward_benchmark, env, mode, seed=60_000)
+            assert rollout["success"] == (mode is None), (task, mode)
+            if mode is not None and mode.name in env.task.failure_modes:
+                assert rollout["flags"][mode.name], (task, mode)
+        env.close()
+
+
+def run_state_rollout(module, env, mode, seed):
+    expert = module.OffCourseExpert(env, mode, seed)
+    _, info = env.reset(seed=seed)
+    for _ in range(env.task.max_episode_steps):
+        _, _, terminated, truncated, info = env.step(expert.act())
+        if terminated or truncated:
+            break
+    return {"success": bool(info["is_success"]), "flags": {k[8:]: v for k, v in info.items() if k[:8] == "failure_"}}
+
+
+@pytest.mark.slow
+def test_the_benchmark_scores_every_reward_on_the_same_rollouts(reward_benchmark, recipe, tmp_path):
+    artefacts = recipe("artefacts")
+    artefacts.prepare(
+        artefacts.ArtefactsConfig(
+            task=TASK,
+            demos=2,
+            image_size=48,
+            wrist_image_size=32,
+            encoder_steps=5,
+            generator_steps=5,
+            holdout_demos=1,
+            generators=("keyframes", "uniform"),
+            output_dir=tmp_path / "artefacts" / TASK,
+        )
+    )
+    cfg = reward_benchmark.Config(
+        tasks=(TASK,), artefacts_dir=tmp_path / "artefacts", episodes=1, classifier_steps=5, output_dir=tmp_path / "b"
+    )
+    results = reward_benchmark.main(cfg)[TASK]
+    rows = results["rows"]
+    assert list(rows) == ["paper", "paper w/o KE", "paper, mean sequence", "clock", "success classifier"]
+    kinds = ["success", *(mode.name for mode in reward_benchmark.FAILURES[TASK])]
+    for row in rows.values():
+        assert [episode["kind"] for episode in row["episodes"]] == kinds  # one of each kind, in order
+        assert -1 <= row["spearman"] <= 1 and 0 <= row["false_completion"] <= 1
+    # a clock reaches all H stages on a failure that runs to the time limit (twice the demos' length)
+    assert rows["clock"]["false_completion"] == 1.0
+    assert set(results["goals"]) == {"paper", "paper w/o KE", "paper, mean sequence"}
+    out = tmp_path / "b" / TASK
+    assert json.loads((out / "benchmark.json").read_text())["counts"] == dict.fromkeys(kinds, 1)
+    assert (out / "benchmark.png").stat().st_size > 0 and "Goal:" in (out / "benchmark.md").read_text()
+    recorded = (out / "rollouts.pt").stat().st_mtime_ns
+    again = reward_benchmark.main(cfg)[TASK]  # the rollouts are read back, not recorded again: the same scores
+    assert (out / "rollouts.pt").stat().st_mtime_ns == recorded
+    assert again["rows"]["paper"]["episodes"] == rows["paper"]["episodes"]
+
+
+def test_a_clock_pays_the_whole_bonus_to_any_long_episode():
+    from kf_torchrl.reward_metrics import clock_progress, stage_rewards
+
+    progress = clock_progress(10, horizon=8, length=5.0)
+    assert progress[-1] == 8 and float(stage_rewards(progress, torch.ones(8)).sum()) == pytest.approx(8 - 0.5)
