@@ -10,12 +10,12 @@ has one (simulation), otherwise you are asked. Only successful demos are kept un
 
 Run:
     ``.venv/bin/python recipes/record_demos.py --task petri_dish_delidding --device keyboard --demos 10``
-    ``KF_ROBOT_SECRET=... .venv/bin/python recipes/record_demos.py --env robot --host 192.168.1.20 --device spacemouse``
+    ``.venv/bin/python recipes/record_demos.py --env robot --host 192.168.1.20 --keys robot_keys/client \
+    --device spacemouse``
 """
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -70,8 +70,8 @@ class Config:
     """robot server address (env robot)"""
     port: int = kf_robot.DEFAULT_PORT
     """robot server port (env robot)"""
-    secret_env: str = "KF_ROBOT_SECRET"
-    """environment variable holding the robot server's secret, if it has one"""
+    keys: Path | None = None
+    """this client's CURVE key folder (python -m kf_robot.keys DIR makes DIR/client), if the robot server has keys"""
     seed: int = 0
     """seed of the first episode; later episodes use the following seeds"""
     keep_failures: bool = False
@@ -144,7 +144,7 @@ def make_env(cfg: Config, ask: Callable[[str], str]) -> gym.Env:
         kf_robot.ROBOT_ENV_ID,
         host=cfg.host,
         port=cfg.port,
-        secret=os.environ.get(cfg.secret_env),
+        keys=cfg.keys,
         task=cfg.task,
         image_size=cfg.image_size,
         wrist_image_size=cfg.wrist_image_size,

@@ -1,14 +1,15 @@
 """kf_robot: run a policy, encoder and reward trained on the ``kf_lab`` tasks on a real arm, unchanged.
 
-The pieces (the wire protocol is documented in ``kf_robot.protocol`` and ``docs/robot_protocol.md``)::
+The pieces (the messages are documented in ``kf_robot.protocol`` and ``docs/robot_protocol.md``)::
 
-    RobotEnv (Gymnasium, kf_lab's spaces)  --TCP-->  RobotServer  -->  RobotBackend (your arm's SDK,
-      client-side safety and watchdog                                  or SimulatedRobotBackend)
+    RobotEnv (Gymnasium, kf_lab's spaces)  --ZeroMQ, CURVE-->  RobotServer  -->  RobotBackend (your arm's SDK,
+      client-side safety and watchdog                                            or SimulatedRobotBackend)
 
 Importing the package registers ``kf_robot/Robot-v0``, so TorchRL builds the env with its keyword arguments::
 
     from torchrl.envs import GymEnv
-    env = GymEnv("kf_robot/Robot-v0", host="192.168.1.20", port=50007, secret=..., task="petri_dish_delidding")
+    env = GymEnv("kf_robot/Robot-v0", host="192.168.1.20", port=50007, keys="robot_keys/client",
+                 task="petri_dish_delidding")
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from .backend import RobotBackend, RobotState
 from .cameras import OpenCVCamera
 from .client import RobotClient
 from .env import RESET_PROMPT, RobotEnv, SafetyConfig
+from .keys import ClientKeys, ServerKeys, create_keys
 from .protocol import (
     DEFAULT_PORT,
     PROTOCOL_VERSION,
@@ -56,6 +58,9 @@ __all__ = [
     "RobotState",
     "SimulatedRobotBackend",
     "OpenCVCamera",
+    "ClientKeys",
+    "ServerKeys",
+    "create_keys",
     "MotionLimits",
     "ProtocolError",
     "RobotError",

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from kf_lab import TASKS, ActionScale, Workspace
 from kf_lab.cameras import check_image_size
@@ -111,7 +112,8 @@ class RobotEnv(gym.Env):
     Args:
         host: the server's address.
         port: the server's port.
-        secret: the shared secret, if the server has one.
+        keys: this client's CURVE key folder (``python -m kf_robot.keys DIR`` makes ``DIR/client``), needed when
+            the server has keys.
         task: the ``kf_lab`` task being run, for its tool (checked against the server's), episode length and
             instruction.
         image_size: front image (height, width), or an int; ``None`` takes the camera's size.
@@ -147,7 +149,7 @@ class RobotEnv(gym.Env):
         self,
         host: str = "127.0.0.1",
         port: int = DEFAULT_PORT,
-        secret: str | None = None,
+        keys: str | Path | None = None,
         task: str = "petri_dish_delidding",
         image_size=None,
         wrist_image_size=None,
@@ -175,7 +177,7 @@ class RobotEnv(gym.Env):
         self.terminate_on_success = terminate_on_success
         self._server_cameras = tuple(key for key in IMAGE_KEYS if key not in self.local_cameras)
         self._connection = dict(
-            host=host, port=port, secret=secret, connect_timeout=connect_timeout, stop_timeout=self.safety.stop_timeout
+            host=host, port=port, keys=keys, connect_timeout=connect_timeout, stop_timeout=self.safety.stop_timeout
         )
         self.client: RobotClient | None = None
         self._connect()

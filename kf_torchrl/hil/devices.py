@@ -2,9 +2,10 @@
 
 A device intervener reads events from a *source*, any object with ``poll() -> list[event]`` that returns the
 events since the last call. The real sources (:class:`PynputKeyboardSource`, :class:`PygameJoystickSource`,
-:class:`SpaceMouseSource`) import their backend only when built, so this module needs none of them; tests and
-other front ends push events into an :class:`EventQueue`. Like :class:`ScriptedIntervener`, a device intervener
-counts :attr:`takeovers` and :attr:`intervened_steps` in the current episode (cleared by ``reset``).
+:class:`SpaceMouseSource`) import their backend only when built (``pip install 'kf_torchrl[teleop]'`` installs all
+three), so this module needs none of them; tests and other front ends push events into an :class:`EventQueue`.
+Like :class:`ScriptedIntervener`, a device intervener counts :attr:`takeovers` and :attr:`intervened_steps` in the
+current episode (cleared by ``reset``).
 """
 
 from __future__ import annotations
@@ -66,11 +67,17 @@ def _check_targets(targets: Mapping[str, int], action_dim: int, tool_index: int)
             )
 
 
-def _import_backend(module: str, user: str, hint: str):
+TELEOP_EXTRA = "pip install 'kf_torchrl[teleop]'"  # the extra that brings pynput, pygame and pyspacemouse
+
+
+def _import_backend(module: str, user: str, hint: str = ""):
     try:
         return importlib.import_module(module)
     except ImportError as error:
-        raise ImportError(f"{user} needs {module.split('.')[0]}, which failed to import ({error}): {hint}") from error
+        raise ImportError(
+            f"{user} needs {module.split('.')[0]}, which failed to import ({error}): {TELEOP_EXTRA} "
+            f"installs it with the other teleoperation libraries{hint}"
+        ) from error
 
 
 class _TeleopIntervener(Intervener):
@@ -304,7 +311,7 @@ class PynputKeyboardSource(EventQueue):
     def __init__(self):
         super().__init__()
         keyboard = _import_backend(
-            "pynput.keyboard", "KeyboardIntervener without a source", "pip install pynput, or pass an event source"
+            "pynput.keyboard", "KeyboardIntervener without a source", "; or pass an event source"
         )
 
         def name(key) -> str:
@@ -359,8 +366,7 @@ class PygameJoystickSource(_StateSource):
         self._pygame = _import_backend(
             "pygame",
             "GamepadIntervener without a source",
-            "pip install pygame (for a 3Dconnexion SpaceMouse, pass "
-            "source=SpaceMouseSource(), which needs pip install pyspacemouse)",
+            "; for a 3Dconnexion SpaceMouse, pass source=SpaceMouseSource() (pyspacemouse, in the same extra)",
         )
         self._pygame.init()
         count = self._pygame.joystick.get_count()
@@ -391,7 +397,7 @@ class SpaceMouseSource(_StateSource):
 
     def __init__(self):
         super().__init__()
-        self._pyspacemouse = _import_backend("pyspacemouse", "SpaceMouseSource", "pip install pyspacemouse")
+        self._pyspacemouse = _import_backend("pyspacemouse", "SpaceMouseSource")
         if not self._pyspacemouse.open():
             raise RuntimeError(
                 "no 3Dconnexion SpaceMouse could be opened (is it plugged in, and may this user "

@@ -1,6 +1,8 @@
 import sys
+import tomllib
 import types
 from collections import namedtuple
+from pathlib import Path
 
 import pytest
 import torch
@@ -160,16 +162,23 @@ def test_gamepad_rejects_bad_events_and_configuration():
 @pytest.mark.parametrize(
     "build, module, hint",
     [
-        (KeyboardIntervener, "pynput", "pip install pynput"),
-        (GamepadIntervener, "pygame", "pip install pygame"),
-        (SpaceMouseSource, "pyspacemouse", "pip install pyspacemouse"),
+        (KeyboardIntervener, "pynput", "KeyboardIntervener without a source needs pynput"),
+        (GamepadIntervener, "pygame", "GamepadIntervener without a source needs pygame"),
+        (SpaceMouseSource, "pyspacemouse", "SpaceMouseSource needs pyspacemouse"),
     ],
 )
-def test_missing_backend_names_the_install_command(monkeypatch, build, module, hint):
+def test_missing_backend_names_the_extra_to_install(monkeypatch, build, module, hint):
     monkeypatch.setitem(sys.modules, module, None)  # makes `import module` fail
     monkeypatch.delitem(sys.modules, f"{module}.keyboard", raising=False)
-    with pytest.raises(ImportError, match=hint):
+    with pytest.raises(ImportError, match=hint) as missing:
         build()
+    assert "pip install 'kf_torchrl[teleop]'" in str(missing.value)
+
+
+def test_the_teleop_extra_brings_every_device_library():
+    project = tomllib.loads((Path(__file__).resolve().parents[2] / "pyproject.toml").read_text())["project"]
+    extra = {requirement.split(">")[0].split("=")[0] for requirement in project["optional-dependencies"]["teleop"]}
+    assert extra == {"pynput", "pygame", "pyspacemouse"}
 
 
 def test_gamepad_import_error_points_to_the_spacemouse_adapter(monkeypatch):

@@ -23,7 +23,7 @@ import torch
 from torchrl.envs import GymEnv
 from torchrl.envs.utils import check_env_specs
 
-from robot_fixtures import bare_arm, faulty_backend, serve  # noqa: F401  (fixtures)
+from robot_fixtures import bare_arm, faulty_backend, robot_keys, serve  # noqa: F401  (fixtures)
 
 TASK = "petri_dish_delidding"
 IMAGE_SIZE, WRIST_IMAGE_SIZE = (48, 64), (32, 32)  # as robot_fixtures' backends render
@@ -76,6 +76,15 @@ def test_spaces_and_observations_match_the_lab_env_and_the_trajectory_is_the_sam
             obs, reward, terminated, truncated, info = env.step(actions[step])
             assert reward == 0.0 and not terminated and not truncated
     lab.close()
+
+
+def test_the_env_reaches_a_server_with_keys_through_its_client_keys(faulty_backend, serve, robot_env, robot_keys):
+    server = serve(faulty_backend(), keys=robot_keys["server"])
+    with pytest.raises(RobotConnectionError, match="one side has CURVE keys and the other none"):
+        robot_env(server.port)
+    env = robot_env(server.port, keys=robot_keys["client"])
+    obs, _ = env.reset(seed=0)
+    assert obs["image"].shape == (*IMAGE_SIZE, 3) and env.step(action(1, 0, 0, 0, 0, 0, 0))[0]["proprio"].shape == (7,)
 
 
 def test_registered_id_builds_with_keyword_arguments(faulty_backend, serve):

@@ -1,37 +1,33 @@
-"""The wire protocol: framing, validation of every request and reply field, and the documentation of both."""
+"""The message schemas: validation of every request and reply field, strict JSON, and the documentation of both."""
 
 import importlib
 import inspect
 import json
 import re
-import socket
-import struct
-import time
 from pathlib import Path
 
 import kf_robot
 from kf_robot import protocol
 from kf_robot.protocol import (
-    MAGIC,
-    MAX_REQUEST_BYTES,
-    PREFIX,
+    HELLO_REPLY,
+    OK_REPLY,
+    STATE_REPLY,
     Close,
+    ErrorReply,
     Hello,
     MotionLimits,
-    PartialMessageTimeout,
     ProtocolError,
     ReadState,
     Reset,
+    ServerInfo,
     StateReply,
     Step,
     Stop,
-    decode_header,
-    encode_message,
+    encode,
+    parse_reply,
     parse_request,
     parse_state_reply,
-    recv_message,
-    request_header,
-    state_reply_message,
+    state_reply_frames,
 )
 
 import numpy as np
@@ -43,146 +39,99 @@ ROOT = Path(__file__).resolve().parents[2]
 LIMITS = MotionLimits()
 
 
-@pytest.fixture
-def pipe():
-    ends = socket.socketpair()
-    yield ends
-    for end in ends:
-        end.close()
-
-
-def step_header(**fields):
-    header = {"type": "step", "id": 1, "delta": [0.01, 0, 0, 0, 0, 0.05], "tool": 0.5, "cameras": ["image"]}
+def step_json(**fields) -> bytes:
+    header = {"type": "step", "delta": [0.01, 0, 0, 0, 0, 0.05], "tool": 0.5, "cameras": ["image"]}
     header.update(fields)
-    return header
-
-
-def raw_message(header_bytes: bytes, payload: bytes = b"", magic: bytes = MAGIC) -> bytes:
-    return PREFIX.pack(magic, len(header_bytes), len(payload)) + header_bytes + payload
+    return json.dumps(header).encode()
 
 
 @pytest.mark.parametrize(
     "request_",
     [
-        Hello("0123456789abcdef"),
-        Hello(None),
+        Hello(),
         Reset(seed=2**63 - 1, cameras=("image", "wrist_image")),
         Reset(),
-        Step((0.02, -0.02, 0.0, 0.1, -0.1, 0.0), -1.0, ("wrist_image",)),
-        ReadState(("image",)),
+        Step(delta=(0.02, -0.02, 0.0, 0.1, -0.1, 0.0), tool=-1.0, cameras=("wrist_image",)),
+        ReadState(cameras=("image",)),
         Stop(),
         Close(),
     ],
 )
-def test_every_request_survives_the_wire(pipe, request_):
-    protocol.send_message(pipe[0], request_header(request_, request_id=41))
-    header, payload = recv_message(pipe[1], MAX_REQUEST_BYTES)
-    assert parse_request(header, len(payload), LIMITS) == (41, request_)
+def test_every_request_survives_encoding(request_):
+    assert parse_request(encode(request_), LIMITS) == request_
 
 
 @pytest.mark.parametrize(
     "fields, message",
     [
-        ({"delta": [True, 0, 0, 0, 0, 0]}, r"delta\[0\] must be a number, got bool"),
-        ({"delta": ["0.01", 0, 0, 0, 0, 0]}, r"delta\[0\] must be a number, got str"),
-        ({"delta": [0, 0, 0, 0, 0]}, r"delta must be a list of 6 numbers"),
-        ({"delta": [0, 0, 0.03, 0, 0, 0]}, r"delta\[2\] is 0.03 m, beyond the server's limit of 0.02 m"),
-        ({"delta": [0, 0, 0, 0, 0, -0.2]}, r"delta\[5\] is -0.2 rad, beyond the server's limit of 0.1 rad"),
-        ({"tool": 1.5}, r"tool must be in \[-1, 1\]"),
-        ({"tool": None}, r"tool must be a number, got NoneType"),
-        ({"speed": 2}, r"unknown fields \['speed'\]"),
-        ({"id": -1}, r"id must be an integer"),
-        ({"id": True}, r"id must be an integer"),
-        ({"cameras": ["../../etc/passwd"]}, r"cameras\[0\] must match"),
-        ({"cameras": ["image", "image"]}, r"names a camera twice"),
-        ({"cameras": [f"c{i}" for i in range(9)]}, r"at most 8 camera names"),
-        ({"type": "fly"}, r"unknown command 'fly'"),
+        ({"delta": [True, 0, 0, 0, 0, 0]}, r"step\.delta\[0\]: Input should be a valid number"),
+        ({"delta": ["0.01", 0, 0, 0, 0, 0]}, r"step\.delta\[0\]: Input should be a valid number"),
+        ({"delta": [0, 0, 0, 0, 0]}, r"step\.delta\[5\]: Field required"),
+        ({"delta": [0, 0, 0, 0, 0, 0, 0]}, r"step\.delta: Tuple should have at most 6 items"),
+        ({"delta": [0, 0, 0.03, 0, 0, 0]}, r"step\.delta: axis 2 is 0\.03 m, beyond the server's limit of 0\.02 m"),
+        ({"delta": [0, 0, 0, 0, 0, -0.2]}, r"step\.delta: axis 5 is -0\.2 rad, beyond the server's limit of 0\.1 rad"),
+        ({"tool": 1.5}, r"step\.tool: Input should be less than or equal to 1"),
+        ({"tool": None}, r"step\.tool: Input should be a valid number"),
+        ({"speed": 2}, r"step\.speed: Extra inputs are not permitted"),
+        ({"cameras": ["../../etc/passwd"]}, r"step\.cameras\[0\]: String should match pattern"),
+        ({"cameras": ["image", "image"]}, r"step\.cameras: names a camera twice"),
+        ({"cameras": [f"c{i}" for i in range(9)]}, r"step\.cameras: Tuple should have at most 8 items"),
+        ({"type": "fly"}, r"Input tag 'fly' found using 'type' does not match"),
     ],
 )
 def test_bad_step_fields_are_refused_with_the_field_named(fields, message):
-    with pytest.raises(ProtocolError, match=message):
-        parse_request(step_header(**fields), 0, LIMITS)
+    with pytest.raises(ProtocolError, match=message) as refused:
+        parse_request(step_json(**fields), LIMITS)
+    assert refused.value.code == "bad_message"
 
 
 @pytest.mark.parametrize(
-    "header, message",
+    "data, message",
     [
-        ({"type": "step", "id": 1, "tool": 0.0, "cameras": []}, r"step is missing \['delta'\]"),
-        ({"type": "reset", "id": 1, "seed": -1, "cameras": []}, r"seed must be an integer in \[0, "),
-        ({"type": "reset", "id": 1, "seed": 2**63, "cameras": []}, r"seed must be an integer in \[0, "),
-        ({"type": "reset", "id": 1, "seed": 1.5, "cameras": []}, r"seed must be an integer"),
-        ({"type": "hello", "id": 0, "protocol": 1, "secret": "x" * 257}, r"secret must be a string of at most 256"),
-        ({"type": "hello", "id": 0, "protocol": 1, "secret": 1234}, r"secret must be a string"),
-        ({"type": "stop", "id": 3, "now": True}, r"stop has unknown fields \['now'\]"),
+        (b'{"type": "step", "tool": 0.0, "cameras": []}', r"step\.delta: Field required"),
+        (b'{"type": "reset", "seed": -1}', r"reset\.seed: Input should be greater than or equal to 0"),
+        (b'{"type": "reset", "seed": 9223372036854775808}', r"reset\.seed: Input should be less than"),
+        (b'{"type": "reset", "seed": 1.5}', r"reset\.seed: Input should be a valid integer"),
+        (b'{"type": "hello", "protocol": "2"}', r"hello\.protocol: Input should be a valid integer"),
+        (b'{"type": "hello", "protocol": 2, "secret": "x"}', r"hello\.secret: Extra inputs are not permitted"),
+        (b'{"type": "stop", "now": true}', r"stop\.now: Extra inputs are not permitted"),
+        (b'{"tool": 1}', r"Unable to extract tag using discriminator 'type'"),
     ],
 )
-def test_bad_fields_of_other_commands_are_refused(header, message):
+def test_bad_fields_of_other_commands_are_refused(data, message):
     with pytest.raises(ProtocolError, match=message):
-        parse_request(header, 0, LIMITS)
-
-
-def test_a_request_with_a_payload_is_refused():
-    with pytest.raises(ProtocolError, match="must not carry a payload"):
-        parse_request(step_header(), 12, LIMITS)
+        parse_request(data, LIMITS)
 
 
 @pytest.mark.parametrize(
-    "text, message",
+    "data, message",
     [
-        (b'{"type": "step", "tool": NaN}', "not a number JSON allows"),
-        (b'{"type": "step", "tool": -Infinity}', "not a number JSON allows"),
-        (b'{"type": "step", "type": "stop"}', "duplicate keys"),
-        (b'["step"]', "must be a JSON object with a string 'type'"),
-        (b'{"type": 3}', "must be a JSON object with a string 'type'"),
-        (b'{"type": "st\xffep"}', "not valid JSON"),
-        (b"{" * 5000, "not valid JSON"),
+        (step_json().replace(b"0.05", b"NaN"), r"step\.delta\[5\]: Input should be a finite number"),
+        (step_json().replace(b"0.05", b"-Infinity"), r"step\.delta\[5\]: Input should be a finite number"),
+        (step_json().replace(b"0.05", b"1e999"), r"step\.delta\[5\]: Input should be a finite number"),
+        (step_json().replace(b'"tool": 0.5', b'"tool": 0.5, "tool": 0.9'), "duplicate keys"),
+        (b'["step"]', "Input should be an object"),
+        (b'{"type": "st\xffep"}', "Invalid JSON"),
+        (b"[" * 5000, "Invalid JSON: recursion limit exceeded"),
+        (b'{"type": "stop"} {"type": "step"}', "Invalid JSON: trailing characters"),
+        (step_json()[:-7], "Invalid JSON: EOF while parsing"),
+        (b"", "Invalid JSON"),
     ],
 )
-def test_headers_that_are_not_strict_json_objects_are_refused(text, message):
+def test_frames_that_are_not_strict_json_objects_are_refused(data, message):
     with pytest.raises(ProtocolError, match=message):
-        decode_header(text)
+        parse_request(data, LIMITS)
 
 
-def test_numbers_that_overflow_to_infinity_are_refused():
-    header = decode_header(json.dumps(step_header()).replace("0.05", "1e999").encode())
-    with pytest.raises(ProtocolError, match=r"delta\[5\] must be finite"):
-        parse_request(header, 0, LIMITS)
+def test_a_duplicate_key_is_refused_even_when_the_last_value_would_pass():
+    # the last "delta" is within the limits: a parser that keeps it would accept what another parser sees as 0.5 m
+    data = b'{"type": "step", "delta": [0.5, 0, 0, 0, 0, 0], "delta": [0, 0, 0, 0, 0, 0], "tool": 0}'
+    with pytest.raises(ProtocolError, match=r"duplicate keys in \['delta', 'delta', 'tool', 'type'\]"):
+        parse_request(data, LIMITS)
 
 
-@pytest.mark.parametrize(
-    "message, error",
-    [
-        (raw_message(b'{"type": "stop", "id": 0}', magic=b"GET "), "bad magic"),
-        (PREFIX.pack(MAGIC, MAX_REQUEST_BYTES + 1, 0), "exceeds the limit"),
-        (PREFIX.pack(MAGIC, 100, 2**31), "exceeds the limit"),
-        (PREFIX.pack(MAGIC, 0, 0), "exceeds the limit"),
-    ],
-)
-def test_framing_errors_are_caught_before_the_body_is_read(pipe, message, error):
-    pipe[0].sendall(message)  # no body follows: reading one would block the test
-    with pytest.raises(ProtocolError, match=error) as caught:
-        recv_message(pipe[1], MAX_REQUEST_BYTES, deadline=time.monotonic() + 1)
-    assert caught.value.code == "bad_framing"
-
-
-def test_silence_is_a_timeout_and_a_message_cut_short_a_partial_timeout_or_an_eof(pipe):
-    started = time.monotonic()
-    with pytest.raises(TimeoutError) as silent:
-        recv_message(pipe[1], MAX_REQUEST_BYTES, deadline=time.monotonic() + 0.05)
-    assert type(silent.value) is TimeoutError and time.monotonic() - started < 0.5  # the stream is still usable
-    pipe[0].sendall(raw_message(b'{"type": "stop", "id": 0}')[:-3])
-    with pytest.raises(PartialMessageTimeout):  # half a message read: the stream is out of step
-        recv_message(pipe[1], MAX_REQUEST_BYTES, deadline=time.monotonic() + 0.05)
-    pipe[0].close()
-    with pytest.raises(EOFError):
-        recv_message(pipe[1], MAX_REQUEST_BYTES, deadline=time.monotonic() + 1)
-
-
-def test_a_peer_that_closes_mid_message_is_an_eof(pipe):
-    pipe[0].sendall(raw_message(b'{"type": "stop", "id": 0}')[:-3])
-    pipe[0].close()
-    with pytest.raises(EOFError, match="mid-message"):
-        recv_message(pipe[1], MAX_REQUEST_BYTES, deadline=time.monotonic() + 1)
+def state_frames(reply: StateReply) -> list[bytes]:
+    return [bytes(frame) for frame in state_reply_frames(reply)]
 
 
 def test_state_replies_round_trip_with_their_images():
@@ -196,56 +145,75 @@ def test_state_replies_round_trip_with_their_images():
         images,
         {"image": 0.01},
     )
-    header, payloads = state_reply_message(9, reply)
-    message = encode_message(header, payloads)
-    assert len(message) == PREFIX.size + len(json.dumps(header, separators=(",", ":"))) + 48 * 64 * 3 + 32 * 32 * 3
-    again = parse_state_reply(decode_header(json.dumps(header).encode()), bytearray(b"".join(map(bytes, payloads))))
+    frames = state_frames(reply)
+    assert [len(frame) for frame in frames[1:]] == [48 * 64 * 3, 32 * 32 * 3]  # raw bytes, one frame per image
+    again = parse_state_reply(parse_reply(frames, STATE_REPLY), frames[1:])
     np.testing.assert_array_equal(again.proprio, reply.proprio)
     assert again.info == {"stage": 2, "is_success": False, "stage_name": "Lift", "force": 1.5}
+    assert type(again.info["stage"]) is int and type(again.info["is_success"]) is bool
     assert again.frame_ages == {"image": 0.01, "wrist_image": 0.0}
     for name, image in images.items():
         np.testing.assert_array_equal(again.images[name], image)
         assert again.images[name].flags.writeable  # torch.as_tensor warns on read-only arrays
 
 
+def edit_header(frames: list[bytes], **fields) -> list[bytes]:
+    return [json.dumps({**json.loads(frames[0]), **fields}).encode(), *frames[1:]]
+
+
 @pytest.mark.parametrize(
     "change, message",
     [
-        (lambda h, p: (h, p + b"\0"), "bytes beyond the declared images"),
-        (lambda h, p: (h, p[:-1]), "too short for the declared images"),
-        (lambda h, p: ({**h, "frame_ages": {}}, p), "one age per image"),
-        (lambda h, p: ({**h, "frame_ages": {"image": -1.0}}, p), "must be >= 0"),
-        (lambda h, p: ({**h, "proprio": [0] * 6}, p), "proprio must be a list of 7"),
-        (lambda h, p: ({**h, "images": [{"name": "image", "height": 0, "width": 3}]}, p), "height must be an integer"),
-        (lambda h, p: ({**h, "info": {"stage": [1]}}, p), "must be a bool, int, number or string"),
+        (lambda f: [*f, b"\0"], "declares 1 images but carries 2 frames"),
+        (lambda f: [f[0], f[1][:-1]], r"image 'image' has 17 bytes, not the \(2, 3, 3\) it declares"),
+        (lambda f: edit_header(f, frame_ages={}), "frame_ages must give one age per image"),
+        (lambda f: edit_header(f, frame_ages={"image": -1.0}), "greater than or equal to 0"),
+        (lambda f: edit_header(f, proprio=[0] * 6), r"proprio\[6\]: Field required"),
+        (lambda f: edit_header(f, images=[{"name": "image", "height": 0, "width": 3}]), r"images\[0\]\.height"),
+        (lambda f: edit_header(f, info={"stage": [1]}), r"info\.stage: must be a bool, an integer, a finite number"),
+        (lambda f: edit_header(f, extra=1), "extra: Extra inputs are not permitted"),
+        (lambda f: [f[0].replace(b"0.0,", b"NaN,", 1), f[1]], r"proprio\[0\]: Input should be a finite number"),
     ],
 )
 def test_malformed_state_replies_are_refused(change, message):
-    header, payloads = state_reply_message(1, StateReply(np.zeros(7), {}, {"image": np.zeros((2, 3, 3), np.uint8)}))
-    header, payload = change(header, bytearray(bytes(payloads[0])))
+    frames = change(state_frames(StateReply(np.zeros(7), {}, {"image": np.zeros((2, 3, 3), np.uint8)})))
     with pytest.raises(ProtocolError, match=message):
-        parse_state_reply(header, payload)
+        parse_state_reply(parse_reply(frames, STATE_REPLY), frames[1:])
+
+
+def test_replies_are_checked_against_what_was_asked():
+    info = ServerInfo(can_reset=False, tool=None, cameras={"image": (2, 3)}, limits=MotionLimits(0.05, 0.2))
+    assert parse_reply([encode(info)], HELLO_REPLY) == info
+    assert parse_reply([encode(ErrorReply.of("busy", "x" * 5000))], OK_REPLY).message == "x" * 1024
+    with pytest.raises(ProtocolError, match="carries no frames after its header"):
+        parse_reply([b'{"type": "ok"}', b"\0"], OK_REPLY)
+    with pytest.raises(ProtocolError, match="code: Input should be"):
+        parse_reply([b'{"type": "error", "code": "oops", "message": ""}'], OK_REPLY)
+    with pytest.raises(ProtocolError, match=r"limits: Value error, MotionLimits.max_translation must be in"):
+        parse_reply([encode(info).replace(b"0.05", b"5.0")], HELLO_REPLY)
 
 
 @pytest.mark.parametrize(
     "reply, message",
     [
-        (StateReply(np.array([0, 0, 0, 0, 0, 0, np.nan])), "proprio must be 7 finite numbers"),
+        (StateReply(np.array([0, 0, 0, 0, 0, 0, np.nan])), r"proprio\[6\]: Input should be a finite number"),
+        (StateReply(np.zeros(6)), "proprio must be 7 numbers"),
         (StateReply(np.zeros(7), images={"image": np.zeros((4, 4, 3), np.float32)}), "must give RGB uint8"),
         (StateReply(np.zeros(7), images={"image": np.zeros((4, 4), np.uint8)}), "must give RGB uint8"),
-        (StateReply(np.zeros(7), info={"Bad Key": 1}), "info key must match"),
-        (StateReply(np.zeros(7), info={"x": float("inf")}), "must be finite"),
+        (StateReply(np.zeros(7), images={"Front": np.zeros((4, 4, 3), np.uint8)}), r"state reply: name: String"),
+        (StateReply(np.zeros(7), info={"Bad Key": 1}), "String should match pattern"),
+        (StateReply(np.zeros(7), info={"x": float("inf")}), r"info\.x: must be a bool, an integer, a finite"),
     ],
 )
 def test_a_backend_bug_never_goes_out_as_a_malformed_reply(reply, message):
     with pytest.raises(ProtocolError, match=message):
-        state_reply_message(1, reply)
+        state_reply_frames(reply)
 
 
-@settings(derandomize=True, max_examples=100, deadline=None)
+@settings(derandomize=True, max_examples=150, deadline=None)
 @given(
     st.dictionaries(
-        st.sampled_from(["type", "id", "delta", "tool", "cameras", "seed", "secret", "protocol"]),
+        st.sampled_from(["type", "delta", "tool", "cameras", "seed", "protocol"]),
         st.one_of(
             st.none(),
             st.booleans(),
@@ -256,23 +224,25 @@ def test_a_backend_bug_never_goes_out_as_a_malformed_reply(reply, message):
         ),
     ).map(lambda d: {**d, "type": d["type"] if isinstance(d.get("type"), str) else "step"})
 )
-def test_any_header_either_parses_to_valid_values_or_raises_protocol_error(header):
+def test_any_request_either_parses_to_valid_values_or_raises_protocol_error(header):
     try:
-        _, request = parse_request(header, 0, LIMITS)
+        request = parse_request(json.dumps(header).encode(), LIMITS)
     except ProtocolError:
         return
     if isinstance(request, Step):
         assert np.all(np.isfinite(request.delta)) and -1 <= request.tool <= 1
         assert np.all(np.abs(request.delta[:3]) <= LIMITS.max_translation)
+        assert np.all(np.abs(request.delta[3:]) <= LIMITS.max_rotation)
 
 
-@settings(derandomize=True, max_examples=100, deadline=None)
+@settings(derandomize=True, max_examples=150, deadline=None)
 @given(st.binary(max_size=64))
-def test_any_bytes_either_decode_or_raise_protocol_error(data):
+def test_any_bytes_either_parse_or_raise_protocol_error(data):
     try:
-        assert isinstance(decode_header(data), dict)
+        request = parse_request(data, LIMITS)
     except ProtocolError:
-        pass
+        return
+    assert isinstance(request, (Hello, Reset, Step, ReadState, Stop, Close))
 
 
 def test_motion_limits_validate():
@@ -306,5 +276,8 @@ def test_the_doc_page_covers_every_command_and_its_backend_template_is_complete(
     assert backend.tool in {task.tool for task in importlib.import_module("kf_lab").TASKS.values()}
 
 
-def test_the_prefix_is_twelve_bytes_big_endian():
-    assert PREFIX.size == 12 and PREFIX.pack(MAGIC, 1, 2) == b"KFRB" + struct.pack(">II", 1, 2)
+def test_every_command_has_one_schema():
+    schemas = {cls.model_fields["type"].default: cls for cls in (Hello, Reset, Step, ReadState, Stop, Close)}
+    assert tuple(schemas) == protocol.COMMANDS
+    for schema in schemas.values():
+        assert schema.model_config["extra"] == "forbid" and schema.model_config["allow_inf_nan"] is False
