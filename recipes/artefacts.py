@@ -4,6 +4,7 @@ collect_demos, train_encoder and train_generator recipes as commands."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,6 +24,8 @@ class ArtefactsConfig:
     """lab task"""
     demos: int = 20
     """non-expert demos"""
+    demos_from_lerobot: Path | None = None
+    """start from the demos of this LeRobot dataset (v3.0) instead of scripted ones (docs/lerobot.md)"""
     image_size: int = 256
     wrist_image_size: int = 128
     encoder_steps: int = 600
@@ -56,17 +59,23 @@ def prepare(cfg: ArtefactsConfig) -> Path:
     with are kept under ``commands/``. Returns the run directory the online recipes read (``run_dir``)."""
     run = cfg.output_dir
     demos, encoder, commands = run / "demos", run / "encoder" / "encoder.pt", run / "commands"
+    source = None if cfg.demos_from_lerobot is None else str(Path(cfg.demos_from_lerobot).resolve())
     if not (demos / "manifest.json").exists():
-        run_recipe(
-            "collect_demos",
-            {
-                "task": cfg.task,
-                "demos": cfg.demos,
-                "output": str(demos),
-                "image_size": cfg.image_size,
-                "wrist_image_size": cfg.wrist_image_size,
-            },
-            commands / "collect_demos.json",
+        settings = {
+            "task": cfg.task,
+            "demos": cfg.demos,
+            "output": str(demos),
+            "image_size": cfg.image_size,
+            "wrist_image_size": cfg.wrist_image_size,
+        }
+        if source is not None:  # only then, so a scripted run's record is what it always was
+            settings["from_lerobot"] = source
+        run_recipe("collect_demos", settings, commands / "collect_demos.json")
+    recorded = commands / "collect_demos.json"
+    if recorded.exists() and json.loads(recorded.read_text()).get("from_lerobot") != source:
+        # demos on disk from another source than the one asked for must not feed the next stages
+        raise ValueError(
+            f"the demos in {demos} do not come from {source or 'the scripted demonstrator'}: pick another --output-dir"
         )
     if not encoder.exists():
         run_recipe(

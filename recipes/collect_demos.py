@@ -3,12 +3,15 @@
 The demonstrator is the scripted expert at its non-expert level by default: imperfect, like a human's demos.
 Each demo keeps both camera images, proprioception, actions, rewards, boundaries and the ground-truth stage labels.
 Only successful episodes are kept unless ``--keep-failures``; seeds are tried in order until ``demos`` are stored.
+``--from-lerobot PATH`` imports a LeRobot dataset (``kf_torchrl.data.import_lerobot``) instead, and
+``--to-lerobot PATH`` also writes the demo set as one (``export_lerobot``; docs/lerobot.md).
 
 Run: ``.venv/bin/python recipes/collect_demos.py --task petri_dish_delidding --demos 20``
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,7 +22,8 @@ from tqdm import tqdm
 
 from kf_recipes.commands import recipe_cli
 from kf_torchrl._validation import positive_int
-from kf_torchrl.data import DemoWriter, make_episode
+from kf_torchrl.data import DemoWriter, export_lerobot, import_lerobot, lerobot_info, make_episode
+from kf_torchrl.data.lerobot import SIDECAR
 
 
 @dataclass
@@ -46,6 +50,10 @@ class Config:
     """demo set directory (default outputs/demos/<task>)"""
     overwrite: bool = False
     """replace an existing demo set at the output path once the new one is complete"""
+    from_lerobot: Path | None = None
+    """import this LeRobot dataset (v3.0) instead of scripting demos: all its episodes, at its camera sizes"""
+    to_lerobot: Path | None = None
+    """also write the demo set as a LeRobot dataset (v3.0) here"""
 
     def __post_init__(self):
         if self.task not in kf_lab.TASK_NAMES:
@@ -57,11 +65,10 @@ class Config:
         self.output = self.output or Path("outputs/demos") / self.task
 
 
-def main(cfg: Config) -> Path:
-    env = gym.make(kf_lab.ENV_IDS[cfg.task], image_size=cfg.image_size, wrist_image_size=cfg.wrist_image_size)
-    expert = kf_lab.ScriptedExpert(env, cfg.level)
-    task = env.unwrapped.task
-    metadata = {
+def task_metadata(cfg: Config) -> dict:
+    """What the later recipes read of a demo set's metadata, from the lab task."""
+    task = kf_lab.TASKS[cfg.task]
+    return {
         "task": cfg.task,
         "env_id": kf_lab.ENV_IDS[cfg.task],
         "instruction": task.instruction,
@@ -71,8 +78,46 @@ def main(cfg: Config) -> Path:
         "control_hz": kf_lab.conventions.CONTROL_HZ,
         "image_size": cfg.image_size,
         "wrist_image_size": cfg.wrist_image_size,
-        "demonstrator": cfg.level,
     }
+
+
+def import_demos(cfg: Config) -> Path:
+    """The LeRobot dataset at ``cfg.from_lerobot`` as the demo set, once it is known to fit the lab task's env."""
+    info = lerobot_info(cfg.from_lerobot)
+    sizes = {name: spec["shape"] for name, spec in info["features"].items()}
+    expected = {"observation.state": [kf_lab.conventions.STATE_DIM], "action": [kf_lab.conventions.ACTION_DIM]}
+    wrong = {name: sizes.get(name) for name, shape in expected.items() if sizes.get(name) != shape}
+    if wrong or info["fps"] != kf_lab.conventions.CONTROL_HZ:
+        raise ValueError(
+            f"{cfg.from_lerobot}: the lab task's env steps at {kf_lab.conventions.CONTROL_HZ} fps with the shapes "
+            f"{expected}; the dataset has {info['fps']} fps and {wrong or 'those shapes'}"
+        )
+    exported = cfg.from_lerobot / SIDECAR  # a demo set exported by this project says which lab task it shows
+    task = json.loads(exported.read_text())["metadata"].get("task", cfg.task) if exported.is_file() else cfg.task
+    if task != cfg.task:
+        raise ValueError(f"{cfg.from_lerobot} holds demos of {task}, not of {cfg.task}")
+    metadata = task_metadata(cfg) | {"demonstrator": "lerobot dataset"}
+    demos = import_lerobot(cfg.from_lerobot, cfg.output, metadata=metadata, overwrite=cfg.overwrite)
+    print(f"{len(demos)} demos of {cfg.task} imported from {cfg.from_lerobot} into {cfg.output}")
+    return cfg.output
+
+
+def main(cfg: Config) -> Path:
+    if cfg.from_lerobot is not None:
+        path = import_demos(cfg)
+    else:
+        path = collect(cfg)
+    if cfg.to_lerobot is not None:
+        export_lerobot(path, cfg.to_lerobot, overwrite=cfg.overwrite)
+        print(f"the demo set as a LeRobot dataset: {cfg.to_lerobot}")
+    return path
+
+
+def collect(cfg: Config) -> Path:
+    """Scripted demos of ``cfg.task`` at ``cfg.output``."""
+    env = gym.make(kf_lab.ENV_IDS[cfg.task], image_size=cfg.image_size, wrist_image_size=cfg.wrist_image_size)
+    expert = kf_lab.ScriptedExpert(env, cfg.level)
+    metadata = task_metadata(cfg) | {"demonstrator": cfg.level}
     seeds, successes = [], []
     with (
         DemoWriter(cfg.output, metadata, overwrite=cfg.overwrite) as writer,

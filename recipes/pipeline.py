@@ -4,7 +4,8 @@ Each stage is one of the other recipes, run as a command with this run's paths (
 kept in ``commands/``), and is skipped when its output is already on disk (so an interrupted run picks up where it
 stopped; ``train_online`` resumes from its checkpoint):
 
-1. ``collect_demos``: non-expert scripted demos (imperfect, like a human's);
+1. ``collect_demos``: non-expert scripted demos (imperfect, like a human's), or with ``--demos-from-lerobot PATH``
+   the demos of a LeRobot dataset (docs/lerobot.md);
 2. ``train_encoder``: the VQ encoder on their front and wrist frames;
 3. ``train_generator``: anchor-centric keyframe sequences of every demo, the flow-matching generator trained on
    them and evaluated on held-out demos;
