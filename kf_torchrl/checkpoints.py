@@ -7,11 +7,16 @@ A checkpoint is one ``torch.save``'d dict holding only tensors, containers and p
 Generator checkpoints saved without the ``"format"`` key still load (``unmarked_keys``); ``fingerprint_content``
 leaves their marker out of what a content fingerprint hashes, so the same generator fingerprints alike whether its
 file carries the marker or not.
+
+``replace_directory`` and ``recover_directory`` replace a checkpoint folder (an online run's) so that a process
+killed at any moment leaves a complete one behind.
 """
 
 from __future__ import annotations
 
-from collections.abc import Set
+import os
+import shutil
+from collections.abc import Callable, Set
 from pathlib import Path
 
 import torch
@@ -90,3 +95,92 @@ def fingerprint_content(blob: dict) -> dict:
     if isinstance(blob, dict) and blob.get(FORMAT_KEY) in UNMARKED_FORMATS:
         return {key: value for key, value in blob.items() if key != FORMAT_KEY}
     return blob
+
+
+def _sibling(path: Path, suffix: str) -> Path:
+    return path.with_name(path.name + suffix)
+
+
+def sync_tree(path: str | Path) -> None:
+    """``fsync`` of every file and folder under ``path`` (and of ``path``): what was written reaches the disk, so
+    that a rename published after it survives a power loss with the content it names."""
+    for root, _, files in os.walk(path):
+        for name in files:
+            with open(os.path.join(root, name), "rb") as file:
+                os.fsync(file.fileno())
+        sync_folder(root)
+
+
+def sync_folder(path: str | Path) -> None:
+    """``fsync`` of a folder: makes the renames and removals of its entries durable."""
+    descriptor = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
+
+
+def recover_directory(path: str | Path) -> Path:
+    """Puts back the folder ``replace_directory`` was replacing when its process was killed: the previous one, if
+    the kill fell between its two renames; the new one's unfinished writing is removed. Returns ``path``.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = Path(tempfile.mkdtemp()) / "checkpoint"
+        >>> _ = replace_directory(folder, lambda stage: stage.mkdir() or (stage / "step").write_text("1"))
+        >>> _ = folder.rename(folder.with_name("checkpoint.previous"))  # killed between the two renames
+        >>> (recover_directory(folder) / "step").read_text()
+        '1'
+    """
+    path = Path(path)
+    previous, stage = _sibling(path, ".previous"), _sibling(path, ".partial")
+    if previous.exists():
+        if path.exists():  # the swap was complete, only the old folder's removal was cut short
+            shutil.rmtree(previous)
+        else:
+            os.replace(previous, path)
+    # an unfinished new folder, and what TorchRL's Checkpoint.save stages beside it (".<name>.stage-<uuid>")
+    for unfinished in (stage, *path.parent.glob(f".{stage.name}.*")):
+        shutil.rmtree(unfinished, ignore_errors=True)
+    return path
+
+
+def replace_directory(path: str | Path, write: Callable[[Path], object]) -> Path:
+    """Replaces the folder ``path`` (if any) by the one ``write(stage)`` makes at a stage path beside it, so that
+    whenever the process is killed (SIGKILL, power loss) a complete folder is left: the previous one until the new
+    one is written and synced, then the new one. Two renames swap them (POSIX cannot rename a folder onto a
+    non-empty one); between them the previous folder waits at ``<path>.previous``, where ``recover_directory``
+    finds it. ``write`` may be ``torchrl.checkpoint.Checkpoint.save``.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = Path(tempfile.mkdtemp()) / "checkpoint"
+        >>> def writer(step):
+        ...     def write(stage):
+        ...         stage.mkdir()
+        ...         (stage / "step").write_text(str(step))
+        ...         if step == 2:
+        ...             raise KeyboardInterrupt  # stopped while writing
+        ...     return write
+        >>> _ = replace_directory(folder, writer(1))
+        >>> try:
+        ...     _ = replace_directory(folder, writer(2))
+        ... except KeyboardInterrupt:
+        ...     pass
+        >>> (folder / "step").read_text(), sorted(p.name for p in folder.parent.iterdir())
+        ('1', ['checkpoint'])
+    """
+    path = recover_directory(path)
+    stage, previous = _sibling(path, ".partial"), _sibling(path, ".previous")
+    try:
+        write(stage)
+        sync_tree(stage)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+    if path.exists():
+        os.replace(path, previous)
+    os.replace(stage, path)
+    sync_folder(path.parent)
+    shutil.rmtree(previous, ignore_errors=True)
+    return path

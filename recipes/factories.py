@@ -6,10 +6,15 @@ and ``reward_agreement`` assemble the same pieces from here.
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
+import re
+import typing
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import kf_lab
 import kf_robot
@@ -17,9 +22,10 @@ import kf_robot
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from torchrl.data import Unbounded
+from torchrl.data import Bounded, Unbounded
 from torchrl.envs import Compose, GymEnv, InitTracker, StepCounter, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
+from torchrl.objectives import LossModule
 from tqdm import tqdm
 
 from kf_torchrl import runs
@@ -51,10 +57,21 @@ from kf_torchrl.transforms import KeyframeProgressReward, LatentEncoding, Sparse
 VIEWS = ("image_latent", "wrist_image_latent")  # what the keyframe reward reads
 POOLED = ("image_latent_pooled", "wrist_image_latent_pooled")  # what the actor and critic read, and the replay keeps
 OBSERVATION = (*POOLED, "proprio")
-REWARDS = ("keyframe", "keyframe_verified", "sparse")
-LOSSES = ("conrft", "bc", "sac")
-INTERVENERS = ("scripted", "keyboard", "gamepad", "none")
+# The choices of OnlineConfig's options as Literal types, so that tyro lists them in --help and refuses others on
+# the command line; __post_init__ checks the same tuples for configs built in code. Values recorded in results/ stay.
+TaskName = Literal[kf_lab.TASK_NAMES]
+RewardName = Literal["keyframe", "keyframe_verified", "sparse"]
+TargetsName = Literal["keyframes", "uniform"]
+LossName = Literal["conrft", "bc", "sac"]
+BCLossName = Literal[BC_LOSSES]
+RuntimeName = Literal[RUNTIMES]
+IntervenerName = Literal["scripted", "keyboard", "gamepad", "none"]
+REWARDS = typing.get_args(RewardName)
+LOSSES = typing.get_args(LossName)
+INTERVENERS = typing.get_args(IntervenerName)
 GENERATOR_DIRS = {"keyframes": "generator", "uniform": "generator_uniform"}  # under run_dir, by target kind
+# package.module:function, as entry points name an object
+FACTORY_PATH = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
 STORED = (
     *OBSERVATION,
     "action",
@@ -74,15 +91,15 @@ STAGE_STORED = (
 class OnlineConfig:
     """HIL-ConRFT online training (recipes/train_online.py); every online recipe and the benchmark's runs take it."""
 
-    task: str = "petri_dish_delidding"
+    task: TaskName = "petri_dish_delidding"
     """lab task"""
     run_dir: Path | None = None
     """where pipeline.py put the demos, encoder and generator (default outputs/pipeline/<task>)"""
-    reward: str = "keyframe"
+    reward: RewardName = "keyframe"
     """keyframe (KeyframeProgressReward with generated targets), keyframe_verified (the same, with the env's success
     completing the stages not yet reached: every success earns the whole bonus; not the paper's reward) or sparse
     (-0.05 per step, +10 on success)"""
-    targets: str = "keyframes"
+    targets: TargetsName = "keyframes"
     """what the keyframe reward's generator was trained on: keyframes (w/ KE) or uniform (w/o KE, the ablation)"""
     stage_observation: bool = False
     """the actor's and critic's backbones also read the keyframe reward's stage (keyframe_stage, one-hot of H + 1):
@@ -97,11 +114,16 @@ class OnlineConfig:
     verification; in simulation the env's own success ends it, playing the person's verdict. Needs a keyframe reward.
     Training episodes only: evaluations in simulation end on the env's success or time limit. Off: episodes end on
     the env's success or the time limit only (the first benchmark protocol)"""
-    loss: str = "conrft"
+    loss: LossName = "conrft"
     """conrft (consistency actor, ConRFTLoss); bc (the same actor, BC term only: HG-DAgger's learner, use with
     --demo-fraction 1 so it learns from demos and corrections); sac (TanhNormal actor, HILSERLLoss: HIL-SERL's SAC)"""
-    bc_loss: str = "reconstruction"
+    bc_loss: BCLossName = "reconstruction"
     """ConRFT BC term: reconstruction (the released code's) or consistency (true consistency training)"""
+    learner_factory: str | None = None
+    """a learner of your own instead of --loss's: the import path package.module:function of a function that takes a
+    factories.LearnerParts (this config, a backbone maker, the observation keys, the action spec, the device) and
+    returns (actor, loss), a TensorDict actor writing "action" and a TorchRL LossModule (docs/online_training.md).
+    Its offline stage trains the whole loss on demo rows; --loss, --bc-loss and the ConRFT weights are not used"""
     frames: int = 6_000
     """online env steps (the paper's budget is 24k-36k: 40-60 minutes at 10 Hz)"""
     frames_per_batch: int = 100
@@ -134,12 +156,12 @@ class OnlineConfig:
     """std of the exploration noise added to the policy's action while collecting"""
     hidden: tuple[int, ...] = (256, 256)
     """actor head and critic widths"""
-    encoder_runtime: str = "torch"
+    encoder_runtime: RuntimeName = "torch"
     """where the frozen encoder's convolutions run: torch, or onnxruntime (exported once at start; 1.4-2x the
     encoder's speed on a CPU, docs/reward.md). Latents agree to float rounding, not bit for bit"""
     pool: int = 2
     """VQ grid cells average-pooled on a side for the actor and critic inputs (2: 512-d latents become 128-d)"""
-    intervener: str = "scripted"
+    intervener: IntervenerName = "scripted"
     """who may take over (HIL): scripted (the task's expert; simulation only), keyboard or gamepad (a person, e.g. on
     a robot; kf_torchrl.hil's devices, which need pynput or pygame), none (plain RL from demos)"""
     intervention: InterventionConfig = field(default_factory=InterventionConfig)
@@ -157,9 +179,9 @@ class OnlineConfig:
     resume: bool = False
     """continue from the run's last checkpoint"""
     robot_port: int | None = None
-    """train on a robot: kf_robot's RobotEnv talking to the robot's server at this port (its secret, if any, from
-    $KF_ROBOT_SECRET); evaluations then run on the same robot between collector batches. The scripted intervener
-    needs the simulator: pick another --intervener"""
+    """train on a robot: kf_robot's RobotEnv talking to the robot's server at this port (this client's CURVE key
+    folder, if the server has keys, from $KF_ROBOT_KEYS); evaluations then run on the same robot between collector
+    batches. The scripted intervener needs the simulator: pick another --intervener"""
     robot_host: str = "127.0.0.1"
     seed: int = 0
     output_dir: Path | None = None
@@ -211,8 +233,10 @@ class OnlineConfig:
             raise ValueError("crm relabels the stage the learner observes: it needs --stage-observation")
         if self.crm and self.calql_weight:
             raise ValueError("crm relabels rewards, but Cal-QL's Monte Carlo returns are the visited stages' ones")
-        if self.calql_weight and self.loss != "conrft":
-            raise ValueError(f"Cal-QL regularises ConRFT's critic: calql_weight needs --loss conrft, not {self.loss}")
+        if self.calql_weight and (self.loss != "conrft" or self.learner_factory is not None):
+            raise ValueError("Cal-QL regularises ConRFT's critic: calql_weight needs --loss conrft, no learner_factory")
+        if self.learner_factory is not None and not FACTORY_PATH.fullmatch(self.learner_factory):
+            raise ValueError(f"learner_factory must read package.module:function, got {self.learner_factory!r}")
         self.run_dir = self.run_dir or Path("outputs/pipeline") / self.task
         self.output_dir = self.output_dir or Path("outputs/online") / self.task / f"{self.reward}_seed{self.seed}"
 
@@ -319,7 +343,7 @@ def make_env(cfg: OnlineConfig, encoder: LatentEncoder, reward, sizes: tuple[int
             host=cfg.robot_host,
             port=cfg.robot_port,
             task=cfg.task,
-            secret=os.environ.get("KF_ROBOT_SECRET"),
+            keys=os.environ.get("KF_ROBOT_KEYS"),
             image_size=sizes[0],
             wrist_image_size=sizes[1],
         )
@@ -361,9 +385,83 @@ def stored_keys(cfg: OnlineConfig) -> tuple:
     return STORED + STAGE_STORED + ((("next", "is_success"),) if cfg.reward == "keyframe_verified" else ())
 
 
-def make_learner(cfg: OnlineConfig, encoder: LatentEncoder, task_vector: torch.Tensor, horizon: int = 0):
-    """The actor and its loss (``ConRFTLoss``, with or without a critic, or ``HILSERLLoss``) on the same backbone
-    and widths; with ``stage_observation`` the backbones read ``keyframe_stage`` (``horizon``: the reward's H)."""
+@dataclass(frozen=True)
+class LearnerParts:
+    """What a learner factory (``OnlineConfig.learner_factory``, ``package.module:function``) receives: it returns
+    ``(actor, loss)`` built from these.
+
+    The actor is a ``TensorDictModule`` (or sequence) reading the observation keys and writing ``"action"`` in
+    ``[-1, 1]``: the collector acts with it under ``ExplorationType.RANDOM`` (behind the intervener), evaluations
+    under ``DETERMINISTIC``. The loss is a TorchRL ``LossModule`` holding the actor: the recipe sums the ``loss_*``
+    entries of ``loss(batch)`` and steps one Adam (``cfg.lr``) over ``loss.parameters()``, soft-updates its target
+    networks (``cfg.tau``) if it has any, evaluates with ``target_actor_network_params`` when it has them and
+    ``cfg.eval_ema``, and checkpoints ``loss.state_dict()``. Its batches are ``DemoOnlineReplay`` samples:
+    ``stored_keys(cfg)`` plus ``"from_demo"`` (and ``"mc_return"`` on the offline stage's demo rows). It must set
+    its own value estimator (``loss.make_value_estimator(gamma=cfg.gamma)``).
+
+    Attributes:
+        cfg: the run's config (``hidden``, ``gamma``, ``exploration_sigma``... for the factory to read).
+        backbone: makes a new ``LatentBackbone`` at each call (one per network), reading ``observation_keys`` and
+            writing ``"observation_features"`` (its ``feature_dim``), with the task vector (and the stage, with
+            ``stage_observation``) the built-in learners' backbones have.
+        observation_keys: what the policy observes (for a factory that builds its own backbone).
+        action_spec: the env's action space, ``Bounded(-1, 1, (7,))``.
+        device: where the recipe keeps the learner (its replay and collector are on the CPU).
+
+    Examples:
+        >>> from kf_torchrl.modules import ConsistencyActor
+        >>> def consistency_bc(parts):  # the built-in "bc" learner, written as a factory
+        ...     actor = ConsistencyActor(parts.backbone(), parts.action_spec.shape[-1], hidden=parts.cfg.hidden)
+        ...     return actor, ConRFTLoss(actor, None, bc_weight=parts.cfg.bc_weight, q_weight=0.0)
+        >>> backbone = lambda: LatentBackbone(("z",), (4,), None)
+        >>> parts = LearnerParts(OnlineConfig(hidden=(8,)), backbone, ("z",), Bounded(-1, 1, (7,)), torch.device("cpu"))
+        >>> actor, loss = consistency_bc(parts)
+        >>> actor(TensorDict({"z": torch.zeros(3, 4)}, [3]))["action"].shape
+        torch.Size([3, 7])
+    """
+
+    cfg: OnlineConfig
+    backbone: Callable[[], LatentBackbone]
+    observation_keys: tuple[str, ...]
+    action_spec: Bounded
+    device: torch.device
+
+
+def load_learner_factory(path: str) -> Callable[[LearnerParts], tuple]:
+    """The function ``package.module:function`` names (its module imported, so it must be on ``sys.path``)."""
+    module_name, _, name = path.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as error:
+        raise ImportError(
+            f"learner_factory {path!r}: cannot import {module_name!r} ({error}); install it or put it on PYTHONPATH"
+        ) from error
+    factory = getattr(module, name, None)
+    if not callable(factory):
+        raise ValueError(f"learner_factory {path!r}: {module_name} has no function {name!r}")
+    return factory
+
+
+def factory_learner(cfg: OnlineConfig, parts: LearnerParts):
+    """``(actor, loss)`` from the config's learner factory, checked."""
+    made = load_learner_factory(cfg.learner_factory)(parts)
+    if not (isinstance(made, tuple) and len(made) == 2):
+        raise TypeError(f"learner_factory {cfg.learner_factory!r} must return (actor, loss), got {type(made)}")
+    actor, loss = made
+    if not isinstance(actor, torch.nn.Module) or not isinstance(loss, LossModule):
+        raise TypeError(
+            f"learner_factory {cfg.learner_factory!r} must return a TensorDict module and a TorchRL LossModule, "
+            f"got {type(actor).__name__} and {type(loss).__name__}"
+        )
+    return actor.to(parts.device), loss.to(parts.device)
+
+
+def make_learner(
+    cfg: OnlineConfig, encoder: LatentEncoder, task_vector: torch.Tensor, horizon: int = 0, device: str = "cpu"
+):
+    """The actor and its loss (``ConRFTLoss``, with or without a critic, or ``HILSERLLoss``, or what the config's
+    ``learner_factory`` makes) on the same backbone and widths; with ``stage_observation`` the backbones read
+    ``keyframe_stage`` (``horizon``: the reward's H)."""
     dim = make_pooling(cfg, encoder).module.out_dim
     if cfg.stage_observation and horizon < 1:
         raise ValueError("stage_observation: make_learner needs the keyframe reward's horizon H")
@@ -375,6 +473,10 @@ def make_learner(cfg: OnlineConfig, encoder: LatentEncoder, task_vector: torch.T
         )
 
     action_dim = kf_lab.conventions.ACTION_DIM
+    if cfg.learner_factory is not None:
+        keys = (*OBSERVATION, *(("keyframe_stage",) if cfg.stage_observation else ()))
+        spec = Bounded(-1.0, 1.0, (action_dim,))
+        return factory_learner(cfg, LearnerParts(cfg, backbone, keys, spec, torch.device(device)))
     if cfg.loss == "sac":
         actor = make_gaussian_actor(backbone(), action_dim, hidden=cfg.hidden)
         # One member: SACLoss makes its own ensemble of num_qvalue_nets copies. HIL-SERL's target entropy.
@@ -434,8 +536,18 @@ def evaluation_seeds(seed: int) -> tuple[int, int]:
 
 def evaluation_weights(cfg: OnlineConfig, loss):
     """The weights a run evaluates with: the EMA (target) actor's with ``eval_ema``, else the actor's own (None).
-    SACLoss keeps no target actor: HIL-SERL's runs evaluate the latest weights."""
-    return loss.target_actor_network_params if cfg.eval_ema and cfg.loss != "sac" else None
+    SACLoss keeps no target actor: HIL-SERL's runs evaluate the latest weights, and so do a learner factory's
+    losses without one."""
+    if not cfg.eval_ema:
+        return None
+    if cfg.learner_factory is not None:
+        return getattr(loss, "target_actor_network_params", None)
+    return loss.target_actor_network_params if cfg.loss != "sac" else None
+
+
+def has_target_networks(loss) -> bool:
+    """Whether ``loss`` has target networks for ``SoftUpdate`` (which refuses a loss without)."""
+    return any(name.startswith("target_") and name.endswith("_params") for name, _ in loss.named_children())
 
 
 def final_evaluation(cfg: OnlineConfig, env: TransformedEnv, actor, weights=None, video: Path | None = None) -> dict:

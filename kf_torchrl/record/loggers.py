@@ -57,6 +57,8 @@ class EpisodeLog:
 
     Args:
         rows: rows logged before (a resumed run's).
+        open_episode: the episode still open when they were logged (``open_episode`` then), which the next batches
+            continue: a run recovering the batches it collected after its checkpoint counts that episode whole.
 
     Examples:
         >>> import torch
@@ -72,8 +74,14 @@ class EpisodeLog:
         ['frames', 'seconds', 'success', 'length', 'intervention_rate', 'return', 'ended_by']
     """
 
-    def __init__(self, rows: list[dict] | None = None):
-        self.rows, self._steps, self._intervened, self._return = rows or [], 0, 0, 0.0
+    def __init__(self, rows: list[dict] | None = None, open_episode: list | None = None):
+        self.rows = [] if rows is None else rows  # the caller's list itself: a checkpoint may hold it
+        self._steps, self._intervened, self._return = open_episode or (0, 0, 0.0)
+
+    @property
+    def open_episode(self) -> list:
+        """The episode not finished yet: ``[steps, intervened steps, return]`` so far."""
+        return [self._steps, self._intervened, self._return]
 
     def add(self, batch: TensorDictBase, frames_before: int, seconds: float) -> None:
         """Adds the episodes that end in ``batch`` (a flat collector batch) and carries the unfinished one over."""
