@@ -19,6 +19,7 @@ from typing import Literal
 import kf_lab
 import kf_robot
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
@@ -40,6 +41,7 @@ from kf_torchrl.hil import (
     KeyboardIntervener,
     ScriptedIntervener,
 )
+from kf_torchrl.keyframes import demo_mean_sequence
 from kf_torchrl.modules import (
     ConsistencyActor,
     EDMConfig,
@@ -52,7 +54,7 @@ from kf_torchrl.modules import (
 )
 from kf_torchrl.objectives import BC_LOSSES, ConRFTLoss, HILSERLLoss
 from kf_torchrl.runs import fingerprints
-from kf_torchrl.transforms import KeyframeProgressReward, LatentEncoding, SparseSuccessReward
+from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward, LatentEncoding, SparseSuccessReward
 
 VIEWS = ("image_latent", "wrist_image_latent")  # what the keyframe reward reads
 POOLED = ("image_latent_pooled", "wrist_image_latent_pooled")  # what the actor and critic read, and the replay keeps
@@ -62,11 +64,13 @@ OBSERVATION = (*POOLED, "proprio")
 TaskName = Literal[kf_lab.TASK_NAMES]
 RewardName = Literal["keyframe", "keyframe_verified", "sparse"]
 TargetsName = Literal["keyframes", "uniform"]
+TargetSourceName = Literal["generator", "mean_sequence", "validated"]
 LossName = Literal["conrft", "bc", "sac"]
 BCLossName = Literal[BC_LOSSES]
 RuntimeName = Literal[RUNTIMES]
 IntervenerName = Literal["scripted", "keyboard", "gamepad", "none"]
 REWARDS = typing.get_args(RewardName)
+TARGET_SOURCES = typing.get_args(TargetSourceName)
 LOSSES = typing.get_args(LossName)
 INTERVENERS = typing.get_args(IntervenerName)
 GENERATOR_DIRS = {"keyframes": "generator", "uniform": "generator_uniform"}  # under run_dir, by target kind
@@ -101,6 +105,10 @@ class OnlineConfig:
     (-0.05 per step, +10 on success)"""
     targets: TargetsName = "keyframes"
     """what the keyframe reward's generator was trained on: keyframes (w/ KE) or uniform (w/o KE, the ablation)"""
+    target_source: TargetSourceName = "generator"
+    """where the keyframe reward's targets come from: generator (the paper's: sampled at every reset from the first
+    frame), mean_sequence (the demos' mean sequence of those targets, the same every episode) or validated (of the
+    two, the one closer to the held-out demos' real sequences in the generator's evaluation.json)"""
     stage_observation: bool = False
     """the actor's and critic's backbones also read the keyframe reward's stage (keyframe_stage, one-hot of H + 1):
     the reward machine's state as an observation (Icarte et al., JAIR 2022), without which the reward is not Markov
@@ -198,6 +206,8 @@ class OnlineConfig:
             raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
         if self.targets not in GENERATOR_DIRS:
             raise ValueError(f"targets must be one of {tuple(GENERATOR_DIRS)}, got {self.targets!r}")
+        if self.target_source not in TARGET_SOURCES:
+            raise ValueError(f"target_source must be one of {TARGET_SOURCES}, got {self.target_source!r}")
         if self.loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
         if self.bc_loss not in BC_LOSSES:
@@ -265,6 +275,8 @@ def input_files(cfg: OnlineConfig) -> dict[str, Path]:
     """What the run reads under ``run_dir``, by name: the demos' manifest (it holds every array's CRC), the encoder,
     the generator of the reward's targets and the keyframe one (the actor's task vector)."""
     files = {"demos": cfg.run_dir / "demos" / "manifest.json", "encoder": cfg.run_dir / "encoder" / "encoder.pt"}
+    if cfg.target_source == "validated":
+        files["generator_evaluation"] = generator_evaluation_path(cfg)
     return files | {f"generator_{kind}": generator_path(cfg.run_dir, kind) for kind in {"keyframes", cfg.targets}}
 
 
@@ -296,6 +308,24 @@ def generator_path(run_dir: Path, targets: str) -> Path:
     return run_dir / GENERATOR_DIRS[targets] / "generator.pt"
 
 
+def generator_evaluation_path(cfg: OnlineConfig) -> Path:
+    """The held-out evaluation ``train_generator`` writes beside the generator of the reward's targets."""
+    return generator_path(cfg.run_dir, cfg.targets).parent / "evaluation.json"
+
+
+def reward_target_source(cfg: OnlineConfig) -> str:
+    """``generator`` or ``mean_sequence``: what ``cfg.target_source`` picks (``validated``: the source whose
+    targets are closer, on average over the H stages, to the held-out demos' real sequences)."""
+    if cfg.target_source != "validated":
+        return cfg.target_source
+    path = generator_evaluation_path(cfg)
+    if not path.exists():
+        raise FileNotFoundError(f"--target-source validated reads {path}, which train_generator.py writes")
+    similarity = json.loads(path.read_text())["similarity"]
+    generated, mean = (float(np.mean(similarity[name])) for name in ("generator", "mean sequence"))
+    return "generator" if generated >= mean else "mean_sequence"
+
+
 def load_inputs(cfg: OnlineConfig):
     """The frozen encoder, the generator of the reward's targets, its checkpoint's extra, the demos and the actor's
     task vector.
@@ -310,6 +340,8 @@ def load_inputs(cfg: OnlineConfig):
     instructed = generator if cfg.targets == "keyframes" else load_generator(generator_path(cfg.run_dir, "keyframes"))
     with torch.no_grad():
         task_vector = instructed.instruction_encoder([extra["instruction"]])[0]
+        if cfg.reward != "sparse" and reward_target_source(cfg) == "mean_sequence":
+            extra = extra | {"mean_sequence": demo_mean_sequence(demos, encoder, cfg.targets, latent_keys=VIEWS)}
     return encoder, generator, extra, demos, task_vector
 
 
@@ -318,9 +350,11 @@ def make_reward(cfg: OnlineConfig, generator, extra: dict, seed: int, episode_ru
     are completed."""
     if cfg.reward == "sparse":
         return SparseSuccessReward(success_key="is_success")
+    # load_inputs puts the demos' mean sequence in extra where cfg.target_source picks it
+    mean = extra.get("mean_sequence")
     return KeyframeProgressReward.from_preset(
         cfg.task,
-        GeneratorTargets(generator, extra["instruction"], seed=seed),
+        GeneratorTargets(generator, extra["instruction"], seed=seed) if mean is None else FixedTargets(mean),
         horizon=generator.config.horizon,
         centre=extra["latent_centre"],
         verified_key="is_success" if cfg.reward == "keyframe_verified" else None,

@@ -47,7 +47,7 @@ from kf_recipes.factories import generator_path
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos, relabel_rewards
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
-from kf_torchrl.keyframes import demo_sequences
+from kf_torchrl.keyframes import demo_mean_sequence
 from kf_torchrl.modules import (
     GeneratorTargets,
     SuccessClassifier,
@@ -275,8 +275,7 @@ def keyframe_rewards(cfg: Config, task: str, artefacts: Artefacts) -> dict:
     """The keyframe rewards compared: name -> a function making a fresh transform (its target source seeded)."""
     generator, extra = artefacts.generators["keyframes"]
     centre, horizon = extra["latent_centre"], generator.config.horizon
-    _, sequences = demo_sequences(artefacts.demos, artefacts.encoder, "keyframes", latent_keys=VIEWS)
-    mean = dict(zip(VIEWS, sequences.mean(0).split([artefacts.encoder.latent_dim] * len(VIEWS), dim=-1)))
+    mean = demo_mean_sequence(artefacts.demos, artefacts.encoder, "keyframes", latent_keys=VIEWS)
 
     def preset(source):
         return KeyframeProgressReward.from_preset(task, source, horizon=horizon, centre=centre)
@@ -320,7 +319,7 @@ def measures(rollouts: list[dict], progress: list[torch.Tensor], bonuses, penalt
                 "success": rollout["success"],
                 "spearman": rank_correlation(stages.numpy(), rollout["stage"][1:].numpy()),
                 "return": float(rewards.sum()),
-                "bonus": float(rewards.sum() - penalty * len(rewards)),
+                "bonus": round(float(rewards.sum() - penalty * len(rewards)), 6),  # no -0.00 in the tables
                 "stages": int(stages[-1]),
                 "complete": int(stages[-1]) == horizon,
             }
@@ -372,14 +371,20 @@ def plot(task: str, rollouts: list[dict], progress: dict, horizon: int, path: Pa
     for i, rollout in enumerate(rollouts):
         shown.setdefault(rollout["kind"], i)
     panels = {"true stage": [rollouts[i]["stage"][1:] for i in range(len(rollouts))], **progress}
-    figure, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.0), sharex=True)
+    columns = 3
+    rows = -(-len(panels) // columns)
+    figure, axes = plt.subplots(rows, columns, figsize=(3.6 * columns, 2.8 * rows), sharex=True, squeeze=False)
+    axes = axes.flatten()
+    for axis in axes[len(panels) :]:
+        axis.axis("off")
     for axis, (name, series) in zip(axes, panels.items()):
         for kind, i in shown.items():
             axis.step(range(1, len(series[i]) + 1), series[i], where="post", label=kind, lw=1.4 if i else 2.2)
         top = len(kf_lab.TASKS[task].stages) if name == "true stage" else horizon
         axis.set(title=name, xlabel="step", ylim=(-0.3, top + 0.3))
-    axes[0].set_ylabel("stage")
-    axes[-1].legend(fontsize=7, loc="lower right")
+    for axis in axes[::columns]:
+        axis.set_ylabel("stage")
+    axes[0].legend(fontsize=7, loc="upper left")
     figure.suptitle(f"{task}: progress on held-out rollouts (seed {rollouts[0]['seed']} of each kind)", fontsize=10)
     figure.tight_layout()
     figure.savefig(path, dpi=100)

@@ -15,13 +15,14 @@ from .extraction import (
     uniform_sequence,
 )
 from .metrics import boundary_f1, core_milestone_recall, milestone_times, stepwise_coverage
-from .sequences import TARGET_KINDS, demo_sequences
+from .sequences import TARGET_KINDS, demo_mean_sequence, demo_sequences
 
 __all__ = [
     "TARGET_KINDS",
     "KeyframeConfig",
     "anchor_centric_sequence",
     "composite_feature",
+    "demo_mean_sequence",
     "demo_sequences",
     "extract_keyframes",
     "extract_keyframes_batch",

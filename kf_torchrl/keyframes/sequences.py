@@ -38,17 +38,48 @@ def demo_sequences(
         >>> initial.shape, sequences.shape
         (torch.Size([1, 4]), torch.Size([1, 8, 4]))
     """
+    initial, sequences = _per_key(demos, encoder, targets, config, latent_keys)
+    return (
+        torch.cat([initial[key] for key in latent_keys], dim=-1),
+        torch.cat([sequences[key] for key in latent_keys], dim=-1),
+    )
+
+
+def _per_key(demos, encoder, targets, config, latent_keys) -> tuple[dict, dict]:
+    """Initial latents ``[N, D_v]`` and target sequences ``[N, H, D_v]`` per latent key."""
     if targets not in TARGET_KINDS:
         raise ValueError(f"targets must be one of {TARGET_KINDS}, got {targets!r}")
     config = config or KeyframeConfig()
-    initial, sequences = [], []
+    initial, sequences = {key: [] for key in latent_keys}, {key: [] for key in latent_keys}
     for episode in demos:
         latents = encoder(episode.select(*encoder.in_keys).to_tensordict())
         if targets == "keyframes":
             frames = extract_keyframes(latents[latent_keys[0]], latents[latent_keys[-1]], config)["sequence"]
         else:
             frames = uniform_sequence(latents.batch_size[0], config.horizon)
-        both = torch.cat([latents[key] for key in latent_keys], dim=-1)
-        initial.append(both[0])
-        sequences.append(both[frames])
-    return torch.stack(initial), torch.stack(sequences)
+        for key in latent_keys:
+            initial[key].append(latents[key][0])
+            sequences[key].append(latents[key][frames])
+    return {key: torch.stack(v) for key, v in initial.items()}, {key: torch.stack(v) for key, v in sequences.items()}
+
+
+def demo_mean_sequence(
+    demos: Iterable,
+    encoder: TensorDictModuleBase,
+    targets: str = "keyframes",
+    config: KeyframeConfig | None = None,
+    latent_keys: Sequence[str] = ("image_latent", "wrist_image_latent"),
+) -> dict[str, torch.Tensor]:
+    """The demos' mean target sequence, ``[H, D_v]`` per latent key: the same targets for every episode, the
+    baseline a generator conditioned on the initial frame has to beat (``FixedTargets`` makes it a target source).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> encoder = TensorDictModule(lambda x: x.float().flatten(1)[:, :4], ["image"], ["z"])
+        >>> demos = [TensorDict({"image": torch.full((20, 4, 1, 1), v, dtype=torch.uint8)}, [20]) for v in (1, 3)]
+        >>> demo_mean_sequence(demos, encoder, "uniform", latent_keys=("z",))["z"][0].tolist()
+        [2.0, 2.0, 2.0, 2.0]
+    """
+    _, sequences = _per_key(demos, encoder, targets, config, latent_keys)
+    return {key: sequence.mean(0) for key, sequence in sequences.items()}

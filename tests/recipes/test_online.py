@@ -19,7 +19,15 @@ from torchrl.objectives import SoftUpdate
 from kf_recipes import factories
 from kf_torchrl.data import DemoOnlineReplay
 from kf_torchrl.encoders import LatentEncoder, VQAutoencoder, VQConfig, save_checkpoint
-from kf_torchrl.modules import ConsistencyActor, EnsembleCritic, LatentBackbone
+from kf_torchrl.modules import (
+    ConsistencyActor,
+    EnsembleCritic,
+    GeneratorConfig,
+    GeneratorTargets,
+    KeyframeGenerator,
+    LatentBackbone,
+    TaskEmbedding,
+)
 from kf_torchrl.objectives import ConRFTLoss
 from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward
 
@@ -205,6 +213,33 @@ def test_the_stage_observation_reaches_the_learner_through_declared_specs():
     ):
         with pytest.raises(ValueError):
             factories.OnlineConfig(**bad)
+
+
+def test_the_target_source_validated_reads_the_generators_evaluation(tmp_path):
+    """``validated`` picks the mean sequence where the generator's held-out evaluation scores it higher, the
+    generator otherwise, and counts the evaluation among the run's inputs; a missing evaluation is an error."""
+    cfg = factories.OnlineConfig(run_dir=tmp_path, target_source="validated")
+    evaluation = factories.generator_evaluation_path(cfg)
+    with pytest.raises(FileNotFoundError, match="evaluation.json"):
+        factories.reward_target_source(cfg)
+    evaluation.parent.mkdir(parents=True)
+    for generated, mean, picked in ((0.6, 0.7, "mean_sequence"), (0.8, 0.7, "generator")):
+        table = {"generator": [generated] * 8, "nearest demo": [0.9] * 8, "mean sequence": [mean] * 8}
+        evaluation.write_text(json.dumps({"similarity": table}))
+        assert factories.reward_target_source(cfg) == picked
+    assert factories.input_files(cfg)["generator_evaluation"] == evaluation
+    assert "generator_evaluation" not in factories.input_files(factories.OnlineConfig(run_dir=tmp_path))
+    assert factories.reward_target_source(factories.OnlineConfig(target_source="mean_sequence")) == "mean_sequence"
+    with pytest.raises(ValueError, match="target_source"):
+        factories.OnlineConfig(target_source="nearest")
+    generator = KeyframeGenerator(GeneratorConfig(latent_dims=(4, 4), width=8, layers=1), TaskEmbedding(["go"], dim=2))
+    extra = {"instruction": "go", "latent_centre": None}
+    mean = {key: torch.rand(8, 4) for key in factories.VIEWS}
+    cfg = factories.OnlineConfig()
+    assert isinstance(factories.make_reward(cfg, generator, extra, 0).target_source, GeneratorTargets)
+    assert isinstance(
+        factories.make_reward(cfg, generator, extra | {"mean_sequence": mean}, 0).target_source, FixedTargets
+    )
 
 
 @pytest.mark.parametrize(
