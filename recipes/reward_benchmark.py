@@ -45,7 +45,7 @@ from tqdm import tqdm
 from kf_recipes.commands import recipe_cli
 from kf_recipes.factories import generator_path
 from kf_torchrl._validation import positive_int
-from kf_torchrl.data import load_demos, relabel_rewards
+from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.keyframes import demo_mean_sequence
 from kf_torchrl.modules import (
@@ -56,7 +56,7 @@ from kf_torchrl.modules import (
     train_success_classifier,
 )
 from kf_torchrl.record import markdown_table, save_results
-from kf_torchrl.reward_metrics import clock_progress, rank_correlation, stage_rewards, success_auc
+from kf_torchrl.reward_metrics import clock_progress, goal, keyframe_progress, measures
 from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward, geometric_bonuses
 
 matplotlib.use("Agg")
@@ -221,23 +221,6 @@ def record_rollouts(cfg: Config, task: str, sizes) -> tuple[list[dict], dict]:
     return rollouts, left_out
 
 
-def keyframe_progress(latents: TensorDict, reward: KeyframeProgressReward) -> tuple[torch.Tensor, float]:
-    """The reward's stage after each step of one rollout's latents ``[T + 1]``, and its seconds per step."""
-    steps = latents.batch_size[0] - 1
-    zeros = torch.zeros(steps, 1, dtype=torch.bool)
-    following = latents[1:].clone()
-    following.update({"reward": torch.zeros(steps, 1), "done": zeros, "terminated": zeros})
-    transitions = latents[:-1].clone().set("next", following)
-    start = time.perf_counter()
-    out = relabel_rewards(transitions, reward, VIEWS)
-    seconds = (time.perf_counter() - start) / steps
-    progress = out["next", reward.stage_key].reshape(-1)
-    paid = stage_rewards(progress, reward.bonuses, reward.step_penalty)
-    if not torch.allclose(out["next", "reward"].reshape(-1), paid, atol=1e-4):  # the scoring must be the reward's
-        raise RuntimeError("stage_rewards does not reproduce what KeyframeProgressReward paid")
-    return progress, seconds
-
-
 def encode(encoder: LatentEncoder, rollouts: list[dict]) -> tuple[list[TensorDict], float]:
     """Every rollout's latents, and the encoder's seconds per step (both views, one frame at a time, as online)."""
     with torch.no_grad():
@@ -305,64 +288,6 @@ def classifier_progress(cfg: Config, artefacts: Artefacts, latents: list[TensorD
             seconds += (time.perf_counter() - start) / (rollout.batch_size[0] - 1)
             progress.append(horizon * fired.long().cummax(0).values)
     return progress, seconds / len(latents)
-
-
-def measures(rollouts: list[dict], progress: list[torch.Tensor], bonuses, penalty: float) -> dict:
-    """The benchmark's columns for one reward's progress over the rollouts, overall and per failure mode."""
-    horizon = len(bonuses)
-    scored = []
-    for rollout, stages in zip(rollouts, progress):
-        rewards = stage_rewards(stages, bonuses, penalty)
-        scored.append(
-            {
-                "kind": rollout["kind"],
-                "success": rollout["success"],
-                "spearman": rank_correlation(stages.numpy(), rollout["stage"][1:].numpy()),
-                "return": float(rewards.sum()),
-                "bonus": round(float(rewards.sum() - penalty * len(rewards)), 6),  # no -0.00 in the tables
-                "stages": int(stages[-1]),
-                "complete": int(stages[-1]) == horizon,
-            }
-        )
-    won = [row for row in scored if row["success"]]
-    lost = [row for row in scored if not row["success"]]
-    kinds = dict.fromkeys(row["kind"] for row in lost)
-    return {
-        "spearman": mean(won, "spearman"),
-        "auc_return": success_auc([r["return"] for r in won], [r["return"] for r in lost]),
-        "auc_bonus": success_auc([r["bonus"] for r in won], [r["bonus"] for r in lost]),
-        "false_completion": mean(lost, "complete"),
-        "success_completion": mean(won, "complete"),
-        "bonus_success": mean(won, "bonus"),
-        "modes": {
-            kind: {
-                "bonus": mean([r for r in lost if r["kind"] == kind], "bonus"),
-                "stages": mean([r for r in lost if r["kind"] == kind], "stages"),
-                "false_completion": mean([r for r in lost if r["kind"] == kind], "complete"),
-            }
-            for kind in kinds
-        },
-        "episodes": scored,
-    }
-
-
-def mean(rows: list[dict], key: str) -> float:
-    """The mean of one measure over rows; NaN where there are none."""
-    return float(np.mean([row[key] for row in rows])) if rows else float("nan")
-
-
-def goal(rows: dict, name: str) -> dict:
-    """Issue 30's goal for one keyframe reward, criterion by criterion (against the clock and the classifier)."""
-    row, peers = rows[name], (rows["clock"], rows["success classifier"])
-    return {
-        "Spearman >= 0.9": row["spearman"] >= 0.9,
-        "false completion <= 5%": row["false_completion"] <= 0.05,
-        "bonus AUC >= 0.95": row["auc_bonus"] >= 0.95,
-        "Spearman above clock and classifier": all(row["spearman"] > peer["spearman"] for peer in peers),
-        "false completion below clock and classifier": all(
-            row["false_completion"] < peer["false_completion"] or row["false_completion"] == 0 for peer in peers
-        ),
-    }
 
 
 def plot(task: str, rollouts: list[dict], progress: dict, horizon: int, path: Path) -> None:
