@@ -8,6 +8,7 @@ from .keyframe_reward import (
     TargetSource,
     fused_similarity,
     geometric_bonuses,
+    varying_cells,
 )
 from .sparse_reward import SparseSuccessReward
 
@@ -19,5 +20,6 @@ __all__ = [
     "TASK_PRESETS",
     "fused_similarity",
     "geometric_bonuses",
+    "varying_cells",
     "SparseSuccessReward",
 ]

@@ -30,12 +30,15 @@ from torchrl.envs.transforms import Transform
 
 from .._validation import positive_int
 
-# The paper's appendix table: per-task view weights (front, wrist) and similarity threshold.
+# The paper's appendix table: per-task view weights (front, wrist) and similarity threshold; the protocol tasks,
+# which the paper does not have, take the transform's defaults.
 TASK_PRESETS: dict[str, dict] = {
     "petri_dish_delidding": {"view_weights": (0.5, 0.5), "threshold": 0.7},
     "centrifuge_tube_loading": {"view_weights": (0.4, 0.6), "threshold": 0.6},
     "liquid_transfer": {"view_weights": (0.3, 0.7), "threshold": 0.6},
     "tip_attachment": {"view_weights": (0.3, 0.7), "threshold": 0.8},
+    "pipetting_protocol": {"view_weights": (0.5, 0.5), "threshold": 0.7},
+    "sample_run": {"view_weights": (0.5, 0.5), "threshold": 0.7},
 }
 
 
@@ -58,23 +61,62 @@ def geometric_bonuses(horizon: int, total: float = 10.0, ratio: float = 1.3) -> 
     return (total * powers / powers.sum()).float()
 
 
-def fused_similarity(latents, targets, keys: Sequence[NestedKey], weights, centre=None) -> torch.Tensor:
+def fused_similarity(
+    latents, targets, keys: Sequence[NestedKey], weights, centre=None, cell_masks=None
+) -> torch.Tensor:
     """``sum_v w_v cos(z^v - c^v, t^v - c^v)`` over the last dim, for matching ``latents`` and ``targets`` per key.
 
-    The similarity of the reward; recipes use it to score predicted targets the same way.
+    The similarity of the reward; recipes use it to score predicted targets the same way. With ``cell_masks`` (per
+    key a ``[cells]`` mask over a grid latent laid out channels first, ``[C * cells]``, as the VQ encoder flattens
+    its grid) each view's cosine is taken per cell, over its C channels, and averaged over the masked cells: a
+    change confined to a few cells then moves the similarity as much as the cells it fills, where one cosine over
+    the whole latent drowns it in the cells that never change.
 
     Examples:
         >>> z = {"a": torch.tensor([1.0, 0.0]), "b": torch.tensor([0.0, 1.0])}
         >>> fused_similarity(z, z, ("a", "b"), (0.3, 0.7)).item()
         1.0
+        >>> grid = {"a": torch.tensor([1.0, 1.0, 1.0, 1.0])}  # 2 channels x 2 cells
+        >>> other = {"a": torch.tensor([1.0, -1.0, 1.0, 1.0])}  # the second cell turned around
+        >>> round(fused_similarity(grid, other, ("a",), (1.0,)).item(), 3)
+        0.5
+        >>> fused_similarity(grid, other, ("a",), (1.0,), cell_masks={"a": torch.tensor([False, True])}).item()
+        0.0
     """
     total = 0.0
     for weight, key in zip(weights, keys):
         latent, target = latents[key].float(), targets[key].float()
         if centre is not None:
             latent, target = latent - centre[key], target - centre[key]
-        total = total + float(weight) * torch.nn.functional.cosine_similarity(latent, target, dim=-1)
+        if cell_masks is None:
+            cosine = torch.nn.functional.cosine_similarity(latent, target, dim=-1)
+        else:
+            mask = cell_masks[key].float()
+            cells = (-1, mask.shape[-1])
+            cosine = torch.nn.functional.cosine_similarity(
+                latent.unflatten(-1, cells), target.unflatten(-1, cells), dim=-2
+            )
+            cosine = (cosine * mask).sum(-1) / mask.sum()
+        total = total + float(weight) * cosine
     return total
+
+
+def varying_cells(latents: torch.Tensor, cells: int, centre: torch.Tensor | None = None, quantile: float = 0.5):
+    """The cells of a grid latent (``[N, C * cells]``, channels first) that vary most across frames (say, every
+    demo frame): a ``[cells]`` mask of those whose variance, summed over channels, is at least its ``quantile``
+    over cells. No labels: the cells where the demos' scenes change, for ``fused_similarity``'s ``cell_masks``.
+
+    Examples:
+        >>> frames = torch.zeros(4, 2 * 4)  # 2 channels x 4 cells
+        >>> frames[:, 3] = torch.arange(4.0)  # channel 0 of cell 3 changes
+        >>> varying_cells(frames, cells=4, quantile=0.75).tolist()
+        [False, False, False, True]
+    """
+    if not 0 <= quantile < 1:
+        raise ValueError(f"quantile must be in [0, 1), got {quantile}")
+    latents = latents.float() - (0 if centre is None else torch.as_tensor(centre).float())
+    spread = latents.unflatten(-1, (-1, cells)).var(0).sum(0)
+    return spread >= torch.quantile(spread, quantile)
 
 
 class FixedTargets(TensorDictModuleBase):
@@ -144,6 +186,10 @@ class KeyframeProgressReward(Transform):
             On such a step the stages not yet reached are completed and their bonuses paid, so every verified
             success earns the full budget; without it, an episode that succeeds before matching its last targets
             forgoes their bonuses, and the reward pays it less than a failure that matched them all.
+        cell_masks: optional ``[cells]`` mask per latent key of a grid latent (``[C * cells]``, channels first):
+            each view's cosine is then taken per cell and averaged over the masked cells (``fused_similarity``),
+            e.g. the cells that vary across the demos (``varying_cells``). None: one cosine over the whole latent,
+            the paper's.
         reward_key: where the reward is written (it replaces the env's reward).
         targets_key, stage_key, similarity_key, success_key: where the episode state is kept.
         similarities_key: where the fused similarity of the observation to every one of the H targets is written
@@ -185,6 +231,7 @@ class KeyframeProgressReward(Transform):
         terminate_on_success: bool = False,
         centre: TensorDictBase | dict | None = None,
         verified_key: NestedKey | None = None,
+        cell_masks: TensorDictBase | dict | None = None,
         reward_key: NestedKey = "reward",
         targets_key: NestedKey = "keyframe_targets",
         stage_key: NestedKey = "keyframe_stage",
@@ -219,6 +266,15 @@ class KeyframeProgressReward(Transform):
             if missing:
                 raise ValueError(f"centre has no entry for the latent keys {missing}")
         self.centre = None if centre is None else {key: torch.as_tensor(centre[key]).float() for key in latent_keys}
+        if cell_masks is not None:
+            missing = [key for key in latent_keys if key not in cell_masks.keys()]
+            if missing:
+                raise ValueError(f"cell_masks has no entry for the latent keys {missing}")
+            if any(not torch.as_tensor(cell_masks[key]).any() for key in latent_keys):
+                raise ValueError("every cell mask must keep at least one cell")
+        self.cell_masks = (
+            None if cell_masks is None else {key: torch.as_tensor(cell_masks[key]).bool() for key in latent_keys}
+        )
 
     def _apply(self, fn, recurse=True):
         # The centre is a dict of tensors kept out of the state dict (checkpoints of envs stay as they were), so
@@ -226,6 +282,8 @@ class KeyframeProgressReward(Transform):
         super()._apply(fn, recurse)
         if self.centre is not None:
             self.centre = {key: fn(value) for key, value in self.centre.items()}
+        if self.cell_masks is not None:
+            self.cell_masks = {key: fn(value) for key, value in self.cell_masks.items()}
         return self
 
     @classmethod
@@ -244,12 +302,14 @@ class KeyframeProgressReward(Transform):
             target = targets.get(key)  # [*batch, H, D]
             current[key] = target.gather(-2, index.unsqueeze(-1).expand(*index.shape, target.shape[-1])).squeeze(-2)
         latents = {key: latents.get(key) for key in self.in_keys}
-        return fused_similarity(latents, current, self.in_keys, self.view_weights, self.centre).unsqueeze(-1)
+        return fused_similarity(
+            latents, current, self.in_keys, self.view_weights, self.centre, self.cell_masks
+        ).unsqueeze(-1)
 
     def similarities(self, latents: TensorDictBase, targets: TensorDictBase) -> torch.Tensor:
         """``S(h)`` for every target h = 1..H: ``[*batch, H]`` (H cosines per view, no more)."""
         latents = {key: latents.get(key).unsqueeze(-2) for key in self.in_keys}  # against [*batch, H, D]
-        return fused_similarity(latents, targets, self.in_keys, self.view_weights, self.centre)
+        return fused_similarity(latents, targets, self.in_keys, self.view_weights, self.centre, self.cell_masks)
 
     def _check_step(self, next_tensordict: TensorDictBase) -> None:
         for key in self.in_keys:

@@ -335,3 +335,55 @@ def test_the_episode_rule_keeps_the_envs_own_end():
         )
         out = transform._step(state.clone(), step)
         assert out["keyframe_stage"].item() == 0 and out["terminated"].item() == out["done"].item() == env_end
+
+
+def test_cell_masks_make_a_change_in_few_cells_count_and_crm_still_matches_online():
+    """Per-cell cosine over the masked cells: a frame that differs from the target in one masked cell of two is at
+    half similarity instead of 0.875 (one cosine over all cells); the online stage and the counterfactual
+    relabelling agree with it."""
+    channels, cells = 2, 8
+    target = torch.ones(1, channels * cells)
+    frame = target.clone()
+    frame[0, 7] = -1.0  # cell 7's channel 0 turned around (channels first: index c * cells + cell)
+    mask = torch.zeros(cells, dtype=torch.bool)
+    mask[6:] = True
+    plain = KeyframeProgressReward(
+        FixedTargets({"z": target}), horizon=1, latent_keys=("z",), view_weights=(1.0,), threshold=0.8
+    )
+    masked = KeyframeProgressReward(
+        FixedTargets({"z": target}),
+        horizon=1,
+        latent_keys=("z",),
+        view_weights=(1.0,),
+        threshold=0.9,
+        cell_masks={"z": mask},
+    )
+    step = TensorDict(
+        {
+            "z": frame[0],
+            "reward": torch.zeros(1),
+            "done": torch.zeros(1, dtype=torch.bool),
+            "terminated": torch.zeros(1, dtype=torch.bool),
+        }
+    )
+    for reward, stage in ((plain, 1), (masked, 0)):
+        state = reward._reset(TensorDict(), TensorDict({"z": torch.zeros(channels * cells)}))
+        out = reward._step(state, step.clone())
+        assert out["keyframe_stage"].item() == stage
+        crm = reward.counterfactual(TensorDict({"keyframe_stage": torch.tensor([0]), "next": out}, []))
+        assert crm["next", "keyframe_stage"][0].item() == stage
+    assert masked._step(masked._reset(TensorDict(), TensorDict({"z": torch.zeros(16)})), step.clone())[
+        "keyframe_similarity"
+    ].item() == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="at least one cell"):
+        KeyframeProgressReward(
+            FixedTargets({"z": target}),
+            horizon=1,
+            latent_keys=("z",),
+            view_weights=(1.0,),
+            cell_masks={"z": torch.zeros(cells, dtype=torch.bool)},
+        )
+    with pytest.raises(ValueError, match="no entry"):
+        KeyframeProgressReward(
+            FixedTargets({"z": target}), horizon=1, latent_keys=("z",), view_weights=(1.0,), cell_masks={"w": mask}
+        )
