@@ -37,6 +37,7 @@ from kf_torchrl.evaluation import evaluate
 from kf_torchrl.hil import (
     GamepadIntervener,
     Intervener,
+    InterventionBudget,
     InterventionConfig,
     KeyboardIntervener,
     ScriptedIntervener,
@@ -69,10 +70,12 @@ LossName = Literal["conrft", "bc", "sac"]
 BCLossName = Literal[BC_LOSSES]
 RuntimeName = Literal[RUNTIMES]
 IntervenerName = Literal["scripted", "keyboard", "gamepad", "none"]
+ConditionName = Literal["assisted", "budgeted"]
 REWARDS = typing.get_args(RewardName)
 TARGET_SOURCES = typing.get_args(TargetSourceName)
 LOSSES = typing.get_args(LossName)
 INTERVENERS = typing.get_args(IntervenerName)
+CONDITIONS = typing.get_args(ConditionName)
 GENERATOR_DIRS = {"keyframes": "generator", "uniform": "generator_uniform"}  # under run_dir, by target kind
 # package.module:function, as entry points name an object
 FACTORY_PATH = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
@@ -173,7 +176,17 @@ class OnlineConfig:
     """who may take over (HIL): scripted (the task's expert; simulation only), keyboard or gamepad (a person, e.g. on
     a robot; kf_torchrl.hil's devices, which need pynput or pygame), none (plain RL from demos)"""
     intervention: InterventionConfig = field(default_factory=InterventionConfig)
-    """scripted intervener rules (stall, tool disagreement, workspace), takeover length, per-episode budget"""
+    """scripted intervener rules (stall, tool disagreement, workspace), takeover length, takeovers per episode; the
+    tool rule is on in both conditions (--intervention.tool-tolerance None turns it off)"""
+    condition: ConditionName = "assisted"
+    """the simulated human's protocol (docs/online_training.md): assisted (the scripted expert takes over whenever a
+    rule fires: the first benchmark protocol) or budgeted (the same rules within a human budget fixed for every
+    method: at most --human-budget of the online steps driven by the expert, none from --human-until of them on;
+    the intervener enforces it)"""
+    human_budget: float = 0.1
+    """budgeted: the most intervened env steps over the run, as a share of --frames (rounded down)"""
+    human_until: float = 0.5
+    """budgeted: the share of --frames from which no takeover starts or continues (0.5: none in the second half)"""
     eval_ema: bool = True
     """evaluate the EMA of the actor (ConRFT's target actor, tau) rather than its latest weights"""
     eval_every: int = 2000
@@ -232,6 +245,13 @@ class OnlineConfig:
             raise ValueError("updates_per_frame and calql_weight must be >= 0")
         if self.intervener not in INTERVENERS:
             raise ValueError(f"intervener must be one of {INTERVENERS}, got {self.intervener!r}")
+        if self.condition not in CONDITIONS:
+            raise ValueError(f"condition must be one of {CONDITIONS}, got {self.condition!r}")
+        for name in ("human_budget", "human_until"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be a share of the online steps in [0, 1], got {getattr(self, name)}")
+        if self.condition == "budgeted" and self.intervener in ("keyboard", "gamepad"):
+            raise ValueError("the budgeted condition budgets the simulated human: use --intervener scripted or none")
         if self.robot_port is not None and self.intervener == "scripted":
             raise ValueError(
                 "the scripted intervener needs the simulator: with --robot-port pass --intervener "
@@ -599,8 +619,17 @@ def final_evaluation(cfg: OnlineConfig, env: TransformedEnv, actor, weights=None
     )
 
 
+def intervention_budget(cfg: OnlineConfig) -> InterventionBudget | None:
+    """The human budget of a run in the budgeted condition (from step 0: a resumed run restores where it stands),
+    ``None`` in the assisted one. It follows ``frames``: a run resumed with more frames gets the longer run's."""
+    if cfg.condition == "assisted":
+        return None
+    return InterventionBudget.share(cfg.frames, cfg.human_budget, cfg.human_until)
+
+
 def make_intervener(cfg: OnlineConfig, env: TransformedEnv) -> Intervener:
-    """The scripted expert (reads the simulator's state), a person at a keyboard or a gamepad, or nobody."""
+    """The scripted expert (reads the simulator's state; in the budgeted condition within the run's human budget,
+    its ``budget``), a person at a keyboard or a gamepad, or nobody."""
     if cfg.intervener == "scripted":
         # TorchRL's env wrappers forward unknown attributes to the Gymnasium env: unwrapped is the LabEnv
         return ScriptedIntervener(
@@ -608,6 +637,7 @@ def make_intervener(cfg: OnlineConfig, env: TransformedEnv) -> Intervener:
             cfg.intervention,
             seed=cfg.seed,
             stage_steps=kf_lab.expert_stage_steps(cfg.task),
+            budget=intervention_budget(cfg),
         )
     return {"keyboard": KeyboardIntervener, "gamepad": GamepadIntervener, "none": NoIntervention}[cfg.intervener]()
 

@@ -4,10 +4,11 @@ Loads the demos, the frozen encoder and the keyframe generator; builds the lab e
 reward (``KeyframeProgressReward`` with generated targets, or ``SparseSuccessReward``); fills the demo buffer with
 the demos (rewards relabelled by the same transform); optionally pre-trains on demos alone (BC term and a critic
 warm-up); then collects with a TorchRL ``Collector`` through an ``InterventionPolicy`` (the scripted expert takes
-over when the policy stalls or heads for a failure), routes interventions to the demo buffer, and updates actor and
-critic on 50/50 demo/online batches. Evaluates in deterministic mode on held-out seeds, logs success rate,
-intervention rate and episode length against env steps and wall-clock time (CSV, plus wandb offline), checkpoints
-(networks, optimiser, both buffers, counters, logs) and resumes with ``--resume``.
+over when the policy stalls or heads for a failure; with ``--condition budgeted`` within a fixed human budget),
+routes interventions to the demo buffer, and updates actor and critic on 50/50 demo/online batches. Evaluates in
+deterministic mode on held-out seeds, logs success rate, intervention rate and episode length against env steps and
+wall-clock time (CSV, plus wandb offline), checkpoints (networks, optimiser, both buffers, counters, logs) and
+resumes with ``--resume``.
 
 Crash safety: every collector batch goes to the run's journal (``kf_torchrl.data.BatchJournal``, ``journal/``) as it
 arrives, before the learner trains on it, and the checkpoint folder is replaced atomically
@@ -57,7 +58,15 @@ RECORDS = ("progress", "history", "episodes")
 
 
 def new_progress() -> dict:
-    return {"frames": 0, "updates": 0, "episodes": 0, "takeovers": 0, "seconds": 0.0, "offline_done": False}
+    return {
+        "frames": 0,
+        "updates": 0,
+        "episodes": 0,
+        "takeovers": 0,
+        "human_steps": 0,
+        "seconds": 0.0,
+        "offline_done": False,
+    }
 
 
 @dataclass
@@ -110,6 +119,8 @@ class Run:
                 self.episodes.rows[:] = json.loads((out / "episodes.json").read_text())
         # the episode open at the checkpoint: the journal's next batch continues it, unless it starts a new one
         self.episodes = EpisodeLog(self.episodes.rows, self.progress.get("open_episode"))
+        if "human_steps" not in self.progress:  # saved before the count: its demo buffer holds every human step
+            self.progress["human_steps"] = self.replay.num_demo - len(self.demo_rows)
         self.checkpointed = True
 
     def relabel(self, batch: TensorDict) -> TensorDict:
@@ -251,9 +262,10 @@ def offline_stage(run: Run) -> None:
 
 
 def log_batch(run: Run, batch: TensorDict, takeovers: int) -> dict:
-    """Counts a collector batch (frames, episodes, and the run's ``takeovers`` after it) and gives its training
-    row."""
+    """Counts a collector batch (frames, episodes, human steps from its ``intervened`` flags, and the run's
+    ``takeovers`` after it) and gives its training row."""
     run.progress["frames"] += batch.numel()
+    run.progress["human_steps"] += int(batch["intervened"].sum())
     run.episodes.add(batch, run.progress["frames"] - batch.numel(), time.perf_counter() - run.started)
     done = batch["next", "done"].squeeze(-1)
     row = {
@@ -266,6 +278,7 @@ def log_batch(run: Run, batch: TensorDict, takeovers: int) -> dict:
         run.progress["episodes"] += int(done.sum())
     run.progress["takeovers"] = takeovers
     row["train/takeovers"] = run.progress["takeovers"]
+    row["train/human_steps"] = run.progress["human_steps"]
     return row
 
 
@@ -327,12 +340,26 @@ def recover(run: Run, schedule: Schedule) -> int:
     return run.progress["frames"] - before
 
 
+def batches(collector, budget, progress: dict):
+    """The collector's batches, with ``budget`` (if any) restored from ``progress`` before each is collected (the
+    collector is synchronous: it steps the env only when asked for the next batch)."""
+    if budget is not None:
+        budget.restore(progress["frames"], progress["human_steps"])
+    for batch in collector:
+        yield batch
+        if budget is not None:  # the caller has counted the batch
+            budget.restore(progress["frames"], progress["human_steps"])
+
+
 def collect(run: Run, schedule: Schedule, collector, intervener, bar) -> None:
-    """Each batch the collector gives goes to the journal as it arrives, then to ``process``."""
+    """Each batch the collector gives goes to the journal as it arrives, then to ``process``. The human budget
+    (budgeted condition) is set from the run's counts before each batch: a resumed run's from its checkpoint and
+    journal, and never off by the collector's probe of the policy when it was made."""
     cfg, progress = run.cfg, run.progress
     takeovers_before = progress["takeovers"]  # the intervener counts its takeovers from zero in each invocation
     kept = [*factories.stored_keys(cfg), *LOGGED]
-    for batch in collector:
+    budget = getattr(intervener, "budget", None)
+    for batch in batches(collector, budget, progress):
         batch = batch.reshape(-1)
         record = {
             "takeovers": takeovers_before + sum(getattr(intervener, "reasons", {}).values()),
@@ -387,6 +414,20 @@ def online_stage(run: Run) -> dict:
     return dict(getattr(intervener, "reasons", {}))
 
 
+def human_record(cfg: OnlineConfig, progress: dict) -> dict:
+    """What the summary says of the simulated human: the condition, the env steps it drove over the run (the
+    intervened ones), and in the budgeted condition its budget (``human_budget`` steps, none from online step
+    ``human_until`` on; ``None`` in the assisted one)."""
+    budget = factories.intervention_budget(cfg)
+    return {
+        "condition": cfg.condition,
+        "human_steps": progress["human_steps"],
+        "human_budget": None if budget is None else budget.total_steps,
+        "human_until": None if budget is None else budget.until_step,
+        "tool_rule": cfg.intervention.tool_tolerance is not None,
+    }
+
+
 def finish(run: Run, intervention_reasons: dict) -> dict:
     """The final evaluation (and its video), the summary table, the logs and the learning-curve figure."""
     cfg, progress = run.cfg, run.progress
@@ -418,10 +459,18 @@ def finish(run: Run, intervention_reasons: dict) -> dict:
         "final_eval_episodes": cfg.final_eval_episodes,
         "final_failed_episodes": result["failed_episodes"],
         "intervention_reasons": intervention_reasons,
+        **human_record(cfg, progress),
     }
+    budget = (
+        "-" if summary["human_budget"] is None else f"{summary['human_budget']} before step {summary['human_until']}"
+    )
     table = markdown_table(
-        ["task", "reward", "env steps", "minutes", f"success ({cfg.final_eval_episodes} eval)", "episode length"],
-        [[cfg.task, cfg.reward, progress["frames"], minutes, result["success_rate"], result["episode_length"]]],
+        ["task", "reward", "env steps", "minutes", f"success ({cfg.final_eval_episodes} eval)", "episode length"]
+        + ["condition", "human steps", "human budget"],
+        [
+            [cfg.task, cfg.reward, progress["frames"], minutes, result["success_rate"], result["episode_length"]]
+            + [cfg.condition, progress["human_steps"], budget]
+        ],
     )
     save_results(cfg.output_dir, "summary", table, summary)
     (cfg.output_dir / "history.json").write_text(json.dumps(run.loggers.history))

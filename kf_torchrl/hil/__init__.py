@@ -10,12 +10,19 @@ from .devices import (
     PynputKeyboardSource,
     SpaceMouseSource,
 )
-from .intervention import Intervener, InterventionConfig, InterventionPolicy, ScriptedIntervener
+from .intervention import (
+    Intervener,
+    InterventionBudget,
+    InterventionConfig,
+    InterventionPolicy,
+    ScriptedIntervener,
+)
 
 __all__ = [
     "Intervener",
     "InterventionPolicy",
     "InterventionConfig",
+    "InterventionBudget",
     "ScriptedIntervener",
     "EventSource",
     "EventQueue",

@@ -211,6 +211,90 @@ class InterventionConfig:
             object.__setattr__(self, "workspace_high", tuple(map(float, high)))
 
 
+@dataclass
+class InterventionBudget:
+    """A fixed human budget over a run, which :class:`ScriptedIntervener` keeps to: at most ``total_steps`` env
+    steps driven by the human, none from online step ``until_step`` on.
+
+    No takeover starts once the budget is spent or past ``until_step``, and one in progress is cut at the step the
+    budget runs out, so ``spent <= total_steps`` holds at every step and every human step falls before
+    ``until_step``. The budget belongs to the run, not to an episode: ``steps`` (online env steps so far) and
+    ``spent`` (the human's among them) advance by one per consulted step (:meth:`advance`). Where the run knows
+    better, :meth:`restore` sets them from what it persisted: a run resumed from a checkpoint, or a collector that
+    ran the policy outside the run's steps (TorchRL's collectors call it once on a fake tensordict to learn its
+    outputs).
+
+    Args:
+        total_steps: the most env steps the human may drive over the run (0: none).
+        until_step: the online step (counted from 0) from which no takeover starts or continues (``None``: none
+            before ``total_steps`` run out).
+        steps: online steps taken before (a resumed run's).
+        spent: human steps among them.
+
+    Raises:
+        ValueError: a count that is not an int >= 0, or more human steps spent than steps taken.
+
+    Examples:
+        >>> budget = InterventionBudget(total_steps=2, until_step=4)
+        >>> allowed = []
+        >>> for _ in range(5):  # a human who would take over at every step
+        ...     allowed.append(budget.allows())
+        ...     budget.advance(human=allowed[-1])
+        >>> allowed, budget.spent, budget.remaining
+        ([True, True, False, False, False], 2, 0)
+        >>> budget = InterventionBudget.share(frames=24_000, fraction=0.1, until=0.5)  # 10%, none in the 2nd half
+        >>> budget.total_steps, budget.until_step, budget.remaining
+        (2400, 12000, 2400)
+    """
+
+    total_steps: int
+    until_step: int | None = None
+    steps: int = 0
+    spent: int = 0
+
+    def __post_init__(self):
+        for name in ("total_steps", "steps", "spent"):
+            positive_int(f"InterventionBudget.{name}", getattr(self, name), minimum=0)
+        if self.until_step is not None:
+            positive_int("InterventionBudget.until_step", self.until_step, minimum=0)
+        if self.spent > self.steps:
+            raise ValueError(f"InterventionBudget: {self.spent} human steps spent in {self.steps} steps")
+
+    @classmethod
+    def share(cls, frames: int, fraction: float, until: float = 1.0) -> InterventionBudget:
+        """The budget of a run of ``frames`` online steps: ``fraction`` of them for the human, none from the share
+        ``until`` of the run on (both rounded down: the budget is never more than the shares)."""
+        if not (0.0 <= fraction <= 1.0 and 0.0 <= until <= 1.0):
+            raise ValueError(f"fraction and until must be shares in [0, 1], got {fraction} and {until}")
+        # rounded to 1e-6 first, so that 0.29 * 100 = 28.999999999999996 gives 29
+        return cls(math.floor(round(fraction * frames, 6)), math.floor(round(until * frames, 6)))
+
+    @property
+    def remaining(self) -> int:
+        """Human steps that may still be spent."""
+        left = self.total_steps - self.spent
+        return max(0, left if self.until_step is None else min(left, self.until_step - self.steps))
+
+    def allows(self) -> bool:
+        """Whether the human may drive the next step."""
+        return self.remaining > 0
+
+    def advance(self, human: bool) -> None:
+        """Counts one online step, driven by the human or not."""
+        if human and not self.allows():
+            raise RuntimeError(f"{self} has no human step left")
+        self.steps += 1
+        self.spent += bool(human)
+
+    def restore(self, steps: int, spent: int) -> None:
+        """Sets where the run stands from what it persisted: ``steps`` online steps, ``spent`` of them human."""
+        positive_int("steps", steps, minimum=0)
+        positive_int("spent", spent, minimum=0)
+        if spent > steps:
+            raise ValueError(f"InterventionBudget: {spent} human steps spent in {steps} steps")
+        self.steps, self.spent = int(steps), int(spent)
+
+
 class ScriptedIntervener(Intervener):
     """A simulated human: a reactive scripted expert that takes over when one of three rules fires.
 
@@ -235,6 +319,10 @@ class ScriptedIntervener(Intervener):
     ``config.takeover_steps`` steps, or until progress increases. The expert must be reactive (decide from the
     current state only), since it may take over at any step, as the kf_lab scripted experts do.
 
+    With a ``budget`` (:class:`InterventionBudget`, the run's) the same rules act within it: no takeover starts
+    once it is spent or past its last step, one in progress is cut the step it runs out, and the rules are not
+    consulted after that (nor the expert). Each call counts one online step against it.
+
     The tensordict must have batch size ``[]``. Counters for logging: :attr:`takeovers` and
     :attr:`intervened_steps` (this episode, cleared by :meth:`reset`) and :attr:`reasons` (a ``Counter`` of rule
     names over the intervener's lifetime).
@@ -250,6 +338,7 @@ class ScriptedIntervener(Intervener):
         action_key: the policy's proposed action.
         stage_steps: the expert's steps in each stage, scaling each stage's stall limit (``None``: the same
             ``config.stall_steps`` for every stage).
+        budget: the human budget of the run the intervener keeps to (``None``: unlimited, the rules alone).
 
     Examples:
         >>> import torch
@@ -260,6 +349,11 @@ class ScriptedIntervener(Intervener):
         [True, True, False]
         >>> intervener.reasons
         Counter({'stall': 1})
+        >>> budgeted = ScriptedIntervener(
+        ...     lambda: [0.5] * 7, InterventionConfig(stall_steps=2), seed=0, budget=InterventionBudget(total_steps=1)
+        ... )
+        >>> [budgeted(step) is None for _ in range(4)], budgeted.budget.spent  # the takeover is cut after 1 step
+        ([True, True, False, True], 1)
     """
 
     def __init__(
@@ -274,17 +368,20 @@ class ScriptedIntervener(Intervener):
         tool_index: int = 6,
         action_key: NestedKey = "action",
         stage_steps: Sequence[int] | None = None,
+        budget: InterventionBudget | None = None,
     ):
         if not callable(expert):
             raise TypeError(f"expert must be a callable returning an action, got {type(expert)}")
         if not isinstance(config, InterventionConfig):
             raise TypeError(f"config must be an InterventionConfig, got {type(config)}")
+        if budget is not None and not isinstance(budget, InterventionBudget):
+            raise TypeError(f"budget must be an InterventionBudget or None, got {type(budget)}")
         if stage_steps is not None:
             if not len(stage_steps):
                 raise ValueError("stage_steps needs one entry per stage, got none")
             for n in stage_steps:
                 positive_int("every entry of stage_steps", n)
-        self.expert, self.config = expert, config
+        self.expert, self.config, self.budget = expert, config, budget
         self.stall_limits = (
             None
             if stage_steps is None
@@ -313,9 +410,19 @@ class ScriptedIntervener(Intervener):
         _check_unbatched(tensordict, "ScriptedIntervener")
         if self._observe_progress(tensordict):
             self._since_progress = self._remaining = 0  # the expert's job is done once the task moves on
+        allowed = self.budget is None or self.budget.allows()
+        if not allowed:
+            self._remaining = 0  # the budget ran out: the takeover in progress ends here
+        action = self._act(tensordict, allowed)
+        if self.budget is not None:
+            self.budget.advance(human=action is not None)
+        return action
+
+    def _act(self, tensordict: TensorDictBase, allowed: bool) -> torch.Tensor | None:
+        """The rules and the running takeover (``allowed``: the budget lets a takeover start)."""
         proposed = tensordict.get(self.action_key)
         expert = None
-        if not self._remaining and self.takeovers < self.config.max_takeovers:
+        if allowed and not self._remaining and self.takeovers < self.config.max_takeovers:
             if self.config.tool_tolerance is not None:
                 expert = self._expert_action(proposed)
             reason = self._fired_rule(tensordict, proposed, expert)

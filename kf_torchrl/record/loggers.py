@@ -45,9 +45,9 @@ class Loggers:
 
 
 class EpisodeLog:
-    """One row per finished training episode: success, length, share of intervened steps, return, env steps and
-    seconds at its end, and what ended it. An episode may span collector batches. The return shows how far a reward
-    agrees with success: what it pays the failed episodes against the successful ones.
+    """One row per finished training episode: success, length, share and number of intervened (human) steps,
+    return, env steps and seconds at its end, and what ended it. An episode may span collector batches. The return
+    shows how far a reward agrees with success: what it pays the failed episodes against the successful ones.
 
     ``ended_by`` is ``"success"`` where the env's ``is_success`` is set on the last step (the verification: in
     simulation the env's success plays the person's verdict), ``"stages"`` where the keyframe reward completed all
@@ -71,7 +71,7 @@ class EpisodeLog:
         >>> log.rows[0]["success"], log.rows[0]["length"], log.rows[0]["return"], log.rows[0]["ended_by"]
         (True, 2, 2.0, 'success')
         >>> list(log.rows[0])
-        ['frames', 'seconds', 'success', 'length', 'intervention_rate', 'return', 'ended_by']
+        ['frames', 'seconds', 'success', 'length', 'intervention_rate', 'human_steps', 'return', 'ended_by']
     """
 
     def __init__(self, rows: list[dict] | None = None, open_episode: list | None = None):
@@ -104,6 +104,7 @@ class EpisodeLog:
                     "success": bool(success[end - 1]),
                     "length": self._steps,
                     "intervention_rate": self._intervened / self._steps,
+                    "human_steps": self._intervened,
                     "return": self._return,
                     "ended_by": "success" if success[end - 1] else "stages" if stages[end - 1] else "time_limit",
                 }

@@ -1,6 +1,7 @@
 """Crash-safe online runs and the pluggable learner: a run killed outright (a real SIGKILL) resumes losing at most
-one collector batch; the checkpoint folder is replaced atomically; a learner factory runs TorchRL's TD3BCLoss
-through the online recipe; the options are typed choices; ``--config`` repeats a run's settings exactly."""
+one collector batch; a budgeted run keeps to its human budget across a kill; the checkpoint folder is replaced
+atomically; a learner factory runs TorchRL's TD3BCLoss through the online recipe; the options are typed choices;
+``--config`` repeats a run's settings exactly."""
 
 import dataclasses
 import importlib
@@ -132,6 +133,55 @@ def test_a_run_killed_outright_resumes_with_every_persisted_batch(run_dir, recip
     assert expected and [(row["frames"], row["length"]) for row in episodes] == expected
     assert json.loads((cfg.output_dir / "progress.json").read_text())["episodes"] == len(expected)
     assert len(BatchJournal(cfg.output_dir / "journal")) == 0  # the final checkpoint holds everything
+
+
+class Killed(BaseException):
+    """Stands in for a SIGKILL in-process: the run saves nothing on the way out (see the test below)."""
+
+
+@pytest.mark.slow
+def test_a_budgeted_run_keeps_to_its_human_budget_across_a_kill_and_a_resume(run_dir, recipe, tmp_path, monkeypatch):
+    """The budgeted condition at toy size, with rules that would have the expert drive most steps: the human drives
+    at most human_budget of the online steps and none in the second half, also when the run is killed past its
+    checkpoint and resumed: the budget spent comes back from the checkpoint's counts and the intervened flags of
+    the journal's batches, not from the killed process."""
+    online = recipe("train_online")
+    rules = factories.InterventionConfig(stall_steps=1, stall_factor=1e-6, max_takeovers=100)
+    cfg = toy(run_dir, tmp_path / "out", frames=200, checkpoint_every=40, condition="budgeted", human_budget=0.25)
+    cfg = dataclasses.replace(cfg, intervention=rules)
+    budget = factories.intervention_budget(cfg)
+    assert (budget.total_steps, budget.until_step) == (50, 100)
+    # killed at 60 env steps, after the batch 40-60 is journalled: no save on the way out, as after a SIGKILL
+    save, q_weight_at, killed = online.Run.save, factories.q_weight_at, []
+
+    def kill_at_60(frames, config):  # the recipe calls it once per batch, after counting the batch
+        if frames >= 60:
+            killed.append(frames)
+            raise Killed
+        return q_weight_at(frames, config)
+
+    monkeypatch.setattr(online.Run, "save", lambda run: None if killed else save(run))
+    monkeypatch.setattr(factories, "q_weight_at", kill_at_60)
+    with pytest.raises(Killed):
+        online.main(cfg)
+    monkeypatch.undo()
+    saved = Checkpoint.read_component(cfg.output_dir / "checkpoint", "progress")
+    (entry,) = BatchJournal(cfg.output_dir / "journal").entries(since=saved["frames"])
+    journalled = int(entry.rows["intervened"].sum())
+    assert (saved["frames"], entry.frames_after) == (40, 60) and saved["human_steps"] > 0 and journalled > 0
+
+    summary = online.main(dataclasses.replace(cfg, resume=True))
+    human = online_rows(cfg.output_dir, cfg.frames)["intervened"].reshape(-1)  # row i: online step i
+    assert summary["condition"] == "budgeted" and (summary["human_budget"], summary["human_until"]) == (50, 100)
+    # the budget binds (the rules ask for more) and is kept to: every human step in the first half
+    assert summary["human_steps"] == int(human.sum()) == 50 and not human[100:].any()
+    assert int(human[:60].sum()) == saved["human_steps"] + journalled  # the recovered batch, as collected
+    assert json.loads((cfg.output_dir / "progress.json").read_text())["human_steps"] == 50
+    history = json.loads((cfg.output_dir / "history.json").read_text())
+    assert [row["train/human_steps"] for row in history if "train/human_steps" in row][-1] == 50
+    episodes = json.loads((cfg.output_dir / "episodes.json").read_text())
+    assert 0 < sum(row["human_steps"] for row in episodes) <= 50
+    assert "| budgeted | 50 | 50 before step 100 |" in (cfg.output_dir / "summary.md").read_text()
 
 
 def test_a_kill_while_the_checkpoint_is_written_leaves_the_previous_one(tmp_path):

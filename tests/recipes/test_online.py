@@ -1,5 +1,6 @@
 """The online recipe and the whole pipeline at toy sizes; checkpoints restore the learner exactly."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -165,6 +166,30 @@ def test_interveners_by_name():
     except ImportError:  # not installed here: the keyboard intervener says what it needs
         with pytest.raises(ImportError, match="pynput"):
             factories.make_intervener(factories.OnlineConfig(intervener="keyboard"), env=None)
+
+
+def test_the_budgeted_condition_is_a_setting_of_the_run(tmp_path):
+    """Assisted (the default) has no budget; budgeted has its shares of --frames; the condition and the budget are
+    settings a resumed run must keep (its --frames may grow, and the budget with it); a person is not budgeted."""
+    assert factories.intervention_budget(factories.OnlineConfig()) is None
+    cfg = factories.OnlineConfig(run_dir=tmp_path, condition="budgeted", frames=24_000)
+    budget = factories.intervention_budget(cfg)
+    assert (budget.total_steps, budget.until_step, budget.spent) == (2400, 12_000, 0)
+    saved = factories.settings(cfg, inputs=False)
+    assert list(saved)[list(saved).index("intervention") + 1 : list(saved).index("eval_ema")] == [
+        "condition",
+        "human_budget",
+        "human_until",
+    ]
+    factories.check_resumable(dataclasses.replace(cfg, frames=48_000), saved, check_inputs=False)
+    for change in ({"condition": "assisted"}, {"human_budget": 0.2}, {"human_until": 1.0}):
+        with pytest.raises(ValueError, match=next(iter(change))):
+            factories.check_resumable(dataclasses.replace(cfg, **change), saved, check_inputs=False)
+    for bad in ({"condition": "unlimited"}, {"human_budget": 1.5}, {"human_until": -0.1}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            factories.OnlineConfig(**bad)
+    with pytest.raises(ValueError, match="simulated human"):
+        factories.OnlineConfig(condition="budgeted", intervener="keyboard")
 
 
 def test_the_recipe_env_declares_every_key_it_writes():

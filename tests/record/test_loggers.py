@@ -40,10 +40,10 @@ def test_episode_log_keeps_episodes_that_span_collector_batches():
     log.add(batch([0, 0, 1, 0], [0, 0, 0, 0], [1, 1, 0, 1], [-0.5, 1.0, -0.5, 2.0]), frames_before=0, seconds=1.0)
     log.add(batch([0, 0, 0, 1], [0, 0, 0, 1], [0, 0, 1, 1], [-0.5, -0.5, 0.5, 4.0]), frames_before=4, seconds=2.0)
     assert log.rows == [
-        {"frames": 3, "seconds": 1.0, "success": False, "length": 3, "intervention_rate": 2 / 3, "return": 0.0}
-        | {"ended_by": "time_limit"},
-        {"frames": 8, "seconds": 2.0, "success": True, "length": 5, "intervention_rate": 3 / 5, "return": 5.5}
-        | {"ended_by": "success"},
+        {"frames": 3, "seconds": 1.0, "success": False, "length": 3, "intervention_rate": 2 / 3, "human_steps": 2}
+        | {"return": 0.0, "ended_by": "time_limit"},
+        {"frames": 8, "seconds": 2.0, "success": True, "length": 5, "intervention_rate": 3 / 5, "human_steps": 3}
+        | {"return": 5.5, "ended_by": "success"},
     ]
 
 
