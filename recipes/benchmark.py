@@ -63,7 +63,8 @@ CURVE_WINDOW = 10  # episodes in the learning curves' running average
 class Config:
     """Tasks x methods x seeds of train_online, with Table I and the learning-curve figure."""
 
-    tasks: tuple[str, ...] = kf_lab.TASK_NAMES
+    tasks: tuple[str, ...] = kf_lab.PAPER_TASKS
+    """the paper's four by default (Table I); the protocol tasks are kf_lab.PROTOCOL_TASKS"""
     methods: tuple[str, ...] = PAPER_METHODS
     seeds: tuple[int, ...] = (0,)
     budget: str = "default"

@@ -34,8 +34,8 @@ from kf_torchrl.record import markdown_table, save_results
 class Config:
     """Difficulty calibration of the lab tasks."""
 
-    tasks: tuple[str, ...] = kf_lab.TASK_NAMES
-    """tasks to calibrate"""
+    tasks: tuple[str, ...] = kf_lab.PAPER_TASKS
+    """tasks to calibrate (the paper's four by default)"""
     noise_levels: tuple[float, ...] = (0.0, 0.05, 0.1, 0.15, 0.2)
     """demonstrator jitter levels (fraction of the action range); 0.15 is the default non-expert"""
     expert_episodes: int = 50

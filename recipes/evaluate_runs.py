@@ -35,7 +35,7 @@ from kf_recipes.commands import recipe_cli
 class Config:
     """The sweep's selection and folders, as given to ``benchmark.py``."""
 
-    tasks: tuple[str, ...] = kf_lab.TASK_NAMES
+    tasks: tuple[str, ...] = kf_lab.PAPER_TASKS
     methods: tuple[str, ...] = tuple(sweep.METHODS)
     seeds: tuple[int, ...] = (0,)
     budget: str = "default"

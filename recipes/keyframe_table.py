@@ -50,8 +50,8 @@ RELATIVE_TOLERANCE = 0.05  # of the demo length, as GEBD's F1@0.05
 class Config:
     """Keyframe extraction against uniform sampling, per task (the paper's Table II)."""
 
-    tasks: tuple[str, ...] = kf_lab.TASK_NAMES
-    """tasks to evaluate"""
+    tasks: tuple[str, ...] = kf_lab.PAPER_TASKS
+    """tasks to evaluate (the paper's four by default)"""
     seeds: tuple[int, ...] = (0, 1)
     """one demo set and one encoder per seed"""
     demos: int = 20

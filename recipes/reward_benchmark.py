@@ -74,10 +74,10 @@ class FailureMode:
     press too early); ``up``: from then on it moves straight up instead (a skipped step); ``stall``: from then on it
     holds still, the tool as it is (the episode runs out of time); ``offset``: from the first step it aims ``value``
     metres beside every target along x (a misjudged position). The expert's plans wait to be aligned before they
-    grasp or descend, so on three tasks an offset leaves it hovering beside the object (no failure flag, the time
-    runs out); on tip attachment it presses off-centre, where the nozzle misses the opening (6 of the first 10
-    held-out seeds raise ``misalignment``). ``flags`` in the results says which
-    flags each kind raised.
+    grasp or descend, so on three tasks and the sample run an offset leaves it hovering beside the object (no
+    failure flag, the time runs out); on tip attachment and the pipetting protocol it presses off-centre, where the
+    nozzle misses the opening (6 of the first 10 held-out seeds raise ``misalignment`` on each). ``flags`` in the
+    results says which flags each kind raised.
     """
 
     name: str
@@ -112,6 +112,17 @@ FAILURES = {
         FailureMode("misjudged_position", "offset", value=0.004),
         FailureMode("stall_during_insertion", "stall", stage=1),
     ),
+    # The protocols go off course late in the chain, after most of the work: a reward must still not pay in full.
+    "pipetting_protocol": (
+        FailureMode("early_dispense", "tool", stage=6, delay=1, value=1.0),
+        FailureMode("misjudged_position", "offset", value=0.004),
+        FailureMode("stall_before_ejecting", "stall", stage=7, delay=2),
+    ),
+    "sample_run": (
+        FailureMode("early_drop", "tool", stage=6, delay=3, value=-1.0),
+        FailureMode("misjudged_position", "offset", value=0.015),
+        FailureMode("stall_before_closing", "stall", stage=8, delay=2),
+    ),
 }
 
 
@@ -119,8 +130,8 @@ FAILURES = {
 class Config:
     """The reward benchmark on held-out scripted rollouts."""
 
-    tasks: tuple[str, ...] = tuple(kf_lab.TASK_NAMES)
-    """lab tasks"""
+    tasks: tuple[str, ...] = kf_lab.PAPER_TASKS
+    """lab tasks (the paper's four by default; FAILURES covers every task)"""
     artefacts_dir: Path = Path("outputs/pipeline")
     """where each task's demos, encoder and generators are (<artefacts-dir>/<task>)"""
     episodes: int = 10

@@ -28,13 +28,15 @@ from .experts import (
     expert_stage_steps,
     run_expert_episode,
 )
-from .tasks import TASK_NAMES, TASKS, Difficulty, LabTask, make_task
+from .tasks import PAPER_TASKS, PROTOCOL_TASKS, TASK_NAMES, TASKS, Difficulty, LabTask, make_task
 
 ENV_IDS = {
     "petri_dish_delidding": "kf_lab/PetriDishDelidding-v0",
     "centrifuge_tube_loading": "kf_lab/CentrifugeTubeLoading-v0",
     "liquid_transfer": "kf_lab/LiquidTransfer-v0",
     "tip_attachment": "kf_lab/TipAttachment-v0",
+    "pipetting_protocol": "kf_lab/PipettingProtocol-v0",
+    "sample_run": "kf_lab/SampleRun-v0",
 }
 
 for _name, _task in TASKS.items():
@@ -50,6 +52,8 @@ __all__ = [
     "ENV_IDS",
     "TASKS",
     "TASK_NAMES",
+    "PAPER_TASKS",
+    "PROTOCOL_TASKS",
     "ActionScale",
     "Workspace",
     "LabEnv",

@@ -42,6 +42,7 @@ def test_check_env_specs_pixels(task):
 
 
 EXPERT_SEEDS = range(20)
+PROTOCOL_SEEDS = range(8)  # episodes 3-5 times as long
 
 
 @pytest.mark.parametrize("task", TASKS)
@@ -49,7 +50,8 @@ EXPERT_SEEDS = range(20)
 def test_scripted_expert_success_rate(task, level, minimum):
     env = gym.make(kf_lab.ENV_IDS[task], obs_mode="state")
     expert = kf_lab.ScriptedExpert(env, level)
-    episodes = [kf_lab.run_expert_episode(env, expert, seed) for seed in EXPERT_SEEDS]
+    seeds = EXPERT_SEEDS if task in kf_lab.PAPER_TASKS else PROTOCOL_SEEDS
+    episodes = [kf_lab.run_expert_episode(env, expert, seed) for seed in seeds]
     rate = np.mean([episode.success for episode in episodes])
     assert rate >= minimum, f"{task} {level}: success {rate:.2f} < {minimum}"
 

@@ -29,6 +29,17 @@ def test_every_failure_mode_fails_and_the_on_course_expert_succeeds(reward_bench
         env.close()
 
 
+def test_every_task_has_its_failure_modes(reward_benchmark):
+    """A tool mode (release or press too early, named after the flag it raises), a misjudged position and a stall."""
+    assert set(reward_benchmark.FAILURES) == set(kf_lab.TASK_NAMES)
+    for task in kf_lab.PROTOCOL_TASKS:
+        kinds = [mode.kind for mode in reward_benchmark.FAILURES[task]]
+        assert (
+            kinds == ["tool", "offset", "stall"]
+            and reward_benchmark.FAILURES[task][0].name in kf_lab.TASKS[task].failure_modes
+        )
+
+
 def run_state_rollout(module, env, mode, seed):
     expert = module.OffCourseExpert(env, mode, seed)
     _, info = env.reset(seed=seed)

@@ -1,4 +1,5 @@
-"""The four laboratory tasks of the paper, by name."""
+"""The laboratory tasks by name: the paper's four (``PAPER_TASKS``, its Table I) and the bench protocols that chain
+their steps."""
 
 from __future__ import annotations
 
@@ -6,12 +7,18 @@ from .base import Difficulty, LabTask, Plan
 from .centrifuge_tube import CentrifugeTubeDifficulty, CentrifugeTubeLoading
 from .liquid_transfer import LiquidTransfer, LiquidTransferDifficulty
 from .petri_dish import PetriDishDelidding, PetriDishDifficulty
+from .pipetting_protocol import PipettingProtocol, PipettingProtocolDifficulty
+from .protocol import ProtocolStep, ProtocolTask
+from .sample_run import SampleRun, SampleRunDifficulty
 from .tip_attachment import TipAttachment, TipAttachmentDifficulty
 
 TASKS: dict[str, type[LabTask]] = {
-    task.name: task for task in (PetriDishDelidding, CentrifugeTubeLoading, LiquidTransfer, TipAttachment)
+    task.name: task
+    for task in (PetriDishDelidding, CentrifugeTubeLoading, LiquidTransfer, TipAttachment, PipettingProtocol, SampleRun)
 }
 TASK_NAMES = tuple(TASKS)
+PAPER_TASKS = TASK_NAMES[:4]  # the paper's Table I
+PROTOCOL_TASKS = TASK_NAMES[4:]  # long-horizon protocols chaining their steps
 
 
 def make_task(name: str, difficulty: Difficulty | None = None) -> LabTask:
@@ -24,6 +31,8 @@ def make_task(name: str, difficulty: Difficulty | None = None) -> LabTask:
 __all__ = [
     "TASKS",
     "TASK_NAMES",
+    "PAPER_TASKS",
+    "PROTOCOL_TASKS",
     "Difficulty",
     "LabTask",
     "Plan",
@@ -36,4 +45,10 @@ __all__ = [
     "LiquidTransferDifficulty",
     "CentrifugeTubeLoading",
     "CentrifugeTubeDifficulty",
+    "ProtocolTask",
+    "ProtocolStep",
+    "PipettingProtocol",
+    "PipettingProtocolDifficulty",
+    "SampleRun",
+    "SampleRunDifficulty",
 ]

@@ -20,7 +20,6 @@ RACK_HOLE_CLEARANCE = 0.004  # radial play of the tube in the rack's hole
 TUBE_REST_Z = RACK_FLOOR_Z + TUBE_HALF_LENGTH  # tube centre height while it stands in the rack
 HOUSING_RADIUS, DECK_Z, RIM_TOP_Z = 0.055, 0.05, 0.058  # the slot opens in the deck; a rim rises around the deck
 SLOT_FLOOR_Z = 0.008
-SLOT = CENTRIFUGE_CENTRE + SLOT_OFFSET + [0.0, 0.0, DECK_Z]  # centre of the slot's mouth
 GRASP_BAND = (0.0, TUBE_HALF_LENGTH - 0.01)  # TCP height above the tube centre (along its axis) that grasps it
 GRASP_HEIGHT = 0.018  # where in that band the expert grasps
 CARRY_Z = RIM_TOP_Z + 0.02  # tube-bottom height at which the expert carries the tube over the rack and the rim
@@ -85,6 +84,19 @@ class CentrifugeTubeLoading(LabTask):
 
     The rack (with the tube) is randomised in ``object_range``; the centrifuge is fixed. A tube that is jammed
     against the slot's walls while held (pulled sideways inside the slot) slips out of the fingers into the slot.
+
+    Args:
+        difficulty: a ``CentrifugeTubeDifficulty``.
+        rack_centre: nominal position of the rack on the bench (the tube stands in its middle hole).
+        centrifuge_centre: position of the centrifuge (the slot is ``SLOT_OFFSET`` from it).
+        weld: name of the grasp weld (unique in a scene that holds several graspable objects).
+        fixed_lid: draw the centrifuge's open lid as a fixed part of the housing; a protocol that closes the lid
+            brings a lid of its own.
+
+    Examples:
+        >>> task = CentrifugeTubeLoading(centrifuge_centre=(0.1, 0.08, 0.0), weld="tube_grasp", fixed_lid=False)
+        >>> task.centrifuge_centre.tolist(), '<geom name="lid"' in task.objects_xml()
+        ([0.1, 0.08, 0.0], False)
     """
 
     name = "centrifuge_tube_loading"
@@ -95,6 +107,20 @@ class CentrifugeTubeLoading(LabTask):
     max_episode_steps = 160
     instruction = "Pick the tube from the rack and load it into the centrifuge slot."
     difficulty_class = CentrifugeTubeDifficulty
+
+    def __init__(
+        self,
+        difficulty: CentrifugeTubeDifficulty | None = None,
+        *,
+        rack_centre=RACK_CENTRE,
+        centrifuge_centre=CENTRIFUGE_CENTRE,
+        weld: str = "grasp",
+        fixed_lid: bool = True,
+    ):
+        super().__init__(difficulty)
+        self.rack_centre = np.asarray(rack_centre, dtype=np.float64)
+        self.centrifuge_centre = np.asarray(centrifuge_centre, dtype=np.float64)
+        self.weld, self.fixed_lid = weld, fixed_lid
 
     def objects_xml(self) -> str:
         slot_half_width = TUBE_RADIUS + self.difficulty.slot_clearance
@@ -131,8 +157,13 @@ class CentrifugeTubeLoading(LabTask):
             f'{DECK_Z + 0.0012}" size="{slot_half_width:.5f} 0.0003" rgba="0.1 0.1 0.12 1" {VISUAL}/>'
             for i, a in enumerate(np.arange(6) * np.pi / 3)
         )
-        cx, cy, _ = CENTRIFUGE_CENTRE
-        rx, ry, _ = RACK_CENTRE
+        cx, cy, _ = self.centrifuge_centre
+        rx, ry, _ = self.rack_centre
+        lid = (
+            f'<geom name="lid" type="box" pos="0 {HOUSING_RADIUS + 0.012} {DECK_Z + 0.045}" size="{HOUSING_RADIUS} 0.003 0.045" euler="-0.25 0 0" rgba="0.55 0.75 0.85 0.9" {VISUAL}/>'
+            if self.fixed_lid
+            else ""
+        )
         post_half = (RACK_TOP_Z - 0.01 - RACK_FLOOR_Z) / 2  # end posts between the base and the top plate
         spare_z = TUBE_REST_Z + TUBE_HALF_LENGTH - 0.004
         return f"""
@@ -159,7 +190,7 @@ class CentrifugeTubeLoading(LabTask):
 {slot_marks}
       <geom name="panel" type="box" pos="0 {-HOUSING_RADIUS - 0.001} {DECK_Z * 0.45}" size="0.025 0.003 0.012" rgba="0.2 0.22 0.26 1" {VISUAL}/>
       <geom name="display" type="box" pos="-0.01 {-HOUSING_RADIUS - 0.0042} {DECK_Z * 0.45}" size="0.009 0.0004 0.006" rgba="0.2 0.85 0.4 1" {VISUAL}/>
-      <geom name="lid" type="box" pos="0 {HOUSING_RADIUS + 0.012} {DECK_Z + 0.045}" size="{HOUSING_RADIUS} 0.003 0.045" euler="-0.25 0 0" rgba="0.55 0.75 0.85 0.9" {VISUAL}/>
+      {lid}
 {rim}
 {deck_walls}
       <geom name="slot_deck_back" type="box" pos="0 {deck_back_y0 + deck_back_half:.5f} {DECK_Z / 2}" size="0.04 {deck_back_half:.5f} {DECK_Z / 2}" rgba="0 0 0 0" {FIXTURE}/>
@@ -167,12 +198,12 @@ class CentrifugeTubeLoading(LabTask):
     </body>"""
 
     def equalities_xml(self) -> str:
-        return '    <weld name="grasp" body1="ee" body2="tube" active="false" solref="0.01 1"/>'
+        return f'    <weld name="{self.weld}" body1="ee" body2="tube" active="false" solref="0.01 1"/>'
 
     def bind(self, model, data, robot) -> None:
         super().bind(model, data, robot)
         self.tube, self.rack = body_id(model, "tube"), body_id(model, "rack")
-        self.grasp = Attachment(model, data, "grasp")
+        self.grasp = Attachment(model, data, self.weld)
         self.tool_geoms = np.concatenate(
             [geom_ids(model, "finger_left"), geom_ids(model, "finger_right"), geom_ids(model, "palm")]
         )
@@ -188,13 +219,13 @@ class CentrifugeTubeLoading(LabTask):
         self.slot_half_width = TUBE_RADIUS + self.difficulty.slot_clearance
 
     def reset_objects(self, rng) -> None:
-        rack = RACK_CENTRE + self.random_offset(rng, self.difficulty.object_range)
+        rack = self.rack_centre + self.random_offset(rng, self.difficulty.object_range)
         self.grasp.detach()
         self.robot.set_tool_limit(None)
         set_free_body_pose(self.model, self.data, self.rack, rack)
         set_free_body_pose(self.model, self.data, self.tube, rack + [0, 0, TUBE_REST_Z])
         self.rack_start = rack.copy()
-        self.slot = SLOT.copy()
+        self.slot = self.centrifuge_centre + SLOT_OFFSET + [0.0, 0.0, DECK_Z]
         self.lifted = False
         self.grasp_tilt = 0.0
         self.previous_bottom = rack + [0, 0, RACK_FLOOR_Z]

@@ -81,6 +81,16 @@ class LiquidTransfer(LabTask):
     Failure modes: ``misaligned_opening`` (the tip end descends past the rim height near the tube but outside its
     opening), ``tube_wall_hit`` (the tip or nozzle touches the tube's wall or floor), ``early_dispense`` (liquid
     is expelled from the tip anywhere but over the dish or back into the tube).
+
+    Args:
+        difficulty: a ``LiquidTransferDifficulty``.
+        tube_centre: nominal position of the tube holder on the bench.
+        dish_centre: nominal position of the dish.
+
+    Examples:
+        >>> task = LiquidTransfer(tube_centre=(-0.02, 0.1, 0.0), dish_centre=(0.1, -0.02, 0.0))
+        >>> task.tube_centre.tolist(), task.core_stages
+        ([-0.02, 0.1, 0.0], ('Aspirate',))
     """
 
     name = "liquid_transfer"
@@ -92,10 +102,17 @@ class LiquidTransfer(LabTask):
     instruction = "Aspirate liquid from the tube and dispense it into the petri dish."
     difficulty_class = LiquidTransferDifficulty
 
+    def __init__(
+        self, difficulty: LiquidTransferDifficulty | None = None, *, tube_centre=TUBE_CENTRE, dish_centre=DISH_CENTRE
+    ):
+        super().__init__(difficulty)
+        self.tube_centre = np.asarray(tube_centre, dtype=np.float64)
+        self.dish_centre = np.asarray(dish_centre, dtype=np.float64)
+
     def objects_xml(self) -> str:
         d = self.difficulty
-        tx, ty, _ = TUBE_CENTRE
-        dx, dy, _ = DISH_CENTRE
+        tx, ty, _ = self.tube_centre
+        dx, dy, _ = self.dish_centre
         radius, rim_height = d.opening_radius, TUBE_RIM_Z - TUBE_FLOOR_Z
         glass_half = (TUBE_RIM_Z - TUBE_BOTTOM_Z) / 2
         collar = ring("tube_collar", (0, 0, 0.012), radius + 0.001, 0.003, 0.004, "0.35 0.4 0.5 1", VISUAL, 12)
@@ -139,8 +156,8 @@ class LiquidTransfer(LabTask):
 
     def reset_objects(self, rng) -> None:
         d = self.difficulty
-        self.tube_pos = TUBE_CENTRE + self.random_offset(rng, d.object_range)
-        self.dish_pos = DISH_CENTRE + self.random_offset(rng, d.object_range)
+        self.tube_pos = self.tube_centre + self.random_offset(rng, d.object_range)
+        self.dish_pos = self.dish_centre + self.random_offset(rng, d.object_range)
         # Both are static bodies (no joint, so no contacts with the bench): moving them is moving their frame.
         self.model.body_pos[self.tube] = self.tube_pos
         self.model.body_pos[self.dish] = self.dish_pos
@@ -151,6 +168,11 @@ class LiquidTransfer(LabTask):
         self._show_liquid()
 
     # --- liquid -----------------------------------------------------------------------------------------------
+    def tip_end(self) -> np.ndarray:
+        """Where the tip's open end is: the TCP of a pipette that carries its tip (a protocol that seats a tip on a
+        bare pipette says where that tip's end is)."""
+        return self.robot.tcp_pos
+
     def surface_z(self) -> float:
         """Height of the liquid surface in the tube."""
         return TUBE_FLOOR_Z + self.tube_volume * 1e-9 / self.column_area
@@ -222,7 +244,7 @@ class LiquidTransfer(LabTask):
 
     # --- dynamics ---------------------------------------------------------------------------------------------
     def after_physics(self) -> None:
-        tip = self.robot.tcp_pos
+        tip = self.tip_end()
         self._move_liquid(tip)
         lateral = self._tube_lateral(tip)
         if self.previous_tip_z > TUBE_RIM_Z >= tip[2] and self.difficulty.align_tolerance < lateral < MISALIGN_RADIUS:
@@ -237,7 +259,7 @@ class LiquidTransfer(LabTask):
         return volume >= TARGET_FRACTION * self.difficulty.target_volume
 
     def stage_done(self, index: int) -> bool:
-        tip = self.robot.tcp_pos
+        tip = self.tip_end()
         if index == 0:  # Insert: tip end immersed in the tube's liquid
             return self._submerged(tip)
         if index == 1:  # Aspirate
@@ -262,7 +284,7 @@ class LiquidTransfer(LabTask):
         return np.concatenate([self.tube_pos, self.dish_pos, volumes]).astype(np.float32)
 
     def expert_plan(self) -> Plan:
-        d, tip, plunger = self.difficulty, self.robot.tcp_pos, self.robot.tool_state
+        d, tip, plunger = self.difficulty, self.tip_end(), self.robot.tool_state
         # Plunger "potential": what the tip would hold after releasing the plunger fully while immersed.
         potential = self.tip_volume + plunger * PLUNGER_CAPACITY
         releasing = self.robot.tool_command > 0  # the commanded plunger has not reached the top of its stroke

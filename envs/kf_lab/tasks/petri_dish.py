@@ -46,6 +46,17 @@ class PetriDishDelidding(LabTask):
     ``base_collision`` (the gripper or the carried lid hits the dish base and pushes it), ``insufficient_lift``
     (the lid leaves the dish's footprint below ``min_lift``, dragging over the rim), ``missed_grasp`` (the
     gripper closes near the lid without holding it).
+
+    Args:
+        difficulty: a ``PetriDishDifficulty``.
+        dish_centre: nominal position of the dish on the bench (the mat is ``MAT_OFFSET`` beside it); a protocol
+            that shares the bench with other stations places it elsewhere.
+        weld: name of the grasp weld (unique in a scene that holds several graspable objects).
+
+    Examples:
+        >>> task = PetriDishDelidding(dish_centre=(-0.1, -0.04, 0.0), weld="lid_grasp")
+        >>> task.dish_centre.tolist(), task.weld, task.core_stages
+        ([-0.1, -0.04, 0.0], 'lid_grasp', ('Grasp',))
     """
 
     name = "petri_dish_delidding"
@@ -57,12 +68,17 @@ class PetriDishDelidding(LabTask):
     instruction = "Remove the lid of the petri dish and place it on the mat beside the dish."
     difficulty_class = PetriDishDifficulty
 
+    def __init__(self, difficulty: PetriDishDifficulty | None = None, *, dish_centre=DISH_CENTRE, weld: str = "grasp"):
+        super().__init__(difficulty)
+        self.dish_centre = np.asarray(dish_centre, dtype=np.float64)
+        self.weld = weld
+
     def objects_xml(self) -> str:
-        x, y, _ = DISH_CENTRE
+        x, y, _ = self.dish_centre
         wall = ring(
             "dish_wall", (0, 0, 0.003), BASE_RADIUS - WALL, WALL, WALL_HEIGHT - 0.003, "0.75 0.85 0.9 0.7", VISUAL, 16
         )
-        mat = DISH_CENTRE + MAT_OFFSET
+        mat = self.dish_centre + MAT_OFFSET
         return f"""
     <geom name="mat" type="box" pos="{mat[0]} {mat[1]} 0.0005" size="0.035 0.035 0.0005" rgba="0.2 0.6 0.3 1" {VISUAL}/>
     <body name="dish_base" pos="{x} {y} 0">
@@ -78,13 +94,13 @@ class PetriDishDelidding(LabTask):
     </body>"""
 
     def equalities_xml(self) -> str:
-        return '    <weld name="grasp" body1="ee" body2="lid" active="false" solref="0.01 1"/>'
+        return f'    <weld name="{self.weld}" body1="ee" body2="lid" active="false" solref="0.01 1"/>'
 
     def bind(self, model, data, robot) -> None:
         super().bind(model, data, robot)
         self.lid, self.base = body_id(model, "lid"), body_id(model, "dish_base")
         self.mat_geom = geom_ids(model, "mat")[0]
-        self.grasp = Attachment(model, data, "grasp")
+        self.grasp = Attachment(model, data, self.weld)
         self.tool_geoms = np.concatenate(
             [geom_ids(model, "finger_left"), geom_ids(model, "finger_right"), geom_ids(model, "palm")]
         )
@@ -92,7 +108,7 @@ class PetriDishDelidding(LabTask):
         self.lid_geoms = geom_ids(model, "lid")
 
     def reset_objects(self, rng) -> None:
-        centre = DISH_CENTRE + self.random_offset(rng, self.difficulty.object_range)
+        centre = self.dish_centre + self.random_offset(rng, self.difficulty.object_range)
         self.grasp.detach()
         self.robot.set_tool_limit(None)
         set_free_body_pose(self.model, self.data, self.base, centre)

@@ -108,6 +108,17 @@ class TipAttachment(LabTask):
     The box is a fixture (a static body moved at reset); only the target tip is a free body. Its one collision
     geom is the collar it hangs by on the rack plate, so it rests in its hole, and falls back into it after a
     slip, without a hold weld; the rest of the tip and the other tips are visual only (cheap contacts).
+
+    Args:
+        difficulty: a ``TipAttachmentDifficulty``.
+        box_centre: nominal centre of the tip box's footprint on the bench.
+        shaft_contacts: compile the target tip's shaft with collision geometry, for a protocol that carries the tip
+            on into a tube (it switches the shaft's contacts on once the tip is out of the box).
+
+    Examples:
+        >>> task = TipAttachment(box_centre=(-0.15, 0.02, 0.0))
+        >>> task.box_centre.tolist(), task.tool, task.core_stages
+        ([-0.15, 0.02, 0.0], 'pipette', ('Insert',))
     """
 
     name = "tip_attachment"
@@ -119,8 +130,15 @@ class TipAttachment(LabTask):
     instruction = "Press the pipette into the tip box to attach a new tip and lift it out."
     difficulty_class = TipAttachmentDifficulty
 
+    def __init__(
+        self, difficulty: TipAttachmentDifficulty | None = None, *, box_centre=BOX_CENTRE, shaft_contacts: bool = False
+    ):
+        super().__init__(difficulty)
+        self.box_centre = np.asarray(box_centre, dtype=np.float64)
+        self.shaft_contacts = shaft_contacts
+
     def objects_xml(self) -> str:
-        x, y, _ = BOX_CENTRE
+        x, y, _ = self.box_centre
         hx, hy = BOX_HALF
         tip_rgba = "1 0.82 0.2 0.95"  # yellow 200 uL tips, to stand out against the dark rack plate
         racked = []
@@ -136,6 +154,7 @@ class TipAttachment(LabTask):
             )
         racked_xml = "\n      ".join(racked)
         collar_z = -TIP_PROTRUSION + COLLAR_HALF_HEIGHT
+        shaft = WORLD if self.shaft_contacts else VISUAL  # MuJoCo leaves geoms compiled without contacts out for good
         return f"""
     <body name="tip_box" pos="{x} {y} 0">
       <geom name="tip_box" type="box" pos="0 0 {BOX_TOP / 2}" size="{hx} {hy} {BOX_TOP / 2}" rgba="0.15 0.3 0.65 1" {FIXTURE}/>
@@ -147,8 +166,8 @@ class TipAttachment(LabTask):
       <geom name="tip_collar" type="box" pos="0 0 {collar_z}" size="0.004 0.004 {COLLAR_HALF_HEIGHT}" rgba="0 0 0 0" {WORLD} mass="0.001"/>
       <geom name="tip_rim" type="cylinder" pos="0 0 {collar_z}" size="0.004 {COLLAR_HALF_HEIGHT}" rgba="{tip_rgba}" {VISUAL} mass="0.0002"/>
       <geom name="tip_upper" type="cylinder" pos="0 0 {-TIP_PROTRUSION / 2}" size="{TIP_TOP_RADIUS} {TIP_PROTRUSION / 2}" rgba="{tip_rgba}" {VISUAL} mass="0.0004"/>
-      <geom name="tip_middle" type="cylinder" pos="0 0 -0.021" size="0.0022 0.009" rgba="{tip_rgba}" {VISUAL} mass="0.0003"/>
-      <geom name="tip_lower" type="cylinder" pos="0 0 -0.04" size="0.0012 0.01" rgba="{tip_rgba}" {VISUAL} mass="0.0001"/>
+      <geom name="tip_middle" type="cylinder" pos="0 0 -0.021" size="0.0022 0.009" rgba="{tip_rgba}" {shaft} mass="0.0003"/>
+      <geom name="tip_lower" type="cylinder" pos="0 0 -0.04" size="0.0012 0.01" rgba="{tip_rgba}" {shaft} mass="0.0001"/>
     </body>"""
 
     def equalities_xml(self) -> str:
@@ -160,7 +179,7 @@ class TipAttachment(LabTask):
         self.seat = Attachment(model, data, "seat")
 
     def reset_objects(self, rng) -> None:
-        centre = BOX_CENTRE + self.random_offset(rng, self.difficulty.object_range)
+        centre = self.box_centre + self.random_offset(rng, self.difficulty.object_range)
         self.seat.detach()
         self.model.body_pos[self.box] = centre
         self.hole = centre + TARGET_OFFSET + [0.0, 0.0, REST_TOP]  # the racked tip's opening
