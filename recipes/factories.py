@@ -57,6 +57,7 @@ from kf_torchrl.objectives import BC_LOSSES, ConRFTLoss, HILSERLLoss
 from kf_torchrl.runs import fingerprints
 from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward, LatentEncoding, SparseSuccessReward
 
+IMAGES = ("image", "wrist_image")  # what the encoder reads
 VIEWS = ("image_latent", "wrist_image_latent")  # what the keyframe reward reads
 POOLED = ("image_latent_pooled", "wrist_image_latent_pooled")  # what the actor and critic read, and the replay keeps
 OBSERVATION = (*POOLED, "proprio")
@@ -66,6 +67,7 @@ TaskName = Literal[kf_lab.TASK_NAMES]
 RewardName = Literal["keyframe", "keyframe_verified", "sparse"]
 TargetsName = Literal["keyframes", "uniform"]
 TargetSourceName = Literal["generator", "mean_sequence", "validated"]
+StageRuleName = Literal["paper", "kf_torchrl"]
 LossName = Literal["conrft", "bc", "sac"]
 BCLossName = Literal[BC_LOSSES]
 RuntimeName = Literal[RUNTIMES]
@@ -73,6 +75,7 @@ IntervenerName = Literal["scripted", "keyboard", "gamepad", "none"]
 ConditionName = Literal["assisted", "budgeted"]
 REWARDS = typing.get_args(RewardName)
 TARGET_SOURCES = typing.get_args(TargetSourceName)
+STAGE_RULES = typing.get_args(StageRuleName)
 LOSSES = typing.get_args(LossName)
 INTERVENERS = typing.get_args(IntervenerName)
 CONDITIONS = typing.get_args(ConditionName)
@@ -112,6 +115,10 @@ class OnlineConfig:
     """where the keyframe reward's targets come from: generator (the paper's: sampled at every reset from the first
     frame), mean_sequence (the demos' mean sequence of those targets, the same every episode) or validated (of the
     two, the one closer to the held-out demos' real sequences in the generator's evaluation.json)"""
+    stage_rule: StageRuleName = "paper"
+    """when the keyframe reward's stage advances: paper (the task preset's view weights and theta, one cosine over
+    each view's latent) or kf_torchrl (DEFAULT_RULE: the per-cell cosine over the cells that vary across the demos,
+    one view weighting and theta for every task; docs/reward.md)"""
     stage_observation: bool = False
     """the actor's and critic's backbones also read the keyframe reward's stage (keyframe_stage, one-hot of H + 1):
     the reward machine's state as an observation (Icarte et al., JAIR 2022), without which the reward is not Markov
@@ -219,6 +226,8 @@ class OnlineConfig:
             raise ValueError(f"reward must be one of {REWARDS}, got {self.reward!r}")
         if self.targets not in GENERATOR_DIRS:
             raise ValueError(f"targets must be one of {tuple(GENERATOR_DIRS)}, got {self.targets!r}")
+        if self.stage_rule not in STAGE_RULES:
+            raise ValueError(f"stage_rule must be one of {STAGE_RULES}, got {self.stage_rule!r}")
         if self.target_source not in TARGET_SOURCES:
             raise ValueError(f"target_source must be one of {TARGET_SOURCES}, got {self.target_source!r}")
         if self.loss not in LOSSES:
@@ -362,6 +371,9 @@ def load_inputs(cfg: OnlineConfig):
         task_vector = instructed.instruction_encoder([extra["instruction"]])[0]
         if cfg.reward != "sparse" and reward_target_source(cfg) == "mean_sequence":
             extra = extra | {"mean_sequence": demo_mean_sequence(demos, encoder, cfg.targets, latent_keys=VIEWS)}
+        if cfg.reward != "sparse" and cfg.stage_rule == "kf_torchrl":  # its cells are picked from the demo frames
+            frames = torch.cat([encoder(episode.select(*IMAGES).to_tensordict()).select(*VIEWS) for episode in demos])
+            extra = extra | {"demo_latents": frames, "grid_cells": encoder.autoencoder.config.grid_size**2}
     return encoder, generator, extra, demos, task_vector
 
 
@@ -370,16 +382,19 @@ def make_reward(cfg: OnlineConfig, generator, extra: dict, seed: int, episode_ru
     are completed."""
     if cfg.reward == "sparse":
         return SparseSuccessReward(success_key="is_success")
-    # load_inputs puts the demos' mean sequence in extra where cfg.target_source picks it
+    # load_inputs puts in extra the demos' mean sequence where cfg.target_source picks it, and the demo frames'
+    # latents where cfg.stage_rule needs them
     mean = extra.get("mean_sequence")
-    return KeyframeProgressReward.from_preset(
-        cfg.task,
-        GeneratorTargets(generator, extra["instruction"], seed=seed) if mean is None else FixedTargets(mean),
-        horizon=generator.config.horizon,
-        centre=extra["latent_centre"],
-        verified_key="is_success" if cfg.reward == "keyframe_verified" else None,
-        terminate_on_success=cfg.episode_rule if episode_rule is None else episode_rule,
-    )
+    source = GeneratorTargets(generator, extra["instruction"], seed=seed) if mean is None else FixedTargets(mean)
+    kwargs = {
+        "horizon": generator.config.horizon,
+        "centre": extra["latent_centre"],
+        "verified_key": "is_success" if cfg.reward == "keyframe_verified" else None,
+        "terminate_on_success": cfg.episode_rule if episode_rule is None else episode_rule,
+    }
+    if cfg.stage_rule == "kf_torchrl":
+        return KeyframeProgressReward.from_demos(source, extra["demo_latents"], extra["grid_cells"], **kwargs)
+    return KeyframeProgressReward.from_preset(cfg.task, source, **kwargs)
 
 
 def make_pooling(cfg: OnlineConfig, encoder: LatentEncoder) -> TensorDictModule:
@@ -571,7 +586,7 @@ def demo_buffer_rows(demos, encoder: LatentEncoder, reward, cfg: OnlineConfig) -
     rows, pooling = [], make_pooling(cfg, encoder)
     for episode in tqdm(demos, desc="demo transitions"):
         episode = episode.to_tensordict()
-        episode.update(pooling(encoder(episode.select("image", "wrist_image"))).select(*VIEWS, *POOLED))
+        episode.update(pooling(encoder(episode.select(*IMAGES))).select(*VIEWS, *POOLED))
         transitions = episode_transitions(episode, (*OBSERVATION, *VIEWS))
         if cfg.reward != "keyframe":  # the reward reads success; demos succeed where they terminate
             transitions["next", "is_success"] = transitions["next", "terminated"].clone()

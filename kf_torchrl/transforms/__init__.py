@@ -2,6 +2,7 @@
 
 from .encoding import LatentEncoding
 from .keyframe_reward import (
+    DEFAULT_RULE,
     TASK_PRESETS,
     FixedTargets,
     KeyframeProgressReward,
@@ -18,6 +19,7 @@ __all__ = [
     "FixedTargets",
     "TargetSource",
     "TASK_PRESETS",
+    "DEFAULT_RULE",
     "fused_similarity",
     "geometric_bonuses",
     "varying_cells",

@@ -41,6 +41,11 @@ TASK_PRESETS: dict[str, dict] = {
     "sample_run": {"view_weights": (0.5, 0.5), "threshold": 0.7},
 }
 
+# kf_torchrl's default stage rule beside the paper's presets: one setting for every task, no per-task tuning,
+# chosen on development rollouts (held-out seeds 70000 on, not the reward benchmark's) of the lab tasks
+# (docs/reward.md). The cells are the half of each view's grid cells that vary most across the demos' frames.
+DEFAULT_RULE: dict = {"view_weights": (0.5, 0.5), "threshold": 0.5, "cell_quantile": 0.5}
+
 
 def geometric_bonuses(horizon: int, total: float = 10.0, ratio: float = 1.3) -> torch.Tensor:
     """The H stage bonuses ``r_1 q^(n-1)``, n = 1..H, scaled so they sum to ``total``.
@@ -292,6 +297,36 @@ class KeyframeProgressReward(Transform):
         if task not in TASK_PRESETS:
             raise ValueError(f"no preset for task {task!r}; presets exist for {sorted(TASK_PRESETS)}")
         return cls(target_source, **{**TASK_PRESETS[task], **kwargs})
+
+    @classmethod
+    def from_demos(
+        cls, target_source: TargetSource, demo_latents, cells: int, centre=None, **kwargs
+    ) -> KeyframeProgressReward:
+        """kf_torchrl's default rule (``DEFAULT_RULE``): the per-cell cosine over the cells of each view that vary
+        across the demos' frames (``varying_cells``), with one view weighting and threshold for every task.
+
+        Args:
+            target_source: the targets (see ``TargetSource``).
+            demo_latents: every demo frame's latents, ``[N, C * cells]`` per latent key (the front key first).
+            cells: grid cells per latent (the VQ encoder's ``grid_size ** 2``).
+            centre: the reference latent per key (as for the constructor); the cells' spread is taken around it.
+            kwargs: override anything, e.g. ``horizon`` or ``threshold``.
+
+        Examples:
+            >>> frames = {"z": torch.randn(50, 2 * 4)}  # 2 channels x 4 cells
+            >>> reward = KeyframeProgressReward.from_demos(FixedTargets({"z": torch.randn(3, 8)}), frames, cells=4,
+            ...                                            horizon=3, latent_keys=("z",), view_weights=(1.0,))
+            >>> reward.threshold, int(reward.cell_masks["z"].sum())
+            (0.5, 2)
+        """
+        rule = {**DEFAULT_RULE, **kwargs}
+        quantile = rule.pop("cell_quantile")
+        keys = list(rule.get("latent_keys", ("image_latent", "wrist_image_latent")))
+        masks = {
+            key: varying_cells(demo_latents[key], cells, None if centre is None else centre[key], quantile)
+            for key in keys
+        }
+        return cls(target_source, centre=centre, cell_masks=masks, **rule)
 
     # --- the reward --------------------------------------------------------------------------------------------
     def similarity(self, latents: TensorDictBase, targets: TensorDictBase, stage: torch.Tensor) -> torch.Tensor:

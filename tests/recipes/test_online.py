@@ -30,7 +30,7 @@ from kf_torchrl.modules import (
     TaskEmbedding,
 )
 from kf_torchrl.objectives import ConRFTLoss
-from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward
+from kf_torchrl.transforms import DEFAULT_RULE, FixedTargets, KeyframeProgressReward
 
 
 def learner(seed):
@@ -265,6 +265,11 @@ def test_the_target_source_validated_reads_the_generators_evaluation(tmp_path):
     assert isinstance(
         factories.make_reward(cfg, generator, extra | {"mean_sequence": mean}, 0).target_source, FixedTargets
     )
+    frames = {key: torch.randn(30, 4) for key in factories.VIEWS}  # 1 channel x 4 cells
+    rule = factories.OnlineConfig(stage_rule="kf_torchrl")
+    reward = factories.make_reward(rule, generator, extra | {"demo_latents": frames, "grid_cells": 4}, 0)
+    assert reward.threshold == DEFAULT_RULE["threshold"] and all(m.sum() == 2 for m in reward.cell_masks.values())
+    assert factories.make_reward(cfg, generator, extra, 0).cell_masks is None  # the paper's rule
 
 
 @pytest.mark.parametrize(
