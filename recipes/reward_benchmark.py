@@ -11,6 +11,9 @@ same frames, from the images alone (the simulator's state never enters a reward)
 - ``paper w/o KE``: the same with the generator trained on uniform sequences;
 - ``paper, mean sequence``: the same with the demos' mean keyframe sequence as every episode's targets (the
   baseline the generator has to beat);
+- ``kf_torchrl default``: ``KeyframeProgressReward.from_demos`` (``DEFAULT_RULE``, ``train_online.py --stage-rule
+  kf_torchrl``): the per-cell cosine over the cells that vary across the demos' frames, one view weighting and
+  theta for every task, the keyframe generator's targets;
 - ``clock``: a progress index that counts only time (``clock_progress`` over the demos' mean length);
 - ``success classifier``: ``SuccessClassifier`` on the frozen latents, trained on the demos' last frames against
   their other frames (as HIL-SERL and LeRobot train theirs); progress jumps to H, the whole bonus, the first time
@@ -278,10 +281,18 @@ def keyframe_rewards(cfg: Config, task: str, artefacts: Artefacts) -> dict:
         model, info = artefacts.generators[kind]
         return lambda: preset(GeneratorTargets(model, info["instruction"], seed=cfg.seed))
 
+    frames, cells = torch.cat(artefacts.demo_latents), artefacts.encoder.autoencoder.config.grid_size**2
+
+    def default_rule():  # as train_online.py --stage-rule kf_torchrl builds it
+        model, info = artefacts.generators["keyframes"]
+        source = GeneratorTargets(model, info["instruction"], seed=cfg.seed)
+        return KeyframeProgressReward.from_demos(source, frames, cells, centre=centre, horizon=horizon)
+
     return {
         "paper": generated("keyframes"),
         "paper w/o KE": generated("uniform"),
         "paper, mean sequence": lambda: preset(FixedTargets(mean)),
+        "kf_torchrl default": default_rule,
     }
 
 

@@ -71,14 +71,21 @@ def test_the_benchmark_scores_every_reward_on_the_same_rollouts(reward_benchmark
     )
     results = reward_benchmark.main(cfg)[TASK]
     rows = results["rows"]
-    assert list(rows) == ["paper", "paper w/o KE", "paper, mean sequence", "clock", "success classifier"]
+    assert list(rows) == [
+        "paper",
+        "paper w/o KE",
+        "paper, mean sequence",
+        "kf_torchrl default",
+        "clock",
+        "success classifier",
+    ]
     kinds = ["success", *(mode.name for mode in reward_benchmark.FAILURES[TASK])]
     for row in rows.values():
         assert [episode["kind"] for episode in row["episodes"]] == kinds  # one of each kind, in order
         assert -1 <= row["spearman"] <= 1 and 0 <= row["false_completion"] <= 1
     # a clock reaches all H stages on a failure that runs to the time limit (twice the demos' length)
     assert rows["clock"]["false_completion"] == 1.0
-    assert set(results["goals"]) == {"paper", "paper w/o KE", "paper, mean sequence"}
+    assert set(results["goals"]) == {"paper", "paper w/o KE", "paper, mean sequence", "kf_torchrl default"}
     out = tmp_path / "b" / TASK
     assert json.loads((out / "benchmark.json").read_text())["counts"] == dict.fromkeys(kinds, 1)
     assert (out / "benchmark.png").stat().st_size > 0 and "Goal:" in (out / "benchmark.md").read_text()
