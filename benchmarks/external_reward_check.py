@@ -7,9 +7,8 @@ Gymnasium-Robotics' Fetch pick-and-place from two cameras (``fetch_scripted.py``
    (seeds from 50000) for the generator's held-out evaluation;
 2. the encoder, the keyframe targets and the generator as ``recipes/train_encoder.py`` and
    ``recipes/train_generator.py`` make them, at their defaults (read from their ``Config`` dataclasses; the step
-   counts, demo count and camera sizes are the pipeline's, ``recipes/artefacts.py``). The recipes themselves take
-   only lab task names (their ``Config`` rejects any other, and the generator's collects its held-out demos from
-   the lab task and weighs the views by its preset), so this script calls the library functions they call;
+   counts, demo count and camera sizes are the pipeline's, ``recipes/artefacts.py``): this script calls the library
+   functions they call (a test checks that the recipes make the same encoder and generator from its demos);
 3. the reward: ``KeyframeProgressReward`` with its default view weights and threshold (no task preset), targets from
    the generator, cosines centred on the generator checkpoint's ``latent_centre``;
 4. held-out rollouts (seeds from 60000): ``episodes`` successes of the non-expert and as many taken off course in
@@ -49,6 +48,7 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from kf_recipes import artefacts, reward_benchmark, train_encoder, train_generator
+from kf_recipes.factories import IMAGES, VIEWS, demo_latents
 from kf_torchrl.data import DemoWriter, load_demos, make_episode, relabel_rewards
 from kf_torchrl.encoders import LatentEncoder, VQConfig, load_checkpoint, save_checkpoint, train_vq
 from kf_torchrl.keyframes import KeyframeConfig, demo_mean_sequence, demo_sequences
@@ -56,23 +56,25 @@ from kf_torchrl.modules import (
     GeneratorConfig,
     GeneratorTargets,
     KeyframeGenerator,
-    SuccessClassifier,
     TaskEmbedding,
-    demo_end_labels,
     load_generator,
     save_generator,
-    train_success_classifier,
 )
 from kf_torchrl.modules import train_generator as fit_generator
 from kf_torchrl.record import markdown_table, save_results
-from kf_torchrl.reward_metrics import clock_progress, goal, keyframe_progress, measures
+from kf_torchrl.reward_metrics import (
+    benchmark_tables,
+    classifier_progress,
+    clock_progress,
+    goal,
+    keyframe_progress,
+    measures,
+)
 from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward, fused_similarity
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-VIEWS = ("image_latent", "wrist_image_latent")
-IMAGES = ("image", "wrist_image")
 TASK = "fetch_pick_and_place"
 
 
@@ -323,23 +325,6 @@ def encode(encoder: LatentEncoder, episodes) -> tuple[list[TensorDict], float]:
     return latents, (time.perf_counter() - start) / frames.batch_size[0]
 
 
-def classifier_progress(cfg: Config, demos, demo_latents, latents, dim: int, horizon: int):
-    """The success classifier trained on the demos' last frames against their other frames, and its progress per
-    rollout (0, then H from the first step with P(success) >= 0.5: a classifier-rewarded episode ends there)."""
-    torch.manual_seed(0)  # its initial weights come from the global RNG, whose state depends on what ran before
-    classifier = SuccessClassifier([dim] * len(VIEWS), VIEWS)
-    labels = demo_end_labels(demos.lengths, cfg.end_frames)
-    train_success_classifier(classifier, torch.cat(demo_latents), labels, steps=cfg.classifier_steps, seed=0)
-    progress, seconds = [], 0.0
-    with torch.no_grad():
-        for rollout in latents:
-            start = time.perf_counter()
-            fired = classifier(rollout[1:].clone())["success_logit"].reshape(-1) >= 0
-            seconds += (time.perf_counter() - start) / (rollout.batch_size[0] - 1)
-            progress.append(horizon * fired.long().cummax(0).values)
-    return progress, seconds / len(latents)
-
-
 def score(cfg: Config, demos, encoder, generator, extra, rollouts) -> tuple[dict, dict, list[TensorDict]]:
     """Each reward's measures over the rollouts (``reward_metrics.measures``, with its seconds per step), its
     progress per rollout, and the rollouts' latents."""
@@ -361,9 +346,8 @@ def score(cfg: Config, demos, encoder, generator, extra, rollouts) -> tuple[dict
     length = float(np.mean(demos.lengths)) - 1
     progress["clock"] = [clock_progress(len(latent) - 1, horizon, length) for latent in latents]
     seconds["clock"] = 0.0
-    demo_latents, _ = encode(encoder, list(demos))
     progress["success classifier"], seconds["success classifier"] = classifier_progress(
-        cfg, demos, demo_latents, latents, encoder.latent_dim, horizon
+        demo_latents(demos, encoder), latents, horizon, VIEWS, cfg.end_frames, cfg.classifier_steps
     )
     seconds["success classifier"] += encode_seconds
     rows = {
@@ -478,7 +462,7 @@ def report(cfg: Config, rows: dict, goals: dict, rollouts: list[dict], left_out:
         f"out, ended the other way: {left_out}); failure flags raised: {flags}; env step (physics and rendering) "
         f"{env_ms:.1f} ms. default: KeyframeProgressReward at its defaults (view weights "
         f"{defaults['view_weights'].default}, theta {defaults['threshold'].default}), generator targets.\n\n"
-        + reward_benchmark.tables(rows, goals)
+        + benchmark_tables(rows, goals)
         + f"\n\nThe generator on {cfg.holdout_demos} held-out demos (fused centred cosine to their own keyframe "
         f"sequence, the reward's default view weights):\n\n{evaluation}\n\nThe default reward's best fused "
         f"similarity to each of its targets over an episode (mean over the rollouts of each kind; a stage advances "

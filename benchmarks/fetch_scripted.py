@@ -9,8 +9,8 @@ the failure modes of the lab tasks: the image-based manipulation env from outsid
   true stage (``STAGES``, advanced in order and latched, from the simulator's state) and latched failure flags.
   The episode ends on the env's success (the lab tasks' rule) or at the time limit.
 - ``ScriptedPicker`` is a Cartesian demonstrator (Fetch's action is an end-effector delta and a gripper command):
-  above the block, down, close, lift, carry to the goal; at its non-expert level with a human's jitter, pauses and
-  detours, and taken off course by a ``FailureMode`` (``FAILURES``).
+  above the block, down, close, lift, carry to the goal; at the lab's non-expert level (``kf_lab.NON_EXPERT``) with
+  a human's jitter, pauses and detours, and taken off course by a ``kf_lab.FailureMode`` (``FAILURES``).
 
 The simulator's state drives the demonstrator and labels the stages for evaluation only; no reward reads it.
 """
@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import kf_lab  # noqa: F401  (sets MUJOCO_GL=egl before mujoco is imported: offscreen rendering on a headless host)
+import kf_lab  # first: sets MUJOCO_GL=egl before mujoco is imported (offscreen rendering on a headless host)
 
 import gymnasium as gym
 import gymnasium_robotics
@@ -32,6 +32,7 @@ INSTRUCTION = "Pick up the block and place it at the red target."
 STAGES = ("approach", "descend", "grasp", "lift", "carry")  # stage index len(STAGES) is done
 CONTROL_HZ = 25  # Fetch steps 20 substeps of 2 ms
 MOVE = 0.05  # metres per step at a full translation action (Fetch scales its action by 0.05)
+SPEED = 0.4  # the fastest translation, a fraction of MOVE: 0.5 m/s at 25 Hz, an operator's pace, not the controller's
 OPEN = 0.09  # finger opening (both joints, metres) above which the gripper counts as open
 HELD = (0.03, 0.07)  # finger opening that closes on the 5 cm block rather than on air
 TABLE_Z = 0.42469  # the block's centre resting on the table
@@ -182,61 +183,12 @@ class FetchCameras(gym.Wrapper):
         super().close()
 
 
-@dataclass(frozen=True)
-class DemonstratorConfig:
-    """How imperfect the scripted demonstrator is (the lab's non-expert levels, ``kf_lab.NON_EXPERT``).
-
-    Args:
-        noise: standard deviation of the Gaussian jitter on the translation action, a fraction of its range.
-        pause_prob: per-step probability of a hesitation (the arm holds still, the gripper keeps its command).
-        pause_steps: (min, max) length of a hesitation.
-        detour_prob: per-step probability of a detour, in which the target is displaced.
-        detour_size: largest displacement of a detour per axis, in metres.
-        detour_steps: (min, max) length of a detour.
-        speed: the fastest translation, a fraction of Fetch's 5 cm per step (0.4: 0.5 m/s at 25 Hz, an operator's
-            pace rather than the controller's limit).
-    """
-
-    noise: float = 0.0
-    pause_prob: float = 0.0
-    pause_steps: tuple[int, int] = (2, 5)
-    detour_prob: float = 0.0
-    detour_size: float = 0.02
-    detour_steps: tuple[int, int] = (2, 4)
-    speed: float = 0.4
-
-
-LEVELS = {
-    "expert": DemonstratorConfig(),
-    "non_expert": DemonstratorConfig(noise=0.15, pause_prob=0.05, detour_prob=0.03),
-}
-
-
-@dataclass(frozen=True)
-class FailureMode:
-    """How the demonstrator is taken off course (the reward benchmark's kinds).
-
-    ``tool``: once stage ``stage`` has lasted ``delay`` steps, the gripper command is held at ``value`` (+1 opens:
-    a release too early); ``stall``: from then on the arm holds still, the gripper as it is (the time runs out);
-    ``offset``: from the first step it aims ``value`` metres beside the block along x (a misjudged position: it
-    closes on air beside the block, opens and tries again).
-    """
-
-    name: str
-    kind: str
-    stage: int = 0
-    delay: int = 0
-    value: float = 0.0
-
-    def __post_init__(self):
-        if self.kind not in ("tool", "stall", "offset"):
-            raise ValueError(f"unknown failure kind {self.kind!r}")
-
-
+# The reward benchmark's kinds but ``up``. ``tool``: the gripper command held at ``value`` (+1 opens: a release too
+# early); ``offset``: it closes on air beside the block, opens and tries again.
 FAILURES = (
-    FailureMode("premature_release", "tool", stage=4, delay=2, value=1.0),
-    FailureMode("misjudged_position", "offset", value=0.05),  # the block is 5 cm wide, a finger 2.7 cm
-    FailureMode("stall_while_lifting", "stall", stage=3, delay=1),
+    kf_lab.FailureMode("premature_release", "tool", stage=4, delay=2, value=1.0),
+    kf_lab.FailureMode("misjudged_position", "offset", value=0.05),  # the block is 5 cm wide, a finger 2.7 cm
+    kf_lab.FailureMode("stall_while_lifting", "stall", stage=3, delay=1),
 )
 
 
@@ -246,14 +198,16 @@ class ScriptedPicker:
 
     Args:
         env: a ``FetchCameras``.
-        level: ``"expert"``, ``"non_expert"`` or a ``DemonstratorConfig``.
-        mode: a ``FailureMode`` that takes it off course, or None.
+        level: ``"expert"``, ``"non_expert"`` or a ``kf_lab.ExpertConfig`` (its noise on the translation only).
+        mode: a ``kf_lab.FailureMode`` that takes it off course (not ``up``), or None.
         seed: seed of its imperfections.
     """
 
-    def __init__(self, env: FetchCameras, level="non_expert", mode: FailureMode | None = None, seed: int = 0):
+    def __init__(self, env: FetchCameras, level="non_expert", mode: kf_lab.FailureMode | None = None, seed: int = 0):
+        if mode is not None and mode.kind == "up":
+            raise ValueError(f"the Fetch demonstrator has no 'up' failure ({mode.name})")
         self.env, self.mode = env, mode
-        self.config = LEVELS[level] if isinstance(level, str) else level
+        self.config = kf_lab.EXPERT_LEVELS[level] if isinstance(level, str) else level
         self.rng = np.random.default_rng(seed)
         self.offset = np.array([mode.value, 0.0, 0.0]) if mode is not None and mode.kind == "offset" else np.zeros(3)
         self.closing, self.pause, self.detour, self.detour_shift = 0, 0, 0, np.zeros(3)
@@ -289,7 +243,7 @@ class ScriptedPicker:
         if self.detour:
             self.detour -= 1
             target = target + self.detour_shift
-        move = np.clip((target - state.grip) / MOVE, -config.speed, config.speed) + self.rng.normal(0, config.noise, 3)
+        move = np.clip(config.gain * (target - state.grip) / MOVE, -SPEED, SPEED) + self.rng.normal(0, config.noise, 3)
         if self.pause == 0 and self.rng.random() < config.pause_prob:
             self.pause = int(self.rng.integers(config.pause_steps[0], config.pause_steps[1] + 1))
         if self.pause:

@@ -4,18 +4,23 @@ A progress reward is a machine with a stage ``M_t`` in ``0..H``: ``stage_rewards
 pays for any such sequence (the step penalty plus the bonus of every stage newly reached), so rewards that are
 not transforms (a clock, a success classifier) are scored on the same terms. ``clock_progress`` is the progress
 index that knows only the time; ``keyframe_progress`` replays an episode's latents through the keyframe reward;
-``measures`` (with ``rank_correlation`` and ``success_auc``) and ``goal`` are the reward benchmark's
-(``recipes/reward_benchmark.py``).
+``classifier_progress`` scores a success classifier trained on demos as such a machine. ``measures`` (with
+``rank_correlation`` and ``success_auc``), ``goal`` and ``benchmark_tables`` are the reward benchmark's
+(``recipes/reward_benchmark.py``, ``benchmarks/external_reward_check.py``).
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 
 import numpy as np
 import torch
 from scipy.stats import mannwhitneyu, spearmanr
 from tensordict import TensorDictBase
+
+from .modules import SuccessClassifier, demo_end_labels, train_success_classifier
+from .record import markdown_table
 
 
 def rank_correlation(progress, truth) -> float:
@@ -116,6 +121,52 @@ def keyframe_progress(latents: TensorDictBase, reward) -> tuple[torch.Tensor, fl
     return progress, seconds
 
 
+def classifier_progress(
+    demo_latents: Sequence[TensorDictBase],
+    episodes: Sequence[TensorDictBase],
+    horizon: int,
+    latent_keys: Sequence[str],
+    end_frames: int = 5,
+    steps: int = 500,
+    seed: int = 0,
+) -> tuple[list[torch.Tensor], float]:
+    """A success classifier's stage after each step of each episode, scored beside a progress reward of H stages:
+    a ``SuccessClassifier`` on ``latent_keys``, trained on each demo's last ``end_frames`` frames against its other
+    frames (``demo_end_labels``, as HIL-SERL and LeRobot train theirs), is at 0, then at H, the whole bonus, from
+    the first step it judges P(success) >= 0.5 (a classifier-rewarded episode ends there). Also returns the
+    classifier's seconds per step.
+
+    Args:
+        demo_latents: each demo's latents, ``[T + 1]`` frames holding ``latent_keys``.
+        episodes: each scored episode's latents, ``[T + 1]`` frames.
+        horizon: H, the stages of the rewards it is scored beside.
+        latent_keys: the per-view latents the classifier reads.
+        end_frames: the last frames of each demo labelled success.
+        steps: the classifier's training steps.
+        seed: seeds its initial weights, its batch draws and its dropout.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> demo = TensorDict({"z": torch.cat([torch.zeros(15, 2), torch.ones(5, 2)])}, [20])
+        >>> episode = TensorDict({"z": torch.cat([torch.zeros(6, 2), torch.ones(2, 2)])}, [8])
+        >>> progress, seconds = classifier_progress([demo, demo], [episode], horizon=4, latent_keys=("z",), steps=50)
+        >>> progress[0].tolist()
+        [0, 0, 0, 0, 0, 4, 4]
+    """
+    torch.manual_seed(seed)  # the initial weights come from the global RNG, whose state depends on what ran before
+    classifier = SuccessClassifier([demo_latents[0][key].shape[-1] for key in latent_keys], latent_keys)
+    labels = demo_end_labels([latents.batch_size[0] for latents in demo_latents], end_frames)
+    train_success_classifier(classifier, torch.cat(list(demo_latents)), labels, steps=steps, seed=seed)
+    progress, seconds = [], 0.0
+    with torch.no_grad():
+        for latents in episodes:
+            start = time.perf_counter()
+            fired = classifier(latents[1:].clone())[classifier.out_keys[0]].reshape(-1) >= 0  # P(success) >= 0.5
+            seconds += (time.perf_counter() - start) / (latents.batch_size[0] - 1)
+            progress.append(horizon * fired.long().cummax(0).values)
+    return progress, seconds / len(episodes)
+
+
 def measures(episodes: list[dict], progress: list[torch.Tensor], bonuses, step_penalty: float = -0.05) -> dict:
     """The reward benchmark's measures of one reward's progress over labelled episodes, overall and per kind.
 
@@ -200,3 +251,57 @@ def goal(rows: dict, name: str, peers: tuple[str, ...] = ("clock", "success clas
             row["false_completion"] < rows[peer]["false_completion"] or row["false_completion"] == 0 for peer in peers
         ),
     }
+
+
+def benchmark_tables(rows: dict, goals: dict) -> str:
+    """The reward benchmark's tables in Markdown: ``measures`` per reward (with its ``seconds_per_step``), the stage
+    bonus and false completion per failure mode, and the ``goal`` criteria per reward in ``goals``.
+
+    Examples:
+        >>> episodes = [{"kind": "success", "success": True, "stage": torch.tensor([0, 1, 2])},
+        ...             {"kind": "stall", "success": False, "stage": torch.tensor([0, 0, 0])}]
+        >>> progress = {"ours": [torch.tensor([1, 2]), torch.tensor([0, 1])], "clock": [torch.tensor([1, 2])] * 2}
+        >>> rows = {name: measures(episodes, series, torch.tensor([4.0, 6.0])) | {"seconds_per_step": 0.001}
+        ...         for name, series in progress.items()}
+        >>> text = benchmark_tables(rows, {"ours": goal(rows, "ours", peers=("clock",))})
+        >>> print(text.splitlines()[2])
+        | ours | 1.000 | 1.000 | 1.000 | 0.000 | 1.000 | 10.000 | 1.00 |
+    """
+    main = markdown_table(
+        [
+            "reward",
+            "Spearman (successes)",
+            "AUC, return",
+            "AUC, stage bonus",
+            "false completion",
+            "successes completing",
+            "bonus, success",
+            "encode + reward ms / step",
+        ],
+        [
+            [
+                name,
+                row["spearman"],
+                row["auc_return"],
+                row["auc_bonus"],
+                row["false_completion"],
+                row["success_completion"],
+                row["bonus_success"],
+                f"{1000 * row['seconds_per_step']:.2f}",
+            ]
+            for name, row in rows.items()
+        ],
+    )
+    kinds = list(next(iter(rows.values()))["modes"])
+    modes = markdown_table(
+        ["reward", *(f"{kind}: bonus / complete" for kind in kinds)],
+        [
+            [name, *(f"{row['modes'][k]['bonus']:.2f} / {row['modes'][k]['false_completion']:.2f}" for k in kinds)]
+            for name, row in rows.items()
+        ],
+    )
+    criteria = list(next(iter(goals.values())))
+    met = markdown_table(
+        ["reward", *criteria], [[name, *("yes" if ok else "no" for ok in g.values())] for name, g in goals.items()]
+    )
+    return f"{main}\n\nStage bonus (of 10) and false completion by failure mode:\n\n{modes}\n\nGoal:\n\n{met}"

@@ -86,6 +86,28 @@ def parse(config_class, args: Sequence[str] | None = None):
     return tyro.cli(config_class, args=args, default=default, description=description)
 
 
+def demos_task(demos, task: str | None) -> str:
+    """The task a demo set is of: the one its metadata records, which ``task`` (a recipe's ``--task``) must match
+    where both are given; ``task`` where the metadata records none.
+
+    Examples:
+        >>> from types import SimpleNamespace
+        >>> demos = SimpleNamespace(path="demos", metadata={"task": "fetch_pick_and_place"})
+        >>> demos_task(demos, None)
+        'fetch_pick_and_place'
+        >>> demos_task(SimpleNamespace(path="demos", metadata={}), None)
+        Traceback (most recent call last):
+        ...
+        ValueError: the demos at demos do not record their task: give --task
+    """
+    recorded = demos.metadata.get("task")
+    if task is None and recorded is None:
+        raise ValueError(f"the demos at {demos.path} do not record their task: give --task")
+    if task is not None and recorded not in (None, task):
+        raise ValueError(f"the demos at {demos.path} are of {recorded!r}, not of --task {task!r}")
+    return task or recorded
+
+
 def recipe_cli(main: Callable, config_class) -> None:
     """A recipe's command: parses its config and runs ``main`` on it."""
     main(parse(config_class))

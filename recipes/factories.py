@@ -372,9 +372,15 @@ def load_inputs(cfg: OnlineConfig):
         if cfg.reward != "sparse" and reward_target_source(cfg) == "mean_sequence":
             extra = extra | {"mean_sequence": demo_mean_sequence(demos, encoder, cfg.targets, latent_keys=VIEWS)}
         if cfg.reward != "sparse" and cfg.stage_rule == "kf_torchrl":  # its cells are picked from the demo frames
-            frames = torch.cat([encoder(episode.select(*IMAGES).to_tensordict()).select(*VIEWS) for episode in demos])
+            frames = torch.cat(demo_latents(demos, encoder))
             extra = extra | {"demo_latents": frames, "grid_cells": encoder.autoencoder.config.grid_size**2}
     return encoder, generator, extra, demos, task_vector
+
+
+def demo_latents(demos, encoder: LatentEncoder) -> list[TensorDict]:
+    """Each demo episode's latents of both views (``VIEWS``), ``[T + 1]`` frames per episode."""
+    with torch.no_grad():
+        return [encoder(episode.select(*IMAGES).to_tensordict()).select(*VIEWS) for episode in demos]
 
 
 def make_reward(cfg: OnlineConfig, generator, extra: dict, seed: int, episode_rule: bool | None = None):

@@ -34,7 +34,7 @@ Run: ``.venv/bin/python recipes/reward_benchmark.py --tasks petri_dish_delidding
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import kf_lab
@@ -46,85 +46,57 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from kf_recipes.commands import recipe_cli
-from kf_recipes.factories import generator_path
+from kf_recipes.factories import IMAGES, VIEWS, demo_latents, generator_path
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.keyframes import demo_mean_sequence
-from kf_torchrl.modules import (
-    GeneratorTargets,
-    SuccessClassifier,
-    demo_end_labels,
-    load_generator,
-    train_success_classifier,
-)
+from kf_torchrl.modules import GeneratorTargets, load_generator
 from kf_torchrl.record import markdown_table, save_results
-from kf_torchrl.reward_metrics import clock_progress, goal, keyframe_progress, measures
+from kf_torchrl.reward_metrics import (
+    benchmark_tables,
+    classifier_progress,
+    clock_progress,
+    goal,
+    keyframe_progress,
+    measures,
+)
 from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward, geometric_bonuses
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-VIEWS = ("image_latent", "wrist_image_latent")
-IMAGES = ("image", "wrist_image")
-
-
-@dataclass(frozen=True)
-class FailureMode:
-    """How the scripted demonstrator is taken off course.
-
-    ``tool``: once stage ``stage`` has lasted ``delay`` steps, the tool action is held at ``value`` (a release or a
-    press too early); ``up``: from then on it moves straight up instead (a skipped step); ``stall``: from then on it
-    holds still, the tool as it is (the episode runs out of time); ``offset``: from the first step it aims ``value``
-    metres beside every target along x (a misjudged position). The expert's plans wait to be aligned before they
-    grasp or descend, so on three tasks and the sample run an offset leaves it hovering beside the object (no
-    failure flag, the time runs out); on tip attachment and the pipetting protocol it presses off-centre, where the
-    nozzle misses the opening (6 of the first 10 held-out seeds raise ``misalignment`` on each). ``flags`` in the
-    results says which flags each kind raised.
-    """
-
-    name: str
-    kind: str
-    stage: int = 0
-    delay: int = 0
-    value: float = 0.0
-
-    def __post_init__(self):
-        if self.kind not in ("tool", "up", "stall", "offset"):
-            raise ValueError(f"unknown failure kind {self.kind!r}")
-
-
 FAILURES = {
     "petri_dish_delidding": (
-        FailureMode("premature_release", "tool", stage=3, delay=2, value=-1.0),
-        FailureMode("misjudged_position", "offset", value=0.015),
-        FailureMode("stall_while_lifting", "stall", stage=2, delay=2),
+        kf_lab.FailureMode("premature_release", "tool", stage=3, delay=2, value=-1.0),
+        kf_lab.FailureMode("misjudged_position", "offset", value=0.015),
+        kf_lab.FailureMode("stall_while_lifting", "stall", stage=2, delay=2),
     ),
     "centrifuge_tube_loading": (
-        FailureMode("early_drop", "tool", stage=2, delay=3, value=-1.0),
-        FailureMode("misjudged_position", "offset", value=0.015),
-        FailureMode("stall_before_insertion", "stall", stage=2, delay=3),
+        kf_lab.FailureMode("early_drop", "tool", stage=2, delay=3, value=-1.0),
+        kf_lab.FailureMode("misjudged_position", "offset", value=0.015),
+        kf_lab.FailureMode("stall_before_insertion", "stall", stage=2, delay=3),
     ),
     "liquid_transfer": (
-        FailureMode("early_dispense", "tool", stage=3, delay=1, value=1.0),
-        FailureMode("misjudged_position", "offset", value=0.018),
-        FailureMode("stall_before_spraying", "stall", stage=2, delay=2),
+        kf_lab.FailureMode("early_dispense", "tool", stage=3, delay=1, value=1.0),
+        kf_lab.FailureMode("misjudged_position", "offset", value=0.018),
+        kf_lab.FailureMode("stall_before_spraying", "stall", stage=2, delay=2),
     ),
     "tip_attachment": (
-        FailureMode("skipped_insertion", "up", stage=1),
-        FailureMode("misjudged_position", "offset", value=0.004),
-        FailureMode("stall_during_insertion", "stall", stage=1),
+        kf_lab.FailureMode("skipped_insertion", "up", stage=1),
+        kf_lab.FailureMode("misjudged_position", "offset", value=0.004),
+        kf_lab.FailureMode("stall_during_insertion", "stall", stage=1),
     ),
     # The protocols go off course late in the chain, after most of the work: a reward must still not pay in full.
     "pipetting_protocol": (
-        FailureMode("early_dispense", "tool", stage=6, delay=1, value=1.0),
-        FailureMode("misjudged_position", "offset", value=0.004),
-        FailureMode("stall_before_ejecting", "stall", stage=7, delay=2),
+        kf_lab.FailureMode("early_dispense", "tool", stage=6, delay=1, value=1.0),
+        kf_lab.FailureMode("misjudged_position", "offset", value=0.004),
+        kf_lab.FailureMode("stall_before_ejecting", "stall", stage=7, delay=2),
     ),
     "sample_run": (
-        FailureMode("early_drop", "tool", stage=6, delay=3, value=-1.0),
-        FailureMode("misjudged_position", "offset", value=0.015),
-        FailureMode("stall_before_closing", "stall", stage=8, delay=2),
+        kf_lab.FailureMode("early_drop", "tool", stage=6, delay=3, value=-1.0),
+        kf_lab.FailureMode("misjudged_position", "offset", value=0.015),
+        kf_lab.FailureMode("stall_before_closing", "stall", stage=8, delay=2),
     ),
 }
 
@@ -160,9 +132,15 @@ class Config:
 
 
 class OffCourseExpert(kf_lab.ScriptedExpert):
-    """The scripted non-expert, taken off course in ``mode`` (``None``: on course)."""
+    """The scripted non-expert, taken off course in ``mode`` (``None``: on course).
 
-    def __init__(self, env, mode: FailureMode | None, seed: int):
+    Its plans wait to be aligned before they grasp or descend, so on three tasks and the sample run an ``offset``
+    leaves it hovering beside the object (no failure flag, the time runs out); on tip attachment and the pipetting
+    protocol it presses off-centre, where the nozzle misses the opening (6 of the first 10 held-out seeds raise
+    ``misalignment`` on each). ``flags`` in the results says which flags each kind raised.
+    """
+
+    def __init__(self, env, mode: kf_lab.FailureMode | None, seed: int):
         super().__init__(env, "non_expert", seed=seed)
         self.mode, self.steps_in_stage = mode, 0
         if mode is not None and mode.kind == "offset":
@@ -183,7 +161,7 @@ class OffCourseExpert(kf_lab.ScriptedExpert):
         return action
 
 
-def record_rollout(env, mode: FailureMode | None, seed: int) -> dict:
+def record_rollout(env, mode: kf_lab.FailureMode | None, seed: int) -> dict:
     """One rollout's frames ``[T + 1]``, true stages ``[T + 1]``, success, failure flags and env seconds per step."""
     expert = OffCourseExpert(env, mode, seed)
     obs, info = env.reset(seed=seed)
@@ -253,7 +231,7 @@ class Artefacts:
     encoder: LatentEncoder
     generators: dict  # target kind -> (generator, extra)
     demos: object
-    demo_latents: list[TensorDict] = field(default_factory=list)
+    demo_latents: list[TensorDict]  # each demo's, for the kf_torchrl rule's cells and the success classifier
 
 
 def load_artefacts(cfg: Config, task: str) -> Artefacts:
@@ -263,9 +241,7 @@ def load_artefacts(cfg: Config, task: str) -> Artefacts:
         kind: load_generator(generator_path(run, kind), return_extra=True) for kind in ("keyframes", "uniform")
     }
     demos = load_demos(run / "demos", verify="size")
-    with torch.no_grad():
-        demo_latents = [encoder(episode.select(*IMAGES).to_tensordict()).select(*VIEWS) for episode in demos]
-    return Artefacts(encoder, generators, demos, demo_latents)
+    return Artefacts(encoder, generators, demos, demo_latents(demos, encoder))
 
 
 def keyframe_rewards(cfg: Config, task: str, artefacts: Artefacts) -> dict:
@@ -296,22 +272,6 @@ def keyframe_rewards(cfg: Config, task: str, artefacts: Artefacts) -> dict:
     }
 
 
-def classifier_progress(cfg: Config, artefacts: Artefacts, latents: list[TensorDict], horizon: int):
-    """The success classifier trained on the demos, and its progress (0, then H once it fires) per rollout."""
-    frames = torch.cat(artefacts.demo_latents)
-    labels = demo_end_labels(artefacts.demos.lengths, cfg.end_frames)
-    classifier = SuccessClassifier([artefacts.encoder.latent_dim] * len(VIEWS), VIEWS)
-    train_success_classifier(classifier, frames, labels, steps=cfg.classifier_steps, seed=0)
-    progress, seconds = [], 0.0
-    with torch.no_grad():
-        for rollout in latents:
-            start = time.perf_counter()
-            fired = classifier(rollout[1:].clone())["success_logit"].reshape(-1) >= 0  # P(success) >= 0.5
-            seconds += (time.perf_counter() - start) / (rollout.batch_size[0] - 1)
-            progress.append(horizon * fired.long().cummax(0).values)
-    return progress, seconds / len(latents)
-
-
 def plot(task: str, rollouts: list[dict], progress: dict, horizon: int, path: Path) -> None:
     """Progress against time under each reward (and the true stage), for one success and each failure mode."""
     shown = {}
@@ -338,48 +298,6 @@ def plot(task: str, rollouts: list[dict], progress: dict, horizon: int, path: Pa
     plt.close(figure)
 
 
-def tables(rows: dict, goals: dict) -> str:
-    """The task's tables: the measures per reward, the stage bonus per failure mode, the goal per keyframe reward."""
-    main = markdown_table(
-        [
-            "reward",
-            "Spearman (successes)",
-            "AUC, return",
-            "AUC, stage bonus",
-            "false completion",
-            "successes completing",
-            "bonus, success",
-            "encode + reward ms / step",
-        ],
-        [
-            [
-                name,
-                row["spearman"],
-                row["auc_return"],
-                row["auc_bonus"],
-                row["false_completion"],
-                row["success_completion"],
-                row["bonus_success"],
-                f"{1000 * row['seconds_per_step']:.2f}",
-            ]
-            for name, row in rows.items()
-        ],
-    )
-    kinds = list(next(iter(rows.values()))["modes"])
-    modes = markdown_table(
-        ["reward", *(f"{kind}: bonus / complete" for kind in kinds)],
-        [
-            [name, *(f"{row['modes'][k]['bonus']:.2f} / {row['modes'][k]['false_completion']:.2f}" for k in kinds)]
-            for name, row in rows.items()
-        ],
-    )
-    criteria = list(next(iter(goals.values())))
-    met = markdown_table(
-        ["reward", *criteria], [[name, *("yes" if ok else "no" for ok in g.values())] for name, g in goals.items()]
-    )
-    return f"{main}\n\nStage bonus (of 10) and false completion by failure mode:\n\n{modes}\n\nGoal:\n\n{met}"
-
-
 def benchmark_task(cfg: Config, task: str) -> dict:
     artefacts = load_artefacts(cfg, task)
     rollouts, left_out = record_rollouts(cfg, task, artefacts.demos.camera_sizes)
@@ -396,7 +314,7 @@ def benchmark_task(cfg: Config, task: str) -> dict:
     progress["clock"] = [clock_progress(len(r) - 1, len(bonuses), length) for r in latents]
     seconds["clock"] = 0.0
     progress["success classifier"], seconds["success classifier"] = classifier_progress(
-        cfg, artefacts, latents, len(bonuses)
+        artefacts.demo_latents, latents, len(bonuses), VIEWS, cfg.end_frames, cfg.classifier_steps
     )
     seconds["success classifier"] += encode_seconds
     rows = {
@@ -410,7 +328,7 @@ def benchmark_task(cfg: Config, task: str) -> dict:
     text = (
         f"{task}: {counts} held-out rollouts (seeds from {cfg.seed}; left out, ended the other way: {left_out}); "
         f"failure flags raised: {flags}; env step (physics and rendering) {1000 * env_seconds:.1f} ms\n\n"
-        + tables(rows, goals)
+        + benchmark_tables(rows, goals)
     )
     out = cfg.output_dir / task
     save_results(

@@ -5,23 +5,22 @@ inputs above their reconstructions for both views, the training losses and codeb
 (``torchrl.record.loggers.CSVLogger``), and a ``summary.json``.
 
 Run: ``.venv/bin/python recipes/train_encoder.py --task petri_dish_delidding [--steps 2000] [--model.quantizer fsq]``
+(or ``--demos-path D`` for any demo set, whose metadata names its task)
 """
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-
-import kf_lab
 
 import imageio.v3 as iio
 import numpy as np
 import torch
 from torchrl.record.loggers import CSVLogger
 
-from kf_recipes.commands import recipe_cli
+from kf_recipes.commands import demos_task, recipe_cli
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import VQAutoencoder, VQConfig, save_checkpoint, train_vq, usage_from_indices
@@ -31,8 +30,8 @@ from kf_torchrl.encoders import VQAutoencoder, VQConfig, save_checkpoint, train_
 class Config:
     """VQ encoder training on a demo set."""
 
-    task: str = "petri_dish_delidding"
-    """lab task whose demos are used (names the default paths)"""
+    task: str | None = None
+    """the demos' task, which names the default paths (default: the task the demos record)"""
     demos_path: Path | None = None
     """demo set directory (default outputs/demos/<task>)"""
     output_dir: Path | None = None
@@ -56,12 +55,13 @@ class Config:
     threads gave different encoders here), and with 2 another machine rebuilt the kept encoders' weights exactly"""
 
     def __post_init__(self):
-        if self.task not in kf_lab.TASK_NAMES:
-            raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
         for name in ("steps", "batch_size", "log_every", "picture_frames", "threads"):
             positive_int(name, getattr(self, name))
-        self.demos_path = self.demos_path or Path("outputs/demos") / self.task
-        self.output_dir = self.output_dir or Path("outputs/encoder") / self.task
+        if self.task is None and self.demos_path is None:
+            raise ValueError("give --task or --demos-path (a demo set that records its task)")
+        if self.task is not None:  # without it, main takes it from the demos
+            self.demos_path = self.demos_path or Path("outputs/demos") / self.task
+            self.output_dir = self.output_dir or Path("outputs/encoder") / self.task
 
 
 def gather_frames(demos) -> dict[str, torch.Tensor]:
@@ -105,6 +105,7 @@ def evaluate(model: VQAutoencoder, frames: dict[str, torch.Tensor], chunk: int =
 def main(cfg: Config) -> dict:
     torch.set_num_threads(cfg.threads)
     demos = load_demos(cfg.demos_path)
+    cfg = replace(cfg, task=demos_task(demos, cfg.task))  # and the default paths from it
     frames = gather_frames(demos)
     print(
         f"{len(demos)} demos from {cfg.demos_path}: "

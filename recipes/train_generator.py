@@ -5,15 +5,18 @@ stage-target sequence (``--targets keyframes``: the anchor-centric keyframe sequ
 spaced frames, "w/o KE"). Held-out demos (new seeds, so new object positions inside the randomisation range) give
 the real sequence to compare with what the generator predicts from their first frame, against two baselines: the
 sequence of the training demo whose first frame is nearest, and the mean training sequence. Similarity is the
-fused multi-view cosine of the reward (task preset view weights), on latents centred on the mean demo frame.
+fused multi-view cosine of the reward (the task preset's view weights; the reward's defaults for a task without
+one), on latents centred on the mean demo frame.
 
 Run: ``.venv/bin/python recipes/train_generator.py --task petri_dish_delidding``
-(demos and encoder default to those made by ``keyframe_table.py`` for seed 0).
+(demos and encoder default to those made by ``keyframe_table.py`` for seed 0), or with ``--demos-path``,
+``--encoder-path`` and ``--holdout-path`` for demos of any task, which their metadata names.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import inspect
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import kf_lab
@@ -23,7 +26,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.record.loggers import CSVLogger
 
-from kf_recipes.commands import recipe_cli, run_recipe
+from kf_recipes.commands import demos_task, recipe_cli, run_recipe
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
@@ -38,7 +41,7 @@ from kf_torchrl.modules import (
     train_generator,
 )
 from kf_torchrl.record import markdown_table, save_results
-from kf_torchrl.transforms import TASK_PRESETS, fused_similarity
+from kf_torchrl.transforms import TASK_PRESETS, KeyframeProgressReward, fused_similarity
 
 VIEWS = ("image_latent", "wrist_image_latent")
 
@@ -47,8 +50,9 @@ VIEWS = ("image_latent", "wrist_image_latent")
 class Config:
     """Keyframe generator training and held-out evaluation."""
 
-    task: str = "petri_dish_delidding"
-    """lab task"""
+    task: str | None = None
+    """the demos' task: names the default paths, the env the held-out demos are collected in and the preset of the
+    view weights (default: the task the demos record)"""
     demos_path: Path | None = None
     """training demos (default outputs/keyframes/<task>/seed0/demos)"""
     encoder_path: Path | None = None
@@ -67,8 +71,11 @@ class Config:
     """transformer width"""
     layers: int = 3
     """transformer layers"""
+    holdout_path: Path | None = None
+    """held-out demos for the evaluation (default <output-dir>/../holdout_demos); where there are none, they are
+    collected there in the lab task"""
     holdout_demos: int = 10
-    """held-out demos for the evaluation (collected with seeds from 50000)"""
+    """held-out demos collected (seeds from 50000)"""
     seed: int = 0
     """training seed"""
     output_dir: Path | None = None
@@ -79,15 +86,16 @@ class Config:
     """train again even if the output directory already holds a generator (otherwise it is only re-evaluated)"""
 
     def __post_init__(self):
-        if self.task not in kf_lab.TASK_NAMES:
-            raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
         if self.targets not in TARGET_KINDS:
             raise ValueError(f"targets must be one of {TARGET_KINDS}, got {self.targets!r}")
         positive_int("holdout_demos", self.holdout_demos)
-        run = Path("outputs/keyframes") / self.task / "seed0"
-        self.demos_path = self.demos_path or run / "demos"
-        self.encoder_path = self.encoder_path or run / "encoder" / "encoder.pt"
-        self.output_dir = self.output_dir or Path("outputs/generator") / self.task / self.targets
+        if self.task is None and self.demos_path is None:
+            raise ValueError("give --task or --demos-path (a demo set that records its task)")
+        if self.task is not None:  # without it, main takes it from the demos
+            run = Path("outputs/keyframes") / self.task / "seed0"
+            self.demos_path = self.demos_path or run / "demos"
+            self.encoder_path = self.encoder_path or run / "encoder" / "encoder.pt"
+            self.output_dir = self.output_dir or Path("outputs/generator") / self.task / self.targets
 
 
 def train_or_load(cfg: Config, initial, targets, instruction: str, dims: list[int], centre: torch.Tensor):
@@ -131,11 +139,15 @@ def train_or_load(cfg: Config, initial, targets, instruction: str, dims: list[in
     return generator, history.seconds
 
 
-def held_out_demos(cfg: Config, demos) -> Path:
-    """The held-out demos (seeds from 50000, at the training demos' camera sizes), collected once beside the
-    generator's folder by the collect_demos recipe."""
-    path = cfg.output_dir.parent / "holdout_demos"
+def held_out_demos(cfg: Config, demos):
+    """The held-out demos of the task, at ``--holdout-path``; where there are none, collected there once by the
+    collect_demos recipe (a lab task's, seeds from 50000, at the training demos' camera sizes)."""
+    path = cfg.holdout_path or cfg.output_dir.parent / "holdout_demos"
     if not (path / "manifest.json").exists():
+        if cfg.task not in kf_lab.TASK_NAMES:
+            raise FileNotFoundError(
+                f"no held-out demos at {path}, and {cfg.task!r} is no lab task to collect them in: give --holdout-path"
+            )
         image_size, wrist_image_size = demos.camera_sizes
         settings = {
             "task": cfg.task,
@@ -146,12 +158,15 @@ def held_out_demos(cfg: Config, demos) -> Path:
             "wrist_image_size": wrist_image_size,
         }
         run_recipe("collect_demos", settings, cfg.output_dir.parent / "commands" / "collect_holdout_demos.json")
-    return path
+    held_out = load_demos(path)
+    demos_task(held_out, cfg.task)  # demos of another task would be no test of this generator
+    return held_out
 
 
 def main(cfg: Config) -> dict:
     torch.set_num_threads(cfg.threads)
     demos = load_demos(cfg.demos_path, min_length=cfg.keyframes.horizon + 1)
+    cfg = replace(cfg, task=demos_task(demos, cfg.task))  # and the default paths from it
     encoder = LatentEncoder(load_checkpoint(cfg.encoder_path))
     instruction = demos.metadata["instruction"]
     initial, targets = demo_sequences(demos, encoder, cfg.targets, cfg.keyframes, VIEWS)
@@ -159,9 +174,7 @@ def main(cfg: Config) -> dict:
     centre = torch.cat([initial, targets.flatten(0, 1)]).mean(0)
     generator, seconds = train_or_load(cfg, initial, targets, instruction, dims, centre)
 
-    held_initial, held_targets = demo_sequences(
-        load_demos(held_out_demos(cfg, demos)), encoder, cfg.targets, cfg.keyframes, VIEWS
-    )
+    held_initial, held_targets = demo_sequences(held_out_demos(cfg, demos), encoder, cfg.targets, cfg.keyframes, VIEWS)
     # The same call the reward makes at every reset, averaged samples included.
     generated = GeneratorTargets(generator, instruction, seed=cfg.seed)(
         TensorDict(dict(zip(VIEWS, held_initial.split(dims, -1))), [len(held_initial)])
@@ -169,7 +182,8 @@ def main(cfg: Config) -> dict:
     generated = torch.cat([generated[view] for view in VIEWS], dim=-1)
     nearest = targets[torch.cdist(held_initial, initial).argmin(1)]
     mean = targets.mean(0, keepdim=True).expand_as(held_targets)
-    weights = TASK_PRESETS[cfg.task]["view_weights"]
+    default_weights = inspect.signature(KeyframeProgressReward).parameters["view_weights"].default
+    weights = TASK_PRESETS[cfg.task]["view_weights"] if cfg.task in TASK_PRESETS else default_weights
 
     def by_view(x):
         return dict(zip(VIEWS, x.split(dims, -1)))

@@ -4,7 +4,6 @@ and writes the reward benchmark's tables, and its encoder and generator are the 
 
 import importlib
 import json
-import shutil
 from pathlib import Path
 
 import pytest
@@ -67,15 +66,15 @@ def test_the_check_runs_end_to_end_with_the_recipes_artefacts(check, tmp_path):
     assert json.loads((out / "benchmark.json").read_text())["left_out"] == {}
     assert "Goal:" in (out / "benchmark.md").read_text() and (out / "benchmark.png").stat().st_size > 0
 
-    # The recipes on the same demos, a lab task's name as a label only (their Config takes no other), make the
-    # same encoder and generator bit for bit: the script calls what they call, with their defaults.
+    # The recipes on the same demos (their task from the demos' metadata) make the same encoder and generator bit
+    # for bit: the script calls what they call, with their defaults.
     encoder_recipe, generator_recipe = check.train_encoder, check.train_generator
     encoder_recipe.main(encoder_recipe.Config(demos_path=out / "demos", output_dir=tmp_path / "e", steps=5))
-    shutil.copytree(out / "holdout_demos", tmp_path / "g" / "holdout_demos")  # else it collects a lab task's
     generator_recipe.main(
         generator_recipe.Config(
             demos_path=out / "demos",
             encoder_path=out / "encoder" / "encoder.pt",
+            holdout_path=out / "holdout_demos",
             output_dir=tmp_path / "g" / "keyframes",
             steps=5,
         )

@@ -1,11 +1,22 @@
-"""The reward benchmark's measures: the clock, the rewards of a progress sequence, rank correlation and AUC."""
+"""The reward benchmark's measures: the clock, the rewards of a progress sequence, rank correlation and AUC, the
+success classifier's progress and the tables."""
 
 import math
 
 import pytest
 import torch
+from tensordict import TensorDict
 
-from kf_torchrl.reward_metrics import clock_progress, rank_correlation, stage_rewards, success_auc
+from kf_torchrl.reward_metrics import (
+    benchmark_tables,
+    classifier_progress,
+    clock_progress,
+    goal,
+    measures,
+    rank_correlation,
+    stage_rewards,
+    success_auc,
+)
 from kf_torchrl.transforms import geometric_bonuses
 
 
@@ -33,3 +44,36 @@ def test_auc_and_rank_correlation_edge_cases():
     assert rank_correlation([0, 1, 2], [0, 1, 2]) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="same shape"):
         rank_correlation([0, 1], [0, 1, 2])
+
+
+def test_the_classifier_progress_jumps_to_h_and_does_not_depend_on_the_global_rng():
+    def episode(length, seed):
+        generator = torch.Generator().manual_seed(seed)
+        return TensorDict({"a": torch.randn(length, 3, generator=generator), "b": torch.randn(length, 2)}, [length])
+
+    demos, episodes = [episode(12, 0), episode(9, 1)], [episode(7, 2), episode(5, 3)]
+    runs = []
+    for state in (1, 2):
+        torch.manual_seed(state)  # what ran before the benchmark
+        runs.append(classifier_progress(demos, episodes, horizon=8, latent_keys=("a", "b"), end_frames=3, steps=5)[0])
+    assert all(torch.equal(first, again) for first, again in zip(*runs))
+    for progress, scored in zip(runs[0], episodes):
+        assert len(progress) == len(scored) - 1 and set(progress.tolist()) <= {0, 8} and (progress.diff() >= 0).all()
+
+
+def test_the_tables_have_a_row_per_reward_and_a_goal_row_per_goal():
+    episodes = [
+        {"kind": "success", "success": True, "stage": torch.tensor([0, 1, 2])},
+        {"kind": "stall", "success": False, "stage": torch.tensor([0, 0, 0])},
+    ]
+    progress = {"ours": [torch.tensor([1, 2]), torch.tensor([0, 1])], "clock": [torch.tensor([1, 2])] * 2}
+    rows = {
+        name: measures(episodes, series, torch.tensor([4.0, 6.0])) | {"seconds_per_step": 0.002}
+        for name, series in progress.items()
+    }
+    text = benchmark_tables(rows, {"ours": goal(rows, "ours", peers=("clock",))})
+    main, _, modes, _, goals = text.split("\n\n")
+    assert [line.split(" | ")[0] for line in main.splitlines()[2:]] == ["| ours", "| clock"]
+    assert main.splitlines()[3].endswith("| 2.00 |")  # ms per step
+    assert modes.splitlines()[0] == "| reward | stall: bonus / complete |" and "| clock | 10.00 / 1.00 |" in modes
+    assert goals.splitlines()[2:] == ["| ours | yes | yes | yes | no | yes |"]  # level with the clock's Spearman

@@ -89,6 +89,37 @@ class ExpertConfig:
 EXPERT = ExpertConfig()
 NON_EXPERT = ExpertConfig(noise=0.15, pause_prob=0.05, detour_prob=0.03)
 EXPERT_LEVELS = {"expert": EXPERT, "non_expert": NON_EXPERT}
+FAILURE_KINDS = ("tool", "up", "stall", "offset")
+
+
+@dataclass(frozen=True)
+class FailureMode:
+    """How a scripted demonstrator is taken off course, to record failures of a known kind.
+
+    ``tool``: once stage ``stage`` has lasted ``delay`` steps, the tool action is held at ``value`` (a release or a
+    press too early); ``up``: from then on the arm moves straight up instead (a skipped step); ``stall``: from then
+    on it holds still, the tool as it is (the episode runs out of time); ``offset``: from the first step it aims
+    ``value`` metres beside every target along x (a misjudged position). The demonstrator it is given to applies it
+    (the reward benchmark's, on the lab tasks and on Gymnasium-Robotics' Fetch).
+
+    Examples:
+        >>> FailureMode("early_drop", "tool", stage=2, delay=3, value=-1.0).delay
+        3
+        >>> FailureMode("wander", "sideways")
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown failure kind 'sideways'; expected one of ('tool', 'up', 'stall', 'offset')
+    """
+
+    name: str
+    kind: str
+    stage: int = 0
+    delay: int = 0
+    value: float = 0.0
+
+    def __post_init__(self):
+        if self.kind not in FAILURE_KINDS:
+            raise ValueError(f"unknown failure kind {self.kind!r}; expected one of {FAILURE_KINDS}")
 
 
 class ScriptedExpert:

@@ -160,3 +160,53 @@ def test_a_recorded_config_starts_a_recipe_again(tmp_path):
     path.write_text(json.dumps({"task": "tip_attachment", "framse": 1}))
     with pytest.raises(ValueError, match=r"no setting \['framse'\]"):
         commands.parse(factories.OnlineConfig, ["--config", str(path)])
+
+
+def toy_demos(path, metadata, episodes=3, length=12):
+    """Demos of random 32 / 24 px frames, with the metadata given (no lab task needed)."""
+    rng = np.random.default_rng(len(str(path)))
+    with DemoWriter(path, metadata={"instruction": "do the toy task"} | metadata) as writer:
+        for _ in range(episodes):
+            observations = [
+                {
+                    "image": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+                    "wrist_image": rng.integers(0, 256, (24, 24, 3), dtype=np.uint8),
+                }
+                for _ in range(length)
+            ]
+            writer.add_episode(make_episode(observations, np.zeros((length - 1, 7)), np.zeros(length - 1), True))
+    return path
+
+
+def test_the_encoder_and_generator_take_the_task_from_the_demos(tmp_path, recipe):
+    """Demos of a task that is not a lab task: the task comes from their metadata, the held-out demos from
+    --holdout-path, the view weights are the reward's defaults (the task has no preset)."""
+    encoder_recipe, generator_recipe = recipe("train_encoder"), recipe("train_generator")
+    demos = toy_demos(tmp_path / "demos", {"task": "toy_task"})
+    held_out = toy_demos(tmp_path / "held_out", {"task": "toy_task"}, episodes=2)
+    summary = encoder_recipe.main(
+        encoder_recipe.Config(
+            demos_path=demos, output_dir=tmp_path / "e", steps=2, batch_size=8, log_every=1, picture_frames=2
+        )
+    )
+    assert summary["config"]["task"] == "toy_task"
+    options = {"demos_path": demos, "encoder_path": tmp_path / "e" / "encoder.pt", "steps": 2, "width": 16}
+    options |= {"layers": 1, "output_dir": tmp_path / "g" / "keyframes"}
+    evaluation = generator_recipe.main(generator_recipe.Config(holdout_path=held_out, **options))
+    assert set(evaluation["table"]) == {"generator", "nearest demo", "mean sequence"}
+    assert load_generator(evaluation["checkpoint"], return_extra=True)[1]["task"] == "toy_task"
+    with pytest.raises(FileNotFoundError, match="no lab task to collect them in: give --holdout-path"):
+        generator_recipe.main(generator_recipe.Config(**options))  # none beside the generator, none to collect
+
+
+def test_the_encoder_and_generator_say_when_the_task_is_not_known(tmp_path, recipe):
+    encoder_recipe, generator_recipe = recipe("train_encoder"), recipe("train_generator")
+    for config in (encoder_recipe.Config, generator_recipe.Config):
+        with pytest.raises(ValueError, match="give --task or --demos-path"):
+            config()
+    unlabelled = toy_demos(tmp_path / "unlabelled", {})
+    with pytest.raises(ValueError, match="do not record their task: give --task"):
+        encoder_recipe.main(encoder_recipe.Config(demos_path=unlabelled, output_dir=tmp_path / "e", steps=1))
+    labelled = toy_demos(tmp_path / "labelled", {"task": "toy_task"})
+    with pytest.raises(ValueError, match="are of 'toy_task', not of --task 'tip_attachment'"):
+        generator_recipe.main(generator_recipe.Config(task="tip_attachment", demos_path=labelled, steps=1))

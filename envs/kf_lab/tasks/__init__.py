@@ -8,7 +8,7 @@ from .centrifuge_tube import CentrifugeTubeDifficulty, CentrifugeTubeLoading
 from .liquid_transfer import LiquidTransfer, LiquidTransferDifficulty
 from .petri_dish import PetriDishDelidding, PetriDishDifficulty
 from .pipetting_protocol import PipettingProtocol, PipettingProtocolDifficulty
-from .protocol import ProtocolStep, ProtocolTask
+from .protocol import ProtocolDifficulty, ProtocolStep, ProtocolTask
 from .sample_run import SampleRun, SampleRunDifficulty
 from .tip_attachment import TipAttachment, TipAttachmentDifficulty
 
@@ -47,6 +47,7 @@ __all__ = [
     "CentrifugeTubeDifficulty",
     "ProtocolTask",
     "ProtocolStep",
+    "ProtocolDifficulty",
     "PipettingProtocol",
     "PipettingProtocolDifficulty",
     "SampleRun",

@@ -26,14 +26,15 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
 from ..scene import FIXTURE, VISUAL
 from ..sim import body_id, geom_ids, in_contact
-from .base import Difficulty, Plan
+from .base import Plan
 from .liquid_transfer import LiquidTransfer, LiquidTransferDifficulty
-from .protocol import ProtocolStep, ProtocolTask
+from .protocol import ProtocolDifficulty, ProtocolStep, ProtocolTask
 from .tip_attachment import (
     BOX_HALF,
     BOX_TOP,
@@ -68,7 +69,7 @@ DONE_Z = 0.15
 
 
 @dataclass(frozen=True)
-class PipettingProtocolDifficulty(Difficulty):
+class PipettingProtocolDifficulty(ProtocolDifficulty):
     """Difficulty knobs of the pipetting protocol (defaults: the four tasks' settings).
 
     Args:
@@ -89,18 +90,11 @@ class PipettingProtocolDifficulty(Difficulty):
         ValueError: PipettingProtocolDifficulty.tip must be a TipAttachmentDifficulty, got LiquidTransferDifficulty
     """
 
+    part_knobs: ClassVar = {"tip": TipAttachmentDifficulty, "transfer": LiquidTransferDifficulty}
     object_range: float = 0.02
     tip: TipAttachmentDifficulty = dataclasses.field(default_factory=TipAttachmentDifficulty)
     transfer: LiquidTransferDifficulty = dataclasses.field(default_factory=LiquidTransferDifficulty)
     slot_half_width: float = 0.005
-
-    def __post_init__(self):
-        super().__post_init__()
-        for name, kind in (("tip", TipAttachmentDifficulty), ("transfer", LiquidTransferDifficulty)):
-            if not isinstance(getattr(self, name), kind):
-                raise ValueError(
-                    f"{type(self).__name__}.{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}"
-                )
 
 
 class SeatedTipTransfer(LiquidTransfer):
@@ -130,6 +124,10 @@ class SeatedTipTransfer(LiquidTransfer):
         self.tool_geoms = np.concatenate(
             [geom_ids(model, "nozzle"), geom_ids(model, "tip_middle"), geom_ids(model, "tip_lower")]
         )
+
+    def expert_plan(self) -> Plan:
+        plan = super().expert_plan()  # for the tip's end: the TCP goes where that puts it
+        return Plan(plan.target + (self.robot.tcp_pos - self.tip_end()), plan.tool, plan.speed)
 
     def tip_end(self) -> np.ndarray:
         if not self.tip.seat.active:
@@ -344,14 +342,9 @@ class PipettingProtocol(ProtocolTask):
 
     def make_parts(self) -> tuple:
         d = self.difficulty
-        self.tip = TipAttachment(
-            dataclasses.replace(d.tip, object_range=d.object_range), box_centre=BOX_CENTRE, shaft_contacts=True
-        )
+        self.tip = TipAttachment(d.of_part("tip"), box_centre=BOX_CENTRE, shaft_contacts=True)
         self.transfer = SeatedTipTransfer(
-            dataclasses.replace(d.transfer, object_range=d.object_range),
-            self.tip,
-            tube_centre=TUBE_CENTRE,
-            dish_centre=DISH_CENTRE,
+            d.of_part("transfer"), self.tip, tube_centre=TUBE_CENTRE, dish_centre=DISH_CENTRE
         )
         self.disposal = TipDisposal(d, self.tip, self.transfer, BIN_CENTRE)
         return self.tip, self.transfer, self.disposal
@@ -389,15 +382,12 @@ class PipettingProtocol(ProtocolTask):
         clear = BOX_TOP + self.tip.difficulty.lift_height + LIFT_MARGIN - 0.003
         return bool(abs(offset[0]) <= BOX_HALF[0] and abs(offset[1]) <= BOX_HALF[1] and self.tip.tip_bottom_z() < clear)
 
-    def expert_plan(self) -> Plan:
-        tip, transfer, tcp = self.tip, self.transfer, self.robot.tcp_pos
+    def next_part(self):
+        tip, transfer = self.tip, self.transfer
         if not tip.seat.active:
-            if self.disposal.stripped:
-                return self.careful(self.disposal.expert_plan())
-            return self.careful(tip.expert_plan())
+            return self.disposal if self.disposal.stripped else tip
         if tip.loose or self._tip_in_box():
-            return self.careful(tip.expert_plan())
+            return tip
         if not transfer._enough(transfer.dish_volume) or transfer.tip_volume > 0:
-            # Liquid transfer plans for the tip's end: shift its targets by where the nozzle is from there.
-            return self.careful(transfer.expert_plan(), shift=tcp - transfer.tip_end())
-        return self.careful(self.disposal.expert_plan())
+            return transfer
+        return self.disposal

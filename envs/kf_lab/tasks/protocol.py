@@ -2,24 +2,62 @@
 
 A protocol composes the four tasks rather than copying them. Its parts are task instances placed at their own
 stations on one bench (``PetriDishDelidding(dish_centre=...)``), plus a ``ProtocolStep`` for what none of the four
-does. The protocol builds the scene from the parts' objects and forwards the dynamics hooks to every part on every
+does; its difficulty (a ``ProtocolDifficulty``) holds each part's knobs. The protocol builds the scene from the parts' objects and forwards the dynamics hooks to every part on every
 step, so each failure mode is watched for the whole episode, not only during its own step; the parts share the
 protocol's one dict of latched failure flags. Stage ``k`` of the protocol is a stage of one part, judged by that
 part, and the stages advance in order as in every task.
 
-The scripted expert follows the plan of the part whose work is next, chosen from the current state (so it can take
-over anywhere). A part marks its precision moves by planning them below full speed; in a protocol they run at
+The scripted expert follows the plan of the part whose work is next (``next_part``), chosen from the current state
+(so it can take over anywhere). A part marks its precision moves by planning them below full speed; in a protocol they run at
 ``careful_speed`` times that speed, as an operator slows down where one slip spoils a long run.
 """
 
 from __future__ import annotations
 
 import abc
+import dataclasses
+from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
 
-from .base import LabTask, Plan
+from .base import Difficulty, LabTask, Plan
+
+
+@dataclass(frozen=True)
+class ProtocolDifficulty(Difficulty):
+    """Difficulty knobs of a protocol: its own, and one field of knobs per task it composes.
+
+    Subclasses name those fields and their classes in ``part_knobs``, which are checked. A part is built from
+    ``of_part``: its knobs with the protocol's ``object_range`` instead of their own.
+
+    Examples:
+        >>> from kf_lab.tasks import PetriDishDifficulty
+        >>> @dataclass(frozen=True)
+        ... class Bench(ProtocolDifficulty):
+        ...     part_knobs = {"delid": PetriDishDifficulty}
+        ...     delid: PetriDishDifficulty = PetriDishDifficulty(object_range=0.05)
+        >>> Bench(object_range=0.01).of_part("delid").object_range
+        0.01
+        >>> Bench(delid=Difficulty())
+        Traceback (most recent call last):
+        ...
+        ValueError: Bench.delid must be a PetriDishDifficulty, got Difficulty
+    """
+
+    part_knobs: ClassVar[dict[str, type]] = {}
+
+    def __post_init__(self):
+        super().__post_init__()
+        for name, kind in self.part_knobs.items():
+            if not isinstance(getattr(self, name), kind):
+                raise ValueError(
+                    f"{type(self).__name__}.{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}"
+                )
+
+    def of_part(self, name: str) -> Difficulty:
+        """The knobs in field ``name``, at the protocol's ``object_range``."""
+        return dataclasses.replace(getattr(self, name), object_range=self.object_range)
 
 
 class ProtocolStep:
@@ -84,8 +122,8 @@ class ProtocolTask(LabTask):
     """Base class of the bench protocols: parts (tasks at their stations, protocol steps) chained in one scene.
 
     Subclasses set the class attributes of a ``LabTask`` (``stages`` names every part's stages in order,
-    ``failure_modes`` are the parts' modes) and implement ``make_parts``, ``is_success`` and ``expert_plan``
-    (usually ``careful`` applied to the plan of the part whose work is next).
+    ``failure_modes`` are the parts' modes) and implement ``make_parts``, ``is_success`` and ``next_part``; the
+    expert runs the next part's plan ``careful``.
 
     Args:
         difficulty: an instance of the protocol's ``difficulty_class``.
@@ -97,7 +135,7 @@ class ProtocolTask(LabTask):
         (True, ['PetriDishDelidding', 'CentrifugeTubeLoading', 'LidClosing'])
         >>> [task.part_of_stage(k)[1] for k in (0, 4, 8)]  # the local stage index within the part
         [0, 0, 0]
-        >>> task.careful(Plan(np.zeros(3), 1.0, speed=0.6), shift=np.ones(3))  # precise moves run slower
+        >>> task.careful(Plan(np.ones(3), 1.0, speed=0.6))  # precise moves run slower
         Plan(target=array([1., 1., 1.]), tool=1.0, speed=0.3)
     """
 
@@ -160,9 +198,15 @@ class ProtocolTask(LabTask):
     def object_state(self) -> np.ndarray:
         return np.concatenate([part.object_state() for part in self.parts]).astype(np.float32)
 
-    def careful(self, plan: Plan, shift=None) -> Plan:
-        """A part's plan as the protocol's expert runs it: ``shift`` added to the target (for a part that plans
-        where a held object should go rather than the TCP), and precision moves at ``careful_speed``."""
-        target = plan.target if shift is None else plan.target + shift
+    # --- expert ---------------------------------------------------------------------------------------------
+    @abc.abstractmethod
+    def next_part(self):
+        """The part whose work is next, judged from the current state."""
+
+    def expert_plan(self) -> Plan:
+        return self.careful(self.next_part().expert_plan())
+
+    def careful(self, plan: Plan) -> Plan:
+        """A part's plan as the protocol's expert runs it: precision moves at ``careful_speed``."""
         speed = plan.speed * self.careful_speed if plan.speed < 1.0 else plan.speed
-        return Plan(target, plan.tool, speed)
+        return Plan(plan.target, plan.tool, speed)

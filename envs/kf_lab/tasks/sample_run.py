@@ -20,16 +20,17 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import mujoco
 import numpy as np
 
 from ..scene import GRIPPER_MAX_HALF_OPENING, VISUAL
 from ..sim import body_id, geom_ids
-from .base import Difficulty, Plan
+from .base import Plan
 from .centrifuge_tube import HOUSING_RADIUS, RIM_TOP_Z, CentrifugeTubeDifficulty, CentrifugeTubeLoading
 from .petri_dish import PetriDishDelidding, PetriDishDifficulty
-from .protocol import ProtocolStep, ProtocolTask
+from .protocol import ProtocolDifficulty, ProtocolStep, ProtocolTask
 
 # Stations: the dish and its mat in the front row, the rack and the centrifuge behind them.
 DISH_CENTRE = np.array([-0.1, -0.04, 0.0])
@@ -47,7 +48,7 @@ DONE_Z = 0.17
 
 
 @dataclass(frozen=True)
-class SampleRunDifficulty(Difficulty):
+class SampleRunDifficulty(ProtocolDifficulty):
     """Difficulty knobs of the sample run (defaults: the four tasks' settings).
 
     Args:
@@ -66,6 +67,7 @@ class SampleRunDifficulty(Difficulty):
         (0.0015, 0.04, 0.006)
     """
 
+    part_knobs: ClassVar = {"delid": PetriDishDifficulty, "load": CentrifugeTubeDifficulty}
     object_range: float = 0.03
     delid: PetriDishDifficulty = dataclasses.field(default_factory=PetriDishDifficulty)
     load: CentrifugeTubeDifficulty = dataclasses.field(default_factory=CentrifugeTubeDifficulty)
@@ -75,11 +77,6 @@ class SampleRunDifficulty(Difficulty):
 
     def __post_init__(self):
         super().__post_init__()
-        for name, kind in (("delid", PetriDishDifficulty), ("load", CentrifugeTubeDifficulty)):
-            if not isinstance(getattr(self, name), kind):
-                raise ValueError(
-                    f"{type(self).__name__}.{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}"
-                )
         if not self.closed_angle < math.pi / 2:
             raise ValueError(f"closed_angle must be below pi / 2, got {self.closed_angle}")
 
@@ -251,11 +248,9 @@ class SampleRun(ProtocolTask):
 
     def make_parts(self) -> tuple:
         d = self.difficulty
-        self.delid = PetriDishDelidding(
-            dataclasses.replace(d.delid, object_range=d.object_range), dish_centre=DISH_CENTRE, weld="lid_grasp"
-        )
+        self.delid = PetriDishDelidding(d.of_part("delid"), dish_centre=DISH_CENTRE, weld="lid_grasp")
         self.load = CentrifugeTubeLoading(
-            dataclasses.replace(d.load, object_range=d.object_range),
+            d.of_part("load"),
             rack_centre=RACK_CENTRE,
             centrifuge_centre=CENTRIFUGE_CENTRE,
             weld="tube_grasp",
@@ -276,11 +271,11 @@ class SampleRun(ProtocolTask):
             and not self.failures["lid_slam"]
         )
 
-    def expert_plan(self) -> Plan:
+    def next_part(self):
         if self.load.grasp.active:  # carrying the tube: load it before anything else
-            return self.careful(self.load.expert_plan())
+            return self.load
         if self.delid.grasp.active or not self.delid._lid_on_mat():
-            return self.careful(self.delid.expert_plan())
+            return self.delid
         if not self._tube_loaded():
-            return self.careful(self.load.expert_plan())
-        return self.careful(self.lid.expert_plan())
+            return self.load
+        return self.lid
