@@ -18,10 +18,11 @@ Ray rather than a home-made scheduler: it places, retries and reports the runs, 
 
 Run: ``kf-benchmark`` (or ``.venv/bin/python recipes/benchmark.py``) (the full 4 x 5 sweep, one seed, default budget,
 2 workers); ``--tasks``, ``--methods``, ``--seeds`` select a subset; ``--budget paper`` gives the paper's interaction
-budget; ``--report-only`` writes the table and figure from the selected runs that have finished, starting none;
-``--keep-dir`` copies the table, figure and the runs' small records (no checkpoints) to a folder kept in the
-repository (``results/``), from which ``--report-only`` rebuilds the table on any machine, and whose runs a sweep
-given the same ``--keep-dir`` on another machine counts as finished.
+budget, ``--budget bc_start`` the offline start alone (no online step); ``--condition budgeted`` keeps every run's
+simulated human to a fixed budget; ``--report-only`` writes the table and figure from the selected runs that have
+finished, starting none; ``--keep-dir`` copies the table, figure and the runs' small records (no checkpoints) to a
+folder kept in the repository (``results/``), from which ``--report-only`` rebuilds the table on any machine, and
+whose runs a sweep given the same ``--keep-dir`` on another machine counts as finished.
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ from tqdm import tqdm
 from kf_recipes import factories, sweep
 from kf_recipes.artefacts import ArtefactsConfig, prepare
 from kf_recipes.commands import config_to_json, recipe_cli, run_recipe
-from kf_recipes.factories import OnlineConfig
+from kf_recipes.factories import ConditionName, OnlineConfig
 from kf_recipes.sweep import BUDGETS, METHODS, PAPER_METHODS, check_selection, finished, recorded_inputs, run_dir
 from kf_torchrl._validation import positive_int
 from kf_torchrl.record import markdown_table, save_results
@@ -68,7 +69,11 @@ class Config:
     methods: tuple[str, ...] = PAPER_METHODS
     seeds: tuple[int, ...] = (0,)
     budget: str = "default"
-    """default (about two hours for one seed of 4 x 5 here), paper (24k env steps per run) or smoke"""
+    """default (about two hours for one seed of 4 x 5 here), paper (24k env steps per run), bc_start (paper's offline
+    stage and final evaluation, no online step: every method's offline start) or smoke"""
+    condition: ConditionName = "assisted"
+    """the simulated human's protocol in every run, the same for every method (OnlineConfig.condition): assisted (the
+    expert takes over whenever a rule fires) or budgeted (within a human budget fixed for every method)"""
     workers: int = 2
     """Ray worker processes on this machine (1: every run in this process, no Ray)"""
     ray_address: str | None = None
@@ -117,6 +122,7 @@ def run_config(cfg: Config, task: str, method: str, seed: int) -> OnlineConfig:
         sweep_dir=cfg.output_dir,
         threads=cfg.threads,
         q_weight=cfg.q_weight,
+        condition=cfg.condition,
         wandb=cfg.wandb,
     )
 
@@ -300,22 +306,40 @@ def failures_by_stage(runs: dict[int, dict], seeds: Sequence[int]) -> str:
     return f"{stages}; {modes}" + seeds_note(list(recorded), seeds)
 
 
+def human_steps(runs: dict[int, dict], seeds: Sequence[int]) -> str:
+    """Mean env steps the simulated human drove in ``runs`` (by seed), over the runs that recorded them (not those
+    made before summaries did), then in the budgeted condition ``of`` their budget (``N before step U``), and which
+    seeds they are where some of the table's ``seeds`` are missing."""
+    recorded = {seed: run for seed, run in runs.items() if "human_steps" in run}
+    if not recorded:
+        return "-"
+    budgets = sorted(
+        {(run["human_budget"], run["human_until"]) for run in recorded.values() if run["human_budget"] is not None}
+    )
+    text = f"{np.mean([run['human_steps'] for run in recorded.values()]):.0f}"
+    if budgets:
+        text += " of " + ", ".join(f"{total} before step {until}" for total, until in budgets)
+    return text + seeds_note(list(recorded), seeds)
+
+
 def counts(names) -> str:
     """``Lift 3, Grasp 1``: how often each name occurs, most frequent first."""
     return ", ".join(f"{name} {n}" for name, n in Counter(names).most_common())
 
 
-def task_rows(cfg: Config, results: dict) -> tuple[list, list, list, list, list]:
+def task_rows(cfg: Config, results: dict) -> tuple[list, list, list, list, list, list]:
     """Per task, one cell per method: final success (with the mean over tasks as a last row), the periodic
-    evaluations, steps to the goal, the training episodes' returns and where the failed evaluations stopped."""
-    success_rows, curve_rows, steps_rows, return_rows, failure_rows = [], [], [], [], []
+    evaluations, steps to the goal, the training episodes' returns, where the failed evaluations stopped and the
+    env steps the simulated human drove."""
+    success_rows, curve_rows, steps_rows, return_rows, failure_rows, human_rows = [], [], [], [], [], []
     for task in cfg.tasks:
-        success_row, curve_row, steps_row, return_row, failure_row = [task], [task], [task], [task], [task]
+        success_row, curve_row, steps_row, return_row, failure_row, human_row = ([task] for _ in range(6))
         for method in cfg.methods:
             by_seed = {seed: results[task, method, seed] for seed in cfg.seeds if (task, method, seed) in results}
             success_row.append(spread({seed: run["final_success_rate"] for seed, run in by_seed.items()}, cfg.seeds))
             return_row.append(returns_by_outcome(by_seed, cfg.seeds))
             failure_row.append(failures_by_stage(by_seed, cfg.seeds))
+            human_row.append(human_steps(by_seed, cfg.seeds))
             runs = list(by_seed.values())
             curves = [[rate for _, rate in run["evaluations"]] for run in runs]
             length = min(map(len, curves), default=0)
@@ -333,6 +357,7 @@ def task_rows(cfg: Config, results: dict) -> tuple[list, list, list, list, list]
         steps_rows.append(steps_row)
         return_rows.append(return_row)
         failure_rows.append(failure_row)
+        human_rows.append(human_row)
     task_means = {
         method: {
             seed: np.mean([results[task, method, seed]["final_success_rate"] for task in cfg.tasks])
@@ -347,7 +372,7 @@ def task_rows(cfg: Config, results: dict) -> tuple[list, list, list, list, list]
             *(f"**{spread(task_means[m], cfg.seeds)}**" if task_means[m] else "-" for m in cfg.methods),
         ]
     )
-    return success_rows, curve_rows, steps_rows, return_rows, failure_rows
+    return success_rows, curve_rows, steps_rows, return_rows, failure_rows, human_rows
 
 
 def paired_rows(cfg: Config, results: dict) -> list[list]:
@@ -375,14 +400,15 @@ def write_table(cfg: Config, results: dict) -> Path:
     over the seeds that finished every task, of each seed's mean over tasks); the periodic
     evaluations along the run (mean over seeds); the env steps to the first periodic evaluation at >= 80% success
     (mean over the seeds that got there, and how many did); the training episodes' return, successful / failed;
-    where the final evaluation's failed episodes stopped; Ours paired against each other method."""
+    where the final evaluation's failed episodes stopped; the env steps the simulated human drove; Ours paired
+    against each other method."""
     labels = [METHODS[method][0] for method in cfg.methods]
-    success_rows, curve_rows, steps_rows, return_rows, failure_rows = task_rows(cfg, results)
+    success_rows, curve_rows, steps_rows, return_rows, failure_rows, human_rows = task_rows(cfg, results)
     budget = BUDGETS[cfg.budget]
     text = (
         f"Final success rate, deterministic evaluation of {budget['final_eval_episodes']} held-out episodes "
-        f"after {budget['frames']} online env steps (mean ± std over seeds {list(cfg.seeds)}; a cell that "
-        "names seeds averages only those):\n\n"
+        f"after {budget['frames']} online env steps with the simulated human in the {cfg.condition} condition "
+        f"(mean ± std over seeds {list(cfg.seeds)}; a cell that names seeds averages only those):\n\n"
         + markdown_table(["task", *labels], success_rows)
         + f"\n\nPeriodic evaluations ({budget['eval_episodes']} episodes every {budget['eval_every']} env steps; "
         "the first is after the offline stage, where a method has one):\n\n"
@@ -402,6 +428,12 @@ def write_table(cfg: Config, results: dict) -> Path:
             "failure modes the simulator flagged (summed over seeds; - for runs made before the evaluation "
             "recorded them):\n\n" + markdown_table(["task", *labels], failure_rows)
         )
+    if any(cell != "-" for row in human_rows for cell in row[1:]):
+        text += (
+            "\n\nEnv steps driven by the simulated human (the intervened ones, mean over seeds; in the budgeted "
+            "condition of its budget, N before step U: at most N env steps, none from online step U on; - for runs "
+            "made before summaries recorded them):\n\n" + markdown_table(["task", *labels], human_rows)
+        )
     rows = paired_rows(cfg, results)
     if rows:
         text += (
@@ -413,6 +445,7 @@ def write_table(cfg: Config, results: dict) -> Path:
     payload = {
         "budget": cfg.budget,
         "budget_settings": budget,
+        "condition": cfg.condition,
         "seeds": list(cfg.seeds),
         "runs": [
             {key: value for key, value in run.items() if key != "episodes"} | {"method": method}
@@ -433,7 +466,8 @@ def seed_band(curves: list[tuple[np.ndarray, np.ndarray]], points: int = 200):
 
 def plot_learning_curves(cfg: Config, results: dict) -> Path:
     """Training episodes' success, intervention rate and length against training minutes, one row per task; with
-    several seeds, their mean and (shaded) their range."""
+    several seeds, their mean and (shaded) their range. A task whose runs have no training episode (no online
+    step: the bc_start budget, or none finished yet) has its panels say so."""
     panels = [("success", "success rate"), ("intervention_rate", "intervention rate"), ("length", "episode length")]
     # the title and the legend above the panels keep a fixed height in inches, whatever the number of rows
     height = 2.8 * len(cfg.tasks) + 0.4
@@ -458,6 +492,8 @@ def plot_learning_curves(cfg: Config, results: dict) -> Path:
                 if len(runs) > 1:
                     axis.fill_between(minutes, low, high, color=colours[method], alpha=0.15, linewidth=0)
         for axis, (_, label) in zip(row, panels):
+            if not axis.lines:
+                axis.text(0.5, 0.5, "no training episodes", ha="center", va="center", transform=axis.transAxes)
             axis.set_title(f"{task}: {label}", fontsize=9)
             axis.set_xlabel("training time (min)")
             axis.grid(alpha=0.3)

@@ -143,7 +143,8 @@ class OnlineConfig:
     returns (actor, loss), a TensorDict actor writing "action" and a TorchRL LossModule (docs/online_training.md).
     Its offline stage trains the whole loss on demo rows; --loss, --bc-loss and the ConRFT weights are not used"""
     frames: int = 6_000
-    """online env steps (the paper's budget is 24k-36k: 40-60 minutes at 10 Hz)"""
+    """online env steps (the paper's budget is 24k-36k: 40-60 minutes at 10 Hz); 0: the offline stage and the final
+    evaluation only, which measures the offline start (the benchmark's --budget bc_start)"""
     frames_per_batch: int = 100
     """env steps per collector batch"""
     updates_per_frame: float = 1.0
@@ -237,7 +238,6 @@ class OnlineConfig:
         if self.encoder_runtime not in RUNTIMES:
             raise ValueError(f"encoder_runtime must be one of {RUNTIMES}, got {self.encoder_runtime!r}")
         for name in (
-            "frames",
             "frames_per_batch",
             "batch_size",
             "eval_every",
@@ -248,7 +248,7 @@ class OnlineConfig:
             "online_capacity",
         ):
             positive_int(name, getattr(self, name))
-        for name in ("offline_updates", "q_warmup_frames"):
+        for name in ("frames", "offline_updates", "q_warmup_frames"):
             positive_int(name, getattr(self, name), minimum=0)
         if min(self.updates_per_frame, self.calql_weight) < 0:
             raise ValueError("updates_per_frame and calql_weight must be >= 0")

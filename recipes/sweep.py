@@ -13,7 +13,7 @@ import kf_lab
 from torchrl.checkpoint import Checkpoint
 
 from kf_recipes import factories
-from kf_recipes.factories import OnlineConfig
+from kf_recipes.factories import ConditionName, OnlineConfig
 
 # name -> (label, OnlineConfig fields). Settings each method's authors recommend; see docs/benchmark.md.
 METHODS = {
@@ -31,8 +31,9 @@ METHODS = {
 PAPER_METHODS = ("ours", "ours_wo_ke", "hil_conrft", "hil_serl", "hg_dagger")  # Table I's, the default sweep
 # name -> OnlineConfig fields. "default": one seed of the 4 x 5 sweep in about two hours on a 2-core CPU;
 # "paper": the paper's lower bound of 40 minutes of interaction at 10 Hz (24k env steps), with the same offline
-# stage as "default" so that only the online budget differs; "smoke": checks the machinery in seconds (CI), its
-# figures mean nothing.
+# stage as "default" so that only the online budget differs; "bc_start": that offline stage alone, no online step (the
+# final evaluation measures every method's offline start on "paper"'s 50 held-out episodes); "smoke": checks the
+# machinery in seconds (CI), its figures mean nothing.
 BUDGETS = {
     "default": {
         "frames": 2000,
@@ -43,6 +44,13 @@ BUDGETS = {
     },
     "paper": {
         "frames": 24_000,
+        "offline_updates": 3000,
+        "eval_every": 3000,
+        "eval_episodes": 10,
+        "final_eval_episodes": 50,
+    },
+    "bc_start": {
+        "frames": 0,
         "offline_updates": 3000,
         "eval_every": 3000,
         "eval_episodes": 10,
@@ -90,10 +98,12 @@ def run_config(
     sweep_dir: Path,
     threads: int = 1,
     q_weight: float = OnlineConfig.q_weight,
+    condition: ConditionName = "assisted",
     wandb: bool = False,
 ) -> OnlineConfig:
-    """The one online recipe, configured for this method and budget, reading the task's artefacts and writing
-    under the sweep's folder (``threads`` may differ from a run's own: how, not what, it computes)."""
+    """The one online recipe, configured for this method, budget and condition (the simulated human's protocol,
+    the same for every method), reading the task's artefacts and writing under the sweep's folder (``threads`` may
+    differ from a run's own: how, not what, it computes)."""
     return OnlineConfig(
         task=task,
         seed=seed,
@@ -103,6 +113,7 @@ def run_config(
         wandb=wandb,
         threads=threads,
         q_weight=q_weight,
+        condition=condition,
         **{**BUDGETS[budget], **METHODS[method][1]},
     )
 
@@ -121,7 +132,12 @@ def finished(config: OnlineConfig) -> bool:
         )
     # every setting, as a resumed run checks them; the inputs are compared by the sweep
     factories.check_resumable(config, json.loads(settings.read_text()), check_inputs=False)
-    return summary["frames"] >= config.frames
+    if summary["frames"] > config.frames:  # tabulated under this budget, it would pass for a shorter run
+        raise ValueError(
+            f"{config.output_dir} holds a run of {summary['frames']} online env steps, more than this budget's "
+            f"{config.frames}: pick another --output-dir"
+        )
+    return summary["frames"] == config.frames
 
 
 def recorded_inputs(config: OnlineConfig) -> dict:

@@ -290,6 +290,46 @@ def test_runs_of_one_task_that_read_other_inputs_are_an_error_not_a_table(benchm
         benchmark.main(cfg)
 
 
+def test_every_run_has_the_sweeps_condition_and_another_condition_is_refused_in_its_folder(benchmark, tmp_path):
+    cfg = benchmark.Config(workers=1, output_dir=tmp_path, condition="budgeted")
+    assert {benchmark.run_config(cfg, TASK, method, 0).condition for method in benchmark.METHODS} == {"budgeted"}
+    assert benchmark.run_config(benchmark.Config(workers=1), TASK, "ours", 0).condition == "assisted"
+    config = benchmark.run_config(cfg, TASK, "hg_dagger", 0)
+    config.output_dir.mkdir(parents=True)
+    (config.output_dir / "settings.json").write_text(json.dumps(benchmark.factories.settings(config)))
+    (config.output_dir / "summary.json").write_text(json.dumps({"frames": config.frames}))
+    assumed = benchmark.run_config(dataclasses.replace(cfg, condition="assisted"), TASK, "hg_dagger", 0)
+    with pytest.raises(ValueError, match=r"condition: 'budgeted' there, 'assisted' now.*another --output-dir"):
+        benchmark.finished(assumed)
+    # the offline start: paper's offline stage and final evaluation, no online step
+    start = benchmark.run_config(benchmark.Config(workers=1, budget="bc_start"), TASK, "ours", 0)
+    paper = benchmark.run_config(benchmark.Config(workers=1, budget="paper"), TASK, "ours", 0)
+    assert start.frames == 0 and (start.offline_updates, start.final_eval_episodes) == (
+        paper.offline_updates,
+        paper.final_eval_episodes,
+    )
+
+
+def test_table_gives_the_env_steps_driven_by_the_simulated_human_where_runs_recorded_them(benchmark, tmp_path):
+    cfg = benchmark.Config(
+        tasks=(TASK,), methods=("ours", "hg_dagger"), seeds=(0, 1), workers=1, output_dir=tmp_path, condition="budgeted"
+    )
+    base = {"final_success_rate": 0.5, "evaluations": [[0, 0.5]], "steps_to_goal": None, "episodes": []}
+    human = {"condition": "budgeted", "human_budget": 8, "human_until": 40}
+    results = {
+        (TASK, "ours", 0): base | human | {"human_steps": 3},
+        (TASK, "ours", 1): base | human | {"human_steps": 6},
+        (TASK, "hg_dagger", 0): base,  # made before summaries recorded the human
+    }
+    text = benchmark.write_table(cfg, results).read_text()
+    assert "with the simulated human in the budgeted condition" in text.split("\n")[0]
+    assert f"| {TASK} | 4 of 8 before step 40 | - |" in text.split("Env steps driven by the simulated human")[1]
+    assert json.loads((tmp_path / "table.json").read_text())["condition"] == "budgeted"
+    for run in results.values():
+        run.pop("human_steps", None)
+    assert "Env steps driven by the simulated human" not in benchmark.write_table(cfg, results).read_text()
+
+
 def test_a_finished_run_made_with_other_settings_is_an_error_not_a_result(benchmark, tmp_path):
     config = benchmark.run_config(benchmark.Config(workers=1, output_dir=tmp_path, q_weight=0.1), TASK, "ours", 0)
     assert not benchmark.finished(config)
@@ -301,6 +341,9 @@ def test_a_finished_run_made_with_other_settings_is_an_error_not_a_result(benchm
     assert benchmark.finished(config)
     (config.output_dir / "summary.json").write_text(json.dumps({"frames": config.frames - 1}))
     assert not benchmark.finished(config)  # interrupted: resumed from its checkpoint
+    (config.output_dir / "summary.json").write_text(json.dumps({"frames": config.frames + 1}))
+    with pytest.raises(ValueError, match="more than this budget's"):  # a longer run is not this budget's result
+        benchmark.finished(config)
     (config.output_dir / "summary.json").write_text(json.dumps({"frames": config.frames}))
     # every setting is checked, the intervener's rules too
     other = dataclasses.replace(config, intervention=benchmark.factories.InterventionConfig(tool_patience=2))
@@ -387,3 +430,40 @@ def test_ray_workers_run_the_sweep(benchmark, recipe, tmp_path):
     assert all(
         (cfg.output_dir / "runs" / TASK / method / "seed0" / "summary.json").exists() for method in ("ours", "hil_serl")
     )
+
+
+@pytest.mark.slow
+def test_a_budgeted_sweep_and_the_offline_start_run_end_to_end(benchmark, recipe, run_dir, tmp_path, monkeypatch):
+    """The budgeted condition keeps each run within its human budget, which the table reports; a budget of no
+    online step (a toy bc_start) gives each run's final evaluation of its offline start, its table and figure.
+    On the toy artefacts (nothing to prepare), each run in this process (no interpreter to start)."""
+    online = recipe("train_online")
+    monkeypatch.setattr(benchmark, "prepare_task", lambda cfg, task: None)
+    monkeypatch.setattr(
+        benchmark,
+        "run_recipe",
+        lambda name, settings, _: online.main(recipe("commands").config_from_json(benchmark.OnlineConfig, settings)),
+    )
+    kwargs = {"tasks": (TASK,), "workers": 1, "threads": 1, "artefacts_dir": run_dir.parent}
+    cfg = benchmark.Config(
+        **kwargs, methods=("hg_dagger",), budget="smoke", condition="budgeted", output_dir=tmp_path / "budgeted"
+    )
+    ((_, run),) = benchmark.main(cfg).items()
+    assert run["condition"] == "budgeted" and run["frames"] == benchmark.BUDGETS["smoke"]["frames"]
+    assert run["human_budget"] is not None and 0 <= run["human_steps"] <= run["human_budget"]
+    text = (cfg.output_dir / "table.md").read_text()
+    assert "in the budgeted condition" in text and "Env steps driven by the simulated human" in text
+    assert json.loads((cfg.output_dir / "table.json").read_text())["condition"] == "budgeted"
+
+    monkeypatch.setitem(benchmark.BUDGETS, "bc_start", benchmark.BUDGETS["smoke"] | {"frames": 0})
+    cfg = benchmark.Config(
+        **kwargs, methods=("hg_dagger", "hil_serl"), budget="bc_start", output_dir=tmp_path / "start"
+    )
+    for (_, method, _), run in benchmark.main(cfg).items():
+        assert run["frames"] == 0 and run["human_steps"] == 0 and not run["episodes"]
+        assert 0 <= run["final_success_rate"] <= 1 and run["final_eval_episodes"] == 1
+        # HG-DAgger's offline stage is evaluated; HIL-SERL has none (SAC from scratch)
+        assert [frames for frames, _ in run["evaluations"]] == ([] if method == "hil_serl" else [0])
+    assert "after 0 online env steps" in (cfg.output_dir / "table.md").read_text()
+    image = matplotlib.image.imread(cfg.output_dir / "learning_curves.png")
+    assert image.ndim == 3 and image.std() > 0

@@ -22,38 +22,13 @@ from torchrl.objectives import TD3BCLoss
 
 from kf_recipes import commands, factories
 from kf_torchrl.checkpoints import recover_directory, replace_directory
-from kf_torchrl.data import BatchJournal, DemoOnlineReplay, load_demos
-from kf_torchrl.encoders import LatentEncoder, VQAutoencoder, VQConfig, save_checkpoint
-from kf_torchrl.modules import GeneratorConfig, KeyframeGenerator, TaskEmbedding, save_generator
+from kf_torchrl.data import BatchJournal, DemoOnlineReplay
+from kf_torchrl.encoders import LatentEncoder, VQAutoencoder, VQConfig
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 TASK = "tip_attachment"  # the shortest episodes
 FACTORY = "td3bc_learner:make_td3bc"  # tests/recipes/td3bc_learner.py
-
-
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    """What an online run reads, at toy size and in seconds: two scripted demos, an untrained encoder and an
-    untrained generator (the online recipe's machinery, not its results, is under test)."""
-    run = tmp_path_factory.mktemp("artefacts") / TASK
-    collect = importlib.import_module("kf_recipes.collect_demos")
-    collect.main(collect.Config(task=TASK, demos=2, image_size=32, wrist_image_size=24, output=run / "demos"))
-    torch.manual_seed(0)
-    model = VQAutoencoder(VQConfig(image_size=16, hidden_channels=(8, 8), latent_channels=4))
-    save_checkpoint(model, run / "encoder" / "encoder.pt", extra={"task": TASK})
-    instruction, dim = load_demos(run / "demos").metadata["instruction"], model.config.latent_dim
-    generator = KeyframeGenerator(
-        GeneratorConfig(horizon=2, latent_dims=(dim, dim), width=8, layers=1, heads=2),
-        TaskEmbedding([instruction], dim=4),
-    )
-    centre = {view: [0.0] * dim for view in factories.VIEWS}
-    save_generator(
-        generator,
-        factories.generator_path(run, "keyframes"),
-        extra={"instruction": instruction, "latent_centre": centre},
-    )
-    return run
 
 
 def toy(run_dir: Path, output_dir: Path, **changes) -> factories.OnlineConfig:
