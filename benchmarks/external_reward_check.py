@@ -13,8 +13,10 @@ Gymnasium-Robotics' Fetch pick-and-place from two cameras (``fetch_scripted.py``
    the generator, cosines centred on the generator checkpoint's ``latent_centre``;
 4. held-out rollouts (seeds from 60000): ``episodes`` successes of the non-expert and as many taken off course in
    each failure mode of ``fetch_scripted.FAILURES``, scored from their frames as ``recipes/reward_benchmark.py``
-   scores the lab tasks' (``kf_torchrl.reward_metrics``), beside the demos' mean keyframe sequence as targets, a
-   clock and a success classifier trained on the demos' end frames.
+   scores the lab tasks' (``kf_torchrl.reward_metrics``), beside the demos' mean keyframe sequence as targets,
+   kf_torchrl's default rule (``KeyframeProgressReward.from_demos``, ``DEFAULT_RULE``: the per-cell cosine over the
+   cells that vary across the demos' frames, the generator's targets), a clock and a success classifier trained on
+   the demos' end frames.
 
 Then, as a diagnostic, the best similarity each default target reaches over an episode, and the default reward at
 other thetas (``--thresholds``).
@@ -70,7 +72,7 @@ from kf_torchrl.reward_metrics import (
     keyframe_progress,
     measures,
 )
-from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward, fused_similarity
+from kf_torchrl.transforms import DEFAULT_RULE, FixedTargets, KeyframeProgressReward, fused_similarity
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -329,16 +331,25 @@ def score(cfg: Config, demos, encoder, generator, extra, rollouts) -> tuple[dict
     """Each reward's measures over the rollouts (``reward_metrics.measures``, with its seconds per step), its
     progress per rollout, and the rollouts' latents."""
     latents, encode_seconds = encode(encoder, [rollout["frames"] for rollout in rollouts])
-    horizon = generator.config.horizon
+    horizon, centre = generator.config.horizon, extra["latent_centre"]
     mean = demo_mean_sequence(demos, encoder, "keyframes", cfg.keyframes, VIEWS)
-    sources = {
-        "default": GeneratorTargets(generator, extra["instruction"], seed=cfg.seed),
-        "default, mean sequence": FixedTargets(mean),
+    per_demo = demo_latents(demos, encoder)
+    cells = encoder.autoencoder.config.grid_size**2
+
+    def generated():
+        return GeneratorTargets(generator, extra["instruction"], seed=cfg.seed)
+
+    # the documented defaults (no preset, view_weights and threshold as the transform has them), and the rule that
+    # train_online.py --stage-rule kf_torchrl builds
+    rewards = {
+        "default": KeyframeProgressReward(generated(), horizon=horizon, centre=centre),
+        "default, mean sequence": KeyframeProgressReward(FixedTargets(mean), horizon=horizon, centre=centre),
+        "kf_torchrl default": KeyframeProgressReward.from_demos(
+            generated(), torch.cat(per_demo), cells, centre=centre, horizon=horizon
+        ),
     }
     progress, seconds = {}, {}
-    for name, source in sources.items():
-        # the documented defaults: no preset, view_weights and threshold as the transform has them
-        reward = KeyframeProgressReward(source, horizon=horizon, centre=extra["latent_centre"])
+    for name, reward in rewards.items():
         scored = [keyframe_progress(latent, reward) for latent in tqdm(latents, desc=name)]
         progress[name] = [stages for stages, _ in scored]
         seconds[name] = encode_seconds + float(np.mean([s for _, s in scored]))
@@ -347,7 +358,7 @@ def score(cfg: Config, demos, encoder, generator, extra, rollouts) -> tuple[dict
     progress["clock"] = [clock_progress(len(latent) - 1, horizon, length) for latent in latents]
     seconds["clock"] = 0.0
     progress["success classifier"], seconds["success classifier"] = classifier_progress(
-        demo_latents(demos, encoder), latents, horizon, VIEWS, cfg.end_frames, cfg.classifier_steps
+        per_demo, latents, horizon, VIEWS, cfg.end_frames, cfg.classifier_steps
     )
     seconds["success classifier"] += encode_seconds
     rows = {
@@ -461,7 +472,8 @@ def report(cfg: Config, rows: dict, goals: dict, rollouts: list[dict], left_out:
         f"{TASK} ({fetch.ENV_ID}, gymnasium-robotics): {counts} held-out rollouts (seeds from {cfg.seed}; left "
         f"out, ended the other way: {left_out}); failure flags raised: {flags}; env step (physics and rendering) "
         f"{env_ms:.1f} ms. default: KeyframeProgressReward at its defaults (view weights "
-        f"{defaults['view_weights'].default}, theta {defaults['threshold'].default}), generator targets.\n\n"
+        f"{defaults['view_weights'].default}, theta {defaults['threshold'].default}), generator targets; kf_torchrl "
+        f"default: KeyframeProgressReward.from_demos (DEFAULT_RULE {DEFAULT_RULE}), generator targets.\n\n"
         + benchmark_tables(rows, goals)
         + f"\n\nThe generator on {cfg.holdout_demos} held-out demos (fused centred cosine to their own keyframe "
         f"sequence, the reward's default view weights):\n\n{evaluation}\n\nThe default reward's best fused "

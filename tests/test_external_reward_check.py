@@ -54,13 +54,14 @@ def test_the_check_runs_end_to_end_with_the_recipes_artefacts(check, tmp_path):
     )
     results = check.main(cfg)
     rows = results["rows"]
-    assert list(rows) == ["default", "default, mean sequence", "clock", "success classifier"]
+    keyframe_rows = ["default", "default, mean sequence", "kf_torchrl default"]
+    assert list(rows) == [*keyframe_rows, "clock", "success classifier"]
     kinds = ["success", *(mode.name for mode in check.fetch.FAILURES)]
     for row in rows.values():
         assert [episode["kind"] for episode in row["episodes"]] == kinds
         assert -1 <= row["spearman"] <= 1 and 0 <= row["false_completion"] <= 1
     assert rows["clock"]["false_completion"] == 1.0  # failures run to the time limit, past the demos' length
-    assert set(results["goals"]) == {"default", "default, mean sequence"}
+    assert list(results["goals"]) == keyframe_rows
     assert set(results["generator_evaluation"]) == {"generator", "nearest demo", "mean sequence"}
     out = cfg.output_dir
     assert json.loads((out / "benchmark.json").read_text())["left_out"] == {}
