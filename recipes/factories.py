@@ -6,6 +6,7 @@ and ``reward_agreement`` assemble the same pieces from here.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import json
 import os
@@ -531,22 +532,23 @@ def factory_learner(cfg: OnlineConfig, parts: LearnerParts):
     return actor.to(parts.device), loss.to(parts.device)
 
 
+def make_backbone(cfg: OnlineConfig, encoder: LatentEncoder, task_vector: torch.Tensor, horizon: int = 0):
+    """The actor's and the critic's observation backbone: the pooled latents of both views, proprioception, the
+    task vector, and with ``stage_observation`` the keyframe reward's stage (``horizon``: the reward's H)."""
+    if cfg.stage_observation and horizon < 1:
+        raise ValueError("stage_observation: the backbone needs the keyframe reward's horizon H")
+    stage = {"stage_key": "keyframe_stage", "num_stages": horizon + 1} if cfg.stage_observation else {}
+    dim = make_pooling(cfg, encoder).module.out_dim
+    return LatentBackbone(POOLED, (dim, dim), "proprio", kf_lab.conventions.STATE_DIM, task_vector=task_vector, **stage)
+
+
 def make_learner(
     cfg: OnlineConfig, encoder: LatentEncoder, task_vector: torch.Tensor, horizon: int = 0, device: str = "cpu"
 ):
     """The actor and its loss (``ConRFTLoss``, with or without a critic, or ``HILSERLLoss``, or what the config's
     ``learner_factory`` makes) on the same backbone and widths; with ``stage_observation`` the backbones read
     ``keyframe_stage`` (``horizon``: the reward's H)."""
-    dim = make_pooling(cfg, encoder).module.out_dim
-    if cfg.stage_observation and horizon < 1:
-        raise ValueError("stage_observation: make_learner needs the keyframe reward's horizon H")
-    stage = {"stage_key": "keyframe_stage", "num_stages": horizon + 1} if cfg.stage_observation else {}
-
-    def backbone():
-        return LatentBackbone(
-            POOLED, (dim, dim), "proprio", kf_lab.conventions.STATE_DIM, task_vector=task_vector, **stage
-        )
-
+    backbone = functools.partial(make_backbone, cfg, encoder, task_vector, horizon)
     action_dim = kf_lab.conventions.ACTION_DIM
     if cfg.learner_factory is not None:
         keys = (*OBSERVATION, *(("keyframe_stage",) if cfg.stage_observation else ()))

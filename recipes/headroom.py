@@ -1,7 +1,7 @@
 """Headroom: the precision a task demands, against the precision the actor's inputs give.
 
 A policy that cannot tell where an object is within the task's tolerance stays near 0 however it is trained. Per
-task this recipe measures both sides, without training a policy:
+task this recipe measures both sides, and what an actor reaches with more precise inputs:
 
 1. **Demanded**: the scripted expert's success when it misjudges where the objects are by a fixed horizontal
    offset (``ScriptedExpert.target_offset``: every plan target shifted by ``d`` mm, in a random direction per
@@ -13,11 +13,15 @@ task this recipe measures both sides, without training a policy:
    beside proprioception alone; and a small CNN fitted on the wrist camera's own pixels at 64 and 128 px, what a
    trainable image encoder at the view's resolution can see (HIL-SERL trains one on 128 px images). The median
    error is given over all frames and over the frames within 1 cm of the object, where the precision is spent.
+3. **Offline starts** (``--offline-starts``): the online recipe's actor trained by BC on the demos (its offline
+   stage's BC term, ``--loss bc``), evaluated on held-out episodes, with its inputs as they are (0) and with a
+   ``PixelEncoder`` of the wrist camera at N px trained with it (``ImageBackbone``; demo images and actions only).
 
 The object's position is the simulator's: a label for the probes only (the demos are replayed in state mode from
 their recorded seeds to read it), never an input of a reward or a policy.
 
-Run: ``.venv/bin/python recipes/headroom.py --tasks liquid_transfer tip_attachment`` on the artefacts of
+Each measurement runs where its settings are not empty. Run: ``.venv/bin/python recipes/headroom.py --tasks
+liquid_transfer tip_attachment [--offline-starts 0 64]`` on the artefacts of
 ``recipes/pipeline.py --task T --prepare-only`` (``--artefacts-dir``).
 """
 
@@ -33,15 +37,17 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from sklearn.linear_model import RidgeCV
-from torch import nn
+from tensordict import TensorDict
 from tqdm import tqdm
 
+from kf_recipes import factories
 from kf_recipes.commands import recipe_cli
-from kf_recipes.factories import IMAGES, VIEWS
+from kf_recipes.factories import IMAGES, POOLED, VIEWS, OnlineConfig
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
-from kf_torchrl.modules import GridPooling
+from kf_torchrl.modules import ConsistencyActor, GridPooling, ImageBackbone, PixelEncoder
+from kf_torchrl.objectives import ConRFTLoss
 from kf_torchrl.record import markdown_table, save_results
 
 NEAR = 0.01  # metres: the frames where the object is this close to the TCP horizontally
@@ -65,6 +71,14 @@ class Config:
     """wrist-image sides, in pixels, the CNN probe reads (empty: no CNN probe)"""
     cnn_steps: int = 800
     """CNN probe training steps (batch 64)"""
+    offline_starts: tuple[int, ...] = ()
+    """3. the recipe's actor trained by BC on the demos and evaluated on held-out episodes, for each entry: 0 with
+    its inputs as they are, N > 0 with a PixelEncoder of the wrist camera at N px trained with it (empty: none;
+    10-15 minutes per task and entry here)"""
+    offline_updates: int = 3000
+    """BC updates of each offline start (train_online's offline stage)"""
+    offline_episodes: int = 50
+    """held-out episodes each offline start is evaluated on (train_online's final-evaluation seeds)"""
     seed: int = 0
     output_dir: Path = field(default_factory=lambda: Path("outputs/headroom"))
 
@@ -73,8 +87,14 @@ class Config:
             raise ValueError(f"unknown tasks {sorted(set(self.tasks) - set(kf_lab.TASK_NAMES))}")
         positive_int("episodes", self.episodes)
         positive_int("cnn_steps", self.cnn_steps)
-        if any(offset < 0 for offset in self.offsets_mm) or not self.offsets_mm:
-            raise ValueError(f"offsets_mm must be a non-empty tuple of offsets >= 0, got {self.offsets_mm}")
+        positive_int("offline_updates", self.offline_updates)
+        positive_int("offline_episodes", self.offline_episodes)
+        if any(side < 0 or side % 16 for side in self.offline_starts):
+            raise ValueError(f"offline_starts must be 0 or multiples of 16, got {self.offline_starts}")
+        if any(offset < 0 for offset in self.offsets_mm):
+            raise ValueError(f"offsets_mm must be >= 0, got {self.offsets_mm}")
+        if not (self.offsets_mm or self.pools or self.cnn_sizes or self.offline_starts):
+            raise ValueError("nothing to measure: give offsets_mm, pools, cnn_sizes or offline_starts")
         if any(side < 16 or side % 16 for side in self.cnn_sizes):
             raise ValueError(
                 f"cnn_sizes must be multiples of 16 (PositionCNN halves them four times), got {self.cnn_sizes}"
@@ -132,44 +152,21 @@ def ridge_probe(train: np.ndarray, y_train: np.ndarray, test: np.ndarray, y_test
     return {"dim": train.shape[1], **median_errors(model.predict(test), y_test)}
 
 
-class PositionCNN(nn.Module):
-    """Four stride-2 convolutions and a linear read-out of the flattened map (no global pooling, which would drop
-    where things are)."""
-
-    def __init__(self, side: int):
-        super().__init__()
-        layers, channels = [], 3
-        for width in (16, 32, 32, 32):
-            layers += [nn.Conv2d(channels, width, 3, stride=2, padding=1), nn.ReLU()]
-            channels = width
-        self.features = nn.Sequential(*layers, nn.Flatten())
-        self.head = nn.Linear(32 * (side // 16) ** 2, 2)
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.head(self.features(images))
-
-
-def resized(images: torch.Tensor, side: int) -> torch.Tensor:
-    """``uint8 [N, H, W, 3]`` to ``float [N, 3, side, side]`` in [0, 1] (antialiased bilinear)."""
-    images = images.permute(0, 3, 1, 2).float() / 255
-    return images if images.shape[-1] == side else F.interpolate(images, (side, side), mode="bilinear", antialias=True)
-
-
 def cnn_probe(train, y_train, test, y_test, side: int, steps: int, seed: int) -> dict:
-    """A ``PositionCNN`` fitted by MSE (labels in cm) on the training frames, scored on the test frames."""
+    """A ``PixelEncoder`` read-out of the position, fitted by MSE (labels in cm) on the training frames, scored on
+    the test frames."""
     torch.manual_seed(seed)
-    x_train, x_test = resized(train, side), resized(test, side)
     target = torch.as_tensor(y_train * 100, dtype=torch.float32)
-    model = PositionCNN(side)
+    model = PixelEncoder(side, 2)
     optimiser = torch.optim.Adam(model.parameters(), lr=1e-3)
     for _ in tqdm(range(steps), desc=f"CNN probe {side} px", leave=False):
-        batch = torch.randint(len(x_train), (64,))
-        loss = F.mse_loss(model(x_train[batch]), target[batch])
+        batch = torch.randint(len(train), (64,))
+        loss = F.mse_loss(model(train[batch]), target[batch])
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
     with torch.no_grad():
-        predicted = torch.cat([model(chunk) for chunk in x_test.split(256)]).numpy() / 100
+        predicted = torch.cat([model(chunk) for chunk in test.split(256)]).numpy() / 100
     return {"pixels": side, **median_errors(predicted, y_test)}
 
 
@@ -204,31 +201,99 @@ def available(cfg: Config, task: str) -> dict:
     return {"frames": {"train": len(y_train), "test": len(y_test)}, "probes": probes}
 
 
-def main(cfg: Config) -> dict:
-    torch.manual_seed(cfg.seed)
-    results, demanded_rows, available_rows = {}, [], []
-    for task in tqdm(cfg.tasks, desc="tasks"):
-        results[task] = {"demanded": demanded(task, cfg.offsets_mm, cfg.episodes), **available(cfg, task)}
-        demanded_rows.append([task, *results[task]["demanded"].values()])
-        for name, probe in results[task]["probes"].items():
-            available_rows.append(
-                [
-                    task,
-                    name,
-                    probe.get("dim", "-"),
-                    "-" if probe["near_mm"] is None else probe["near_mm"],
-                    probe["all_mm"],
-                ]
-            )
-    offsets = list(results[cfg.tasks[0]]["demanded"])
-    table = (
-        f"Expert success when it misjudges every target by a fixed horizontal offset ({cfg.episodes} held-out "
-        "episodes per offset):\n\n"
-        + markdown_table(["task", *offsets], demanded_rows)
-        + "\n\nMedian error of the first object's position relative to the TCP read from each input (held-out "
-        f"demos' frames; near: within {NEAR * 100:g} cm of the object):\n\n"
-        + markdown_table(["task", "input", "dim", "near (mm)", "all frames (mm)"], available_rows)
+def offline_start(cfg: Config, task: str, side: int) -> dict:
+    """The success on held-out episodes of the online recipe's actor after BC on the demos (its offline stage's BC
+    term, HG-DAgger's learner), its latest weights, with a wrist ``PixelEncoder`` at ``side`` px (0: none)."""
+    online = OnlineConfig(
+        task=task,
+        run_dir=cfg.artefacts_dir / task,
+        loss="bc",
+        seed=cfg.seed,
+        final_eval_episodes=cfg.offline_episodes,
+        video=False,
+        wandb=False,
     )
+    torch.manual_seed(cfg.seed)
+    encoder, generator, extra, demos, task_vector = factories.load_inputs(online)
+    pooling = factories.make_pooling(online, encoder)
+    rows = []
+    with torch.no_grad():
+        for episode in demos:
+            episode = episode.to_tensordict()[:-1]  # the last row holds the final observation, no action
+            latents = pooling(encoder(episode.select(*IMAGES)))
+            rows.append(
+                TensorDict({key: latents[key] for key in POOLED}, episode.batch_size).update(
+                    episode.select("proprio", "wrist_image", "action")
+                )
+            )
+    rows = torch.cat(rows)
+    backbone = factories.make_backbone(online, encoder, task_vector)
+    backbone = ImageBackbone(backbone, "wrist_image", side) if side else backbone
+    actor = ConsistencyActor(backbone, kf_lab.conventions.ACTION_DIM, hidden=online.hidden)
+    loss = ConRFTLoss(
+        actor, None, bc_weight=online.bc_weight, q_weight=0.0, bc_loss=online.bc_loss, sample_bc=online.sample_bc
+    )
+    optimiser = torch.optim.Adam(loss.parameters(), lr=online.lr)
+    for _ in tqdm(range(cfg.offline_updates), desc=f"BC, wrist pixels {side or 'none'}", leave=False):
+        total, _ = loss.actor_loss(rows[torch.randint(len(rows), (online.batch_size,))])
+        optimiser.zero_grad()
+        total.backward()
+        optimiser.step()
+    env = factories.make_evaluation_env(online, encoder, generator, extra, demos.camera_sizes)
+    result = factories.final_evaluation(online, env, actor)
+    env.close()
+    return {"success_rate": result["success_rate"], "episode_length": result["episode_length"]}
+
+
+def main(cfg: Config) -> dict:
+    """Each measurement whose settings are not empty (``offsets_mm``; ``pools`` or ``cnn_sizes``;
+    ``offline_starts``), per task, in one table per measurement."""
+    torch.manual_seed(cfg.seed)
+    results = {}
+    for task in tqdm(cfg.tasks, desc="tasks"):
+        results[task] = {}
+        if cfg.offsets_mm:
+            results[task]["demanded"] = demanded(task, cfg.offsets_mm, cfg.episodes)
+        if cfg.pools or cfg.cnn_sizes:
+            results[task].update(available(cfg, task))
+        if cfg.offline_starts:
+            results[task]["offline_starts"] = {
+                f"wrist pixels {side} px" if side else "latents only": offline_start(cfg, task, side)
+                for side in cfg.offline_starts
+            }
+    tables = []
+    if cfg.offsets_mm:
+        tables.append(
+            f"Expert success when it misjudges every target by a fixed horizontal offset ({cfg.episodes} held-out "
+            "episodes per offset):\n\n"
+            + markdown_table(
+                ["task", *(f"{offset:g} mm" for offset in cfg.offsets_mm)],
+                [[task, *result["demanded"].values()] for task, result in results.items()],
+            )
+        )
+    if cfg.pools or cfg.cnn_sizes:
+        rows = [
+            [task, name, probe.get("dim", "-"), "-" if probe["near_mm"] is None else probe["near_mm"], probe["all_mm"]]
+            for task, result in results.items()
+            for name, probe in result["probes"].items()
+        ]
+        tables.append(
+            "Median error of the first object's position relative to the TCP read from each input (held-out "
+            f"demos' frames; near: within {NEAR * 100:g} cm of the object):\n\n"
+            + markdown_table(["task", "input", "dim", "near (mm)", "all frames (mm)"], rows)
+        )
+    if cfg.offline_starts:
+        rows = [
+            [task, name, start["success_rate"], start["episode_length"]]
+            for task, result in results.items()
+            for name, start in result["offline_starts"].items()
+        ]
+        tables.append(
+            f"The recipe's actor after {cfg.offline_updates} BC updates on the demos, on {cfg.offline_episodes} "
+            f"held-out episodes (seed {cfg.seed}):\n\n"
+            + markdown_table(["task", "inputs", "success", "episode length"], rows)
+        )
+    table = "\n\n".join(tables)
     save_results(cfg.output_dir, "headroom", table, results)
     print(f"\n{table}")
     return results

@@ -1,5 +1,5 @@
 """TensorDict modules: the diffusion keyframe generator, the observation backbone, the consistency actor, the critic,
-the success classifier."""
+the success classifier, a trainable pixel encoder."""
 
 from .backbone import GridPooling, LatentBackbone, backbone_features
 from .consistency_actor import ConsistencyActor, EDMConfig
@@ -10,6 +10,7 @@ from .generator_targets import GeneratorTargets
 from .generator_training import GeneratorHistory, train_generator
 from .instruction_embedding import SentenceEmbedding, TaskEmbedding
 from .keyframe_generator import GeneratorConfig, KeyframeGenerator
+from .pixel_backbone import ImageBackbone, PixelEncoder
 from .success_classifier import SuccessClassifier, demo_end_labels, train_success_classifier
 
 __all__ = [
@@ -21,8 +22,10 @@ __all__ = [
     "GeneratorHistory",
     "GeneratorTargets",
     "GridPooling",
+    "ImageBackbone",
     "KeyframeGenerator",
     "LatentBackbone",
+    "PixelEncoder",
     "SentenceEmbedding",
     "SuccessClassifier",
     "TaskEmbedding",

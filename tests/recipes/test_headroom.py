@@ -44,6 +44,9 @@ def test_headroom_measures_what_the_task_demands_and_what_the_inputs_give(headro
         pools=(1, 2),
         cnn_sizes=(32,),
         cnn_steps=3,
+        offline_starts=(0, 16),
+        offline_updates=2,
+        offline_episodes=1,
         output_dir=tmp_path / "headroom",
     )
     result = headroom.main(cfg)[TASK]
@@ -60,6 +63,9 @@ def test_headroom_measures_what_the_task_demands_and_what_the_inputs_give(headro
         result["probes"]["latents, pool 1, both views"]["dim"] == 2 * result["probes"]["latents, pool 1, wrist"]["dim"]
     )
     assert result["frames"]["train"] > result["frames"]["test"] > 0
+    assert list(result["offline_starts"]) == ["latents only", "wrist pixels 16 px"]
+    for start in result["offline_starts"].values():
+        assert 0 <= start["success_rate"] <= 1 and start["episode_length"] >= 1
     saved = json.loads((tmp_path / "headroom" / "headroom.json").read_text())
     assert saved[TASK]["demanded"] == result["demanded"]
     assert "| tip_attachment | CNN on wrist pixels, 32 px |" in (tmp_path / "headroom" / "headroom.md").read_text()
@@ -76,7 +82,17 @@ def test_demos_that_the_replay_does_not_reproduce_have_no_labels(headroom, artef
         headroom.relative_positions("liquid_transfer", demos)
 
 
-@pytest.mark.parametrize("bad", [{"tasks": ("nope",)}, {"offsets_mm": (-1.0,)}, {"cnn_sizes": (40,)}, {"episodes": 0}])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"tasks": ("nope",)},
+        {"offsets_mm": (-1.0,)},
+        {"cnn_sizes": (40,)},
+        {"episodes": 0},
+        {"offline_starts": (24,)},
+        {"offsets_mm": (), "pools": (), "cnn_sizes": ()},
+    ],
+)
 def test_rejects_bad_settings(headroom, bad):
     with pytest.raises(ValueError):
         headroom.Config(**bad)
