@@ -80,6 +80,8 @@ class Config:
     offline_episodes: int = 50
     """held-out episodes each offline start is evaluated on (train_online's final-evaluation seeds)"""
     seed: int = 0
+    threads: int = 2
+    """torch CPU threads (1 beside another job on 2 cores: two jobs of 2 threads each slow both many times over)"""
     output_dir: Path = field(default_factory=lambda: Path("outputs/headroom"))
 
     def __post_init__(self):
@@ -87,6 +89,7 @@ class Config:
             raise ValueError(f"unknown tasks {sorted(set(self.tasks) - set(kf_lab.TASK_NAMES))}")
         positive_int("episodes", self.episodes)
         positive_int("cnn_steps", self.cnn_steps)
+        positive_int("threads", self.threads)
         positive_int("offline_updates", self.offline_updates)
         positive_int("offline_episodes", self.offline_episodes)
         if any(side < 0 or side % 16 for side in self.offline_starts):
@@ -248,6 +251,7 @@ def offline_start(cfg: Config, task: str, side: int) -> dict:
 def main(cfg: Config) -> dict:
     """Each measurement whose settings are not empty (``offsets_mm``; ``pools`` or ``cnn_sizes``;
     ``offline_starts``), per task, in one table per measurement."""
+    torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     results = {}
     for task in tqdm(cfg.tasks, desc="tasks"):
