@@ -39,3 +39,25 @@ def run_dir(tmp_path_factory):
         extra={"instruction": instruction, "latent_centre": centre},
     )
     return run
+
+
+@pytest.fixture(scope="module")
+def toy_artefacts(tmp_path_factory):
+    """The pipeline's artefacts of ``TASK`` at toy size (two demos and one held out, an encoder and both generators
+    after 5 steps each), made by its own stages; the folder that holds ``TASK``'s."""
+    artefacts = importlib.import_module("kf_recipes.artefacts")
+    folder = tmp_path_factory.mktemp("artefacts")
+    artefacts.prepare(
+        artefacts.ArtefactsConfig(
+            task=TASK,
+            demos=2,
+            image_size=48,
+            wrist_image_size=32,
+            encoder_steps=5,
+            generator_steps=5,
+            holdout_demos=1,
+            generators=("keyframes", "uniform"),
+            output_dir=folder / TASK,
+        )
+    )
+    return folder

@@ -1,7 +1,6 @@
 """The headroom recipe at toy size: the expert's success per misjudged offset, and the probes of the actor's
 inputs, labelled by replaying the demos from their recorded seeds."""
 
-import importlib
 import json
 
 import pytest
@@ -14,31 +13,10 @@ def headroom(recipe):
     return recipe("headroom")
 
 
-@pytest.fixture(scope="module")
-def artefacts(tmp_path_factory):
-    """Toy demos (2 and 1 held out) and encoder, made once for the module's tests."""
-    prepare = importlib.import_module("kf_recipes.artefacts")
-    folder = tmp_path_factory.mktemp("artefacts")
-    prepare.prepare(
-        prepare.ArtefactsConfig(
-            task=TASK,
-            demos=2,
-            image_size=48,
-            wrist_image_size=32,
-            encoder_steps=5,
-            generator_steps=5,
-            holdout_demos=1,
-            generators=("keyframes",),
-            output_dir=folder / TASK,
-        )
-    )
-    return folder
-
-
-def test_headroom_measures_what_the_task_demands_and_what_the_inputs_give(headroom, artefacts, tmp_path):
+def test_headroom_measures_what_the_task_demands_and_what_the_inputs_give(headroom, toy_artefacts, tmp_path):
     cfg = headroom.Config(
         tasks=(TASK,),
-        artefacts_dir=artefacts,
+        artefacts_dir=toy_artefacts,
         offsets_mm=(0.0, 20.0),
         episodes=2,
         pools=(1, 2),
@@ -71,10 +49,10 @@ def test_headroom_measures_what_the_task_demands_and_what_the_inputs_give(headro
     assert "| tip_attachment | CNN on wrist pixels, 32 px |" in (tmp_path / "headroom" / "headroom.md").read_text()
 
 
-def test_demos_that_the_replay_does_not_reproduce_have_no_labels(headroom, artefacts):
+def test_demos_that_the_replay_does_not_reproduce_have_no_labels(headroom, toy_artefacts):
     from kf_torchrl.data import load_demos
 
-    demos = load_demos(artefacts / TASK / "demos")
+    demos = load_demos(toy_artefacts / TASK / "demos")
     demos.metadata["seeds"] = [seed + 1 for seed in demos.metadata["seeds"]]  # another episode than recorded
     with pytest.raises(ValueError, match="does not reproduce"):
         headroom.relative_positions(TASK, demos)

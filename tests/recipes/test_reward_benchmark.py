@@ -51,23 +51,9 @@ def run_state_rollout(module, env, mode, seed):
 
 
 @pytest.mark.slow
-def test_the_benchmark_scores_every_reward_on_the_same_rollouts(reward_benchmark, recipe, tmp_path):
-    artefacts = recipe("artefacts")
-    artefacts.prepare(
-        artefacts.ArtefactsConfig(
-            task=TASK,
-            demos=2,
-            image_size=48,
-            wrist_image_size=32,
-            encoder_steps=5,
-            generator_steps=5,
-            holdout_demos=1,
-            generators=("keyframes", "uniform"),
-            output_dir=tmp_path / "artefacts" / TASK,
-        )
-    )
+def test_the_benchmark_scores_every_reward_on_the_same_rollouts(reward_benchmark, toy_artefacts, tmp_path):
     cfg = reward_benchmark.Config(
-        tasks=(TASK,), artefacts_dir=tmp_path / "artefacts", episodes=1, classifier_steps=5, output_dir=tmp_path / "b"
+        tasks=(TASK,), artefacts_dir=toy_artefacts, episodes=1, classifier_steps=5, output_dir=tmp_path / "b"
     )
     results = reward_benchmark.main(cfg)[TASK]
     rows = results["rows"]
