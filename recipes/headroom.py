@@ -37,12 +37,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from sklearn.linear_model import RidgeCV
-from tensordict import TensorDict
 from tqdm import tqdm
 
 from kf_recipes import factories
 from kf_recipes.commands import recipe_cli
-from kf_recipes.factories import IMAGES, POOLED, VIEWS, OnlineConfig
+from kf_recipes.factories import POOLED, VIEWS, OnlineConfig
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
@@ -100,7 +99,7 @@ class Config:
             raise ValueError("nothing to measure: give offsets_mm, pools, cnn_sizes or offline_starts")
         if any(side < 16 or side % 16 for side in self.cnn_sizes):
             raise ValueError(
-                f"cnn_sizes must be multiples of 16 (PositionCNN halves them four times), got {self.cnn_sizes}"
+                f"cnn_sizes must be multiples of 16 (PixelEncoder halves them four times), got {self.cnn_sizes}"
             )
 
 
@@ -173,11 +172,10 @@ def cnn_probe(train, y_train, test, y_test, side: int, steps: int, seed: int) ->
     return {"pixels": side, **median_errors(predicted, y_test)}
 
 
-@torch.no_grad()
 def latents(encoder: LatentEncoder, demos) -> list[torch.Tensor]:
     """Per view, every frame's latent (the demo episodes concatenated)."""
-    frames = [encoder(episode.select(*IMAGES).to_tensordict()) for episode in demos]
-    return [torch.cat([frame[view] for frame in frames]) for view in VIEWS]
+    frames = torch.cat(factories.demo_latents(demos, encoder))
+    return [frames[view] for view in VIEWS]
 
 
 def available(cfg: Config, task: str) -> dict:
@@ -220,15 +218,10 @@ def offline_start(cfg: Config, task: str, side: int) -> dict:
     encoder, generator, extra, demos, task_vector = factories.load_inputs(online)
     pooling = factories.make_pooling(online, encoder)
     rows = []
-    with torch.no_grad():
-        for episode in demos:
-            episode = episode.to_tensordict()[:-1]  # the last row holds the final observation, no action
-            latents = pooling(encoder(episode.select(*IMAGES)))
-            rows.append(
-                TensorDict({key: latents[key] for key in POOLED}, episode.batch_size).update(
-                    episode.select("proprio", "wrist_image", "action")
-                )
-            )
+    for episode, views in zip(demos, factories.demo_latents(demos, encoder)):
+        episode = episode.to_tensordict()[:-1]  # the last row holds the final observation, no action
+        with torch.no_grad():
+            rows.append(pooling(views[:-1]).select(*POOLED).update(episode.select("proprio", "wrist_image", "action")))
     rows = torch.cat(rows)
     backbone = factories.make_backbone(online, encoder, task_vector)
     backbone = ImageBackbone(backbone, "wrist_image", side) if side else backbone
