@@ -1,4 +1,4 @@
-"""The checkpoint file convention of the encoders and the keyframe generators.
+"""The checkpoint file convention of the encoders, the keyframe generators and the pixel encoders.
 
 A checkpoint is one ``torch.save``'d dict holding only tensors, containers and plain values, so that it loads with
 ``torch.load(..., weights_only=True)`` (no pickled code runs). Its ``"format"`` key names what it holds, its
@@ -24,6 +24,7 @@ import torch
 FORMAT_KEY = "format"
 ENCODER_FORMAT = "kf_torchrl.vq_autoencoder"
 GENERATOR_FORMAT = "kf_torchrl.keyframe_generator"
+PIXEL_ENCODER_FORMAT = "kf_torchrl.pixel_encoder"
 #: Formats whose files also exist without the marker; a content fingerprint does not hash their marker.
 UNMARKED_FORMATS = frozenset({GENERATOR_FORMAT})
 

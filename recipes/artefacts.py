@@ -1,6 +1,6 @@
-"""What the pipeline and the benchmark share: the artefacts an online run reads (demos, encoder, generators), how
-they are sized (``ArtefactsConfig``), and ``prepare``, which makes those not yet on disk by running the
-collect_demos, train_encoder and train_generator recipes as commands."""
+"""What the pipeline and the benchmark share: the artefacts an online run reads (demos, encoder, generators, and
+optionally the wrist encoder), how they are sized (``ArtefactsConfig``), and ``prepare``, which makes those not yet
+on disk by running the collect_demos, train_encoder, train_generator and train_wrist_encoder recipes as commands."""
 
 from __future__ import annotations
 
@@ -11,9 +11,10 @@ from pathlib import Path
 import kf_lab
 
 from kf_recipes.commands import config_to_json, run_recipe
-from kf_recipes.factories import GENERATOR_DIRS, generator_path
+from kf_recipes.factories import GENERATOR_DIRS, generator_path, wrist_encoder_path
 from kf_torchrl._validation import positive_int
 from kf_torchrl.encoders import VQConfig, load_checkpoint
+from kf_torchrl.modules import load_pixel_encoder
 
 
 @dataclass
@@ -38,14 +39,21 @@ class ArtefactsConfig:
     """held-out demos for the generator's evaluation"""
     generators: tuple[str, ...] = ("keyframes",)
     """generators to train, by target kind: keyframes (w/ KE, always: the actor's task vector), uniform (w/o KE)"""
+    wrist_pixels: int = 0
+    """train a wrist-camera PixelEncoder at this side in px (train_wrist_encoder.py), which online runs with
+    --wrist-encoder read; 0: none"""
+    wrist_updates: int = 3000
+    """its BC updates"""
     output_dir: Path | None = None
     """default outputs/pipeline/<task>"""
 
     def __post_init__(self):
         if self.task not in kf_lab.TASK_NAMES:
             raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
-        for name in ("demos", "encoder_steps", "encoder_threads", "generator_steps", "holdout_demos"):
+        for name in ("demos", "encoder_steps", "encoder_threads", "generator_steps", "holdout_demos", "wrist_updates"):
             positive_int(name, getattr(self, name))
+        if self.wrist_pixels < 0 or self.wrist_pixels % 16:
+            raise ValueError(f"wrist_pixels must be 0 (none) or a multiple of 16, got {self.wrist_pixels}")
         if "keyframes" not in self.generators or not set(self.generators) <= set(GENERATOR_DIRS):
             raise ValueError(
                 f"generators must include keyframes and be among {tuple(GENERATOR_DIRS)}, got {self.generators}"
@@ -56,7 +64,8 @@ class ArtefactsConfig:
 def prepare(cfg: ArtefactsConfig) -> Path:
     """Demos, encoder, and one generator per kind in ``cfg.generators`` for ``cfg.task`` under ``cfg.output_dir``;
     each is made (by its recipe, as a command) only when it is not on disk. The settings each recipe was started
-    with are kept under ``commands/``. Returns the run directory the online recipes read (``run_dir``)."""
+    with are kept under ``commands/``. With ``wrist_pixels``, also the wrist encoder. Returns the run directory the
+    online recipes read (``run_dir``)."""
     run = cfg.output_dir
     demos, encoder, commands = run / "demos", run / "encoder" / "encoder.pt", run / "commands"
     source = None if cfg.demos_from_lerobot is None else str(Path(cfg.demos_from_lerobot).resolve())
@@ -113,4 +122,23 @@ def prepare(cfg: ArtefactsConfig) -> Path:
                 },
                 commands / f"train_generator_{kind}.json",
             )
+    if cfg.wrist_pixels:
+        prepare_wrist_encoder(cfg, run)
     return run
+
+
+def prepare_wrist_encoder(cfg: ArtefactsConfig, run: Path) -> None:
+    """The wrist encoder of ``run`` (train_wrist_encoder, as a command), unless one of the asked size is there."""
+    path = wrist_encoder_path(run)
+    if not path.exists():
+        run_recipe(
+            "train_wrist_encoder",
+            {"run_dir": str(run), "side": cfg.wrist_pixels, "updates": cfg.wrist_updates},
+            run / "commands" / "train_wrist_encoder.json",
+        )
+    extra = load_pixel_encoder(path, return_extra=True)[1]
+    if (extra.get("side"), extra.get("updates")) != (cfg.wrist_pixels, cfg.wrist_updates):
+        raise ValueError(
+            f"{path} was trained at {extra.get('side')} px for {extra.get('updates')} updates, not the "
+            f"{cfg.wrist_pixels} px, {cfg.wrist_updates} updates asked for: pick another --output-dir"
+        )

@@ -13,7 +13,7 @@ import os
 import re
 import typing
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -50,8 +50,10 @@ from kf_torchrl.modules import (
     EnsembleCritic,
     GeneratorTargets,
     GridPooling,
+    ImageBackbone,
     LatentBackbone,
     load_generator,
+    load_pixel_encoder,
     make_gaussian_actor,
 )
 from kf_torchrl.objectives import BC_LOSSES, ConRFTLoss, HILSERLLoss
@@ -62,6 +64,7 @@ IMAGES = ("image", "wrist_image")  # what the encoder reads
 VIEWS = ("image_latent", "wrist_image_latent")  # what the keyframe reward reads
 POOLED = ("image_latent_pooled", "wrist_image_latent_pooled")  # what the actor and critic read, and the replay keeps
 OBSERVATION = (*POOLED, "proprio")
+WRIST_FEATURES = "wrist_image_features"  # the frozen wrist PixelEncoder's output, with --wrist-encoder
 # The choices of OnlineConfig's options as Literal types, so that tyro lists them in --help and refuses others on
 # the command line; __post_init__ checks the same tuples for configs built in code. Values recorded in results/ stay.
 TaskName = Literal[kf_lab.TASK_NAMES]
@@ -83,12 +86,19 @@ CONDITIONS = typing.get_args(ConditionName)
 GENERATOR_DIRS = {"keyframes": "generator", "uniform": "generator_uniform"}  # under run_dir, by target kind
 # package.module:function, as entry points name an object
 FACTORY_PATH = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*")
-STORED = (
-    *OBSERVATION,
-    "action",
-    "intervened",
-    *(("next", key) for key in (*OBSERVATION, "reward", "done", "terminated", "truncated")),
-)
+
+
+def transition_keys(observed: tuple) -> tuple:
+    """What the replay keeps of a transition whose observation is ``observed``."""
+    return (
+        *observed,
+        "action",
+        "intervened",
+        *(("next", key) for key in (*observed, "reward", "done", "terminated", "truncated")),
+    )
+
+
+STORED = transition_keys(OBSERVATION)
 # What the replay keeps besides STORED when the learner observes the reward machine's state: the stage at t and
 # t + 1 (the backbones' inputs) and what CRM relabels from (the similarities to all H targets, the stored success,
 # the verification). Only then: runs without it keep today's replay, so their checkpoints stay loadable.
@@ -181,6 +191,11 @@ class OnlineConfig:
     encoder's speed on a CPU, docs/reward.md). Latents agree to float rounding, not bit for bit"""
     pool: int = 2
     """VQ grid cells average-pooled on a side for the actor and critic inputs (2: 512-d latents become 128-d)"""
+    wrist_encoder: bool = False
+    """the actor and critic also read the features of the frozen wrist-camera PixelEncoder in run_dir/wrist_encoder
+    (train_wrist_encoder.py, or kf-pipeline --wrist-pixels 64), computed once per env step and stored; for the
+    precision tasks, where the pooled latents place an object too coarsely (docs/lab_tasks.md#headroom). Off: the
+    first benchmark protocol's inputs"""
     intervener: IntervenerName = "scripted"
     """who may take over (HIL): scripted (the task's expert; simulation only), keyboard or gamepad (a person, e.g. on
     a robot; kf_torchrl.hil's devices, which need pynput or pygame), none (plain RL from demos)"""
@@ -305,6 +320,8 @@ def input_files(cfg: OnlineConfig) -> dict[str, Path]:
     """What the run reads under ``run_dir``, by name: the demos' manifest (it holds every array's CRC), the encoder,
     the generator of the reward's targets and the keyframe one (the actor's task vector)."""
     files = {"demos": cfg.run_dir / "demos" / "manifest.json", "encoder": cfg.run_dir / "encoder" / "encoder.pt"}
+    if cfg.wrist_encoder:
+        files["wrist_encoder"] = wrist_encoder_path(cfg.run_dir)
     if cfg.target_source == "validated":
         files["generator_evaluation"] = generator_evaluation_path(cfg)
     return files | {f"generator_{kind}": generator_path(cfg.run_dir, kind) for kind in {"keyframes", cfg.targets}}
@@ -336,6 +353,31 @@ def check_resumable(cfg: OnlineConfig, saved: dict, check_inputs: bool = True, c
 def generator_path(run_dir: Path, targets: str) -> Path:
     """Where ``pipeline.prepare`` puts the generator trained on ``targets`` sequences."""
     return run_dir / GENERATOR_DIRS[targets] / "generator.pt"
+
+
+def wrist_encoder_path(run_dir: Path) -> Path:
+    """Where ``train_wrist_encoder`` (run by ``pipeline.prepare`` with ``--wrist-pixels``) puts the wrist encoder."""
+    return run_dir / "wrist_encoder" / "wrist_encoder.pt"
+
+
+def load_wrist_encoder(cfg: OnlineConfig) -> TensorDictModule | None:
+    """With ``wrist_encoder``, the frozen wrist ``PixelEncoder`` of ``run_dir`` as a module from ``wrist_image`` to
+    ``WRIST_FEATURES``; else ``None``."""
+    if not cfg.wrist_encoder:
+        return None
+    path = wrist_encoder_path(cfg.run_dir)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"--wrist-encoder reads {path}: make it with kf-train-wrist-encoder --run-dir {cfg.run_dir} (or "
+            "kf-pipeline --wrist-pixels 64)"
+        )
+    return TensorDictModule(load_pixel_encoder(path), ["wrist_image"], [WRIST_FEATURES])
+
+
+def observation_keys(cfg: OnlineConfig) -> tuple[str, ...]:
+    """What the actor and critic observe (and the replay keeps of each observation): ``OBSERVATION``, and with
+    ``wrist_encoder`` the wrist encoder's features."""
+    return OBSERVATION + ((WRIST_FEATURES,) if cfg.wrist_encoder else ())
 
 
 def generator_evaluation_path(cfg: OnlineConfig) -> Path:
@@ -429,17 +471,14 @@ def make_env(cfg: OnlineConfig, encoder: LatentEncoder, reward, sizes: tuple[int
             spec={"stage": Unbounded(shape=(), dtype=torch.int64), "is_success": Unbounded(shape=(), dtype=torch.bool)},
         )
     )
-    pooling = make_pooling(cfg, encoder)
-    return TransformedEnv(
-        env,
-        Compose(
-            InitTracker(),
-            StepCounter(),
-            LatentEncoding(encoder, latent_dims=(encoder.latent_dim,) * 2),
-            LatentEncoding(pooling, latent_dims=(pooling.module.out_dim,) * 2),
-            reward,
-        ),
-    )
+    pooling, wrist = make_pooling(cfg, encoder), load_wrist_encoder(cfg)
+    encodings = [
+        LatentEncoding(encoder, latent_dims=(encoder.latent_dim,) * 2),
+        LatentEncoding(pooling, latent_dims=(pooling.module.out_dim,) * 2),
+    ]
+    if wrist is not None:
+        encodings.append(LatentEncoding(wrist, latent_dims=(wrist.module.out_dim,)))
+    return TransformedEnv(env, Compose(InitTracker(), StepCounter(), *encodings, reward))
 
 
 def make_evaluation_env(
@@ -454,11 +493,13 @@ def make_evaluation_env(
 
 
 def stored_keys(cfg: OnlineConfig) -> tuple:
-    """What the replay keeps of each transition: ``STORED``, and ``STAGE_STORED`` (with ``is_success`` for the
-    verified rule) when the learner observes the stage."""
+    """What the replay keeps of each transition: ``STORED`` (with the wrist encoder's features, with
+    ``wrist_encoder``), and ``STAGE_STORED`` (with ``is_success`` for the verified rule) when the learner observes
+    the stage."""
+    stored = transition_keys(observation_keys(cfg))
     if not cfg.stage_observation:
-        return STORED
-    return STORED + STAGE_STORED + ((("next", "is_success"),) if cfg.reward == "keyframe_verified" else ())
+        return stored
+    return stored + STAGE_STORED + ((("next", "is_success"),) if cfg.reward == "keyframe_verified" else ())
 
 
 @dataclass(frozen=True)
@@ -533,13 +574,18 @@ def factory_learner(cfg: OnlineConfig, parts: LearnerParts):
 
 
 def make_backbone(cfg: OnlineConfig, encoder: LatentEncoder, task_vector: torch.Tensor, horizon: int = 0):
-    """The actor's and the critic's observation backbone: the pooled latents of both views, proprioception, the
-    task vector, and with ``stage_observation`` the keyframe reward's stage (``horizon``: the reward's H)."""
+    """The actor's and the critic's observation backbone: the pooled latents of both views (with ``wrist_encoder``
+    the wrist encoder's features too), proprioception, the task vector, and with ``stage_observation`` the keyframe
+    reward's stage (``horizon``: the reward's H)."""
     if cfg.stage_observation and horizon < 1:
         raise ValueError("stage_observation: the backbone needs the keyframe reward's horizon H")
     stage = {"stage_key": "keyframe_stage", "num_stages": horizon + 1} if cfg.stage_observation else {}
     dim = make_pooling(cfg, encoder).module.out_dim
-    return LatentBackbone(POOLED, (dim, dim), "proprio", kf_lab.conventions.STATE_DIM, task_vector=task_vector, **stage)
+    wrist = load_wrist_encoder(cfg)
+    keys, dims = (
+        (POOLED, (dim, dim)) if wrist is None else ((*POOLED, WRIST_FEATURES), (dim, dim, wrist.module.out_dim))
+    )
+    return LatentBackbone(keys, dims, "proprio", kf_lab.conventions.STATE_DIM, task_vector=task_vector, **stage)
 
 
 def make_learner(
@@ -551,7 +597,7 @@ def make_learner(
     backbone = functools.partial(make_backbone, cfg, encoder, task_vector, horizon)
     action_dim = kf_lab.conventions.ACTION_DIM
     if cfg.learner_factory is not None:
-        keys = (*OBSERVATION, *(("keyframe_stage",) if cfg.stage_observation else ()))
+        keys = (*observation_keys(cfg), *(("keyframe_stage",) if cfg.stage_observation else ()))
         spec = Bounded(-1.0, 1.0, (action_dim,))
         return factory_learner(cfg, LearnerParts(cfg, backbone, keys, spec, torch.device(device)))
     if cfg.loss == "sac":
@@ -591,17 +637,49 @@ def q_weight_at(frames: int, cfg: OnlineConfig) -> float:
 def demo_buffer_rows(demos, encoder: LatentEncoder, reward, cfg: OnlineConfig) -> TensorDict:
     """Every demo transition with latents, the reward the online env would give it, and its discounted return to
     go (``mc_return``, for Cal-QL in the offline stage; the replay does not keep it)."""
-    rows, pooling = [], make_pooling(cfg, encoder)
+    rows, pooling, wrist = [], make_pooling(cfg, encoder), load_wrist_encoder(cfg)
     for episode in tqdm(demos, desc="demo transitions"):
         episode = episode.to_tensordict()
         episode.update(pooling(encoder(episode.select(*IMAGES))).select(*VIEWS, *POOLED))
-        transitions = episode_transitions(episode, (*OBSERVATION, *VIEWS))
+        if wrist is not None:
+            with torch.no_grad():
+                episode.update(wrist(episode.select("wrist_image")).select(WRIST_FEATURES))
+        transitions = episode_transitions(episode, (*observation_keys(cfg), *VIEWS))
         if cfg.reward != "keyframe":  # the reward reads success; demos succeed where they terminate
             transitions["next", "is_success"] = transitions["next", "terminated"].clone()
         rows.append(
             monte_carlo_returns(relabel_rewards(transitions, reward, VIEWS).select(*stored_keys(cfg)), cfg.gamma)
         )
     return torch.cat(rows)
+
+
+def bc_actor(
+    cfg: OnlineConfig, encoder: LatentEncoder, task_vector: torch.Tensor, demos, wrist_pixels: int, updates: int
+) -> tuple[ConsistencyActor, list[float]]:
+    """The online recipe's consistency actor trained by BC alone (its offline stage's BC term, HG-DAgger's learner)
+    on the demos' transitions, reading the pooled latents, proprioception and the task vector, and with
+    ``wrist_pixels`` (a side in px; 0: none) a trainable ``PixelEncoder`` of the wrist camera trained with it
+    (``ImageBackbone``). What ``train_wrist_encoder`` trains its encoder with, and what ``headroom`` measures.
+    Returns the actor and every update's BC loss."""
+    pooling = make_pooling(cfg, encoder)
+    rows = []
+    for episode, views in zip(demos, demo_latents(demos, encoder)):
+        episode = episode.to_tensordict()[:-1]  # the last row holds the final observation, no action
+        with torch.no_grad():
+            rows.append(pooling(views[:-1]).select(*POOLED).update(episode.select("proprio", "wrist_image", "action")))
+    rows = torch.cat(rows)
+    backbone = make_backbone(replace(cfg, wrist_encoder=False, stage_observation=False), encoder, task_vector)
+    backbone = ImageBackbone(backbone, "wrist_image", wrist_pixels) if wrist_pixels else backbone
+    actor = ConsistencyActor(backbone, kf_lab.conventions.ACTION_DIM, hidden=cfg.hidden)
+    loss = ConRFTLoss(actor, None, bc_weight=cfg.bc_weight, q_weight=0.0, bc_loss=cfg.bc_loss, sample_bc=cfg.sample_bc)
+    optimiser, losses = torch.optim.Adam(loss.parameters(), lr=cfg.lr), []
+    for _ in tqdm(range(updates), desc=f"BC, wrist pixels {wrist_pixels or 'none'}", leave=False):
+        total, _ = loss.actor_loss(rows[torch.randint(len(rows), (cfg.batch_size,))])
+        optimiser.zero_grad()
+        total.backward()
+        optimiser.step()
+        losses.append(total.item())
+    return actor, losses
 
 
 def evaluation_seeds(seed: int) -> tuple[int, int]:

@@ -41,12 +41,11 @@ from tqdm import tqdm
 
 from kf_recipes import factories
 from kf_recipes.commands import recipe_cli
-from kf_recipes.factories import POOLED, VIEWS, OnlineConfig
+from kf_recipes.factories import VIEWS, OnlineConfig
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
-from kf_torchrl.modules import ConsistencyActor, GridPooling, ImageBackbone, PixelEncoder
-from kf_torchrl.objectives import ConRFTLoss
+from kf_torchrl.modules import GridPooling, PixelEncoder
 from kf_torchrl.record import markdown_table, save_results
 
 NEAR = 0.01  # metres: the frames where the object is this close to the TCP horizontally
@@ -216,25 +215,7 @@ def offline_start(cfg: Config, task: str, side: int) -> dict:
     )
     torch.manual_seed(cfg.seed)
     encoder, generator, extra, demos, task_vector = factories.load_inputs(online)
-    pooling = factories.make_pooling(online, encoder)
-    rows = []
-    for episode, views in zip(demos, factories.demo_latents(demos, encoder)):
-        episode = episode.to_tensordict()[:-1]  # the last row holds the final observation, no action
-        with torch.no_grad():
-            rows.append(pooling(views[:-1]).select(*POOLED).update(episode.select("proprio", "wrist_image", "action")))
-    rows = torch.cat(rows)
-    backbone = factories.make_backbone(online, encoder, task_vector)
-    backbone = ImageBackbone(backbone, "wrist_image", side) if side else backbone
-    actor = ConsistencyActor(backbone, kf_lab.conventions.ACTION_DIM, hidden=online.hidden)
-    loss = ConRFTLoss(
-        actor, None, bc_weight=online.bc_weight, q_weight=0.0, bc_loss=online.bc_loss, sample_bc=online.sample_bc
-    )
-    optimiser = torch.optim.Adam(loss.parameters(), lr=online.lr)
-    for _ in tqdm(range(cfg.offline_updates), desc=f"BC, wrist pixels {side or 'none'}", leave=False):
-        total, _ = loss.actor_loss(rows[torch.randint(len(rows), (online.batch_size,))])
-        optimiser.zero_grad()
-        total.backward()
-        optimiser.step()
+    actor, _ = factories.bc_actor(online, encoder, task_vector, demos, side, cfg.offline_updates)
     env = factories.make_evaluation_env(online, encoder, generator, extra, demos.camera_sizes)
     result = factories.final_evaluation(online, env, actor)
     env.close()

@@ -8,7 +8,8 @@ stopped; ``train_online`` resumes from its checkpoint):
    the demos of a LeRobot dataset (docs/lerobot.md);
 2. ``train_encoder``: the VQ encoder on their front and wrist frames;
 3. ``train_generator``: anchor-centric keyframe sequences of every demo, the flow-matching generator trained on
-   them and evaluated on held-out demos;
+   them and evaluated on held-out demos; with ``--wrist-pixels 64``, ``train_wrist_encoder`` too (a wrist-camera CNN
+   the online stage reads, frozen, beside the latents);
 4. ``train_online``: the keyframe reward with generated targets, the consistency actor trained online with the
    scripted intervener, evaluated in deterministic mode; prints the success rate and where the figures are.
 
@@ -53,7 +54,14 @@ def main(cfg: Config) -> dict:
         print(f"\nartefacts in {run}, fingerprints: " + ", ".join(f"{k} {v[:8]}" for k, v in fingerprints.items()))
         return fingerprints
     encoder, generator = run / "encoder", factories.generator_path(run, "keyframes").parent
-    online = dataclasses.replace(cfg.online, task=cfg.task, run_dir=run, output_dir=run / "online", resume=True)
+    online = dataclasses.replace(
+        cfg.online,
+        task=cfg.task,
+        run_dir=run,
+        output_dir=run / "online",
+        resume=True,
+        wrist_encoder=cfg.online.wrist_encoder or bool(cfg.wrist_pixels),
+    )
     run_recipe("train_online", config_to_json(online), run / "commands" / "train_online.json")
     summary = json.loads((online.output_dir / "summary.json").read_text())
     print(

@@ -10,7 +10,7 @@ from .generator_targets import GeneratorTargets
 from .generator_training import GeneratorHistory, train_generator
 from .instruction_embedding import SentenceEmbedding, TaskEmbedding
 from .keyframe_generator import GeneratorConfig, KeyframeGenerator
-from .pixel_backbone import ImageBackbone, PixelEncoder
+from .pixel_backbone import ImageBackbone, PixelEncoder, load_pixel_encoder, save_pixel_encoder
 from .success_classifier import SuccessClassifier, demo_end_labels, train_success_classifier
 
 __all__ = [
@@ -32,8 +32,10 @@ __all__ = [
     "backbone_features",
     "demo_end_labels",
     "load_generator",
+    "load_pixel_encoder",
     "make_gaussian_actor",
     "save_generator",
+    "save_pixel_encoder",
     "train_generator",
     "train_success_classifier",
 ]
