@@ -4,9 +4,10 @@ A progress reward is a machine with a stage ``M_t`` in ``0..H``: ``stage_rewards
 pays for any such sequence (the step penalty plus the bonus of every stage newly reached), so rewards that are
 not transforms (a clock, a success classifier) are scored on the same terms. ``clock_progress`` is the progress
 index that knows only the time; ``keyframe_progress`` replays an episode's latents through the keyframe reward;
-``classifier_progress`` scores a success classifier trained on demos as such a machine. ``measures`` (with
-``rank_correlation`` and ``success_auc``), ``goal`` and ``benchmark_tables`` are the reward benchmark's
-(``recipes/reward_benchmark.py``, ``benchmarks/external_reward_check.py``).
+``classifier_progress`` scores a success classifier trained on demos as such a machine. ``encode_episodes``,
+``measures`` (with ``rank_correlation`` and ``success_auc``), ``goal``, ``benchmark_tables`` and
+``BENCHMARK_DEFAULTS`` are the reward benchmark's (``recipes/reward_benchmark.py``,
+``benchmarks/external_reward_check.py``).
 """
 
 from __future__ import annotations
@@ -21,6 +22,11 @@ from tensordict import TensorDictBase
 
 from .modules import SuccessClassifier, demo_end_labels, train_success_classifier
 from .record import markdown_table
+
+# The reward benchmark's defaults, shared by recipes/reward_benchmark.py and benchmarks/external_reward_check.py:
+# held-out rollouts of each kind, the first held-out seed, the success classifier's training steps and the last frames
+# of each demo it takes as successes, and the torch CPU threads the scoring runs on.
+BENCHMARK_DEFAULTS = {"episodes": 10, "seed": 60_000, "classifier_steps": 500, "end_frames": 5, "threads": 1}
 
 
 def rank_correlation(progress, truth) -> float:
@@ -121,13 +127,46 @@ def keyframe_progress(latents: TensorDictBase, reward) -> tuple[torch.Tensor, fl
     return progress, seconds
 
 
+def encode_episodes(encoder, episodes: Sequence[TensorDictBase], timed_frames: int = 30) -> tuple[list, float]:
+    """Each episode's latents, and the encoder's seconds per step as online: one frame at a time (every view),
+    timed over the first ``timed_frames`` frames of the first episode.
+
+    Args:
+        encoder: a ``LatentEncoder`` (any ``TensorDictModule`` from image keys to latent keys).
+        episodes: each episode's frames, ``[T + 1]``, holding the encoder's ``in_keys`` (other keys are not read).
+        timed_frames: frames of the first episode encoded one at a time for the timing.
+
+    Returns:
+        The latents of each episode (``[T + 1]``, only the encoder's ``out_keys``) and the seconds per step.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from kf_torchrl.encoders import LatentEncoder, VQAutoencoder, VQConfig
+        >>> encoder = LatentEncoder(VQAutoencoder(VQConfig(image_size=16, hidden_channels=(8, 8), latent_channels=4)))
+        >>> frames = {"image": torch.zeros(5, 32, 32, 3, dtype=torch.uint8),
+        ...           "wrist_image": torch.zeros(5, 24, 24, 3, dtype=torch.uint8)}
+        >>> latents, seconds = encode_episodes(encoder, [TensorDict(frames, [5])] * 2)
+        >>> len(latents), sorted(latents[0].keys()), latents[0]["image_latent"].shape, seconds > 0
+        (2, ['image_latent', 'wrist_image_latent'], torch.Size([5, 64]), True)
+    """
+    with torch.no_grad():
+        latents = [
+            encoder(episode.select(*encoder.in_keys).to_tensordict()).select(*encoder.out_keys) for episode in episodes
+        ]
+        frames = episodes[0].select(*encoder.in_keys).to_tensordict()[:timed_frames]
+        start = time.perf_counter()
+        for t in range(frames.batch_size[0]):
+            encoder(frames[t : t + 1].clone())
+    return latents, (time.perf_counter() - start) / frames.batch_size[0]
+
+
 def classifier_progress(
     demo_latents: Sequence[TensorDictBase],
     episodes: Sequence[TensorDictBase],
     horizon: int,
     latent_keys: Sequence[str],
-    end_frames: int = 5,
-    steps: int = 500,
+    end_frames: int = BENCHMARK_DEFAULTS["end_frames"],
+    steps: int = BENCHMARK_DEFAULTS["classifier_steps"],
     seed: int = 0,
 ) -> tuple[list[torch.Tensor], float]:
     """A success classifier's stage after each step of each episode, scored beside a progress reward of H stages:

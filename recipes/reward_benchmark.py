@@ -39,7 +39,6 @@ from pathlib import Path
 
 import kf_lab
 
-import matplotlib
 import numpy as np
 import torch
 from tensordict import TensorDict
@@ -52,19 +51,18 @@ from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.keyframes import demo_mean_sequence
 from kf_torchrl.modules import GeneratorTargets, load_generator
-from kf_torchrl.record import markdown_table, save_results
+from kf_torchrl.record import markdown_table, plot_progress, save_results
 from kf_torchrl.reward_metrics import (
+    BENCHMARK_DEFAULTS,
     benchmark_tables,
     classifier_progress,
     clock_progress,
+    encode_episodes,
     goal,
     keyframe_progress,
     measures,
 )
 from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward, geometric_bonuses
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
 
 FAILURES = {
     "petri_dish_delidding": (
@@ -109,18 +107,18 @@ class Config:
     """lab tasks (the paper's four by default; FAILURES covers every task)"""
     artefacts_dir: Path = Path("outputs/pipeline")
     """where each task's demos, encoder and generators are (<artefacts-dir>/<task>)"""
-    episodes: int = 10
+    episodes: int = BENCHMARK_DEFAULTS["episodes"]
     """held-out rollouts of each kind (successes, each failure mode); rollouts of a kind that end the other way
     (a failure that still succeeds) are left out and counted"""
-    seed: int = 60_000
+    seed: int = BENCHMARK_DEFAULTS["seed"]
     """first held-out seed"""
-    classifier_steps: int = 500
+    classifier_steps: int = BENCHMARK_DEFAULTS["classifier_steps"]
     """training steps of the success classifier"""
-    end_frames: int = 5
+    end_frames: int = BENCHMARK_DEFAULTS["end_frames"]
     """last frames of each demo labelled success for the classifier"""
     output_dir: Path = Path("outputs/reward_benchmark")
     """tables, figures and the recorded rollouts go to <output-dir>/<task>"""
-    threads: int = 1
+    threads: int = BENCHMARK_DEFAULTS["threads"]
     """torch CPU threads"""
 
     def __post_init__(self):
@@ -213,17 +211,6 @@ def record_rollouts(cfg: Config, task: str, sizes) -> tuple[list[dict], dict]:
     return rollouts, left_out
 
 
-def encode(encoder: LatentEncoder, rollouts: list[dict]) -> tuple[list[TensorDict], float]:
-    """Every rollout's latents, and the encoder's seconds per step (both views, one frame at a time, as online)."""
-    with torch.no_grad():
-        latents = [encoder(rollout["frames"].clone()).select(*VIEWS) for rollout in rollouts]
-        frames = rollouts[0]["frames"][:30]
-        start = time.perf_counter()
-        for t in range(frames.batch_size[0]):
-            encoder(frames[t : t + 1].clone())
-    return latents, (time.perf_counter() - start) / frames.batch_size[0]
-
-
 @dataclass
 class Artefacts:
     """What the rewards of one task are built from."""
@@ -272,36 +259,10 @@ def keyframe_rewards(cfg: Config, task: str, artefacts: Artefacts) -> dict:
     }
 
 
-def plot(task: str, rollouts: list[dict], progress: dict, horizon: int, path: Path) -> None:
-    """Progress against time under each reward (and the true stage), for one success and each failure mode."""
-    shown = {}
-    for i, rollout in enumerate(rollouts):
-        shown.setdefault(rollout["kind"], i)
-    panels = {"true stage": [rollouts[i]["stage"][1:] for i in range(len(rollouts))], **progress}
-    columns = 3
-    rows = -(-len(panels) // columns)
-    figure, axes = plt.subplots(rows, columns, figsize=(3.6 * columns, 2.8 * rows), sharex=True, squeeze=False)
-    axes = axes.flatten()
-    for axis in axes[len(panels) :]:
-        axis.axis("off")
-    for axis, (name, series) in zip(axes, panels.items()):
-        for kind, i in shown.items():
-            axis.step(range(1, len(series[i]) + 1), series[i], where="post", label=kind, lw=1.4 if i else 2.2)
-        top = len(kf_lab.TASKS[task].stages) if name == "true stage" else horizon
-        axis.set(title=name, xlabel="step", ylim=(-0.3, top + 0.3))
-    for axis in axes[::columns]:
-        axis.set_ylabel("stage")
-    axes[0].legend(fontsize=7, loc="upper left")
-    figure.suptitle(f"{task}: progress on held-out rollouts (seed {rollouts[0]['seed']} of each kind)", fontsize=10)
-    figure.tight_layout()
-    figure.savefig(path, dpi=100)
-    plt.close(figure)
-
-
 def benchmark_task(cfg: Config, task: str) -> dict:
     artefacts = load_artefacts(cfg, task)
     rollouts, left_out = record_rollouts(cfg, task, artefacts.demos.camera_sizes)
-    latents, encode_seconds = encode(artefacts.encoder, rollouts)
+    latents, encode_seconds = encode_episodes(artefacts.encoder, [rollout["frames"] for rollout in rollouts])
     bonuses, penalty = geometric_bonuses(8), -0.05
     progress, seconds = {}, {}
     for name, make_reward in keyframe_rewards(cfg, task, artefacts).items():
@@ -344,7 +305,8 @@ def benchmark_task(cfg: Config, task: str) -> dict:
             "env_seconds_per_step": env_seconds,
         },
     )
-    plot(task, rollouts, progress, len(bonuses), out / "benchmark.png")
+    title = f"{task}: progress on held-out rollouts (seed {rollouts[0]['seed']} of each kind)"
+    plot_progress(rollouts, progress, len(bonuses), len(kf_lab.TASKS[task].stages), out / "benchmark.png", title)
     print(f"\n{text}\n\n{out / 'benchmark.md'}, {out / 'benchmark.png'}")
     return {"rows": rows, "goals": goals}
 

@@ -11,6 +11,7 @@ from kf_torchrl.reward_metrics import (
     benchmark_tables,
     classifier_progress,
     clock_progress,
+    encode_episodes,
     goal,
     measures,
     rank_correlation,
@@ -77,3 +78,27 @@ def test_the_tables_have_a_row_per_reward_and_a_goal_row_per_goal():
     assert main.splitlines()[3].endswith("| 2.00 |")  # ms per step
     assert modes.splitlines()[0] == "| reward | stall: bonus / complete |" and "| clock | 10.00 / 1.00 |" in modes
     assert goals.splitlines()[2:] == ["| ours | yes | yes | yes | no | yes |"]  # level with the clock's Spearman
+
+
+def test_encode_episodes_encodes_each_episode_as_the_encoder_does_frame_by_frame():
+    from kf_torchrl.encoders import LatentEncoder, VQAutoencoder, VQConfig
+
+    torch.manual_seed(0)
+    encoder = LatentEncoder(VQAutoencoder(VQConfig(image_size=16, hidden_channels=(8, 8), latent_channels=4)))
+
+    def episode(length):
+        images = {
+            "image": torch.randint(0, 256, (length, 32, 32, 3), dtype=torch.uint8),
+            "wrist_image": torch.randint(0, 256, (length, 24, 24, 3), dtype=torch.uint8),
+            "stage": torch.zeros(length, dtype=torch.long),  # not read
+        }
+        return TensorDict(images, [length])
+
+    episodes = [episode(4), episode(6)]
+    latents, seconds = encode_episodes(encoder, episodes, timed_frames=3)
+    assert [latent.batch_size[0] for latent in latents] == [4, 6] and seconds > 0
+    assert set(latents[1].keys()) == {"image_latent", "wrist_image_latent"}
+    alone = encoder(episodes[1][2:3].select("image", "wrist_image").clone())
+    for key in ("image_latent", "wrist_image_latent"):
+        assert torch.allclose(latents[1][key][2:3], alone[key], atol=1e-6)
+    assert "image_latent" not in episodes[0].keys()  # the episodes are left as they were

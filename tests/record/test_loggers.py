@@ -4,7 +4,7 @@ import matplotlib.image
 import torch
 from tensordict import TensorDict
 
-from kf_torchrl.record import EpisodeLog, Loggers, plot_curves
+from kf_torchrl.record import EpisodeLog, Loggers, plot_curves, plot_progress
 
 
 def test_loggers_write_csv_and_keep_every_row(tmp_path):
@@ -78,3 +78,15 @@ def test_plot_curves_draws_every_panel(tmp_path):
     ] + [{"frames": 1200, "eval/success_rate": 0.5}]
     image = matplotlib.image.imread(plot_curves(history, tmp_path / "curves.png", "toy"))
     assert image.shape[1] > image.shape[0] > 100 and image.std() > 0
+
+
+def test_plot_progress_draws_a_panel_per_reward_and_the_true_stage(tmp_path):
+    episodes = [
+        {"kind": kind, "success": kind == "success", "stage": torch.tensor(stages)}
+        for kind, stages in (("success", [0, 1, 2, 3]), ("stall", [0, 1, 1, 1]), ("stall", [0, 0, 0, 0]))
+    ]
+    progress = {name: [torch.tensor([1, 1, 2])] * 3 for name in ("ours", "clock", "classifier")}
+    small = matplotlib.image.imread(plot_progress(episodes, {"ours": progress["ours"]}, 2, 3, tmp_path / "a.png", "a"))
+    large = matplotlib.image.imread(plot_progress(episodes, progress, 2, 3, tmp_path / "b.png", "b"))
+    assert large.shape[0] > small.shape[0] and large.shape[1] == small.shape[1]  # four panels take a second row
+    assert small.std() > 0
