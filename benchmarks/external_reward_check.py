@@ -5,24 +5,26 @@ Gymnasium-Robotics' Fetch pick-and-place from two cameras (``fetch_scripted.py``
 
 1. demos: ``demos`` non-expert successes (seeds from 0) in the project's demo format, and ``holdout_demos`` more
    (seeds from 50000) for the generator's held-out evaluation;
-2. the encoder, the keyframe targets and the generator as ``recipes/train_encoder.py`` and
-   ``recipes/train_generator.py`` make them, at their defaults (read from their ``Config`` dataclasses; the step
-   counts, demo count and camera sizes are the pipeline's, ``recipes/artefacts.py``): this script calls the library
-   functions they call (a test checks that the recipes make the same encoder and generator from its demos);
+2. the encoder, the keyframe targets and the generator made by ``recipes/train_encoder.py`` and
+   ``recipes/train_generator.py``, run as commands (``run_recipe``: the settings each was started with are kept
+   under ``commands/``) at their defaults but for what the pipeline sets (``recipes/artefacts.py``: the step counts,
+   the encoder's architecture and threads, the demo count and camera sizes); the generator's held-out evaluation is
+   train_generator's own (``generator/evaluation.json``);
 3. the reward: ``KeyframeProgressReward`` with its default view weights and threshold (no task preset), targets from
    the generator, cosines centred on the generator checkpoint's ``latent_centre``;
 4. held-out rollouts (seeds from 60000): ``episodes`` successes of the non-expert and as many taken off course in
    each failure mode of ``fetch_scripted.FAILURES``, scored from their frames as ``recipes/reward_benchmark.py``
-   scores the lab tasks' (``kf_torchrl.reward_metrics``), beside the demos' mean keyframe sequence as targets,
-   kf_torchrl's default rule (``KeyframeProgressReward.from_demos``, ``DEFAULT_RULE``: the per-cell cosine over the
-   cells that vary across the demos' frames, the generator's targets), a clock and a success classifier trained on
-   the demos' end frames.
+   scores the lab tasks' (``kf_torchrl.reward_metrics``, at its ``BENCHMARK_DEFAULTS``), beside the demos' mean
+   keyframe sequence as targets, kf_torchrl's default rule (``KeyframeProgressReward.from_demos``,
+   ``DEFAULT_RULE``: the per-cell cosine over the cells that vary across the demos' frames, the generator's
+   targets), a clock and a success classifier trained on the demos' end frames.
 
 Then, as a diagnostic, the best similarity each default target reaches over an episode, and the default reward at
 other thetas (``--thresholds``).
 
 Writes under ``--output-dir``: the demos, the encoder, the generator, the recorded rollouts (each made once and
-reused; a folder made with other settings is refused, ``settings.json``), ``benchmark.md`` / ``benchmark.json``
+reused; a folder made with other settings is refused, ``settings.json``), the settings the recipes were started with
+(``commands/``), ``benchmark.md`` / ``benchmark.json``
 (the reward benchmark's tables and goal, the generator's held-out evaluation, the diagnostic, the time of every
 stage) and ``benchmark.png`` (progress against time for one rollout of each kind).
 
@@ -42,40 +44,31 @@ from pathlib import Path
 import kf_lab  # noqa: F401  (first: sets MUJOCO_GL=egl before anything imports mujoco)
 
 import fetch_scripted as fetch
-import matplotlib
 import numpy as np
 import torch
 import tyro
 from tensordict import TensorDict
 from tqdm import tqdm
 
-from kf_recipes import artefacts, reward_benchmark, train_encoder, train_generator
+from kf_recipes import artefacts
+from kf_recipes.commands import config_to_json, run_recipe
 from kf_recipes.factories import IMAGES, VIEWS, demo_latents
 from kf_torchrl.data import DemoWriter, load_demos, make_episode, relabel_rewards
-from kf_torchrl.encoders import LatentEncoder, VQConfig, load_checkpoint, save_checkpoint, train_vq
-from kf_torchrl.keyframes import KeyframeConfig, demo_mean_sequence, demo_sequences
-from kf_torchrl.modules import (
-    GeneratorConfig,
-    GeneratorTargets,
-    KeyframeGenerator,
-    TaskEmbedding,
-    load_generator,
-    save_generator,
-)
-from kf_torchrl.modules import train_generator as fit_generator
-from kf_torchrl.record import markdown_table, save_results
+from kf_torchrl.encoders import LatentEncoder, VQConfig, load_checkpoint
+from kf_torchrl.keyframes import KeyframeConfig, demo_mean_sequence
+from kf_torchrl.modules import GeneratorTargets, load_generator
+from kf_torchrl.record import markdown_table, plot_progress, save_results
 from kf_torchrl.reward_metrics import (
+    BENCHMARK_DEFAULTS,
     benchmark_tables,
     classifier_progress,
     clock_progress,
+    encode_episodes,
     goal,
     keyframe_progress,
     measures,
 )
-from kf_torchrl.transforms import DEFAULT_RULE, FixedTargets, KeyframeProgressReward, fused_similarity
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+from kf_torchrl.transforms import DEFAULT_RULE, FixedTargets, KeyframeProgressReward
 
 TASK = "fetch_pick_and_place"
 
@@ -92,14 +85,12 @@ def recipe_defaults(config_class) -> dict:
 
 
 PIPELINE = recipe_defaults(artefacts.ArtefactsConfig)
-ENCODER = recipe_defaults(train_encoder.Config)
-GENERATOR = recipe_defaults(train_generator.Config)
-BENCHMARK = recipe_defaults(reward_benchmark.Config)
 
 
 @dataclass
 class Config:
-    """The keyframe reward's whole path on Fetch pick-and-place; every default is the pipeline's or a recipe's."""
+    """The keyframe reward's whole path on Fetch pick-and-place; every default is the pipeline's, the library's or
+    the reward benchmark's."""
 
     demos: int = PIPELINE["demos"]
     """non-expert training demos"""
@@ -119,20 +110,20 @@ class Config:
     """torch CPU threads while the encoder trains (its weights depend on it)"""
     generator_steps: int = PIPELINE["generator_steps"]
     """generator training steps"""
-    keyframes: KeyframeConfig = field(default_factory=lambda: GENERATOR["keyframes"])
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     """keyframe extraction knobs"""
-    episodes: int = BENCHMARK["episodes"]
+    episodes: int = BENCHMARK_DEFAULTS["episodes"]
     """held-out rollouts of each kind (successes, each failure mode); those that end the other way are left out"""
-    seed: int = BENCHMARK["seed"]
+    seed: int = BENCHMARK_DEFAULTS["seed"]
     """first held-out rollout seed"""
-    classifier_steps: int = BENCHMARK["classifier_steps"]
+    classifier_steps: int = BENCHMARK_DEFAULTS["classifier_steps"]
     """training steps of the success classifier"""
-    end_frames: int = BENCHMARK["end_frames"]
+    end_frames: int = BENCHMARK_DEFAULTS["end_frames"]
     """last frames of each demo labelled success for the classifier"""
     thresholds: tuple[float, ...] = (0.3, 0.4, 0.5, 0.6)
     """theta of the diagnostic sweep beside the default (generator targets, the default view weights)"""
-    threads: int = BENCHMARK["threads"]
-    """torch CPU threads outside the encoder's training"""
+    threads: int = BENCHMARK_DEFAULTS["threads"]
+    """torch CPU threads outside the encoder's training (the generator trains on them)"""
     output_dir: Path = Path("outputs/external_reward_check")
     """where the demos, the artefacts, the rollouts and the tables go"""
 
@@ -200,82 +191,42 @@ def collect_demos(cfg: Config, path: Path, count: int, first_seed: int) -> None:
     env.close()
 
 
-def make_encoder(cfg: Config, demos, path: Path) -> LatentEncoder:
-    """The VQ encoder as ``train_encoder.py`` trains it (its batch size, learning rate, seed and thread count)."""
+def make_encoder(cfg: Config, demos: Path, path: Path) -> LatentEncoder:
+    """The VQ encoder, trained by the train_encoder recipe on the demos at ``demos`` (its task from their metadata;
+    its batch size, learning rate and seed; the pipeline's steps, architecture and threads) unless already there."""
     if not path.exists():
-        torch.set_num_threads(cfg.encoder_threads)
-        frames = train_encoder.gather_frames(demos)
-        model, history = train_vq(
-            list(frames.values()),
-            cfg.encoder,
-            steps=cfg.encoder_steps,
-            batch_size=ENCODER["batch_size"],
-            lr=ENCODER["lr"],
-            seed=ENCODER["seed"],
-        )
-        metrics = train_encoder.evaluate(model, frames)
-        save_checkpoint(model, path, extra={"task": TASK, "steps": cfg.encoder_steps, "eval": metrics})
-        torch.set_num_threads(cfg.threads)
+        settings = {
+            "demos_path": str(demos),
+            "output_dir": str(path.parent),
+            "model": config_to_json(cfg.encoder),
+            "steps": cfg.encoder_steps,
+            "threads": cfg.encoder_threads,
+        }
+        run_recipe("train_encoder", settings, cfg.output_dir / "commands" / "train_encoder.json")
     return LatentEncoder(load_checkpoint(path))
 
 
-def make_generator(cfg: Config, demos, encoder: LatentEncoder, path: Path):
-    """The keyframe generator as ``train_generator.py`` trains it (w/ KE targets; its width, depth, batch size,
-    learning rate and seed), saved with the latent centre it computes; returns the generator and its extra."""
-    if not path.exists():
-        initial, targets = demo_sequences(demos, encoder, "keyframes", cfg.keyframes, VIEWS)
-        dims = [encoder.latent_dim] * len(VIEWS)
-        centre = torch.cat([initial, targets.flatten(0, 1)]).mean(0)
-        instruction = demos.metadata["instruction"]
-        torch.manual_seed(GENERATOR["seed"])  # the weights are drawn from the global RNG, as the recipe seeds it
-        generator = KeyframeGenerator(
-            GeneratorConfig(
-                horizon=cfg.keyframes.horizon,
-                latent_dims=tuple(dims),
-                width=GENERATOR["width"],
-                layers=GENERATOR["layers"],
-            ),
-            TaskEmbedding([instruction]),
-        )
-        fit_generator(
-            initial,
-            targets,
-            [instruction] * len(initial),
-            generator,
-            steps=cfg.generator_steps,
-            batch_size=GENERATOR["batch_size"],
-            lr=GENERATOR["lr"],
-            seed=GENERATOR["seed"],
-        )
-        centre = {view: c.tolist() for view, c in zip(VIEWS, centre.split(dims))}
-        save_generator(generator, path, extra={"task": TASK, "instruction": instruction, "latent_centre": centre})
-    return load_generator(path, return_extra=True)
-
-
-def evaluate_generator(cfg: Config, demos, held_out, encoder, generator, extra) -> dict:
-    """``train_generator.py``'s held-out evaluation at the reward's default view weights: the fused centred cosine
-    of each predictor's targets to the held-out demos' own keyframe sequences, per stage."""
-    initial, targets = demo_sequences(demos, encoder, "keyframes", cfg.keyframes, VIEWS)
-    held_initial, held_targets = demo_sequences(held_out, encoder, "keyframes", cfg.keyframes, VIEWS)
-    dims = [encoder.latent_dim] * len(VIEWS)
-    generated = GeneratorTargets(generator, extra["instruction"], seed=GENERATOR["seed"])(
-        TensorDict(dict(zip(VIEWS, held_initial.split(dims, -1))), [len(held_initial)])
-    )["keyframe_targets"]
-    predictions = {
-        "generator": torch.cat([generated[view] for view in VIEWS], dim=-1),
-        "nearest demo": targets[torch.cdist(held_initial, initial).argmin(1)],
-        "mean sequence": targets.mean(0, keepdim=True).expand_as(held_targets),
-    }
-    weights = inspect.signature(KeyframeProgressReward).parameters["view_weights"].default
-    centre = {view: torch.as_tensor(values) for view, values in extra["latent_centre"].items()}
-
-    def by_view(x):
-        return dict(zip(VIEWS, x.split(dims, -1)))
-
-    return {
-        name: fused_similarity(by_view(prediction), by_view(held_targets), VIEWS, weights, centre).mean(0).tolist()
-        for name, prediction in predictions.items()
-    }
+def make_generator(cfg: Config, demos: Path, encoder: Path, path: Path):
+    """The keyframe generator (w/ KE targets), trained by the train_generator recipe (its width, depth, batch size,
+    learning rate and seed) unless already there, and evaluated by it on the held-out demos (the reward's default
+    view weights: Fetch has no task preset); returns the generator, its extra (the latent centre) and the
+    evaluation, per predictor the fused centred cosine of its targets to the held-out demos' own keyframe sequences,
+    per stage."""
+    evaluation = path.parent / "evaluation.json"
+    if not evaluation.exists():  # the recipe trains a generator not yet there, and evaluates it
+        settings = {
+            "demos_path": str(demos),
+            "encoder_path": str(encoder),
+            "holdout_path": str(cfg.output_dir / "holdout_demos"),
+            "output_dir": str(path.parent),
+            "targets": "keyframes",
+            "keyframes": config_to_json(cfg.keyframes),
+            "steps": cfg.generator_steps,
+            "threads": cfg.threads,
+        }
+        run_recipe("train_generator", settings, cfg.output_dir / "commands" / "train_generator.json")
+    generator, extra = load_generator(path, return_extra=True)
+    return generator, extra, json.loads(evaluation.read_text())["similarity"]
 
 
 def record_rollouts(cfg: Config) -> tuple[list[dict], dict]:
@@ -316,21 +267,10 @@ def record_rollouts(cfg: Config) -> tuple[list[dict], dict]:
     return rollouts, left_out
 
 
-def encode(encoder: LatentEncoder, episodes) -> tuple[list[TensorDict], float]:
-    """Every episode's latents, and the encoder's seconds per step (both views, one frame at a time, as online)."""
-    with torch.no_grad():
-        latents = [encoder(episode.select(*IMAGES).to_tensordict()).select(*VIEWS) for episode in episodes]
-        frames = episodes[0].select(*IMAGES).to_tensordict()[:30]
-        start = time.perf_counter()
-        for t in range(frames.batch_size[0]):
-            encoder(frames[t : t + 1].clone())
-    return latents, (time.perf_counter() - start) / frames.batch_size[0]
-
-
 def score(cfg: Config, demos, encoder, generator, extra, rollouts) -> tuple[dict, dict, list[TensorDict]]:
     """Each reward's measures over the rollouts (``reward_metrics.measures``, with its seconds per step), its
     progress per rollout, and the rollouts' latents."""
-    latents, encode_seconds = encode(encoder, [rollout["frames"] for rollout in rollouts])
+    latents, encode_seconds = encode_episodes(encoder, [rollout["frames"] for rollout in rollouts])
     horizon, centre = generator.config.horizon, extra["latent_centre"]
     mean = demo_mean_sequence(demos, encoder, "keyframes", cfg.keyframes, VIEWS)
     per_demo = demo_latents(demos, encoder)
@@ -401,40 +341,6 @@ def best_similarity(latents: TensorDict, reward: KeyframeProgressReward) -> torc
     return relabel_rewards(transitions, reward, keys)["next", reward.similarities_key].max(0).values
 
 
-def plot(rollouts: list[dict], progress: dict, horizon: int, path: Path) -> None:
-    """Progress against time under each reward (and the true stage), for one success and each failure mode."""
-    shown = {}
-    for i, rollout in enumerate(rollouts):
-        shown.setdefault(rollout["kind"], i)
-    panels = {"true stage": [rollout["stage"][1:] for rollout in rollouts], **progress}
-    columns = 3
-    rows = -(-len(panels) // columns)
-    figure, axes = plt.subplots(rows, columns, figsize=(3.6 * columns, 2.8 * rows), sharex=True, squeeze=False)
-    axes = axes.flatten()
-    for axis in axes[len(panels) :]:
-        axis.axis("off")
-    for axis, (name, series) in zip(axes, panels.items()):
-        for kind, i in shown.items():
-            success = rollouts[i]["success"]  # drawn wide and on top: failures often share its first stages
-            axis.step(
-                range(1, len(series[i]) + 1),
-                series[i],
-                where="post",
-                label=kind,
-                lw=2.2 if success else 1.4,
-                zorder=3 if success else 2,
-            )
-        top = len(fetch.STAGES) if name == "true stage" else horizon
-        axis.set(title=name, xlabel="step", ylim=(-0.3, top + 0.3))
-    for axis in axes[::columns]:
-        axis.set_ylabel("stage")
-    axes[0].legend(fontsize=7, loc="upper left")
-    figure.suptitle(f"Fetch pick-and-place: progress on held-out rollouts (seed {rollouts[0]['seed']} of each kind)")
-    figure.tight_layout()
-    figure.savefig(path, dpi=100)
-    plt.close(figure)
-
-
 def check_settings(cfg: Config) -> None:
     """Records what the artefacts are made with; refuses an output folder whose artefacts were made otherwise."""
     made_by = ("demos", "holdout_demos", "image_size", "wrist_image_size", "max_episode_steps", "encoder")
@@ -497,11 +403,12 @@ def main(cfg: Config) -> dict:
     collect_demos(cfg, out / "holdout_demos", cfg.holdout_demos, 50_000)
     demos = load_demos(out / "demos", min_length=cfg.keyframes.horizon + 1)
     lap("demos (training and held-out)")
-    encoder = make_encoder(cfg, demos, out / "encoder" / "encoder.pt")
+    encoder = make_encoder(cfg, out / "demos", out / "encoder" / "encoder.pt")
     lap("encoder")
-    generator, extra = make_generator(cfg, demos, encoder, out / "generator" / "generator.pt")
+    generator, extra, evaluation = make_generator(
+        cfg, out / "demos", out / "encoder" / "encoder.pt", out / "generator" / "generator.pt"
+    )
     lap("generator")
-    evaluation = evaluate_generator(cfg, demos, load_demos(out / "holdout_demos"), encoder, generator, extra)
     rollouts, left_out = record_rollouts(cfg)
     lap("held-out rollouts")
     rows, progress, latents = score(cfg, demos, encoder, generator, extra, rollouts)
@@ -515,7 +422,8 @@ def main(cfg: Config) -> dict:
     env_seconds = float(np.mean([r["env_seconds_per_step"] for r in rollouts]))
     results |= {"diagnosis": diagnosis, "seconds": seconds, "env_seconds_per_step": env_seconds}
     save_results(out, "benchmark", text, results)
-    plot(rollouts, progress, generator.config.horizon, out / "benchmark.png")
+    title = f"Fetch pick-and-place: progress on held-out rollouts (seed {rollouts[0]['seed']} of each kind)"
+    plot_progress(rollouts, progress, generator.config.horizon, len(fetch.STAGES), out / "benchmark.png", title)
     print(f"\n{text}\n\n{out / 'benchmark.md'}, {out / 'benchmark.png'}")
     return results
 

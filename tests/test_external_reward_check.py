@@ -1,13 +1,12 @@
 """The keyframe reward's whole path on Gymnasium-Robotics' Fetch pick-and-place (benchmarks/external_reward_check.py)
 at toy size: the scripted demonstrator succeeds on course and fails in each failure mode, the check runs end to end
-and writes the reward benchmark's tables, and its encoder and generator are the ones the recipes make."""
+and writes the reward benchmark's tables, and its encoder and generator are made by the recipes, run as commands."""
 
 import importlib
 import json
 from pathlib import Path
 
 import pytest
-import torch
 
 from kf_torchrl.encoders import load_checkpoint
 from kf_torchrl.modules import load_generator
@@ -67,26 +66,16 @@ def test_the_check_runs_end_to_end_with_the_recipes_artefacts(check, tmp_path):
     assert json.loads((out / "benchmark.json").read_text())["left_out"] == {}
     assert "Goal:" in (out / "benchmark.md").read_text() and (out / "benchmark.png").stat().st_size > 0
 
-    # The recipes on the same demos (their task from the demos' metadata) make the same encoder and generator bit
-    # for bit: the script calls what they call, with their defaults.
-    encoder_recipe, generator_recipe = check.train_encoder, check.train_generator
-    encoder_recipe.main(encoder_recipe.Config(demos_path=out / "demos", output_dir=tmp_path / "e", steps=5))
-    generator_recipe.main(
-        generator_recipe.Config(
-            demos_path=out / "demos",
-            encoder_path=out / "encoder" / "encoder.pt",
-            holdout_path=out / "holdout_demos",
-            output_dir=tmp_path / "g" / "keyframes",
-            steps=5,
-        )
-    )
-    pairs = (
-        (load_checkpoint(out / "encoder" / "encoder.pt"), load_checkpoint(tmp_path / "e" / "encoder.pt")),
-        (
-            load_generator(out / "generator" / "generator.pt"),
-            load_generator(tmp_path / "g" / "keyframes" / "generator.pt"),
-        ),
-    )
-    for mine, made in pairs:
-        theirs = made.state_dict()
-        assert all(torch.equal(value, theirs[key]) for key, value in mine.state_dict().items()), type(mine).__name__
+    # The encoder and the generator are the recipes' own, run as commands on the check's demos (their task from the
+    # demos' metadata) with the settings kept under commands/; the generator's evaluation is train_generator's.
+    encoder_settings = json.loads((out / "commands" / "train_encoder.json").read_text())
+    assert encoder_settings["demos_path"] == str(out / "demos") and encoder_settings["steps"] == 5
+    assert encoder_settings["threads"] == cfg.encoder_threads
+    _, extra = load_checkpoint(out / "encoder" / "encoder.pt", return_extra=True)
+    assert extra["task"] == "fetch_pick_and_place" and extra["demos_path"] == str(out / "demos")
+    generator_settings = json.loads((out / "commands" / "train_generator.json").read_text())
+    assert generator_settings["holdout_path"] == str(out / "holdout_demos") and generator_settings["steps"] == 5
+    _, extra = load_generator(out / "generator" / "generator.pt", return_extra=True)
+    assert extra["targets"] == "keyframes" and extra["encoder"] == str(out / "encoder" / "encoder.pt")
+    evaluation = json.loads((out / "generator" / "evaluation.json").read_text())["similarity"]
+    assert results["generator_evaluation"] == evaluation

@@ -1,6 +1,6 @@
 """The installed package: every recipe is a command that starts from any folder, the package list in
 pyproject.toml names every package folder, and no recipe imports
-another (they share modules beside them, and start each other as commands)."""
+another, nor a benchmark a recipe (they share modules beside them, and start recipes as commands)."""
 
 import ast
 import os
@@ -59,18 +59,31 @@ def test_the_package_list_names_every_package_folder():
     assert listed == found
 
 
+def imported_names(path: Path) -> set[str]:
+    """The modules a file imports (their last part), and the names it imports from ``kf_recipes`` itself."""
+    imported = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            imported |= {alias.name.split(".")[-1] for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            parts = node.module.split(".")
+            imported |= {parts[-1]} | ({alias.name for alias in node.names} if parts == ["kf_recipes"] else set())
+    return imported
+
+
 def test_no_recipe_imports_another():
     scripts = recipe_scripts()
     for script in sorted(scripts):
-        tree = ast.parse((RECIPES / f"{script}.py").read_text())
-        imported = set()
-        for node in ast.walk(tree):
-            if isinstance(node, ast.Import):
-                imported |= {alias.name.split(".")[-1] for alias in node.names}
-            elif isinstance(node, ast.ImportFrom) and node.module:
-                parts = node.module.split(".")
-                imported |= {parts[-1]} | ({alias.name for alias in node.names} if parts == ["kf_recipes"] else set())
+        imported = imported_names(RECIPES / f"{script}.py")
         assert not imported & (scripts - {script}), f"recipes/{script}.py imports {imported & scripts}"
+
+
+def test_no_benchmark_imports_a_recipe():
+    """The benchmarks run recipes as commands (``run_recipe``) and import only the shared modules beside them."""
+    scripts = recipe_scripts()
+    for path in sorted((ROOT / "benchmarks").glob("*.py")):
+        imported = imported_names(path)
+        assert not imported & scripts, f"benchmarks/{path.name} imports {imported & scripts}"
 
 
 def test_a_recipe_renders_on_a_headless_machine_without_mujoco_gl_set():
