@@ -86,7 +86,8 @@ class Config:
     wandb: bool = False
     """also log each run to wandb (offline)"""
     pipeline: ArtefactsConfig = field(default_factory=ArtefactsConfig)
-    """demos, encoder and generator sizes (its task and online fields are not used here)"""
+    """demos, encoder and generator sizes (its task and online fields are not used here); --pipeline.wrist-pixels 64
+    also trains a wrist encoder per task, which every method's runs then read (--wrist-encoder)"""
     artefacts_dir: Path = Path("outputs/pipeline")
     """per-task demos, encoder and generators (shared with recipes/pipeline.py)"""
     output_dir: Path = Path("outputs/benchmark")
@@ -124,6 +125,7 @@ def run_config(cfg: Config, task: str, method: str, seed: int) -> OnlineConfig:
         q_weight=cfg.q_weight,
         condition=cfg.condition,
         wandb=cfg.wandb,
+        wrist_encoder=bool(cfg.pipeline.wrist_pixels),
     )
 
 

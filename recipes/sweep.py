@@ -100,10 +100,12 @@ def run_config(
     q_weight: float = OnlineConfig.q_weight,
     condition: ConditionName = "assisted",
     wandb: bool = False,
+    wrist_encoder: bool = False,
 ) -> OnlineConfig:
     """The one online recipe, configured for this method, budget and condition (the simulated human's protocol,
-    the same for every method), reading the task's artefacts and writing under the sweep's folder (``threads`` may
-    differ from a run's own: how, not what, it computes)."""
+    the same for every method), reading the task's artefacts (with ``wrist_encoder``, the wrist encoder among them,
+    for every method) and writing under the sweep's folder (``threads`` may differ from a run's own: how, not what,
+    it computes)."""
     return OnlineConfig(
         task=task,
         seed=seed,
@@ -114,6 +116,7 @@ def run_config(
         threads=threads,
         q_weight=q_weight,
         condition=condition,
+        wrist_encoder=wrist_encoder,
         **{**BUDGETS[budget], **METHODS[method][1]},
     )
 

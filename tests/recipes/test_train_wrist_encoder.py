@@ -3,6 +3,7 @@ replay."""
 
 import importlib
 import json
+import shutil
 
 import pytest
 import torch
@@ -71,3 +72,19 @@ def test_a_run_with_the_option_and_no_encoder_is_told_how_to_make_one(run_dir, t
     train = importlib.import_module("kf_recipes.train_wrist_encoder")
     with pytest.raises(ValueError, match="multiple of 16"):
         train.Config(run_dir=run_dir, side=24)
+
+
+def test_the_pipeline_stage_makes_the_wrist_encoder_once_and_refuses_another_size(trained, tmp_path):
+    artefacts = importlib.import_module("kf_recipes.artefacts")
+    run = tmp_path / TASK
+    shutil.copytree(trained[0], run, ignore=shutil.ignore_patterns("wrist_encoder"))
+    asked = artefacts.ArtefactsConfig(task=TASK, wrist_pixels=16, wrist_updates=2)
+    artefacts.prepare_wrist_encoder(asked, run)  # as a command, its settings kept
+    assert json.loads((run / "commands" / "train_wrist_encoder.json").read_text())["side"] == 16
+    made = factories.wrist_encoder_path(run).stat().st_mtime_ns
+    artefacts.prepare_wrist_encoder(asked, run)  # there already: kept
+    assert factories.wrist_encoder_path(run).stat().st_mtime_ns == made
+    with pytest.raises(ValueError, match="not the 32 px, 2 updates"):
+        artefacts.prepare_wrist_encoder(artefacts.ArtefactsConfig(task=TASK, wrist_pixels=32, wrist_updates=2), run)
+    with pytest.raises(ValueError, match="multiple of 16"):
+        artefacts.ArtefactsConfig(wrist_pixels=24)
