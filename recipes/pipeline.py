@@ -46,11 +46,13 @@ class Config(ArtefactsConfig):
 
 def main(cfg: Config) -> dict:
     run = prepare(cfg)  # stages 1-3
+    wrist_encoder = cfg.online.wrist_encoder or bool(cfg.wrist_pixels)
     if cfg.prepare_only:
         # what a run on these artefacts records in its settings.json, so that artefacts made again can be compared
         fingerprints = {}
         for kind in cfg.generators:
-            fingerprints |= factories.input_fingerprints(dataclasses.replace(cfg.online, run_dir=run, targets=kind))
+            read = dataclasses.replace(cfg.online, run_dir=run, targets=kind, wrist_encoder=wrist_encoder)
+            fingerprints |= factories.input_fingerprints(read)
         print(f"\nartefacts in {run}, fingerprints: " + ", ".join(f"{k} {v[:8]}" for k, v in fingerprints.items()))
         return fingerprints
     encoder, generator = run / "encoder", factories.generator_path(run, "keyframes").parent
@@ -60,7 +62,7 @@ def main(cfg: Config) -> dict:
         run_dir=run,
         output_dir=run / "online",
         resume=True,
-        wrist_encoder=cfg.online.wrist_encoder or bool(cfg.wrist_pixels),
+        wrist_encoder=wrist_encoder,
     )
     run_recipe("train_online", config_to_json(online), run / "commands" / "train_online.json")
     summary = json.loads((online.output_dir / "summary.json").read_text())

@@ -271,11 +271,13 @@ def test_the_options_are_typed_choices(capsys):
 
 
 def test_a_recorded_runs_settings_json_gives_back_its_settings_exactly():
-    """Every run kept in results/: ``--config <its settings.json>`` makes the config that records the same
-    settings, key by key (its inputs' fingerprints aside: they are what it read, not settings)."""
+    """Every run kept in results/ (the benchmarks' and the headroom's offline starts): ``--config <its
+    settings.json>`` makes the config that records the same settings, key by key (its inputs' fingerprints aside:
+    they are what it read, not settings)."""
     paths = sorted((ROOT / "results").glob("*/runs/**/settings.json"))  # the benchmark runs' settings
-    assert len(paths) == 96
-    for path in paths:
+    starts = sorted((ROOT / "results" / "headroom" / "bc_start").glob("*/settings.json"))  # the offline starts'
+    assert len(paths) == 96 and len(starts) >= 6
+    for path in paths + starts:
         recorded = json.loads(path.read_text())
         again = commands.parse(factories.OnlineConfig, ["--config", str(path)])
         assert factories.settings(again, inputs=False) == {k: v for k, v in recorded.items() if k != "inputs"}, path
