@@ -52,9 +52,9 @@ class Config:
             raise ValueError("need frames >= 200 (two collector batches at least) and offline_updates >= 1")
 
 
-def online_settings(cfg: Config, output_dir: Path, threads: int) -> dict:
+def online_settings(cfg: Config, threads: int) -> dict:
     """train_online's settings for the timed runs: no evaluation or checkpoint before the last step, one final
-    evaluation episode, no video, no wandb."""
+    evaluation episode, no video, no wandb (the split puts the run under its own output_dir)."""
     return {
         "task": cfg.task,
         "run_dir": str(cfg.artefacts_dir / cfg.task),
@@ -67,13 +67,13 @@ def online_settings(cfg: Config, output_dir: Path, threads: int) -> dict:
         "video": False,
         "wandb": False,
         "threads": threads,
-        "output_dir": str(output_dir),
     }
 
 
 def sequential(cfg: Config) -> dict:
     out = cfg.output_dir / "train_online"
-    run_recipe("train_online", online_settings(cfg, out, cfg.sequential_threads), cfg.output_dir / "train_online.json")
+    settings = online_settings(cfg, cfg.sequential_threads) | {"output_dir": str(out)}
+    run_recipe("train_online", settings, cfg.output_dir / "train_online.json")
     history = json.loads((out / "history.json").read_text())
     summary = json.loads((out / "summary.json").read_text())
     start = next(row["time/seconds"] for row in history if row["frames"] == 0)
@@ -84,7 +84,7 @@ def sequential(cfg: Config) -> dict:
 def split(cfg: Config) -> dict:
     out = cfg.output_dir / "actor_learner"
     settings = {
-        "online": online_settings(cfg, out / "online", cfg.split_threads),
+        "online": online_settings(cfg, cfg.split_threads),
         "frames": cfg.frames,
         "output_dir": str(out),
     }
@@ -113,17 +113,24 @@ def paper_minutes(sequential: dict, split: dict, cfg: Config) -> dict[str, float
     return {"train_online": (fixed + online) / 60, "train_actor_learner": (fixed + overlapped) / 60}
 
 
-def main(cfg: Config) -> dict:
-    started = time.perf_counter()
-    results = {"train_online": sequential(cfg), "train_actor_learner": split(cfg)}
+def scores(results: dict[str, dict], cfg: Config) -> float:
+    """Adds each recipe's rates, its time for the env steps and as many updates, and its paper-budget minutes to
+    ``results`` (``train_online`` and ``train_actor_learner``: seconds, frames, updates); returns the split's
+    speed-up."""
     for result in results.values():
         result["env_steps_per_s"] = result["frames"] / result["seconds"]
         result["updates_per_s"] = result["updates"] / result["seconds"]
         # as long as it takes to make both its env steps and as many updates (the split's learner may lag)
         result["seconds_for_both"] = max(result["seconds"], result["frames"] / result["updates_per_s"])
-    for name, minutes in paper_minutes(*results.values(), cfg).items():
+    for name, minutes in paper_minutes(results["train_online"], results["train_actor_learner"], cfg).items():
         results[name]["paper_minutes"] = minutes
-    ratio = results["train_online"]["seconds_for_both"] / results["train_actor_learner"]["seconds_for_both"]
+    return results["train_online"]["seconds_for_both"] / results["train_actor_learner"]["seconds_for_both"]
+
+
+def main(cfg: Config) -> dict:
+    started = time.perf_counter()
+    results = {"train_online": sequential(cfg), "train_actor_learner": split(cfg)}
+    ratio = scores(results, cfg)
     keys = ("frames", "updates", "seconds", "env_steps_per_s", "updates_per_s", "seconds_for_both", "paper_minutes")
     table = markdown_table(
         ["recipe", "env steps", "updates", "online stage (s)", "env steps/s", "updates/s"]
