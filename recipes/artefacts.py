@@ -44,6 +44,9 @@ class ArtefactsConfig:
     --wrist-encoder read; 0: none"""
     wrist_updates: int = 3000
     """its BC updates"""
+    seed: int = 0
+    """the artefacts' draw: the demos' first env seed is 1000 * seed, and the encoder, the generators and the wrist
+    encoder train with this seed (the held-out demos stay those of seeds 50000 on)"""
     output_dir: Path | None = None
     """default outputs/pipeline/<task>"""
 
@@ -52,6 +55,7 @@ class ArtefactsConfig:
             raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
         for name in ("demos", "encoder_steps", "encoder_threads", "generator_steps", "holdout_demos", "wrist_updates"):
             positive_int(name, getattr(self, name))
+        positive_int("seed", self.seed, minimum=0)
         if self.wrist_pixels < 0 or self.wrist_pixels % 16:
             raise ValueError(f"wrist_pixels must be 0 (none) or a multiple of 16, got {self.wrist_pixels}")
         if "keyframes" not in self.generators or not set(self.generators) <= set(GENERATOR_DIRS):
@@ -59,6 +63,12 @@ class ArtefactsConfig:
                 f"generators must include keyframes and be among {tuple(GENERATOR_DIRS)}, got {self.generators}"
             )
         self.output_dir = self.output_dir or Path("outputs/pipeline") / self.task
+
+
+def seeded(cfg: ArtefactsConfig, seed: int) -> dict:
+    """A recipe's ``seed`` setting for the artefacts' draw; none for draw 0 (the recipes' default), so that the
+    records of the artefacts made before draws existed are what they always were."""
+    return {"seed": seed} if cfg.seed else {}
 
 
 def prepare(cfg: ArtefactsConfig) -> Path:
@@ -79,13 +89,17 @@ def prepare(cfg: ArtefactsConfig) -> Path:
         }
         if source is not None:  # only then, so a scripted run's record is what it always was
             settings["from_lerobot"] = source
+        settings |= seeded(cfg, 1000 * cfg.seed)
         run_recipe("collect_demos", settings, commands / "collect_demos.json")
     recorded = commands / "collect_demos.json"
-    if recorded.exists() and json.loads(recorded.read_text()).get("from_lerobot") != source:
+    recorded = json.loads(recorded.read_text()) if recorded.exists() else None
+    if recorded is not None and recorded.get("from_lerobot") != source:
         # demos on disk from another source than the one asked for must not feed the next stages
         raise ValueError(
             f"the demos in {demos} do not come from {source or 'the scripted demonstrator'}: pick another --output-dir"
         )
+    if recorded is not None and source is None and recorded.get("seed", 0) != 1000 * cfg.seed:
+        raise ValueError(f"the demos in {demos} are not draw {cfg.seed}'s: pick another --output-dir")
     if not encoder.exists():
         run_recipe(
             "train_encoder",
@@ -96,15 +110,16 @@ def prepare(cfg: ArtefactsConfig) -> Path:
                 "model": config_to_json(cfg.encoder),
                 "steps": cfg.encoder_steps,
                 "threads": cfg.encoder_threads,
-            },
+            }
+            | seeded(cfg, cfg.seed),
             commands / "train_encoder.json",
         )
     trained, extra = load_checkpoint(encoder, return_extra=True)
-    if trained.config != cfg.encoder or extra.get("steps") != cfg.encoder_steps:
+    if trained.config != cfg.encoder or (extra.get("steps"), extra.get("seed", 0)) != (cfg.encoder_steps, cfg.seed):
         # a skipped stage must not hand the next ones an encoder other than the one asked for
         raise ValueError(
-            f"{encoder} was trained with {trained.config}, {extra.get('steps')} steps, not the "
-            f"{cfg.encoder}, {cfg.encoder_steps} steps asked for: pick another --output-dir"
+            f"{encoder} was trained with {trained.config}, {extra.get('steps')} steps, seed {extra.get('seed', 0)}, "
+            f"not the {cfg.encoder}, {cfg.encoder_steps} steps, seed {cfg.seed} asked for: pick another --output-dir"
         )
     for kind in cfg.generators:
         generator = generator_path(run, kind)
@@ -119,7 +134,8 @@ def prepare(cfg: ArtefactsConfig) -> Path:
                     "steps": cfg.generator_steps,
                     "holdout_demos": cfg.holdout_demos,
                     "output_dir": str(generator.parent),
-                },
+                }
+                | seeded(cfg, cfg.seed),
                 commands / f"train_generator_{kind}.json",
             )
     if cfg.wrist_pixels:
@@ -133,12 +149,13 @@ def prepare_wrist_encoder(cfg: ArtefactsConfig, run: Path) -> None:
     if not path.exists():
         run_recipe(
             "train_wrist_encoder",
-            {"run_dir": str(run), "side": cfg.wrist_pixels, "updates": cfg.wrist_updates},
+            {"run_dir": str(run), "side": cfg.wrist_pixels, "updates": cfg.wrist_updates} | seeded(cfg, cfg.seed),
             run / "commands" / "train_wrist_encoder.json",
         )
     extra = load_pixel_encoder(path, return_extra=True)[1]
-    if (extra.get("side"), extra.get("updates")) != (cfg.wrist_pixels, cfg.wrist_updates):
+    made = extra.get("side"), extra.get("updates"), extra.get("seed")
+    if made != (cfg.wrist_pixels, cfg.wrist_updates, cfg.seed):
         raise ValueError(
-            f"{path} was trained at {extra.get('side')} px for {extra.get('updates')} updates, not the "
-            f"{cfg.wrist_pixels} px, {cfg.wrist_updates} updates asked for: pick another --output-dir"
+            f"{path} was trained at {made[0]} px for {made[1]} updates, seed {made[2]}, not the {cfg.wrist_pixels} "
+            f"px, {cfg.wrist_updates} updates, seed {cfg.seed} asked for: pick another --output-dir"
         )

@@ -90,6 +90,10 @@ class Config:
     also trains a wrist encoder per task, which every method's runs then read (--wrist-encoder)"""
     artefacts_dir: Path = Path("outputs/pipeline")
     """per-task demos, encoder and generators (shared with recipes/pipeline.py)"""
+    artefacts_per_seed: bool = False
+    """each seed's runs read artefacts of their own, drawn from that seed (ArtefactsConfig.seed: its demos, encoder,
+    generators, wrist encoder), under artefacts_dir/seed<k>/<task>, so the spread over seeds includes the artefacts';
+    off: every seed reads artefacts_dir/<task>, drawn from --pipeline.seed"""
     output_dir: Path = Path("outputs/benchmark")
     report_only: bool = False
     """start no run: write the table and figure from the selected runs already finished in output_dir"""
@@ -112,6 +116,13 @@ class Config:
             raise ValueError("keep_dir must differ from output_dir (it is where the records are copied)")
 
 
+def artefacts_of(cfg: Config, seed: int) -> tuple[Path, int]:
+    """The folder of the artefacts (one per task) that the runs of ``seed`` read, and the artefacts' draw."""
+    if cfg.artefacts_per_seed:
+        return cfg.artefacts_dir / f"seed{seed}", seed
+    return cfg.artefacts_dir, cfg.pipeline.seed
+
+
 def run_config(cfg: Config, task: str, method: str, seed: int) -> OnlineConfig:
     """The one online recipe, configured for this method and this sweep's budget and folders."""
     return sweep.run_config(
@@ -119,7 +130,7 @@ def run_config(cfg: Config, task: str, method: str, seed: int) -> OnlineConfig:
         method,
         seed,
         budget=cfg.budget,
-        artefacts_dir=cfg.artefacts_dir,
+        artefacts_dir=artefacts_of(cfg, seed)[0],
         sweep_dir=cfg.output_dir,
         threads=cfg.threads,
         q_weight=cfg.q_weight,
@@ -129,28 +140,32 @@ def run_config(cfg: Config, task: str, method: str, seed: int) -> OnlineConfig:
     )
 
 
-def check_same_inputs(inputs: dict[tuple, dict]) -> None:
-    """Raises ``ValueError`` if two runs of one task read different demos, encoders or generators (``inputs``:
-    (task, method, seed) -> fingerprints): one table compares the methods on the same inputs, and artefacts made
-    again, on another machine or with other library versions, need not be the same."""
+def check_same_inputs(inputs: dict[tuple, dict], per_seed: bool = False) -> None:
+    """Raises ``ValueError`` if two runs of one task (with ``per_seed``, of one task and seed) read different demos,
+    encoders or generators (``inputs``: (task, method, seed) -> fingerprints): one table compares the methods on the
+    same inputs, and artefacts made again, on another machine or with other library versions, need not be the
+    same."""
     first = {}
     for key, fingerprints in sorted(inputs.items()):
+        group = (key[0], key[2]) if per_seed else key[0]
         for name, digest in fingerprints.items():
-            other, other_digest = first.setdefault((key[0], name), (key, digest))
+            other, other_digest = first.setdefault((group, name), (key, digest))
             if digest != other_digest:
                 raise ValueError(
                     f"{'/'.join(map(str, key))} read another {name} than {'/'.join(map(str, other))} "
-                    f"({str(digest)[:12]} against {str(other_digest)[:12]}): runs of one task in one "
-                    "table must share their inputs; pick another --output-dir or --artefacts-dir"
+                    f"({str(digest)[:12]} against {str(other_digest)[:12]}): runs of one task "
+                    f"{'and seed ' if per_seed else ''}in one table must share their inputs; pick another "
+                    "--output-dir or --artefacts-dir"
                 )
 
 
-def prepare_task(cfg: Config, task: str) -> Path:
-    """Demos, encoder and the generators this sweep's methods read, for one task (the keyframe one always: every
-    actor's task vector comes from it)."""
+def prepare_task(cfg: Config, task: str, seed: int) -> Path:
+    """Demos, encoder and the generators this sweep's methods read, for one task and the runs of ``seed`` (the
+    keyframe generator always: every actor's task vector comes from it)."""
     generators = sorted({"keyframes"} | {METHODS[method][1].get("targets", "keyframes") for method in cfg.methods})
+    folder, draw = artefacts_of(cfg, seed)
     return prepare(
-        dataclasses.replace(cfg.pipeline, task=task, output_dir=cfg.artefacts_dir / task, generators=tuple(generators))
+        dataclasses.replace(cfg.pipeline, task=task, output_dir=folder / task, generators=tuple(generators), seed=draw)
     )
 
 
@@ -545,8 +560,15 @@ def main(cfg: Config) -> dict:
     unfinished = [key for key, config in configs.items() if not finished(config)]
     todo = [] if cfg.report_only else unfinished
     print(f"{len(configs) - len(unfinished)} of {len(configs)} runs already finished; running {len(todo)}")
-    tasks = [task for task in cfg.tasks if any(key[0] == task for key in todo)]
-    failed = execute(cfg, [(f"prepare {task}", prepare_task, (cfg, task)) for task in tasks])
+    # one preparation per task, or per task and seed where each seed has artefacts of its own
+    needed = dict.fromkeys((task, seed if cfg.artefacts_per_seed else cfg.seeds[0]) for task, _, seed in todo)
+    failed = execute(
+        cfg,
+        [
+            (f"prepare {task}" + (f" seed {seed}" if cfg.artefacts_per_seed else ""), prepare_task, (cfg, task, seed))
+            for task, seed in needed
+        ],
+    )
     if failed:
         raise RuntimeError(f"preparation failed for {failed}; no run started")
     # the finished runs' recorded inputs, and the artefacts the runs about to start will read
@@ -555,7 +577,8 @@ def main(cfg: Config) -> dict:
             key: recorded_inputs(config) if key not in todo else factories.input_fingerprints(config)
             for key, config in configs.items()
             if key not in unfinished or key in todo
-        }
+        },
+        per_seed=cfg.artefacts_per_seed,
     )
     commands = cfg.output_dir / "commands"  # the settings each run was started with
     failed = execute(

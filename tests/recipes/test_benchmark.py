@@ -4,6 +4,7 @@ valid files; an interrupted sweep resumes without redoing finished runs; Ray wor
 import dataclasses
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import matplotlib.image
 import numpy as np
@@ -290,6 +291,42 @@ def test_runs_of_one_task_that_read_other_inputs_are_an_error_not_a_table(benchm
         benchmark.main(cfg)
 
 
+def test_with_artefacts_per_seed_each_seed_reads_and_prepares_its_own_draw(benchmark, tmp_path, monkeypatch):
+    cfg = benchmark.Config(workers=1, seeds=(0, 1), artefacts_dir=tmp_path, artefacts_per_seed=True)
+    assert benchmark.run_config(cfg, TASK, "ours", 1).run_dir == tmp_path / "seed1" / TASK
+    assert benchmark.run_config(benchmark.Config(workers=1), TASK, "ours", 1).run_dir.name == TASK  # shared
+    prepared = []
+    monkeypatch.setattr(benchmark, "prepare", lambda pipeline: prepared.append((pipeline.output_dir, pipeline.seed)))
+    benchmark.prepare_task(cfg, TASK, 1)
+    assert prepared == [(tmp_path / "seed1" / TASK, 1)]
+    # one seed's runs share their inputs; two seeds' differ, as their artefacts are drawn apart
+    same = {"demos": "d1", "encoder": "e1"}
+    drawn = {(TASK, "ours", 0): same, (TASK, "hil_conrft", 0): same, (TASK, "ours", 1): {**same, "demos": "d2"}}
+    benchmark.check_same_inputs(drawn, per_seed=True)
+    with pytest.raises(ValueError, match="read another demos"):
+        benchmark.check_same_inputs(drawn)
+    with pytest.raises(ValueError, match="of one task and seed"):
+        benchmark.check_same_inputs({**drawn, (TASK, "hg_dagger", 1): same}, per_seed=True)
+
+
+def test_the_artefacts_draw_seeds_every_stage_and_a_folder_of_another_draw_is_refused(recipe, tmp_path, monkeypatch):
+    artefacts = recipe("artefacts")
+    started = {}
+    monkeypatch.setattr(artefacts, "run_recipe", lambda name, settings, _: started.setdefault(name, settings))
+    encoder = SimpleNamespace(config=artefacts.VQConfig())
+    monkeypatch.setattr(artefacts, "load_checkpoint", lambda path, return_extra: (encoder, {"steps": 600}))
+    folder = tmp_path / TASK
+    cfg = artefacts.ArtefactsConfig(task=TASK, seed=2, output_dir=folder)
+    with pytest.raises(ValueError, match="seed 0, not the"):  # the stub's encoder records no draw: draw 0's
+        artefacts.prepare(cfg)
+    assert started["collect_demos"]["seed"] == 2000 and started["train_encoder"]["seed"] == 2
+    assert "seed" not in artefacts.seeded(artefacts.ArtefactsConfig(), 0)  # draw 0: the records as they were
+    (folder / "commands").mkdir(parents=True)
+    (folder / "commands" / "collect_demos.json").write_text(json.dumps({"task": TASK}))  # draw 0's demos
+    with pytest.raises(ValueError, match="not draw 2's"):
+        artefacts.prepare(cfg)
+
+
 def test_every_run_has_the_sweeps_condition_and_another_condition_is_refused_in_its_folder(benchmark, tmp_path):
     cfg = benchmark.Config(workers=1, output_dir=tmp_path, condition="budgeted")
     assert {benchmark.run_config(cfg, TASK, method, 0).condition for method in benchmark.METHODS} == {"budgeted"}
@@ -438,7 +475,7 @@ def test_a_budgeted_sweep_and_the_offline_start_run_end_to_end(benchmark, recipe
     online step (a toy bc_start) gives each run's final evaluation of its offline start, its table and figure.
     On the toy artefacts (nothing to prepare), each run in this process (no interpreter to start)."""
     online = recipe("train_online")
-    monkeypatch.setattr(benchmark, "prepare_task", lambda cfg, task: None)
+    monkeypatch.setattr(benchmark, "prepare_task", lambda cfg, task, seed: None)
     monkeypatch.setattr(
         benchmark,
         "run_recipe",
