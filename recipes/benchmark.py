@@ -116,13 +116,6 @@ class Config:
             raise ValueError("keep_dir must differ from output_dir (it is where the records are copied)")
 
 
-def artefacts_of(cfg: Config, seed: int) -> tuple[Path, int]:
-    """The folder of the artefacts (one per task) that the runs of ``seed`` read, and the artefacts' draw."""
-    if cfg.artefacts_per_seed:
-        return cfg.artefacts_dir / f"seed{seed}", seed
-    return cfg.artefacts_dir, cfg.pipeline.seed
-
-
 def run_config(cfg: Config, task: str, method: str, seed: int) -> OnlineConfig:
     """The one online recipe, configured for this method and this sweep's budget and folders."""
     return sweep.run_config(
@@ -130,7 +123,8 @@ def run_config(cfg: Config, task: str, method: str, seed: int) -> OnlineConfig:
         method,
         seed,
         budget=cfg.budget,
-        artefacts_dir=artefacts_of(cfg, seed)[0],
+        artefacts_dir=cfg.artefacts_dir,
+        artefacts_per_seed=cfg.artefacts_per_seed,
         sweep_dir=cfg.output_dir,
         threads=cfg.threads,
         q_weight=cfg.q_weight,
@@ -163,7 +157,8 @@ def prepare_task(cfg: Config, task: str, seed: int) -> Path:
     """Demos, encoder and the generators this sweep's methods read, for one task and the runs of ``seed`` (the
     keyframe generator always: every actor's task vector comes from it)."""
     generators = sorted({"keyframes"} | {METHODS[method][1].get("targets", "keyframes") for method in cfg.methods})
-    folder, draw = artefacts_of(cfg, seed)
+    folder = sweep.artefacts_folder(cfg.artefacts_dir, seed, cfg.artefacts_per_seed)
+    draw = seed if cfg.artefacts_per_seed else cfg.pipeline.seed
     return prepare(
         dataclasses.replace(cfg.pipeline, task=task, output_dir=folder / task, generators=tuple(generators), seed=draw)
     )

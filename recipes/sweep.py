@@ -88,6 +88,12 @@ def run_dir(sweep_dir: Path, task: str, method: str, seed: int) -> Path:
     return sweep_dir / "runs" / task / method / f"seed{seed}"
 
 
+def artefacts_folder(artefacts_dir: Path, seed: int, per_seed: bool) -> Path:
+    """Where the artefacts (one folder per task) of the runs of ``seed`` are: ``artefacts_dir``, or with
+    ``per_seed`` (each seed's own draw) ``artefacts_dir/seed<seed>``."""
+    return artefacts_dir / f"seed{seed}" if per_seed else artefacts_dir
+
+
 def run_config(
     task: str,
     method: str,
@@ -96,6 +102,7 @@ def run_config(
     budget: str,
     artefacts_dir: Path,
     sweep_dir: Path,
+    artefacts_per_seed: bool = False,
     threads: int = 1,
     q_weight: float = OnlineConfig.q_weight,
     condition: ConditionName = "assisted",
@@ -103,13 +110,13 @@ def run_config(
     wrist_encoder: bool = False,
 ) -> OnlineConfig:
     """The one online recipe, configured for this method, budget and condition (the simulated human's protocol,
-    the same for every method), reading the task's artefacts (with ``wrist_encoder``, the wrist encoder among them,
-    for every method) and writing under the sweep's folder (``threads`` may differ from a run's own: how, not what,
-    it computes)."""
+    the same for every method), reading the task's artefacts (``artefacts_folder``; with ``wrist_encoder``, the wrist
+    encoder among them, for every method) and writing under the sweep's folder (``threads`` may differ from a run's
+    own: how, not what, it computes)."""
     return OnlineConfig(
         task=task,
         seed=seed,
-        run_dir=artefacts_dir / task,
+        run_dir=artefacts_folder(artefacts_dir, seed, artefacts_per_seed) / task,
         resume=True,
         output_dir=run_dir(sweep_dir, task, method, seed),
         wandb=wandb,
