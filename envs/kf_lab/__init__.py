@@ -29,7 +29,7 @@ from .experts import (
     expert_stage_steps,
     run_expert_episode,
 )
-from .tasks import PAPER_TASKS, PROTOCOL_TASKS, TASK_NAMES, TASKS, Difficulty, LabTask, make_task
+from .tasks import PAPER_TASKS, PROTOCOL_TASKS, TASK_NAMES, TASKS, VARIANT_TASKS, Difficulty, LabTask, make_task
 
 ENV_IDS = {
     "petri_dish_delidding": "kf_lab/PetriDishDelidding-v0",
@@ -38,6 +38,9 @@ ENV_IDS = {
     "tip_attachment": "kf_lab/TipAttachment-v0",
     "pipetting_protocol": "kf_lab/PipettingProtocol-v0",
     "sample_run": "kf_lab/SampleRun-v0",
+    "liquid_transfer_wide_tube": "kf_lab/LiquidTransferWideTube-v0",
+    "petri_dish_delidding_tight_grasp": "kf_lab/PetriDishDeliddingTightGrasp-v0",
+    "pipetting_protocol_wide_tolerances": "kf_lab/PipettingProtocolWideTolerances-v0",
 }
 
 for _name, _task in TASKS.items():
@@ -55,6 +58,7 @@ __all__ = [
     "TASK_NAMES",
     "PAPER_TASKS",
     "PROTOCOL_TASKS",
+    "VARIANT_TASKS",
     "ActionScale",
     "Workspace",
     "LabEnv",

@@ -31,7 +31,7 @@ from torchrl.envs.transforms import Transform
 from .._validation import positive_int
 
 # The paper's appendix table: per-task view weights (front, wrist) and similarity threshold; the protocol tasks,
-# which the paper does not have, take the transform's defaults.
+# which the paper does not have, take the transform's defaults, and a task's difficulty variant takes its task's.
 TASK_PRESETS: dict[str, dict] = {
     "petri_dish_delidding": {"view_weights": (0.5, 0.5), "threshold": 0.7},
     "centrifuge_tube_loading": {"view_weights": (0.4, 0.6), "threshold": 0.6},
@@ -40,6 +40,9 @@ TASK_PRESETS: dict[str, dict] = {
     "pipetting_protocol": {"view_weights": (0.5, 0.5), "threshold": 0.7},
     "sample_run": {"view_weights": (0.5, 0.5), "threshold": 0.7},
 }
+TASK_PRESETS["liquid_transfer_wide_tube"] = TASK_PRESETS["liquid_transfer"]
+TASK_PRESETS["petri_dish_delidding_tight_grasp"] = TASK_PRESETS["petri_dish_delidding"]
+TASK_PRESETS["pipetting_protocol_wide_tolerances"] = TASK_PRESETS["pipetting_protocol"]
 
 # kf_torchrl's default stage rule beside the paper's presets: one setting for every task, no per-task tuning,
 # chosen on development rollouts (held-out seeds 70000 on, not the reward benchmark's) of the lab tasks

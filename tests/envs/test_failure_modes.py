@@ -1,18 +1,20 @@
 """Every failure mode of every lab task can be produced by hand-made actions, and raises its flag.
 
-A task's mechanics are tested in the task itself and again at their station in the protocol that composes them (the
-``*_TASKS`` tuples); the tests of what only a protocol has are named after it."""
+A task's mechanics are tested in the task itself, in its difficulty variant and again at their station in the
+protocol that composes them (the ``*_TASKS`` tuples); the tests of what only a protocol has are named after it."""
 
 import kf_lab
 from kf_lab.tasks import CentrifugeTubeLoading, LiquidTransfer, PetriDishDelidding, TipAttachment
+from kf_lab.tasks.liquid_transfer import TUBE_WALL
 
 import numpy as np
 import pytest
 
-DELID_TASKS = ("petri_dish_delidding", "sample_run")
+DELID_TASKS = ("petri_dish_delidding", "sample_run", "petri_dish_delidding_tight_grasp")
 LOAD_TASKS = ("centrifuge_tube_loading", "sample_run")
-TRANSFER_TASKS = ("liquid_transfer", "pipetting_protocol")
-SEAT_TASKS = ("tip_attachment", "pipetting_protocol")
+PIPETTING_TASKS = ("pipetting_protocol", "pipetting_protocol_wide_tolerances")
+TRANSFER_TASKS = ("liquid_transfer", "liquid_transfer_wide_tube", *PIPETTING_TASKS)
+SEAT_TASKS = ("tip_attachment", *PIPETTING_TASKS)
 
 
 def make(task):
@@ -128,7 +130,7 @@ def test_load_rim_collision_knocks_the_tube_loose(task):
 def transfer_station(task):
     """The env and the tube's position, with a tip to handle the liquid."""
     env, _ = make(task)
-    if task == "pipetting_protocol":
+    if task in PIPETTING_TASKS:
         expert = kf_lab.ScriptedExpert(env, "expert")
         while env.task.stage < env.task.stages.index("Immerse"):
             env.step(expert.act())
@@ -145,16 +147,19 @@ def drive_tip(env, target, steps, speed=1.0, tool=0.0):
 
 
 def aspirate(env, tube):
+    transfer = part(env, LiquidTransfer)
+    immersed = transfer.surface_z() - transfer.difficulty.immersion_depth - 0.002  # a wider tube's surface is lower
     drive_tip(env, [tube[0], tube[1], 0.07], 25, tool=0.8)  # press the plunger on the way
-    drive_tip(env, [tube[0], tube[1], 0.02], 10)
-    return drive_tip(env, [tube[0], tube[1], 0.02], 4, tool=-1)  # release it in the liquid
+    drive_tip(env, [tube[0], tube[1], immersed], 10)
+    return drive_tip(env, [tube[0], tube[1], immersed], 4, tool=-1)  # release it in the liquid
 
 
 @pytest.mark.parametrize("task", TRANSFER_TASKS)
 def test_transfer_misaligned_opening(task):
     env, tube = transfer_station(task)
-    drive_tip(env, [tube[0] + 0.018, tube[1], 0.07], 25)
-    info = drive_tip(env, [tube[0] + 0.018, tube[1], 0.02], 10)
+    beside = part(env, LiquidTransfer).difficulty.opening_radius + TUBE_WALL + 0.005  # past the wall, not on it
+    drive_tip(env, [tube[0] + beside, tube[1], 0.07], 25)
+    info = drive_tip(env, [tube[0] + beside, tube[1], 0.02], 10)
     assert flags(info) == {"misaligned_opening"}
 
 
@@ -180,9 +185,10 @@ def test_transfer_early_dispense(task):
 # --- pipette tip attachment ------------------------------------------------------------------------------------
 @pytest.mark.parametrize("task", SEAT_TASKS)
 def test_seat_misalignment(task):
-    env, _, tip = station(task, TipAttachment)
-    drive(env, tip + [0.003, 0, 0.005], 30)
-    info = drive(env, tip + [0.003, 0, -0.002], 5, speed=0.3)
+    env, seating, tip = station(task, TipAttachment)
+    off = seating.difficulty.align_tolerance + 0.0015  # within the rim, outside the engagement
+    drive(env, tip + [off, 0, 0.005], 30)
+    info = drive(env, tip + [off, 0, -0.002], 5, speed=0.3)
     assert flags(info) == {"misalignment"}
 
 
@@ -198,7 +204,7 @@ def test_seat_insertion_error(task):
 def test_seat_tip_slips_off_after_a_partial_press(task):
     env, seating, tip = station(task, TipAttachment)
     drive(env, tip + [0, 0, 0.005], 30)
-    drive(env, tip + [0, 0, -0.003], 5, speed=0.3)
+    drive(env, tip + [0, 0, 0.001 - seating.difficulty.seat_depth], 5, speed=0.3)  # gripped, not seated
     info = drive(env, tip + [0, 0, 0.03], 7, speed=0.5)
     assert flags(info) == {"tip_slip"} and not seating.seat.active
 
@@ -206,16 +212,18 @@ def test_seat_tip_slips_off_after_a_partial_press(task):
 # --- what only the protocols have: tip disposal, the centrifuge's lid -------------------------------------------
 # object_state of the pipetting protocol: tip attachment's, liquid transfer's (the tube at [10:13]), tip disposal's
 # (the bin at [20:23]).
-def test_pipetting_bin_collision():
-    env, _ = transfer_station("pipetting_protocol")
+@pytest.mark.parametrize("task", PIPETTING_TASKS)
+def test_pipetting_bin_collision(task):
+    env, _ = transfer_station(task)
     bin_centre = env.task.object_state()[20:23].astype(np.float64)
     drive_tip(env, bin_centre + [0.02, 0.012, 0.09], 30)
     info = drive_tip(env, bin_centre + [0.02, 0.012, 0.05], 6)  # down onto the stripper beside its slot
     assert flags(info) == {"bin_collision"}
 
 
-def test_pipetting_dirty_eject():
-    env, tube = transfer_station("pipetting_protocol")
+@pytest.mark.parametrize("task", PIPETTING_TASKS)
+def test_pipetting_dirty_eject(task):
+    env, tube = transfer_station(task)
     bin_centre = env.task.object_state()[20:23].astype(np.float64)
     aspirate(env, tube)
     drive_tip(env, [tube[0], tube[1], 0.09], 8)
@@ -242,7 +250,7 @@ def test_sample_lid_slam():
 def test_every_failure_mode_is_tested(task):
     """As many tests run on each task as it has failure modes: those of the mechanics it has, those named after it."""
     groups = {"delid": DELID_TASKS, "load": LOAD_TASKS, "transfer": TRANSFER_TASKS, "seat": SEAT_TASKS}
-    groups |= {"pipetting": ("pipetting_protocol",), "sample": ("sample_run",)}
+    groups |= {"pipetting": PIPETTING_TASKS, "sample": ("sample_run",)}
     prefixes = tuple(f"test_{group}_" for group, tasks in groups.items() if task in tasks)
     tested = [name for name in globals() if name.startswith(prefixes)]
     assert len(tested) >= len(kf_lab.TASKS[task].failure_modes)

@@ -1,6 +1,7 @@
 """The kf_lab task suite: specs, experts, rendering, bad inputs. Parametrised over every registered task."""
 
 import kf_lab
+from kf_lab.tasks import ProtocolTask
 
 import gymnasium as gym
 import numpy as np
@@ -50,7 +51,7 @@ PROTOCOL_SEEDS = range(8)  # episodes 3-5 times as long
 def test_scripted_expert_success_rate(task, level, minimum):
     env = gym.make(kf_lab.ENV_IDS[task], obs_mode="state")
     expert = kf_lab.ScriptedExpert(env, level)
-    seeds = EXPERT_SEEDS if task in kf_lab.PAPER_TASKS else PROTOCOL_SEEDS
+    seeds = PROTOCOL_SEEDS if issubclass(kf_lab.TASKS[task], ProtocolTask) else EXPERT_SEEDS
     episodes = [kf_lab.run_expert_episode(env, expert, seed) for seed in seeds]
     rate = np.mean([episode.success for episode in episodes])
     assert rate >= minimum, f"{task} {level}: success {rate:.2f} < {minimum}"

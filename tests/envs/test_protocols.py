@@ -30,7 +30,7 @@ def test_the_paper_tasks_stay_apart_from_the_protocols():
         "tip_attachment",
     )
     assert PROTOCOLS == ("pipetting_protocol", "sample_run")
-    assert kf_lab.TASK_NAMES == kf_lab.PAPER_TASKS + PROTOCOLS == tuple(kf_lab.ENV_IDS)
+    assert kf_lab.TASK_NAMES == kf_lab.PAPER_TASKS + PROTOCOLS + kf_lab.VARIANT_TASKS == tuple(kf_lab.ENV_IDS)
     for task in kf_lab.TASK_NAMES:
         assert gym.spec(kf_lab.ENV_IDS[task]).max_episode_steps == kf_lab.TASKS[task].max_episode_steps
         assert task in TASK_PRESETS  # KeyframeProgressReward.from_preset(task, ...) works for every task

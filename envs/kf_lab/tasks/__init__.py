@@ -1,5 +1,5 @@
-"""The laboratory tasks by name: the paper's four (``PAPER_TASKS``, its Table I) and the bench protocols that chain
-their steps."""
+"""The laboratory tasks by name: the paper's four (``PAPER_TASKS``, its Table I), the bench protocols that chain
+their steps (``PROTOCOL_TASKS``) and difficulty variants of both calibrated for the benchmark (``VARIANT_TASKS``)."""
 
 from __future__ import annotations
 
@@ -11,14 +11,26 @@ from .pipetting_protocol import PipettingProtocol, PipettingProtocolDifficulty
 from .protocol import ProtocolDifficulty, ProtocolStep, ProtocolTask
 from .sample_run import SampleRun, SampleRunDifficulty
 from .tip_attachment import TipAttachment, TipAttachmentDifficulty
+from .variants import LiquidTransferWideTube, PetriDishDeliddingTightGrasp, PipettingProtocolWideTolerances
 
 TASKS: dict[str, type[LabTask]] = {
     task.name: task
-    for task in (PetriDishDelidding, CentrifugeTubeLoading, LiquidTransfer, TipAttachment, PipettingProtocol, SampleRun)
+    for task in (
+        PetriDishDelidding,
+        CentrifugeTubeLoading,
+        LiquidTransfer,
+        TipAttachment,
+        PipettingProtocol,
+        SampleRun,
+        LiquidTransferWideTube,
+        PetriDishDeliddingTightGrasp,
+        PipettingProtocolWideTolerances,
+    )
 }
 TASK_NAMES = tuple(TASKS)
 PAPER_TASKS = TASK_NAMES[:4]  # the paper's Table I
-PROTOCOL_TASKS = TASK_NAMES[4:]  # long-horizon protocols chaining their steps
+PROTOCOL_TASKS = TASK_NAMES[4:6]  # long-horizon protocols chaining their steps
+VARIANT_TASKS = TASK_NAMES[6:]  # tasks at difficulties calibrated for the benchmark
 
 
 def make_task(name: str, difficulty: Difficulty | None = None) -> LabTask:
@@ -33,6 +45,7 @@ __all__ = [
     "TASK_NAMES",
     "PAPER_TASKS",
     "PROTOCOL_TASKS",
+    "VARIANT_TASKS",
     "Difficulty",
     "LabTask",
     "Plan",
@@ -52,4 +65,7 @@ __all__ = [
     "PipettingProtocolDifficulty",
     "SampleRun",
     "SampleRunDifficulty",
+    "LiquidTransferWideTube",
+    "PetriDishDeliddingTightGrasp",
+    "PipettingProtocolWideTolerances",
 ]

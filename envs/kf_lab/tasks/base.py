@@ -77,7 +77,8 @@ class LabTask(abc.ABC):
     ground truth: the stage index (advanced in order, latched), the latched failure-mode flags and success.
 
     Args:
-        difficulty: an instance of the task's ``difficulty_class``; its defaults are the paper's settings.
+        difficulty: an instance of the task's ``difficulty_class``; by default the task's ``default_difficulty``
+            where it sets one (a variant), otherwise the class's defaults, the paper's settings.
 
     Examples:
         >>> import kf_lab
@@ -104,9 +105,11 @@ class LabTask(abc.ABC):
     home: ClassVar[tuple[float, float, float]] = (0.0, -0.05, 0.2)
     instruction: ClassVar[str]
     difficulty_class: ClassVar[type[Difficulty]] = Difficulty
+    default_difficulty: ClassVar[Difficulty | None] = None  # a variant's own setting; None: difficulty_class()
 
     def __init__(self, difficulty: Difficulty | None = None):
-        difficulty = self.difficulty_class() if difficulty is None else difficulty
+        if difficulty is None:
+            difficulty = self.difficulty_class() if self.default_difficulty is None else self.default_difficulty
         if not isinstance(difficulty, self.difficulty_class):
             raise TypeError(f"{self.name} expects a {self.difficulty_class.__name__}, got {type(difficulty).__name__}")
         self.difficulty = difficulty

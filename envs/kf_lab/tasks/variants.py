@@ -1,0 +1,71 @@
+"""Difficulty variants of the lab tasks, calibrated so that a policy's offline start is neither at the floor nor at
+the ceiling (docs/lab_tasks.md#variants).
+
+At the paper's settings liquid transfer and the pipetting protocol sit at the floor (the actor's offline start from
+20 demos is 0.00-0.02) and petri dish de-lidding at the ceiling (0.94): none of them can tell methods apart. A variant is the same task, with
+the same stages, failure modes and expert, under its own ``default_difficulty`` and its own name, so that every
+recipe, artefact folder and table keeps it apart from the paper's setting.
+"""
+
+from __future__ import annotations
+
+from .liquid_transfer import LiquidTransfer, LiquidTransferDifficulty
+from .petri_dish import PetriDishDelidding, PetriDishDifficulty
+from .pipetting_protocol import PipettingProtocol, PipettingProtocolDifficulty
+from .tip_attachment import TipAttachmentDifficulty
+
+WIDE_TUBE = LiquidTransferDifficulty(object_range=0.02, opening_radius=0.010, dish_radius=0.045, dispense_height=0.05)
+
+
+class LiquidTransferWideTube(LiquidTransfer):
+    """Liquid transfer with a wider tube, a wider dispensing zone and objects drawn from a smaller square.
+
+    The paper's tolerances ask for more precision near the tube than the actor's inputs give (docs/lab_tasks.md
+    #headroom): its offline start fails mostly by tube-wall hits and dispenses outside the dish. Here the opening is
+    10 mm instead of 7 (the tip passes up to 8.2 mm off the axis), the dish 45 mm instead of 35 with a 5 cm
+    dispensing height, and the tube and dish are drawn in 2 cm squares instead of 3.
+
+    Examples:
+        >>> task = LiquidTransferWideTube()
+        >>> task.name, task.stages, round(task.difficulty.align_tolerance, 4)
+        ('liquid_transfer_wide_tube', ('Insert', 'Aspirate', 'Lift', 'Spray'), 0.0082)
+    """
+
+    name = "liquid_transfer_wide_tube"
+    default_difficulty = WIDE_TUBE
+
+
+class PetriDishDeliddingTightGrasp(PetriDishDelidding):
+    """Petri dish de-lidding with a tighter grasp and the dish drawn from a larger square.
+
+    At the paper's 6 mm grasp tolerance the actor's pooled latents (2.5 mm median error near the lid) already place
+    the gripper well enough: its offline start is 0.94. Here closing grasps the lid only within 3 mm of its centre,
+    and the dish is drawn in a 4 cm square instead of 3.
+
+    Examples:
+        >>> task = PetriDishDeliddingTightGrasp()
+        >>> task.name, task.difficulty.grasp_tolerance, task.difficulty.object_range
+        ('petri_dish_delidding_tight_grasp', 0.003, 0.04)
+    """
+
+    name = "petri_dish_delidding_tight_grasp"
+    default_difficulty = PetriDishDifficulty(object_range=0.04, grasp_tolerance=0.003)
+
+
+class PipettingProtocolWideTolerances(PipettingProtocol):
+    """The pipetting protocol with a looser tip seat and liquid transfer's wide tube.
+
+    At the paper's tolerances 40 of 50 offline-start episodes never seat the tip (misalignment 22, tip slip 18).
+    Here the nozzle engages the tip up to 3 mm off its axis instead of 1.5 and a 3 mm press seats it instead of 4;
+    the transfer is ``LiquidTransferWideTube``'s (its own ``object_range`` is replaced by the protocol's).
+
+    Examples:
+        >>> task = PipettingProtocolWideTolerances()
+        >>> task.name, task.difficulty.tip.align_tolerance, task.difficulty.transfer.opening_radius
+        ('pipetting_protocol_wide_tolerances', 0.003, 0.01)
+    """
+
+    name = "pipetting_protocol_wide_tolerances"
+    default_difficulty = PipettingProtocolDifficulty(
+        tip=TipAttachmentDifficulty(align_tolerance=0.003, seat_depth=0.003), transfer=WIDE_TUBE
+    )

@@ -1,0 +1,40 @@
+"""The difficulty variants: the paper's task under a setting of its own, kept apart from it by name."""
+
+import kf_lab
+from kf_lab.tasks import LiquidTransfer, LiquidTransferDifficulty, PetriDishDelidding, PipettingProtocol
+
+import pytest
+
+BASES = {
+    "liquid_transfer_wide_tube": LiquidTransfer,
+    "petri_dish_delidding_tight_grasp": PetriDishDelidding,
+    "pipetting_protocol_wide_tolerances": PipettingProtocol,
+}
+
+
+def test_every_variant_names_its_base_task():
+    assert set(kf_lab.VARIANT_TASKS) == set(BASES)
+
+
+@pytest.mark.parametrize("variant", kf_lab.VARIANT_TASKS)
+def test_a_variant_is_its_task_at_another_difficulty(variant):
+    task, base = kf_lab.make_task(variant), BASES[variant]()
+    assert isinstance(task, type(base)) and task.name == variant != base.name
+    assert (task.stages, task.failure_modes, task.max_episode_steps) == (
+        base.stages,
+        base.failure_modes,
+        base.max_episode_steps,
+    )
+    assert type(task.difficulty) is type(base.difficulty) and task.difficulty != base.difficulty
+    assert base.difficulty == base.difficulty_class()  # the paper's task keeps the paper's setting
+
+
+def test_a_given_difficulty_overrides_the_variants_own():
+    paper = LiquidTransferDifficulty()
+    assert kf_lab.make_task("liquid_transfer_wide_tube", paper).difficulty == paper
+
+
+def test_the_wide_tube_is_wider_in_the_scene():
+    env = kf_lab.LabEnv("liquid_transfer_wide_tube", obs_mode="state")
+    env.reset(seed=0)
+    assert env.task.column_area == pytest.approx(3.14159265 * 0.010**2)
