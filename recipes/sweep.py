@@ -27,6 +27,12 @@ METHODS = {
     # Not the paper's: the keyframe reward with the env's success completing the stages not yet reached, so that
     # success always earns the whole bonus. Run only when asked for.
     "ours_verified": ("Ours + verified success", {"reward": "keyframe_verified"}),
+    # kf_torchrl's reward setting beside the paper's rule (docs/reward.md): its stage rule, the stage in the actor's
+    # and critic's inputs, the episode ending once every stage is completed. Run only when asked for.
+    "ours_default": (
+        "Ours (kf_torchrl default)",
+        {"stage_rule": "kf_torchrl", "stage_observation": True, "episode_rule": True},
+    ),
 }
 PAPER_METHODS = ("ours", "ours_wo_ke", "hil_conrft", "hil_serl", "hg_dagger")  # Table I's, the default sweep
 # name -> OnlineConfig fields. "default": one seed of the 4 x 5 sweep in about two hours on a 2-core CPU;

@@ -8,6 +8,7 @@ from kf_lab.tasks import (
     LiquidTransfer,
     LiquidTransferDifficulty,
     PipettingProtocolDifficulty,
+    ProtocolTask,
     SampleRunDifficulty,
     TipAttachment,
     TipAttachmentDifficulty,
@@ -20,6 +21,7 @@ import pytest
 from kf_torchrl.transforms import TASK_PRESETS
 
 PROTOCOLS = kf_lab.PROTOCOL_TASKS
+LONG_TASKS = tuple(task for task in kf_lab.TASK_NAMES if issubclass(kf_lab.TASKS[task], ProtocolTask))  # variants too
 
 
 def test_the_paper_tasks_stay_apart_from_the_protocols():
@@ -36,7 +38,7 @@ def test_the_paper_tasks_stay_apart_from_the_protocols():
         assert task in TASK_PRESETS  # KeyframeProgressReward.from_preset(task, ...) works for every task
 
 
-@pytest.mark.parametrize("task", PROTOCOLS)
+@pytest.mark.parametrize("task", LONG_TASKS)
 def test_a_protocol_is_long_horizon_and_its_expert_flags_nothing(task):
     stages = kf_lab.TASKS[task].stages
     assert len(stages) >= 6 and len(set(stages)) == len(stages)

@@ -49,7 +49,9 @@ def test_each_method_is_a_config_of_the_one_online_recipe(benchmark, tmp_path):
         ("sparse", "bc", "keyframes", 1.0),
         ("keyframe_verified", "conrft", "keyframes", 0.5),
     }
-    assert set(cfg.methods) == set(benchmark.METHODS) - {"ours_verified"}  # the default sweep: Table I's methods
+    assert set(cfg.methods) == set(benchmark.METHODS) - {"ours_verified", "ours_default"}  # Table I's methods
+    assert (configs["ours_default"].stage_rule, configs["ours_default"].stage_observation) == ("kf_torchrl", True)
+    assert configs["ours_default"].episode_rule and not configs["ours"].episode_rule
     shared = {
         "frames",
         "offline_updates",

@@ -24,7 +24,6 @@ TUBE_CENTRE = np.array([-0.06, 0.045, 0.0])
 DISH_CENTRE = np.array([0.06, 0.045, 0.0])  # 12 cm from the tube
 TUBE_BOTTOM_Z, TUBE_FLOOR_Z, TUBE_RIM_Z = 0.004, 0.008, 0.04  # the tube stands on its holder's base plate
 TUBE_WALL = 0.006  # thickness of the collision proxies: thick, so that a pushed tip does not tunnel through them
-TUBE_VOLUME = 3000.0  # microlitres in the tube at reset: a 19.5 mm column at the default opening radius
 PLUNGER_CAPACITY = 100.0  # microlitres drawn by releasing a full plunger stroke
 TIP_RADIUS = 0.0018  # radius of the "tip" geom in scene.py
 DISH_FLOOR_Z = 0.004  # top of the dish's agar layer
@@ -46,6 +45,8 @@ class LiquidTransferDifficulty(Difficulty):
             ``align_tolerance = opening_radius - TIP_RADIUS`` when it passes the rim.
         immersion_depth: how far below the liquid surface the tip end must be for releasing the plunger to draw
             liquid (and for the Insert stage).
+        tube_volume: microlitres in the tube at reset; the column's height is ``tube_volume`` over the opening's
+            area (3000 uL: 19.5 mm at the default opening radius).
         target_volume: microlitres to transfer (at most ``PLUNGER_CAPACITY``); 90% of it must end up in the dish.
         lift_clearance: height above the rim the tip end must reach, still holding the liquid, for the Lift stage.
         dish_radius: inner radius of the petri dish; the tip must be inside it horizontally to dispense there.
@@ -55,6 +56,7 @@ class LiquidTransferDifficulty(Difficulty):
     object_range: float = 0.03
     opening_radius: float = 0.007
     immersion_depth: float = 0.003
+    tube_volume: float = 3000.0
     target_volume: float = 80.0
     lift_clearance: float = 0.01
     dish_radius: float = 0.035
@@ -68,6 +70,12 @@ class LiquidTransferDifficulty(Difficulty):
             raise ValueError(f"target_volume must be in (0, {PLUNGER_CAPACITY}], got {self.target_volume}")
         if self.dish_radius < 0.01:
             raise ValueError(f"dish_radius must be at least 0.01, got {self.dish_radius}")
+        column = self.tube_volume * 1e-9 / (math.pi * self.opening_radius**2)
+        if not (self.target_volume <= self.tube_volume and column < TUBE_RIM_Z - TUBE_FLOOR_Z):
+            raise ValueError(
+                f"tube_volume must hold the target volume and stay below the rim: {self.tube_volume} uL fill "
+                f"{column * 1000:.1f} mm of the {(TUBE_RIM_Z - TUBE_FLOOR_Z) * 1000:.0f} mm tube"
+            )
 
     @property
     def align_tolerance(self) -> float:
@@ -161,7 +169,7 @@ class LiquidTransfer(LabTask):
         # Both are static bodies (no joint, so no contacts with the bench): moving them is moving their frame.
         self.model.body_pos[self.tube] = self.tube_pos
         self.model.body_pos[self.dish] = self.dish_pos
-        self.tube_volume, self.tip_volume, self.dish_volume, self.spilled_volume = TUBE_VOLUME, 0.0, 0.0, 0.0
+        self.tube_volume, self.tip_volume, self.dish_volume, self.spilled_volume = d.tube_volume, 0.0, 0.0, 0.0
         self._shown_volumes = None
         self.plunger_ref = self.robot.tool_state
         self.previous_tip_z = float(self.robot.target_pos[2])
@@ -276,7 +284,7 @@ class LiquidTransfer(LabTask):
         reset), the tip, the dish and spilled (as fractions of the target volume)."""
         target = self.difficulty.target_volume
         volumes = [
-            self.tube_volume / TUBE_VOLUME,
+            self.tube_volume / self.difficulty.tube_volume,
             self.tip_volume / target,
             self.dish_volume / target,
             self.spilled_volume / target,

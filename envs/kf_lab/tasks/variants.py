@@ -9,30 +9,43 @@ recipe, artefact folder and table keeps it apart from the paper's setting.
 
 from __future__ import annotations
 
+import dataclasses
+
 from .liquid_transfer import LiquidTransfer, LiquidTransferDifficulty
 from .petri_dish import PetriDishDelidding, PetriDishDifficulty
 from .pipetting_protocol import PipettingProtocol, PipettingProtocolDifficulty
 from .tip_attachment import TipAttachmentDifficulty
 
-WIDE_TUBE = LiquidTransferDifficulty(object_range=0.02, opening_radius=0.010, dish_radius=0.045, dispense_height=0.05)
+WIDE_TUBE = LiquidTransferDifficulty(
+    object_range=0.02,
+    opening_radius=0.010,
+    immersion_depth=0.0015,
+    tube_volume=7500.0,
+    dish_radius=0.045,
+    dispense_height=0.05,
+)
 
 
 class LiquidTransferWideTube(LiquidTransfer):
-    """Liquid transfer with a wider tube, a wider dispensing zone and objects drawn from a smaller square.
+    """Liquid transfer with a wider, fuller tube, a wider dispensing zone, objects drawn from a smaller square and a
+    longer time limit.
 
     The paper's tolerances ask for more precision near the tube than the actor's inputs give (docs/lab_tasks.md
-    #headroom): its offline start fails mostly by tube-wall hits and dispenses outside the dish. Here the opening is
-    10 mm instead of 7 (the tip passes up to 8.2 mm off the axis), the dish 45 mm instead of 35 with a 5 cm
-    dispensing height, and the tube and dish are drawn in 2 cm squares instead of 3.
+    #headroom): its offline start hits the tube's wall, releases the plunger a few millimetres above the depth that
+    draws liquid, and runs out of its 120 steps while it hesitates above the tube. Here the opening is 10 mm instead
+    of 7 (the tip passes up to 8.2 mm off the axis) and holds a 24 mm column instead of 19.5 (7500 uL), of which the
+    tip must be 1.5 mm deep instead of 3 to draw; the dish is 45 mm instead of 35 with a 5 cm dispensing height; the
+    tube and dish are drawn in 2 cm squares instead of 3; an episode has 160 steps.
 
     Examples:
         >>> task = LiquidTransferWideTube()
-        >>> task.name, task.stages, round(task.difficulty.align_tolerance, 4)
-        ('liquid_transfer_wide_tube', ('Insert', 'Aspirate', 'Lift', 'Spray'), 0.0082)
+        >>> task.name, task.stages, round(task.difficulty.align_tolerance, 4), task.max_episode_steps
+        ('liquid_transfer_wide_tube', ('Insert', 'Aspirate', 'Lift', 'Spray'), 0.0082, 160)
     """
 
     name = "liquid_transfer_wide_tube"
     default_difficulty = WIDE_TUBE
+    max_episode_steps = 160
 
 
 class PetriDishDeliddingTightGrasp(PetriDishDelidding):
@@ -57,7 +70,9 @@ class PipettingProtocolWideTolerances(PipettingProtocol):
 
     At the paper's tolerances 40 of 50 offline-start episodes never seat the tip (misalignment 22, tip slip 18).
     Here the nozzle engages the tip up to 3 mm off its axis instead of 1.5 and a 3 mm press seats it instead of 4;
-    the transfer is ``LiquidTransferWideTube``'s (its own ``object_range`` is replaced by the protocol's).
+    the transfer is ``LiquidTransferWideTube``'s (its own ``object_range`` is replaced by the protocol's) with the
+    tip lifted 3 cm above the rim instead of 1 before it is carried, which keeps the expert's protocol above 150
+    steps (the wide tube alone shortens it to 144-147).
 
     Examples:
         >>> task = PipettingProtocolWideTolerances()
@@ -67,5 +82,6 @@ class PipettingProtocolWideTolerances(PipettingProtocol):
 
     name = "pipetting_protocol_wide_tolerances"
     default_difficulty = PipettingProtocolDifficulty(
-        tip=TipAttachmentDifficulty(align_tolerance=0.003, seat_depth=0.003), transfer=WIDE_TUBE
+        tip=TipAttachmentDifficulty(align_tolerance=0.003, seat_depth=0.003),
+        transfer=dataclasses.replace(WIDE_TUBE, lift_clearance=0.03),
     )
