@@ -4,6 +4,7 @@ on disk by running the collect_demos, train_encoder, train_generator and train_w
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -100,6 +101,14 @@ def prepare(cfg: ArtefactsConfig) -> Path:
         )
     if recorded is not None and source is None and recorded.get("seed", 0) != 1000 * cfg.seed:
         raise ValueError(f"the demos in {demos} are not draw {cfg.seed}'s: pick another --output-dir")
+    manifest = demos / "manifest.json"
+    made_at = json.loads(manifest.read_text())["metadata"].get("difficulty") if manifest.exists() else None
+    asked = dataclasses.asdict(kf_lab.make_task(cfg.task).difficulty)
+    if made_at is not None and made_at != asked:  # demo sets made before the metadata held it are the paper's
+        raise ValueError(
+            f"the demos in {demos} were made at {cfg.task}'s difficulty {made_at}, not at its {asked} now: pick "
+            "another --output-dir"
+        )
     if not encoder.exists():
         run_recipe(
             "train_encoder",

@@ -11,6 +11,7 @@ Run: ``.venv/bin/python recipes/collect_demos.py --task petri_dish_delidding --d
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,10 +67,13 @@ class Config:
 
 
 def task_metadata(cfg: Config) -> dict:
-    """What the later recipes read of a demo set's metadata, from the lab task."""
+    """What the later recipes read of a demo set's metadata, from the lab task (its difficulty too: a variant's
+    setting may change under its name, and demos of another setting must not feed the artefacts made after)."""
     task = kf_lab.TASKS[cfg.task]
     return {
         "task": cfg.task,
+        "difficulty": dataclasses.asdict(kf_lab.make_task(cfg.task).difficulty),
+        "max_episode_steps": task.max_episode_steps,
         "env_id": kf_lab.ENV_IDS[cfg.task],
         "instruction": task.instruction,
         "stages": list(task.stages),

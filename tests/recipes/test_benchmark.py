@@ -329,6 +329,19 @@ def test_the_artefacts_draw_seeds_every_stage_and_a_folder_of_another_draw_is_re
         artefacts.prepare(cfg)
 
 
+def test_demos_made_at_another_difficulty_of_the_task_are_refused(recipe, tmp_path, monkeypatch):
+    artefacts, collect = recipe("artefacts"), recipe("collect_demos")
+    monkeypatch.setattr(artefacts, "run_recipe", lambda *args: None)
+    folder = tmp_path / "liquid_transfer_wide_tube"
+    (folder / "demos").mkdir(parents=True)
+    metadata = collect.task_metadata(collect.Config(task="liquid_transfer_wide_tube"))
+    assert metadata["difficulty"]["opening_radius"] == 0.010 and metadata["max_episode_steps"] == 160
+    metadata["difficulty"]["opening_radius"] = 0.007  # the variant's setting when these demos were made
+    (folder / "demos" / "manifest.json").write_text(json.dumps({"metadata": metadata}))
+    with pytest.raises(ValueError, match="not at its"):
+        artefacts.prepare(artefacts.ArtefactsConfig(task="liquid_transfer_wide_tube", output_dir=folder))
+
+
 def test_every_run_has_the_sweeps_condition_and_another_condition_is_refused_in_its_folder(benchmark, tmp_path):
     cfg = benchmark.Config(workers=1, output_dir=tmp_path, condition="budgeted")
     assert {benchmark.run_config(cfg, TASK, method, 0).condition for method in benchmark.METHODS} == {"budgeted"}
