@@ -52,17 +52,17 @@ class PetriDishDeliddingTightGrasp(PetriDishDelidding):
     """Petri dish de-lidding with a tighter grasp and the dish drawn from a larger square.
 
     At the paper's 6 mm grasp tolerance the actor's pooled latents (2.5 mm median error near the lid) already place
-    the gripper well enough: its offline start is 0.94. Here closing grasps the lid only within 3 mm of its centre,
+    the gripper well enough: its offline start is 0.94. Here closing grasps the lid only within 2 mm of its centre,
     and the dish is drawn in a 4 cm square instead of 3.
 
     Examples:
         >>> task = PetriDishDeliddingTightGrasp()
         >>> task.name, task.difficulty.grasp_tolerance, task.difficulty.object_range
-        ('petri_dish_delidding_tight_grasp', 0.003, 0.04)
+        ('petri_dish_delidding_tight_grasp', 0.002, 0.04)
     """
 
     name = "petri_dish_delidding_tight_grasp"
-    default_difficulty = PetriDishDifficulty(object_range=0.04, grasp_tolerance=0.003)
+    default_difficulty = PetriDishDifficulty(object_range=0.04, grasp_tolerance=0.002)
 
 
 class PipettingProtocolWideTolerances(PipettingProtocol):
