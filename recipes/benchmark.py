@@ -387,12 +387,13 @@ def task_rows(cfg: Config, results: dict) -> tuple[list, list, list, list, list,
     return success_rows, curve_rows, steps_rows, return_rows, failure_rows, human_rows
 
 
-def paired_rows(cfg: Config, results: dict) -> list[list]:
-    """Ours against each other method of the table, paired by task and seed (methods with no pair are left out)."""
+def paired_rows(cfg: Config, results: dict, reference: str = "ours") -> list[list]:
+    """``reference`` against each other method of the table, paired by task and seed (methods with no pair are
+    left out)."""
     rows = []
-    for method in (method for method in cfg.methods if method != "ours"):
+    for method in (method for method in cfg.methods if method != reference):
         try:
-            ahead, level, behind, difference, p_value = paired_comparison(results, method)
+            ahead, level, behind, difference, p_value = paired_comparison(results, method, reference)
         except ValueError:  # no (task, seed) where both finished: nothing to pair
             continue
         rows.append(
@@ -446,14 +447,16 @@ def write_table(cfg: Config, results: dict) -> Path:
             "condition of its budget, N before step U: at most N env steps, none from online step U on; - for runs "
             "made before summaries recorded them):\n\n" + markdown_table(["task", *labels], human_rows)
         )
-    rows = paired_rows(cfg, results)
-    if rows:
-        text += (
-            "\n\nOurs against each method, paired by task and seed (the same held-out evaluation states): "
-            "final success ahead / level / behind, the mean difference, and the one-sided sign-test p of "
-            "being ahead that often by chance (ties dropped):\n\n"
-            + markdown_table(["method", "pairs", "Ours ahead / level / behind", "mean difference", "p"], rows)
-        )
+    for reference in ("ours", "ours_default"):  # the paper's rule, and kf_torchrl's where the sweep has it
+        rows = paired_rows(cfg, results, reference) if reference in cfg.methods else []
+        if rows:
+            label = METHODS[reference][0]
+            text += (
+                f"\n\n{label} against each method, paired by task and seed (the same held-out evaluation "
+                "states): final success ahead / level / behind, the mean difference, and the one-sided sign-test "
+                "p of being ahead that often by chance (ties dropped):\n\n"
+                + markdown_table(["method", "pairs", f"{label} ahead / level / behind", "mean difference", "p"], rows)
+            )
     payload = {
         "budget": cfg.budget,
         "budget_settings": budget,

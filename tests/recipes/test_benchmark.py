@@ -217,6 +217,16 @@ def test_ours_is_paired_with_each_method_by_task_and_seed(benchmark, tmp_path):
     assert "| HG-DAgger |" not in text.split("Ours against each method")[1]  # no run to pair with
     with pytest.raises(ValueError, match="no \\(task, seed\\)"):
         benchmark.paired_comparison(results, "hg_dagger")
+    assert "kf_torchrl default) against" not in text  # a sweep without it pairs Ours alone
+    # kf_torchrl's default rule, where the sweep runs it, is paired with each method too (Ours included)
+    results |= {
+        (task, "ours_default", seed): run | {"final_success_rate": 0.8}
+        for (task, _, seed), run in results.items()
+        if _ == "ours"
+    }
+    cfg.methods = ("ours", "ours_default", "hil_conrft")
+    text = benchmark.write_table(cfg, results).read_text().split("Ours (kf_torchrl default) against each method")[1]
+    assert "| Ours | 4 | 3 / 0 / 1 |" in text and "| HIL-ConRFT (sparse) | 3 | 3 / 0 / 0 |" in text
     # the sign test's tail: 8 ahead and 3 behind by chance has p = (165 + 55 + 11 + 1) / 2 ** 11
     rates = {("t", "ours", seed): {"final_success_rate": float(seed < 8)} for seed in range(12)}
     rates |= {("t", "x", seed): {"final_success_rate": 0.5 if seed < 11 else 0.0} for seed in range(12)}
