@@ -182,6 +182,19 @@ def test_transfer_early_dispense(task):
     assert flags(info) == {"early_dispense"} and not info["is_success"]
 
 
+def test_transfer_drops_within_the_spill_tolerance_are_no_early_dispense():
+    env, tube = transfer_station("liquid_transfer_wide_tube")
+    task, tolerance = env.task, env.task.difficulty.spill_tolerance
+    aspirate(env, tube)
+    drive_tip(env, [tube[0], tube[1], 0.07], 8)  # above the tube: what is pressed out now is spilled
+    spilled = []
+    while task.spilled_volume <= tolerance:
+        info = drive_tip(env, [tube[0], tube[1], 0.07], 1, tool=0.05)  # a creeping plunger
+        spilled.append(task.spilled_volume)
+        assert ("early_dispense" in flags(info)) == (task.spilled_volume > tolerance)
+    assert 0 < spilled[-2] <= tolerance < spilled[-1] and not info["is_success"]
+
+
 # --- pipette tip attachment ------------------------------------------------------------------------------------
 @pytest.mark.parametrize("task", SEAT_TASKS)
 def test_seat_misalignment(task):

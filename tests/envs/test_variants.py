@@ -36,8 +36,15 @@ def test_the_wide_tube_is_wider_and_fuller_in_the_scene():
     env.reset(seed=0)
     assert env.task.column_area == pytest.approx(3.14159265 * 0.010**2)
     assert env.task.tube_volume == 7500.0 and env.task.object_state()[6] == 1.0  # the tube's share of its volume
+    assert env.task._enough(56.0) and not env.task._enough(55.9)  # 70% of the 80 uL counts as transferred
 
 
 def test_a_tube_volume_that_overflows_the_tube_is_refused():
     with pytest.raises(ValueError, match="stay below the rim"):
         LiquidTransferDifficulty(opening_radius=0.010, tube_volume=12000.0)
+
+
+@pytest.mark.parametrize("fraction", [0.0, 1.2])
+def test_a_target_fraction_outside_0_1_is_refused(fraction):
+    with pytest.raises(ValueError, match="target_fraction"):
+        LiquidTransferDifficulty(target_fraction=fraction)

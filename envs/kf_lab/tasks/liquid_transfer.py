@@ -4,7 +4,8 @@ Liquid is task state, not physics: volumes in microlitres are kept on the task a
 an air-displacement pipette. Releasing the plunger (its position decreasing) while the tip end is immersed in the
 tube draws ``decrease * PLUNGER_CAPACITY`` of liquid, while released elsewhere it draws air. Pressing it while the
 tip holds liquid expels that much: into the dish when the tip is over the dish, back into the tube when the tip is
-inside the tube, and otherwise onto the bench (a spill, flagged as ``early_dispense``). The volumes are made
+inside the tube, and otherwise onto the bench (a spill, flagged as ``early_dispense`` once more than the difficulty's
+``spill_tolerance`` is spilled: by default any spill). The volumes are made
 visible to the cameras: the liquid column in the tube shrinks, the tip takes the liquid's colour and a puddle
 grows in the dish.
 """
@@ -32,7 +33,6 @@ LIQUID_RGBA = np.array([0.55, 0.12, 0.75, 1.0])  # crystal-violet, unlike anythi
 MISALIGN_RADIUS = 0.025  # descents past the rim height closer than this to the tube axis are tube approaches
 PLUNGER_DEADBAND = 0.01  # plunger motion smaller than this (1 uL) is not yet liquid: it is actuator jitter
 BLOW_OUT = 0.98  # pressing the plunger to the bottom of its stroke empties the tip whatever it held
-TARGET_FRACTION = 0.9  # share of the target volume that counts as aspirated / dispensed
 
 
 @dataclass(frozen=True)
@@ -47,10 +47,14 @@ class LiquidTransferDifficulty(Difficulty):
             liquid (and for the Insert stage).
         tube_volume: microlitres in the tube at reset; the column's height is ``tube_volume`` over the opening's
             area (3000 uL: 19.5 mm at the default opening radius).
-        target_volume: microlitres to transfer (at most ``PLUNGER_CAPACITY``); 90% of it must end up in the dish.
+        target_volume: microlitres to transfer (at most ``PLUNGER_CAPACITY``).
+        target_fraction: share of the target volume that counts as aspirated (the Aspirate and Lift stages) and as
+            dispensed (Spray and success): 90% of it must end up in the dish by default.
         lift_clearance: height above the rim the tip end must reach, still holding the liquid, for the Lift stage.
         dish_radius: inner radius of the petri dish; the tip must be inside it horizontally to dispense there.
         dispense_height: largest height of the tip end above the dish floor at which it dispenses into the dish.
+        spill_tolerance: microlitres that may be spilled before ``early_dispense`` is flagged and success is lost
+            (0: any spill; a policy's plunger that creeps by a hair while it carries the liquid spills a drop).
     """
 
     object_range: float = 0.03
@@ -58,14 +62,18 @@ class LiquidTransferDifficulty(Difficulty):
     immersion_depth: float = 0.003
     tube_volume: float = 3000.0
     target_volume: float = 80.0
+    target_fraction: float = 0.9
     lift_clearance: float = 0.01
     dish_radius: float = 0.035
     dispense_height: float = 0.03
+    spill_tolerance: float = 0.0
 
     def __post_init__(self):
         super().__post_init__()
         if self.opening_radius <= TIP_RADIUS:
             raise ValueError(f"opening_radius must exceed the tip radius {TIP_RADIUS}, got {self.opening_radius}")
+        if not 0 < self.target_fraction <= 1:
+            raise ValueError(f"target_fraction must be in (0, 1], got {self.target_fraction}")
         if not 0 < self.target_volume <= PLUNGER_CAPACITY:
             raise ValueError(f"target_volume must be in (0, {PLUNGER_CAPACITY}], got {self.target_volume}")
         if self.dish_radius < 0.01:
@@ -229,7 +237,8 @@ class LiquidTransfer(LabTask):
             self.tube_volume += expelled
         else:
             self.spilled_volume += expelled
-            self.flag("early_dispense")
+            if self._spilled():
+                self.flag("early_dispense")
 
     def _show_liquid(self) -> None:
         """Makes the cameras see the volumes: tube column height, tip colour, dish puddle radius."""
@@ -264,7 +273,7 @@ class LiquidTransfer(LabTask):
 
     # --- ground truth -----------------------------------------------------------------------------------------
     def _enough(self, volume: float) -> bool:
-        return volume >= TARGET_FRACTION * self.difficulty.target_volume
+        return volume >= self.difficulty.target_fraction * self.difficulty.target_volume
 
     def stage_done(self, index: int) -> bool:
         tip = self.tip_end()
@@ -277,7 +286,10 @@ class LiquidTransfer(LabTask):
         return self._enough(self.dish_volume)  # Spray
 
     def is_success(self) -> bool:
-        return self.stage >= len(self.stages) and self._enough(self.dish_volume) and self.spilled_volume == 0
+        return self.stage >= len(self.stages) and self._enough(self.dish_volume) and not self._spilled()
+
+    def _spilled(self) -> bool:
+        return self.spilled_volume > self.difficulty.spill_tolerance
 
     def object_state(self) -> np.ndarray:
         """Tube position (3), dish position (3), then the volumes in the tube (as a fraction of its volume at

@@ -23,19 +23,23 @@ WIDE_TUBE = LiquidTransferDifficulty(
     tube_volume=7500.0,
     dish_radius=0.045,
     dispense_height=0.05,
+    target_fraction=0.7,
+    spill_tolerance=8.0,
 )
 
 
 class LiquidTransferWideTube(LiquidTransfer):
-    """Liquid transfer with a wider, fuller tube, a wider dispensing zone, objects drawn from a smaller square and a
-    longer time limit.
+    """Liquid transfer with a wider, fuller tube, a wider dispensing zone, a coarser volume, objects drawn from a
+    smaller square and a longer time limit.
 
     The paper's tolerances ask for more precision near the tube than the actor's inputs give (docs/lab_tasks.md
     #headroom): its offline start hits the tube's wall, releases the plunger a few millimetres above the depth that
-    draws liquid, and runs out of its 120 steps while it hesitates above the tube. Here the opening is 10 mm instead
-    of 7 (the tip passes up to 8.2 mm off the axis) and holds a 24 mm column instead of 19.5 (7500 uL), of which the
-    tip must be 1.5 mm deep instead of 3 to draw; the dish is 45 mm instead of 35 with a 5 cm dispensing height; the
-    tube and dish are drawn in 2 cm squares instead of 3; an episode has 160 steps.
+    draws liquid, draws part of the volume, spills drops from a plunger that creeps while it carries them, and runs
+    out of its 120 steps while it hesitates above the tube. Here the opening is 10 mm instead of 7 (the tip passes
+    up to 8.2 mm off the axis) and holds a 24 mm column instead of 19.5 (7500 uL), of which the tip must be 1.5 mm
+    deep instead of 3 to draw; 70% of the 80 uL must reach the dish instead of 90%, and up to 8 uL may be spilled
+    instead of none; the dish is 45 mm instead of 35 with a 5 cm dispensing height; the tube and dish are drawn in
+    2 cm squares instead of 3; an episode has 160 steps.
 
     Examples:
         >>> task = LiquidTransferWideTube()
