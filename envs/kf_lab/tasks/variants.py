@@ -76,7 +76,7 @@ class PipettingProtocolWideTolerances(PipettingProtocol):
     Here the nozzle engages the tip up to 3 mm off its axis instead of 1.5 and a 3 mm press seats it instead of 4;
     the transfer is ``LiquidTransferWideTube``'s (its own ``object_range`` is replaced by the protocol's) with the
     tip lifted 3 cm above the rim instead of 1 before it is carried, which keeps the expert's protocol above 150
-    steps (the wide tube alone shortens it to 144-147).
+    steps (157-162 on seeds 0-7; with the wide tube alone 142-145).
 
     Examples:
         >>> task = PipettingProtocolWideTolerances()
