@@ -275,7 +275,8 @@ def test_a_recorded_runs_settings_json_gives_back_its_settings_exactly():
     settings.json>`` makes the config that records the same settings, key by key (its inputs' fingerprints aside:
     they are what it read, not settings)."""
     paths = sorted((ROOT / "results").glob("*/runs/**/settings.json"))  # the benchmark runs' settings
-    starts = sorted((ROOT / "results" / "headroom" / "bc_start").glob("*/settings.json"))  # the offline starts'
+    # the offline starts', the calibration's candidates included
+    starts = sorted((ROOT / "results" / "headroom" / "bc_start").glob("**/settings.json"))
     assert len(paths) == 96 and len(starts) >= 6
     for path in paths + starts:
         recorded = json.loads(path.read_text())

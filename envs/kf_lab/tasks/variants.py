@@ -1,10 +1,10 @@
 """Difficulty variants of the lab tasks, calibrated so that a policy's offline start is neither at the floor nor at
-the ceiling (docs/lab_tasks.md#variants).
+the ceiling (docs/lab_tasks.md#the-difficulty-variants).
 
 At the paper's settings liquid transfer and the pipetting protocol sit at the floor (the actor's offline start from
-20 demos is 0.00-0.02) and petri dish de-lidding at the ceiling (0.94): none of them can tell methods apart. A variant is the same task, with
-the same stages, failure modes and expert, under its own ``default_difficulty`` and its own name, so that every
-recipe, artefact folder and table keeps it apart from the paper's setting.
+20 demos is 0.00-0.02) and petri dish de-lidding at the ceiling (0.94): none of them can tell methods apart. A
+variant is the same task, with the same stages, failure modes and expert, under its own ``default_difficulty`` and
+its own name, so that every recipe, artefact folder and table keeps it apart from the paper's setting.
 """
 
 from __future__ import annotations
