@@ -1,5 +1,5 @@
-"""Difficulty variants of the lab tasks, calibrated so that a policy's offline start is neither at the floor nor at
-the ceiling (docs/lab_tasks.md#the-difficulty-variants).
+"""Difficulty variants of the lab tasks, for a benchmark where a policy's offline start is neither at the floor nor at
+the ceiling (docs/lab_tasks.md#the-difficulty-variants; the starts measured: #the-calibrated-variants there).
 
 At the paper's settings liquid transfer and the pipetting protocol sit at the floor (the actor's offline start from
 20 demos is 0.00-0.02) and petri dish de-lidding at the ceiling (0.94): none of them can tell methods apart. A
@@ -57,7 +57,8 @@ class PetriDishDeliddingTightGrasp(PetriDishDelidding):
 
     At the paper's 6 mm grasp tolerance the actor's pooled latents (2.5 mm median error near the lid) already place
     the gripper well enough: its offline start is 0.94. Here closing grasps the lid only within 2 mm of its centre,
-    and the dish is drawn in a 4 cm square instead of 3.
+    and the dish is drawn in a 4 cm square instead of 3. The offline start stays above the benchmark's range all
+    the same (0.72 with the wrist encoder; 0.64-0.68 at 3 mm): the grasp is not the knob that lowers it.
 
     Examples:
         >>> task = PetriDishDeliddingTightGrasp()
