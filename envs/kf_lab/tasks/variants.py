@@ -39,7 +39,7 @@ class LiquidTransferWideTube(LiquidTransfer):
     up to 8.2 mm off the axis) and holds a 24 mm column instead of 19.5 (7500 uL), of which the tip must be 1.5 mm
     deep instead of 3 to draw; 70% of the 80 uL must reach the dish instead of 90%, and up to 8 uL may be spilled
     instead of none; the dish is 45 mm instead of 35 with a 5 cm dispensing height; the tube and dish are drawn in
-    2 cm squares instead of 3; an episode has 160 steps.
+    2 cm squares instead of 3; an episode has 160 steps. With the frozen wrist encoder its offline start is 0.30.
 
     Examples:
         >>> task = LiquidTransferWideTube()
