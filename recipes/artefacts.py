@@ -4,7 +4,6 @@ on disk by running the collect_demos, train_encoder, train_generator and train_w
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -103,7 +102,7 @@ def prepare(cfg: ArtefactsConfig) -> Path:
         raise ValueError(f"the demos in {demos} are not draw {cfg.seed}'s: pick another --output-dir")
     manifest = demos / "manifest.json"
     made_at = json.loads(manifest.read_text())["metadata"].get("difficulty") if manifest.exists() else None
-    asked = dataclasses.asdict(kf_lab.make_task(cfg.task).difficulty)
+    asked = kf_lab.difficulty_record(cfg.task)
     if made_at is not None and made_at != asked:  # demo sets made before the metadata held it are the paper's
         raise ValueError(
             f"the demos in {demos} were made at {cfg.task}'s difficulty {made_at}, not at its {asked} now: pick "

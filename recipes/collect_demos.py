@@ -11,7 +11,6 @@ Run: ``.venv/bin/python recipes/collect_demos.py --task petri_dish_delidding --d
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -72,7 +71,7 @@ def task_metadata(cfg: Config) -> dict:
     task = kf_lab.TASKS[cfg.task]
     return {
         "task": cfg.task,
-        "difficulty": dataclasses.asdict(kf_lab.make_task(cfg.task).difficulty),
+        "difficulty": kf_lab.difficulty_record(cfg.task),
         "max_episode_steps": task.max_episode_steps,
         "env_id": kf_lab.ENV_IDS[cfg.task],
         "instruction": task.instruction,

@@ -97,9 +97,8 @@ FAILURES = {
         kf_lab.FailureMode("stall_before_closing", "stall", stage=8, delay=2),
     ),
 }
-FAILURES["liquid_transfer_wide_tube"] = FAILURES["liquid_transfer"]  # a variant fails the ways its task does
-FAILURES["petri_dish_delidding_tight_grasp"] = FAILURES["petri_dish_delidding"]
-FAILURES["pipetting_protocol_wide_tolerances"] = FAILURES["pipetting_protocol"]
+for _variant in kf_lab.VARIANT_TASKS:  # a variant (a subclass of its task) fails the ways its task does
+    FAILURES[_variant] = FAILURES[kf_lab.TASKS[_variant].__base__.name]
 
 
 @dataclass

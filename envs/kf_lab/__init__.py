@@ -29,7 +29,17 @@ from .experts import (
     expert_stage_steps,
     run_expert_episode,
 )
-from .tasks import PAPER_TASKS, PROTOCOL_TASKS, TASK_NAMES, TASKS, VARIANT_TASKS, Difficulty, LabTask, make_task
+from .tasks import (
+    PAPER_TASKS,
+    PROTOCOL_TASKS,
+    TASK_NAMES,
+    TASKS,
+    VARIANT_TASKS,
+    Difficulty,
+    LabTask,
+    difficulty_record,
+    make_task,
+)
 
 ENV_IDS = {
     "petri_dish_delidding": "kf_lab/PetriDishDelidding-v0",
@@ -65,6 +75,7 @@ __all__ = [
     "LabTask",
     "Difficulty",
     "make_task",
+    "difficulty_record",
     "ScriptedExpert",
     "ExpertConfig",
     "EXPERT",

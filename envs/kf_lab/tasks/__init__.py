@@ -3,6 +3,8 @@ their steps (``PROTOCOL_TASKS``) and difficulty variants of both calibrated for 
 
 from __future__ import annotations
 
+import dataclasses
+
 from .base import Difficulty, LabTask, Plan
 from .centrifuge_tube import CentrifugeTubeDifficulty, CentrifugeTubeLoading
 from .liquid_transfer import LiquidTransfer, LiquidTransferDifficulty
@@ -40,6 +42,17 @@ def make_task(name: str, difficulty: Difficulty | None = None) -> LabTask:
     return TASKS[name](difficulty)
 
 
+def difficulty_record(name: str) -> dict:
+    """The difficulty a task's name stands for now, as plain (JSON) numbers: what a demo set records of it, so that
+    demos made at another setting of the same name can be told apart.
+
+    Examples:
+        >>> difficulty_record("liquid_transfer_wide_tube")["opening_radius"]
+        0.01
+    """
+    return dataclasses.asdict(make_task(name).difficulty)
+
+
 __all__ = [
     "TASKS",
     "TASK_NAMES",
@@ -50,6 +63,7 @@ __all__ = [
     "LabTask",
     "Plan",
     "make_task",
+    "difficulty_record",
     "PetriDishDelidding",
     "PetriDishDifficulty",
     "TipAttachment",
