@@ -11,7 +11,7 @@ rounding changes episodes. A run that does not reproduce is an error, not a reco
 change an episode too: evaluate a run where it was made). Runs that already have the record, and runs not finished,
 are skipped.
 
-Run: ``.venv/bin/python recipes/evaluate_runs.py --budget paper --output-dir outputs/benchmark_paper``, then the
+Run: ``.venv/bin/python recipes/evaluate_runs.py --output-dir outputs/benchmark_paper``, then the
 benchmark with ``--report-only`` (and its ``--keep-dir``, which copies the summaries there) for the table.
 """
 
@@ -33,37 +33,32 @@ from kf_recipes.commands import recipe_cli
 
 @dataclass
 class Config:
-    """The sweep's selection and folders, as given to ``benchmark.py``."""
+    """The sweep's selection and folder, as given to ``benchmark.py``; each run's own settings (budget, condition,
+    artefacts, ...) are read from its ``settings.json``."""
 
     tasks: tuple[str, ...] = kf_lab.PAPER_TASKS
     methods: tuple[str, ...] = tuple(sweep.METHODS)
     seeds: tuple[int, ...] = (0,)
-    budget: str = "default"
-    """the sweep's budget (sweep.BUDGETS): with task, method and seed it names each run and its settings"""
-    artefacts_dir: Path = Path("outputs/pipeline")
-    """the benchmark's --artefacts-dir: each task's demos, encoder and generators"""
     output_dir: Path = Path("outputs/benchmark")
     """the benchmark's --output-dir, where the runs and their checkpoints are"""
 
     def __post_init__(self):
-        sweep.check_selection(self.tasks, self.methods, self.budget)
+        sweep.check_selection(self.tasks, self.methods)
 
-    def run_config(self, task: str, method: str, seed: int):
-        return sweep.run_config(
-            task, method, seed, budget=self.budget, artefacts_dir=self.artefacts_dir, sweep_dir=self.output_dir
-        )
+    def run_folder(self, task: str, method: str, seed: int) -> Path:
+        return sweep.run_dir(self.output_dir, task, method, seed)
 
 
 def evaluate_again(cfg: Config, task: str, method: str, seed: int) -> list[dict]:
     """Repeats a finished run's final evaluation; returns its failed episodes, or raises ``RuntimeError`` if it does
     not give the success rate and mean episode length the run's summary records."""
-    config = cfg.run_config(task, method, seed)
+    # With the run's own thread count (its recorded config's): another one sums in another order, and over a closed
+    # loop of 60-160 steps the rounding becomes other episodes (centrifuge tube loading's Ours, seed 0: 0.68 with 2
+    # threads, 0.70 with 1).
+    config = sweep.recorded_config(cfg.run_folder(task, method, seed))
     (encoder, generator, extra, demos, _), actor, weights = sweep.final_actor(config)
     summary = json.loads((config.output_dir / "summary.json").read_text())
-    # With the run's own thread count: another one sums in another order, and over a closed loop of 60-160 steps
-    # the rounding becomes other episodes (centrifuge tube loading's Ours, seed 0: 0.68 with 2 threads, 0.70 with 1).
-    settings = config.output_dir / "settings.json"
-    threads = json.loads(settings.read_text())["threads"]
+    threads = config.threads
     before = torch.get_num_threads()
     env = factories.make_evaluation_env(config, encoder, generator, extra, demos.camera_sizes)
     torch.set_num_threads(threads)
@@ -89,9 +84,9 @@ def main(cfg: Config) -> dict[tuple[str, str, int], list[dict]]:
     recorded = {}
     runs = tqdm(list(itertools.product(cfg.tasks, cfg.methods, cfg.seeds)), desc="runs evaluated again")
     for task, method, seed in runs:
-        config = cfg.run_config(task, method, seed)
-        path = config.output_dir / "summary.json"
-        if not sweep.finished(config):
+        folder = cfg.run_folder(task, method, seed)
+        path = folder / "summary.json"
+        if not (folder / "settings.json").exists() or not sweep.finished(sweep.recorded_config(folder)):
             runs.write(f"{task} {method} seed {seed}: not finished in {cfg.output_dir}, skipped")
             continue
         summary = json.loads(path.read_text())

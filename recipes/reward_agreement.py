@@ -16,7 +16,7 @@ Any method's run can be scored: the episodes are always scored with the keyframe
 keyframe or uniform), whatever reward the run trained with.
 
 Run: ``.venv/bin/python recipes/reward_agreement.py --task centrifuge_tube_loading --method ours --seed 0
---sweep-dir outputs/benchmark_paper --budget paper``
+--sweep-dir outputs/benchmark_paper``
 """
 
 from __future__ import annotations
@@ -60,12 +60,8 @@ class Config:
     """the benchmark method whose run is scored (sweep.METHODS)"""
     seed: int = 0
     """the run's seed"""
-    budget: str = "paper"
-    """the sweep's budget (sweep.BUDGETS): with method and seed it names the run and its settings"""
     sweep_dir: Path = Path("outputs/benchmark_paper")
-    """the benchmark's --output-dir (the run's checkpoint is read from there)"""
-    artefacts_dir: Path = Path("outputs/pipeline")
-    """the benchmark's --artefacts-dir: the task's demos, encoder and generators"""
+    """the benchmark's --output-dir: the run's settings (its budget, artefacts, ...) and checkpoint are read there"""
     thresholds: tuple[float, ...] = (0.5, 0.6, 0.7, 0.8, 0.9)
     """thetas to relabel with (the task's preset is added if missing)"""
     episodes: int = 50
@@ -80,7 +76,7 @@ class Config:
     """torch CPU threads"""
 
     def __post_init__(self):
-        sweep.check_selection((self.task,), (self.method,), self.budget)
+        sweep.check_selection((self.task,), (self.method,))
         positive_int("episodes", self.episodes)
         if not self.thresholds:
             raise ValueError("thresholds must not be empty")
@@ -98,15 +94,7 @@ def mean(rollouts: list[dict], key: str) -> float:
 
 def load_run(cfg: Config):
     """The run's config, its inputs and its final actor (with the weights it is evaluated with)."""
-    config = sweep.run_config(
-        cfg.task,
-        cfg.method,
-        cfg.seed,
-        budget=cfg.budget,
-        artefacts_dir=cfg.artefacts_dir,
-        sweep_dir=cfg.sweep_dir,
-        threads=cfg.threads,
-    )
+    config = sweep.recorded_config(sweep.run_dir(cfg.sweep_dir, cfg.task, cfg.method, cfg.seed), threads=cfg.threads)
     return (config, *sweep.final_actor(config))
 
 

@@ -4,6 +4,7 @@ online recipe), the budgets, where a run lives and its config, whether it finish
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import warnings
 from pathlib import Path
@@ -12,7 +13,7 @@ import kf_lab
 
 from torchrl.checkpoint import Checkpoint
 
-from kf_recipes import factories
+from kf_recipes import commands, factories
 from kf_recipes.factories import ConditionName, OnlineConfig
 
 # name -> (label, OnlineConfig fields). Settings each method's authors recommend; see docs/benchmark.md.
@@ -76,12 +77,13 @@ BUDGETS = {
 }
 
 
-def check_selection(tasks, methods, budget: str) -> None:
-    """Raises ``ValueError`` for an unknown or empty selection of tasks or methods, or an unknown budget."""
+def check_selection(tasks, methods, budget: str | None = None) -> None:
+    """Raises ``ValueError`` for an unknown or empty selection of tasks or methods, or an unknown budget (None: no
+    budget chosen, as where the runs' own settings give it)."""
     for name, chosen, known in (
         ("task", tasks, kf_lab.TASK_NAMES),
         ("method", methods, METHODS),
-        ("budget", (budget,), BUDGETS),
+        *([] if budget is None else [("budget", (budget,), BUDGETS)]),
     ):
         unknown = [value for value in chosen if value not in known]
         if unknown or not chosen:
@@ -132,6 +134,19 @@ def run_config(
         wrist_encoder=wrist_encoder,
         **{**BUDGETS[budget], **METHODS[method][1]},
     )
+
+
+def recorded_config(output_dir: Path, threads: int | None = None) -> OnlineConfig:
+    """The config of the run at ``output_dir``, as its ``settings.json`` records it (budget, condition, wrist encoder,
+    artefacts folder and all), with ``output_dir`` where the run is now (a run folder may have moved) and
+    ``threads`` if given (how, not what, it computes). What the recipes that read a finished run use, so that no
+    setting has to be given again; raises ``FileNotFoundError`` where no run is."""
+    path = output_dir / "settings.json"
+    if not path.exists():
+        raise FileNotFoundError(f"no run at {output_dir} (its settings.json): run the benchmark first")
+    saved = {key: value for key, value in json.loads(path.read_text()).items() if key != "inputs"}
+    config = commands.config_from_json(OnlineConfig, saved)
+    return dataclasses.replace(config, output_dir=output_dir, threads=config.threads if threads is None else threads)
 
 
 def finished(config: OnlineConfig) -> bool:

@@ -34,13 +34,8 @@ def test_a_run_without_the_record_gets_the_failed_episodes_its_final_evaluation_
             json.dumps({key: value for key, value in made[method].items() if key != "final_failed_episodes"})
         )
 
-    cfg = evaluate_runs.Config(
-        tasks=(TASK,),
-        methods=(*methods, "hg_dagger"),
-        budget="smoke",
-        artefacts_dir=sweep.artefacts_dir,
-        output_dir=sweep.output_dir,
-    )
+    # Each run's settings come from its settings.json: none is given again.
+    cfg = evaluate_runs.Config(tasks=(TASK,), methods=(*methods, "hg_dagger"), output_dir=sweep.output_dir)
     threads, evaluated_with = torch.get_num_threads(), []
     final_evaluation = evaluate_runs.factories.final_evaluation
 
@@ -71,5 +66,5 @@ def test_rejects_bad_selections(recipe):
     evaluate_runs = recipe("evaluate_runs")
     with pytest.raises(ValueError, match="unknown method"):
         evaluate_runs.Config(methods=("ours_best",))
-    with pytest.raises(ValueError, match="unknown budget"):
-        evaluate_runs.Config(budget="huge")
+    with pytest.raises(ValueError, match="unknown task"):
+        evaluate_runs.Config(tasks=("pipetting",))

@@ -1,5 +1,6 @@
 """The reward agreement recipe: a finished run's actor rolled out, its episodes relabelled at several thresholds."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -27,9 +28,7 @@ def test_scores_a_finished_runs_episodes_at_every_threshold(recipe, tmp_path):
     cfg = agreement.Config(
         task=TASK,
         method="ours",
-        budget="smoke",
-        sweep_dir=sweep.output_dir,
-        artefacts_dir=sweep.artefacts_dir,
+        sweep_dir=sweep.output_dir,  # the run's settings (budget, artefacts) are read there
         thresholds=(0.3, 0.95),
         episodes=3,
         output_dir=tmp_path / "agreement",
@@ -52,22 +51,17 @@ def test_scores_a_finished_runs_episodes_at_every_threshold(recipe, tmp_path):
         assert all(0 <= row["bonus"] <= 10 + 1e-4 for row in rows[theta]["keyframe"]["episodes"])
 
     assert (cfg.output_dir / "agreement.md").read_text().startswith("| theta |")
-    # Seeded: the same rollouts, exploration noise included, so the same table every time.
-    first, second = (agreement.roll_out(cfg, *agreement.load_run(cfg)) for _ in range(2))
+    # Seeded: the same rollouts, exploration noise included, so the same table every time; also from the sweep's
+    # folder moved elsewhere (the run is found where it is now).
+    first = agreement.roll_out(cfg, *agreement.load_run(cfg))
+    moved = dataclasses.replace(cfg, sweep_dir=sweep.output_dir.rename(tmp_path / "moved"))
+    second = agreement.roll_out(moved, *agreement.load_run(moved))
     assert all(torch.equal(a["action"], b["action"]) for a, b in zip(first, second))
     assert set(json.loads((cfg.output_dir / "agreement.json").read_text())["thresholds"]) == {"0.3", "0.8", "0.95"}
     assert (cfg.output_dir / "agreement.png").stat().st_size > 0
 
     with pytest.raises(FileNotFoundError, match="run the benchmark first"):  # a method that never ran here
-        agreement.main(
-            agreement.Config(
-                task=TASK,
-                method="hil_conrft",
-                budget="smoke",
-                sweep_dir=sweep.output_dir,
-                artefacts_dir=sweep.artefacts_dir,
-            )
-        )
+        agreement.main(agreement.Config(task=TASK, method="hil_conrft", sweep_dir=moved.sweep_dir))
 
 
 def test_rejects_bad_settings(recipe):
