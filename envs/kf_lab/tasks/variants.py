@@ -53,40 +53,46 @@ class LiquidTransferWideTube(LiquidTransfer):
 
 
 class PetriDishDeliddingTightGrasp(PetriDishDelidding):
-    """Petri dish de-lidding with a tighter grasp and the dish drawn from a larger square.
+    """Petri dish de-lidding with a tighter grasp, a tighter placement and the dish drawn from a larger square.
 
     At the paper's 6 mm grasp tolerance the actor's pooled latents (2.5 mm median error near the lid) already place
     the gripper well enough: its offline start is 0.94. Here closing grasps the lid only within 2 mm of its centre,
-    and the dish is drawn in a 4 cm square instead of 3. The offline start stays above the benchmark's range all
-    the same (0.72 with the wrist encoder; 0.64-0.68 at 3 mm): the grasp is not the knob that lowers it.
+    the released lid must rest within 6 mm of the mat's centre instead of 2 cm, and the dish is drawn in a 6 cm
+    square instead of 3. With the frozen wrist encoder its offline start is 0.54 (a 2-3 mm grasp alone, or with
+    the dish in 5 cm and a 1 cm placement: 0.64-0.72).
 
     Examples:
         >>> task = PetriDishDeliddingTightGrasp()
-        >>> task.name, task.difficulty.grasp_tolerance, task.difficulty.object_range
-        ('petri_dish_delidding_tight_grasp', 0.002, 0.04)
+        >>> task.name, task.difficulty.grasp_tolerance, task.difficulty.place_tolerance, task.difficulty.object_range
+        ('petri_dish_delidding_tight_grasp', 0.002, 0.006, 0.06)
     """
 
     name = "petri_dish_delidding_tight_grasp"
-    default_difficulty = PetriDishDifficulty(object_range=0.04, grasp_tolerance=0.002)
+    default_difficulty = PetriDishDifficulty(object_range=0.06, grasp_tolerance=0.002, place_tolerance=0.006)
 
 
 class PipettingProtocolWideTolerances(PipettingProtocol):
-    """The pipetting protocol with a looser tip seat and liquid transfer's wide tube.
+    """The pipetting protocol with a looser tip seat, liquid transfer's wide tube and stations drawn closer to
+    their places.
 
     At the paper's tolerances 40 of 50 offline-start episodes never seat the tip (misalignment 22, tip slip 18).
-    Here the nozzle engages the tip up to 3 mm off its axis instead of 1.5 and a 3 mm press seats it instead of 4;
-    the transfer is ``LiquidTransferWideTube``'s (its own ``object_range`` is replaced by the protocol's) with the
-    tip lifted 3 cm above the rim instead of 1 before it is carried, which keeps the expert's protocol above 150
-    steps (157-162 on seeds 0-7; with the wide tube alone 142-145).
+    Here the nozzle engages the tip up to 4 mm off its axis instead of 1.5 and a 2.5 mm press seats it instead of 4;
+    the transfer is ``LiquidTransferWideTube``'s with the tip lifted 3 cm above the rim instead of 1 before it is
+    carried, which keeps the expert's protocol above 150 steps (157-162 on seeds 0-7; with the wide tube alone
+    142-145); each station is drawn in a 1 cm square instead of 2. Its offline start with the frozen wrist encoder
+    is 0.06, below the benchmark's range (0.02-0.06 on the settings measured on the way): most failures stop before
+    the tip is lifted.
 
     Examples:
         >>> task = PipettingProtocolWideTolerances()
-        >>> task.name, task.difficulty.tip.align_tolerance, task.difficulty.transfer.opening_radius
-        ('pipetting_protocol_wide_tolerances', 0.003, 0.01)
+        >>> d = task.difficulty
+        >>> task.name, d.tip.align_tolerance, d.tip.seat_depth, d.transfer.opening_radius, d.object_range
+        ('pipetting_protocol_wide_tolerances', 0.004, 0.0025, 0.01, 0.01)
     """
 
     name = "pipetting_protocol_wide_tolerances"
     default_difficulty = PipettingProtocolDifficulty(
-        tip=TipAttachmentDifficulty(align_tolerance=0.003, seat_depth=0.003),
+        object_range=0.01,
+        tip=TipAttachmentDifficulty(align_tolerance=0.004, seat_depth=0.0025),
         transfer=dataclasses.replace(WIDE_TUBE, lift_clearance=0.03),
     )
