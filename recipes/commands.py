@@ -66,6 +66,13 @@ def config_from_json(config_class, values: dict):
     return config_class(**{name: _convert(hints[name], value) for name, value in values.items()})
 
 
+def config_from_file(config_class, path: Path, **overrides):
+    """The config a JSON file of settings records (e.g. a run's ``settings.json``, whose ``RECORDED_NOT_SET`` entries
+    are not settings), with ``overrides`` set in its place."""
+    values = {key: value for key, value in json.loads(Path(path).read_text()).items() if key not in RECORDED_NOT_SET}
+    return config_from_json(config_class, values | overrides)
+
+
 def parse(config_class, args: Sequence[str] | None = None):
     """The config from command-line ``args`` (default ``sys.argv[1:]``): tyro's flags, over the file given by
     ``--config PATH`` where there is one."""
@@ -77,8 +84,7 @@ def parse(config_class, args: Sequence[str] | None = None):
             raise SystemExit("--config needs a path to a JSON file of settings")
         path = Path(args[at + 1])
         del args[at : at + 2]
-        values = {key: value for key, value in json.loads(path.read_text()).items() if key not in RECORDED_NOT_SET}
-        default = config_from_json(config_class, values)
+        default = config_from_file(config_class, path)
     description = (config_class.__doc__ or "").strip() + (
         "\n\n--config PATH: start from the settings in a JSON file "
         "(e.g. a run's settings.json); later flags override them"

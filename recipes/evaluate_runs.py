@@ -49,15 +49,15 @@ class Config:
         return sweep.run_dir(self.output_dir, task, method, seed)
 
 
-def evaluate_again(cfg: Config, task: str, method: str, seed: int) -> list[dict]:
-    """Repeats a finished run's final evaluation; returns its failed episodes, or raises ``RuntimeError`` if it does
-    not give the success rate and mean episode length the run's summary records."""
+def evaluate_again(config: factories.OnlineConfig) -> list[dict]:
+    """Repeats the final evaluation of the finished run ``config`` (``sweep.recorded_config``) describes; returns its
+    failed episodes, or raises ``RuntimeError`` if it does not give the success rate and mean episode length the
+    run's summary records."""
+    (encoder, generator, extra, demos, _), actor, weights = sweep.final_actor(config)
+    summary = json.loads((config.output_dir / "summary.json").read_text())
     # With the run's own thread count (its recorded config's): another one sums in another order, and over a closed
     # loop of 60-160 steps the rounding becomes other episodes (centrifuge tube loading's Ours, seed 0: 0.68 with 2
     # threads, 0.70 with 1).
-    config = sweep.recorded_config(cfg.run_folder(task, method, seed))
-    (encoder, generator, extra, demos, _), actor, weights = sweep.final_actor(config)
-    summary = json.loads((config.output_dir / "summary.json").read_text())
     threads = config.threads
     before = torch.get_num_threads()
     env = factories.make_evaluation_env(config, encoder, generator, extra, demos.camera_sizes)
@@ -86,14 +86,15 @@ def main(cfg: Config) -> dict[tuple[str, str, int], list[dict]]:
     for task, method, seed in runs:
         folder = cfg.run_folder(task, method, seed)
         path = folder / "summary.json"
-        if not (folder / "settings.json").exists() or not sweep.finished(sweep.recorded_config(folder)):
+        config = sweep.recorded_config(folder) if (folder / "settings.json").exists() else None
+        if config is None or not sweep.finished(config):
             runs.write(f"{task} {method} seed {seed}: not finished in {cfg.output_dir}, skipped")
             continue
         summary = json.loads(path.read_text())
         if "final_failed_episodes" in summary:
             runs.write(f"{task} {method} seed {seed}: already recorded, skipped")
             continue
-        failed = evaluate_again(cfg, task, method, seed)
+        failed = evaluate_again(config)
         path.write_text(json.dumps(summary | {"final_failed_episodes": failed}, indent=2))
         recorded[task, method, seed] = failed
         runs.write(

@@ -4,7 +4,6 @@ online recipe), the budgets, where a run lives and its config, whether it finish
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import warnings
 from pathlib import Path
@@ -144,9 +143,9 @@ def recorded_config(output_dir: Path, threads: int | None = None) -> OnlineConfi
     path = output_dir / "settings.json"
     if not path.exists():
         raise FileNotFoundError(f"no run at {output_dir} (its settings.json): run the benchmark first")
-    saved = {key: value for key, value in json.loads(path.read_text()).items() if key != "inputs"}
-    config = commands.config_from_json(OnlineConfig, saved)
-    return dataclasses.replace(config, output_dir=output_dir, threads=config.threads if threads is None else threads)
+    return commands.config_from_file(
+        OnlineConfig, path, output_dir=str(output_dir), **({} if threads is None else {"threads": threads})
+    )
 
 
 def finished(config: OnlineConfig) -> bool:
