@@ -23,8 +23,8 @@ class ArtefactsConfig:
 
     task: str = "petri_dish_delidding"
     """lab task"""
-    demos: int = 20
-    """non-expert demos"""
+    demos: int | None = None
+    """non-expert demos; default the task's own (``kf_lab`` task's ``demos``: 20, the paper's, on most tasks)"""
     demos_from_lerobot: Path | None = None
     """start from the demos of this LeRobot dataset (v3.0) instead of scripted ones (docs/lerobot.md)"""
     image_size: int = 256
@@ -53,7 +53,9 @@ class ArtefactsConfig:
     def __post_init__(self):
         if self.task not in kf_lab.TASK_NAMES:
             raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
-        for name in ("demos", "encoder_steps", "encoder_threads", "generator_steps", "holdout_demos", "wrist_updates"):
+        if self.demos is not None:
+            positive_int("demos", self.demos)
+        for name in ("encoder_steps", "encoder_threads", "generator_steps", "holdout_demos", "wrist_updates"):
             positive_int(name, getattr(self, name))
         positive_int("seed", self.seed, minimum=0)
         if self.wrist_pixels < 0 or self.wrist_pixels % 16:
@@ -64,11 +66,43 @@ class ArtefactsConfig:
             )
         self.output_dir = self.output_dir or Path("outputs/pipeline") / self.task
 
+    @property
+    def demo_count(self) -> int:
+        """``demos``, or the task's own count where it is not given (resolved here, not at construction, because the
+        benchmark replaces ``task`` in one config for every task)."""
+        return kf_lab.TASKS[self.task].demos if self.demos is None else self.demos
+
 
 def seeded(cfg: ArtefactsConfig, seed: int) -> dict:
     """A recipe's ``seed`` setting for the artefacts' draw; none for draw 0 (the recipes' default), so that the
     records of the artefacts made before draws existed are what they always were."""
     return {"seed": seed} if cfg.seed else {}
+
+
+def check_demos(cfg: ArtefactsConfig, run: Path, source: str | None) -> None:
+    """Raises if the demos in ``run`` are not the ones ``cfg`` asks for (their source, draw, count or difficulty):
+    other demos must not feed the next stages."""
+    demos, recorded = run / "demos", run / "commands" / "collect_demos.json"
+    recorded = json.loads(recorded.read_text()) if recorded.exists() else None
+    if recorded is not None and recorded.get("from_lerobot") != source:
+        raise ValueError(
+            f"the demos in {demos} do not come from {source or 'the scripted demonstrator'}: pick another --output-dir"
+        )
+    if recorded is not None and source is None and recorded.get("seed", 0) != 1000 * cfg.seed:
+        raise ValueError(f"the demos in {demos} are not draw {cfg.seed}'s: pick another --output-dir")
+    if recorded is not None and source is None and recorded.get("demos", cfg.demo_count) != cfg.demo_count:
+        raise ValueError(
+            f"the demos in {demos} are {recorded['demos']}, not the {cfg.demo_count} asked for: pick another "
+            "--output-dir"
+        )
+    manifest = demos / "manifest.json"
+    made_at = json.loads(manifest.read_text())["metadata"].get("difficulty") if manifest.exists() else None
+    asked = kf_lab.difficulty_record(cfg.task)
+    if made_at is not None and made_at != asked:  # demo sets made before the metadata held it are the paper's
+        raise ValueError(
+            f"the demos in {demos} were made at {cfg.task}'s difficulty {made_at}, not at its {asked} now: pick "
+            "another --output-dir"
+        )
 
 
 def prepare(cfg: ArtefactsConfig) -> Path:
@@ -82,7 +116,7 @@ def prepare(cfg: ArtefactsConfig) -> Path:
     if not (demos / "manifest.json").exists():
         settings = {
             "task": cfg.task,
-            "demos": cfg.demos,
+            "demos": cfg.demo_count,
             "output": str(demos),
             "image_size": cfg.image_size,
             "wrist_image_size": cfg.wrist_image_size,
@@ -91,23 +125,7 @@ def prepare(cfg: ArtefactsConfig) -> Path:
             settings["from_lerobot"] = source
         settings |= seeded(cfg, 1000 * cfg.seed)
         run_recipe("collect_demos", settings, commands / "collect_demos.json")
-    recorded = commands / "collect_demos.json"
-    recorded = json.loads(recorded.read_text()) if recorded.exists() else None
-    if recorded is not None and recorded.get("from_lerobot") != source:
-        # demos on disk from another source than the one asked for must not feed the next stages
-        raise ValueError(
-            f"the demos in {demos} do not come from {source or 'the scripted demonstrator'}: pick another --output-dir"
-        )
-    if recorded is not None and source is None and recorded.get("seed", 0) != 1000 * cfg.seed:
-        raise ValueError(f"the demos in {demos} are not draw {cfg.seed}'s: pick another --output-dir")
-    manifest = demos / "manifest.json"
-    made_at = json.loads(manifest.read_text())["metadata"].get("difficulty") if manifest.exists() else None
-    asked = kf_lab.difficulty_record(cfg.task)
-    if made_at is not None and made_at != asked:  # demo sets made before the metadata held it are the paper's
-        raise ValueError(
-            f"the demos in {demos} were made at {cfg.task}'s difficulty {made_at}, not at its {asked} now: pick "
-            "another --output-dir"
-        )
+    check_demos(cfg, run, source)
     if not encoder.exists():
         run_recipe(
             "train_encoder",

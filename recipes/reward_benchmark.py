@@ -97,8 +97,10 @@ FAILURES = {
         kf_lab.FailureMode("stall_before_closing", "stall", stage=8, delay=2),
     ),
 }
-for _variant in kf_lab.VARIANT_TASKS:  # a variant (a subclass of its task) fails the ways its task does
-    FAILURES[_variant] = FAILURES[kf_lab.TASKS[_variant].__base__.name]
+for _variant in kf_lab.VARIANT_TASKS:  # a variant (a subclass of its task, at any depth) fails the ways its task does
+    FAILURES[_variant] = next(
+        FAILURES[cls.name] for cls in kf_lab.TASKS[_variant].__mro__[1:] if getattr(cls, "name", None) in FAILURES
+    )
 
 
 @dataclass

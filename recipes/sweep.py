@@ -33,6 +33,11 @@ METHODS = {
         "Ours (kf_torchrl default)",
         {"stage_rule": "kf_torchrl", "stage_observation": True, "episode_rule": True},
     ),
+    # Its ablation: the same reward and episode rule, the learner blind to the stage (docs/reward.md). Only when asked.
+    "ours_default_wo_stage": (
+        "Ours (kf_torchrl default) w/o stage input",
+        {"stage_rule": "kf_torchrl", "stage_observation": False, "episode_rule": True},
+    ),
 }
 PAPER_METHODS = ("ours", "ours_wo_ke", "hil_conrft", "hil_serl", "hg_dagger")  # Table I's, the default sweep
 # name -> OnlineConfig fields. "default": one seed of the 4 x 5 sweep in about two hours on a 2-core CPU;

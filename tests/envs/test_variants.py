@@ -1,8 +1,10 @@
 """The difficulty variants: the paper's task under a setting of its own, kept apart from it by name."""
 
 import kf_lab
-from kf_lab.tasks import LiquidTransfer, LiquidTransferDifficulty, PetriDishDelidding, PipettingProtocol
+from kf_lab.tasks import LiquidTransfer, LiquidTransferDifficulty, PetriDishDelidding, PipettingProtocol, TipAttachment
+from kf_lab.tasks.tip_attachment import APPROACH_HEIGHT, HOVER_HEIGHT
 
+import numpy as np
 import pytest
 
 BASES = {
@@ -48,3 +50,22 @@ def test_a_tube_volume_that_overflows_the_tube_is_refused():
 def test_a_target_fraction_outside_0_1_is_refused(fraction):
     with pytest.raises(ValueError, match="target_fraction"):
         LiquidTransferDifficulty(target_fraction=fraction)
+
+
+@pytest.mark.parametrize(
+    ("task", "descends"), [("tip_attachment", False), ("pipetting_protocol_wide_tolerances", True)]
+)
+def test_the_expert_descends_onto_the_tip_within_a_tolerance_wider_than_3_mm(task, descends):
+    # 3.5 mm off the tip's axis, 1 cm above it: outside the paper's 1.5 mm (and the expert's 3 mm), inside 4 mm
+    env = kf_lab.LabEnv(task, obs_mode="state")
+    env.reset(seed=0)
+    seating = env.task if isinstance(env.task, TipAttachment) else env.task.parts[0]
+    goal = seating.data.xpos[seating.tip] + [0.0035, 0.0, 0.01]
+    for _ in range(40):
+        action = np.zeros(7)
+        action[:3] = np.clip((goal - env.robot.tcp_pos) / env.robot.scale.translation, -0.5, 0.5)
+        env.step(action)
+    assert seating.lateral_error() == pytest.approx(0.0035, abs=3e-4)
+    assert -seating.depth() == pytest.approx(0.01, abs=5e-4)
+    target_height = seating.expert_plan().target[2] - seating.hole[2]
+    assert target_height == pytest.approx(HOVER_HEIGHT if descends else APPROACH_HEIGHT)

@@ -49,9 +49,11 @@ def test_each_method_is_a_config_of_the_one_online_recipe(benchmark, tmp_path):
         ("sparse", "bc", "keyframes", 1.0),
         ("keyframe_verified", "conrft", "keyframes", 0.5),
     }
-    assert set(cfg.methods) == set(benchmark.METHODS) - {"ours_verified", "ours_default"}  # Table I's methods
+    assert set(cfg.methods) == set(benchmark.METHODS) - {"ours_verified", "ours_default", "ours_default_wo_stage"}
     assert (configs["ours_default"].stage_rule, configs["ours_default"].stage_observation) == ("kf_torchrl", True)
     assert configs["ours_default"].episode_rule and not configs["ours"].episode_rule
+    ablation = configs["ours_default_wo_stage"]
+    assert (ablation.stage_rule, ablation.stage_observation, ablation.episode_rule) == ("kf_torchrl", False, True)
     shared = {
         "frames",
         "offline_updates",
@@ -336,6 +338,24 @@ def test_the_artefacts_draw_seeds_every_stage_and_a_folder_of_another_draw_is_re
     (folder / "commands").mkdir(parents=True)
     (folder / "commands" / "collect_demos.json").write_text(json.dumps({"task": TASK}))  # draw 0's demos
     with pytest.raises(ValueError, match="not draw 2's"):
+        artefacts.prepare(cfg)
+
+
+def test_the_demo_count_is_the_tasks_own_unless_given_and_a_folder_of_another_count_is_refused(
+    recipe, tmp_path, monkeypatch
+):
+    artefacts = recipe("artefacts")
+    started = {}
+    monkeypatch.setattr(artefacts, "run_recipe", lambda name, settings, _: started.setdefault(name, settings))
+    monkeypatch.setattr(artefacts.kf_lab.TASKS[TASK], "demos", 7)
+    cfg = artefacts.ArtefactsConfig(task=TASK, output_dir=tmp_path / TASK)
+    assert cfg.demo_count == 7 and artefacts.ArtefactsConfig(task=TASK, demos=3).demo_count == 3
+    with pytest.raises(FileNotFoundError):  # the stub made nothing for the encoder to read
+        artefacts.prepare(cfg)
+    assert started["collect_demos"]["demos"] == 7
+    (tmp_path / TASK / "commands").mkdir(parents=True)
+    (tmp_path / TASK / "commands" / "collect_demos.json").write_text(json.dumps({"task": TASK, "demos": 20}))
+    with pytest.raises(ValueError, match="are 20, not the 7 asked for"):
         artefacts.prepare(cfg)
 
 

@@ -106,6 +106,7 @@ class LabTask(abc.ABC):
     instruction: ClassVar[str]
     difficulty_class: ClassVar[type[Difficulty]] = Difficulty
     default_difficulty: ClassVar[Difficulty | None] = None  # a variant's own setting; None: difficulty_class()
+    demos: ClassVar[int] = 20  # non-expert demos the pipeline and the benchmark collect by default (the paper's 20)
 
     def __init__(self, difficulty: Difficulty | None = None):
         if difficulty is None:

@@ -305,14 +305,18 @@ class TipAttachment(LabTask):
             press_depth = (self.difficulty.seat_depth + self.difficulty.max_depth) / 2
             return Plan(np.array([*tip[:2], hole[2] - press_depth]), 0.0, speed=0.5)
         height, lateral = -self.depth(), self.lateral_error()
+        # It descends once within `centred` of the opening, which the descent itself corrects; where the tolerance
+        # is wider than 3 mm, within the tolerance, so that demos do not switch between rising and descending at
+        # errors the actor's inputs cannot resolve (a BC actor then hovers above the tip).
+        centred = max(0.003, self.difficulty.align_tolerance)
         low = height < 0.008
-        if lateral > (0.005 if low else 0.003):
-            if low and lateral > 0.005:
+        if lateral > (centred + 0.002 if low else centred):
+            if low and lateral > centred + 0.002:
                 return Plan(np.array([*tcp[:2], hole[2] + APPROACH_HEIGHT]), 0.0)  # rise before moving sideways
             return Plan(np.array([*tip[:2], hole[2] + APPROACH_HEIGHT]), 0.0)
         if height > HOVER_HEIGHT + 0.002:
             return Plan(np.array([*tip[:2], hole[2] + HOVER_HEIGHT]), 0.0, speed=0.4)
-        if lateral > 0.003:
+        if lateral > centred:
             return Plan(np.array([*tip[:2], hole[2] + HOVER_HEIGHT]), 0.0, speed=0.3)  # centre before touching
         # Aim just below the opening in one short step, so the step that enters also corrects the lateral error.
         return Plan(np.array([*tip[:2], hole[2] - TOUCH_DEPTH]), 0.0, speed=0.6)

@@ -72,25 +72,26 @@ class PetriDishDeliddingTightGrasp(PetriDishDelidding):
 
 
 class PipettingProtocolWideTolerances(PipettingProtocol):
-    """The pipetting protocol with a looser tip seat, liquid transfer's wide tube and stations drawn closer to
-    their places.
+    """The pipetting protocol with a looser tip seat, liquid transfer's wide tube, stations drawn closer to their
+    places, and 40 demos.
 
     At the paper's tolerances 40 of 50 offline-start episodes never seat the tip (misalignment 22, tip slip 18).
-    Here the nozzle engages the tip up to 4 mm off its axis instead of 1.5 and a 2.5 mm press seats it instead of 4;
-    the transfer is ``LiquidTransferWideTube``'s with the tip lifted 3 cm above the rim instead of 1 before it is
-    carried, which keeps the expert's protocol above 150 steps (157-162 on seeds 0-7; with the wide tube alone
-    142-145); each station is drawn in a 1 cm square instead of 2. Its offline start with the frozen wrist encoder
-    is 0.06, below the benchmark's range (0.02-0.06 on the settings measured on the way): most failures stop before
-    the tip is lifted.
+    Here the nozzle engages the tip up to 4 mm off its axis instead of 1.5 and a 2.5 mm press seats it instead of 4
+    (the expert then descends onto the tip once within those 4 mm); the transfer is ``LiquidTransferWideTube``'s
+    with the tip lifted 3 cm above the rim instead of 1 before it is carried, which keeps the expert's protocol
+    above 150 steps (157-162 on seeds 0-7; with the wide tube alone 142-145); each station is drawn in a 1 cm square
+    instead of 2. One actor learns its 9 stages from 40 demos instead of 20 (from 20 its offline start is 0.08).
+    With the frozen wrist encoder its offline start is 0.42.
 
     Examples:
         >>> task = PipettingProtocolWideTolerances()
         >>> d = task.difficulty
-        >>> task.name, d.tip.align_tolerance, d.tip.seat_depth, d.transfer.opening_radius, d.object_range
-        ('pipetting_protocol_wide_tolerances', 0.004, 0.0025, 0.01, 0.01)
+        >>> task.name, d.tip.align_tolerance, d.tip.seat_depth, d.transfer.opening_radius, d.object_range, task.demos
+        ('pipetting_protocol_wide_tolerances', 0.004, 0.0025, 0.01, 0.01, 40)
     """
 
     name = "pipetting_protocol_wide_tolerances"
+    demos = 40
     default_difficulty = PipettingProtocolDifficulty(
         object_range=0.01,
         tip=TipAttachmentDifficulty(align_tolerance=0.004, seat_depth=0.0025),
