@@ -83,18 +83,20 @@ def check_demos(cfg: ArtefactsConfig, run: Path, source: str | None) -> None:
     """Raises if the demos in ``run`` are not the ones ``cfg`` asks for (their source, draw, count or difficulty):
     other demos must not feed the next stages."""
     demos, recorded = run / "demos", run / "commands" / "collect_demos.json"
-    recorded = json.loads(recorded.read_text()) if recorded.exists() else None
-    if recorded is not None and recorded.get("from_lerobot") != source:
-        raise ValueError(
-            f"the demos in {demos} do not come from {source or 'the scripted demonstrator'}: pick another --output-dir"
-        )
-    if recorded is not None and source is None and recorded.get("seed", 0) != 1000 * cfg.seed:
-        raise ValueError(f"the demos in {demos} are not draw {cfg.seed}'s: pick another --output-dir")
-    if recorded is not None and source is None and recorded.get("demos", cfg.demo_count) != cfg.demo_count:
-        raise ValueError(
-            f"the demos in {demos} are {recorded['demos']}, not the {cfg.demo_count} asked for: pick another "
-            "--output-dir"
-        )
+    if recorded.exists():
+        recorded = json.loads(recorded.read_text())
+        if recorded.get("from_lerobot") != source:
+            raise ValueError(
+                f"the demos in {demos} do not come from {source or 'the scripted demonstrator'}: pick another "
+                "--output-dir"
+            )
+        if source is None and recorded.get("seed", 0) != 1000 * cfg.seed:
+            raise ValueError(f"the demos in {demos} are not draw {cfg.seed}'s: pick another --output-dir")
+        if source is None and recorded.get("demos", cfg.demo_count) != cfg.demo_count:
+            raise ValueError(
+                f"the demos in {demos} are {recorded['demos']}, not the {cfg.demo_count} asked for: pick another "
+                "--output-dir"
+            )
     manifest = demos / "manifest.json"
     made_at = json.loads(manifest.read_text())["metadata"].get("difficulty") if manifest.exists() else None
     asked = kf_lab.difficulty_record(cfg.task)

@@ -32,8 +32,8 @@ class Config:
 
     task: str = "petri_dish_delidding"
     """lab task to demonstrate"""
-    demos: int = 20
-    """demonstrations to store"""
+    demos: int | None = None
+    """demonstrations to store; default the task's own count (``kf_lab`` task's ``demos``: 20 on most tasks)"""
     level: str = "non_expert"
     """demonstrator level: expert or non_expert"""
     image_size: int = 256
@@ -60,6 +60,7 @@ class Config:
             raise ValueError(f"unknown task {self.task!r}; expected one of {kf_lab.TASK_NAMES}")
         if self.level not in kf_lab.EXPERT_LEVELS:
             raise ValueError(f"unknown level {self.level!r}; expected one of {sorted(kf_lab.EXPERT_LEVELS)}")
+        self.demos = kf_lab.TASKS[self.task].demos if self.demos is None else self.demos
         positive_int("demos", self.demos)
         self.max_attempts = self.max_attempts or 3 * self.demos
         self.output = self.output or Path("outputs/demos") / self.task

@@ -39,6 +39,13 @@ def test_collect_demos_stores_loadable_labelled_demos(tmp_path, recipe):
     assert demos.camera_sizes == (32, 24)  # what every later recipe builds its env at
 
 
+def test_collect_demos_collects_the_tasks_own_count_unless_given(recipe):
+    collect = recipe("collect_demos")
+    assert collect.Config().demos == 20 and collect.Config(task="pipetting_protocol_wide_tolerances").demos == 40
+    assert collect.Config(task="pipetting_protocol_wide_tolerances", demos=5).demos == 5
+    assert collect.Config(task="pipetting_protocol_wide_tolerances").max_attempts == 120
+
+
 def test_camera_sizes_names_what_the_demos_lack(tmp_path):
     with DemoWriter(tmp_path / "demos", metadata={"task": "toy", "image_size": 32}) as writer:
         writer.add_episode(
