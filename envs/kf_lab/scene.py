@@ -117,12 +117,14 @@ def scene_xml(tool: str, objects: str, equalities: str = "", home=(0.0, -0.05, 0
     geometry, actuators = tool_xml(tool)
     hx, hy, hz = home
     width, height = offscreen
+    # numstacks="4" (MuJoCo's default is 16): the scene's cylinders dominate software rendering; 4 stacks render
+    # 1.2-2.2x faster and move images by 0.001-0.003 grey levels on average at the encoders' 64 px (docs/benchmark.md).
     return f"""
 <mujoco model="kf_lab">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{TIMESTEP}" integrator="implicitfast"/>
   <visual>
-    <quality offsamples="0" shadowsize="0"/>
+    <quality offsamples="0" shadowsize="0" numstacks="4"/>
     <global offwidth="{width}" offheight="{height}"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
   </visual>
