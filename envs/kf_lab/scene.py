@@ -118,7 +118,7 @@ def scene_xml(tool: str, objects: str, equalities: str = "", home=(0.0, -0.05, 0
     hx, hy, hz = home
     width, height = offscreen
     # numstacks="4" (MuJoCo's default is 16): the scene's cylinders dominate software rendering; 4 stacks render
-    # 1.2-2.2x faster and move images by 0.001-0.003 grey levels on average at the encoders' 64 px (docs/benchmark.md).
+    # 1.2-2.2x faster and move images by 0.001-0.003 grey levels on average at the encoders' 64 px (benchmarks/render_tessellation.py).
     return f"""
 <mujoco model="kf_lab">
   <compiler angle="radian" autolimits="true"/>
