@@ -5,6 +5,7 @@ on disk by running the collect_demos, train_encoder, train_generator and train_w
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -80,8 +81,9 @@ def seeded(cfg: ArtefactsConfig, seed: int) -> dict:
 
 
 def check_demos(cfg: ArtefactsConfig, run: Path, source: str | None) -> None:
-    """Raises if the demos in ``run`` are not the ones ``cfg`` asks for (their source, draw, count or difficulty):
-    other demos must not feed the next stages."""
+    """Raises if the demos in ``run`` are not the ones ``cfg`` asks for (their source, draw, count, difficulty or
+    scripted expert's version; warns where the demos predate the version's record): other demos must not feed the
+    next stages."""
     demos, recorded = run / "demos", run / "commands" / "collect_demos.json"
     if recorded.exists():
         recorded = json.loads(recorded.read_text())
@@ -98,13 +100,26 @@ def check_demos(cfg: ArtefactsConfig, run: Path, source: str | None) -> None:
                 "--output-dir"
             )
     manifest = demos / "manifest.json"
-    made_at = json.loads(manifest.read_text())["metadata"].get("difficulty") if manifest.exists() else None
-    asked = kf_lab.difficulty_record(cfg.task)
+    metadata = json.loads(manifest.read_text())["metadata"] if manifest.exists() else {}
+    made_at, asked = metadata.get("difficulty"), kf_lab.difficulty_record(cfg.task)
     if made_at is not None and made_at != asked:  # demo sets made before the metadata held it are the paper's
         raise ValueError(
             f"the demos in {demos} were made at {cfg.task}'s difficulty {made_at}, not at its {asked} now: pick "
             "another --output-dir"
         )
+    if source is None and manifest.exists():
+        version = metadata.get("expert_version")
+        if version is None:  # made before demo sets recorded it: the expert may have changed since
+            warnings.warn(
+                f"the demos in {demos} do not record their scripted expert's version; they may be an older "
+                f"expert's than kf_lab's {kf_lab.EXPERT_VERSION} (make them again in another --output-dir to be sure)",
+                stacklevel=2,
+            )
+        elif version != kf_lab.EXPERT_VERSION:
+            raise ValueError(
+                f"the demos in {demos} were made by scripted expert version {version}, not kf_lab's "
+                f"{kf_lab.EXPERT_VERSION} now: pick another --output-dir"
+            )
 
 
 def prepare(cfg: ArtefactsConfig) -> Path:

@@ -121,7 +121,7 @@ def collect(cfg: Config) -> Path:
     """Scripted demos of ``cfg.task`` at ``cfg.output``."""
     env = gym.make(kf_lab.ENV_IDS[cfg.task], image_size=cfg.image_size, wrist_image_size=cfg.wrist_image_size)
     expert = kf_lab.ScriptedExpert(env, cfg.level)
-    metadata = task_metadata(cfg) | {"demonstrator": cfg.level}
+    metadata = task_metadata(cfg) | {"demonstrator": cfg.level, "expert_version": kf_lab.EXPERT_VERSION}
     seeds, successes = [], []
     with (
         DemoWriter(cfg.output, metadata, overwrite=cfg.overwrite) as writer,

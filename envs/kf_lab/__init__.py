@@ -21,6 +21,7 @@ from .env import LabEnv
 from .experts import (
     EXPERT,
     EXPERT_LEVELS,
+    EXPERT_VERSION,
     NON_EXPERT,
     Episode,
     ExpertConfig,
@@ -81,6 +82,7 @@ __all__ = [
     "EXPERT",
     "NON_EXPERT",
     "EXPERT_LEVELS",
+    "EXPERT_VERSION",
     "FailureMode",
     "Episode",
     "run_expert_episode",

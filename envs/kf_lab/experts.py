@@ -17,6 +17,11 @@ import numpy as np
 from .conventions import ACTION_DIM
 from .env import LabEnv
 
+# The scripted demonstrator's version, recorded in every demo set it makes: bumped whenever a change to a task's
+# expert_plan or to ScriptedExpert changes the actions it takes, so that the artefacts refuse demos of another
+# version (recipes/artefacts.py). 2: the descent onto a tip within max(3 mm, the task's alignment tolerance).
+EXPERT_VERSION = 2
+
 
 @dataclass(frozen=True)
 class ExpertConfig:

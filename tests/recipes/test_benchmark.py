@@ -3,8 +3,11 @@ valid files; an interrupted sweep resumes without redoing finished runs; Ray wor
 
 import dataclasses
 import json
+import warnings
 from pathlib import Path
 from types import SimpleNamespace
+
+import kf_lab
 
 import matplotlib.image
 import numpy as np
@@ -370,6 +373,26 @@ def test_demos_made_at_another_difficulty_of_the_task_are_refused(recipe, tmp_pa
     (folder / "demos" / "manifest.json").write_text(json.dumps({"metadata": metadata}))
     with pytest.raises(ValueError, match="not at its"):
         artefacts.prepare(artefacts.ArtefactsConfig(task="liquid_transfer_wide_tube", output_dir=folder))
+
+
+def test_demos_of_another_expert_version_are_refused_and_unrecorded_ones_warned_of(recipe, tmp_path, monkeypatch):
+    artefacts, collect = recipe("artefacts"), recipe("collect_demos")
+    monkeypatch.setattr(artefacts, "run_recipe", lambda *args: None)
+    folder = tmp_path / TASK
+    (folder / "demos").mkdir(parents=True)
+    metadata = collect.task_metadata(collect.Config(task=TASK))
+    cfg = artefacts.ArtefactsConfig(task=TASK, output_dir=folder)
+    manifest = folder / "demos" / "manifest.json"
+    older = pytest.raises(ValueError, match="expert version")
+    unrecorded = pytest.warns(UserWarning, match="do not record their scripted expert's version")
+    for version, expected in ((kf_lab.EXPERT_VERSION - 1, older), (None, unrecorded)):
+        manifest.write_text(json.dumps({"metadata": metadata | {"expert_version": version}}))
+        with expected:
+            artefacts.check_demos(cfg, folder, None)
+    manifest.write_text(json.dumps({"metadata": metadata | {"expert_version": kf_lab.EXPERT_VERSION}}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        artefacts.check_demos(cfg, folder, None)  # the current expert's: neither refused nor warned of
 
 
 def test_every_run_has_the_sweeps_condition_and_another_condition_is_refused_in_its_folder(benchmark, tmp_path):

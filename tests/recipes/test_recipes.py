@@ -2,6 +2,8 @@
 
 import json
 
+import kf_lab
+
 import numpy as np
 import pytest
 import torch
@@ -31,6 +33,7 @@ def test_collect_demos_stores_loadable_labelled_demos(tmp_path, recipe):
     path = collect.main(collect.Config(demos=2, image_size=32, wrist_image_size=24, output=tmp_path / "demos"))
     demos = load_demos(path, min_length=8)
     assert len(demos) == 2 and demos.metadata["stages"] == ["Reach", "Grasp", "Lift", "Relocate"]
+    assert demos.metadata["expert_version"] == kf_lab.EXPERT_VERSION  # what the artefacts check
     episode = demos[0]
     assert episode["image"].shape[1:] == (32, 32, 3) and episode["wrist_image"].shape[1:] == (24, 24, 3)
     assert episode["stage"][0] == 0 and episode["stage"][-1] == 4 and episode["is_terminal"][-1]
