@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# Protocol 2.1's sweep (docs/benchmark.md, "Protocol 2"), one slice (task, condition, seed, all its methods) after
+# another in the pre-registered order: seed 1 on every cell, then 2, then 3; the protocol tasks before the single
+# tasks. Each slice skips its finished runs and resumes an interrupted one from its checkpoint, so the script goes on
+# where it stopped, on this machine or, with results/ and outputs/pipeline_v2, on another. After each slice the
+# tables in results/benchmark_v2_<condition> are rebuilt over every cell of the protocol (a cell names the seeds it
+# has while some are missing).
+# Usage: bash scripts/protocol2_sweep.sh          (the sweep, then the tables)
+#        bash scripts/protocol2_sweep.sh report   (the tables alone, from the runs kept in results/)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+
+PROTOCOL_TASKS=(pipetting_protocol_wide_tolerances sample_run)
+SINGLE_TASKS=(petri_dish_delidding_tight_grasp centrifuge_tube_loading liquid_transfer_wide_tube tip_attachment)
+MAIN_METHODS=(ours hil_conrft ours_default hg_dagger)  # at seeds 1-3 on every task
+SETTINGS=(--budget paper --artefacts-per-seed --artefacts-dir outputs/pipeline_v2 --pipeline.wrist-pixels 64
+  --workers 2 --threads 1)
+
+slice() {  # condition task seed methods...
+  local condition=$1 task=$2 seed=$3
+  shift 3
+  echo "== protocol 2.1: $task, $condition, seed $seed: $* ($(date -u +%FT%TZ))"
+  .venv/bin/python recipes/benchmark.py "${SETTINGS[@]}" --condition "$condition" --tasks "$task" --seeds "$seed" \
+    --methods "$@" --output-dir "outputs/benchmark_v2_$condition" --keep-dir "results/benchmark_v2_$condition"
+}
+
+report() {  # every planned cell of both conditions, from the kept runs
+  .venv/bin/python recipes/benchmark.py "${SETTINGS[@]}" --condition budgeted --report-only --seeds 1 2 3 \
+    --tasks "${PROTOCOL_TASKS[@]}" "${SINGLE_TASKS[@]}" \
+    --methods "${MAIN_METHODS[@]}" hil_serl ours_wo_ke ours_default_wo_stage --output-dir results/benchmark_v2_budgeted
+  .venv/bin/python recipes/benchmark.py "${SETTINGS[@]}" --condition assisted --report-only --seeds 1 2 3 \
+    --tasks "${PROTOCOL_TASKS[@]}" --methods "${MAIN_METHODS[@]}" hil_serl ours_wo_ke \
+    --output-dir results/benchmark_v2_assisted
+}
+
+if [[ ${1:-} == report ]]; then
+  report
+  exit
+fi
+for seed in 1 2 3; do
+  extra=()  # HIL-SERL and w/o KE at seeds 1-2, on the protocol tasks
+  if ((seed <= 2)); then extra=(hil_serl ours_wo_ke); fi
+  for task in "${PROTOCOL_TASKS[@]}"; do
+    for condition in budgeted assisted; do
+      slice "$condition" "$task" "$seed" "${MAIN_METHODS[@]}" "${extra[@]}"
+      report
+    done
+  done
+  for task in "${SINGLE_TASKS[@]}"; do
+    probe=()  # the reward issue's probe: the default without the stage input, liquid transfer, seeds 1-2
+    if [[ $task == liquid_transfer_wide_tube ]] && ((seed <= 2)); then probe=(ours_default_wo_stage); fi
+    slice budgeted "$task" "$seed" "${MAIN_METHODS[@]}" "${probe[@]}"
+    report
+  done
+done
