@@ -277,7 +277,7 @@ def test_a_recorded_runs_settings_json_gives_back_its_settings_exactly():
     paths = sorted((ROOT / "results").glob("*/runs/**/settings.json"))  # the benchmark runs' settings
     # the offline starts', the calibration's candidates included
     starts = sorted((ROOT / "results" / "headroom" / "bc_start").glob("**/settings.json"))
-    assert len(paths) == 96 and len(starts) >= 6
+    assert len(paths) >= 96 and len(starts) >= 6  # the sweeps kept so far; more as slices land
     for path in paths + starts:
         recorded = json.loads(path.read_text())
         again = commands.parse(factories.OnlineConfig, ["--config", str(path)])
