@@ -22,14 +22,14 @@ from dataclasses import dataclass
 
 import kf_lab
 import kf_lab.env
+import kf_lab.scene
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 import tyro
 
-SCENE_QUALITY = '<quality offsamples="0" shadowsize="0" numstacks="4"/>'
-DEFAULT_QUALITY = '<quality offsamples="0" shadowsize="0"/>'
+DEFAULT_QUALITY = kf_lab.scene.QUALITY.replace(' numstacks="4"', "")  # the scene's, at MuJoCo's default stacks
 
 
 @dataclass
@@ -63,14 +63,7 @@ def with_quality(quality: str):
     A benchmark-only patch of the module's ``scene_xml`` (the env has no rendering-quality argument, on purpose:
     the benchmark's images are one setting)."""
     scene_xml = kf_lab.scene.scene_xml
-
-    def patched(*args, **kwargs):
-        xml = scene_xml(*args, **kwargs)
-        if SCENE_QUALITY not in xml:
-            raise RuntimeError("the scene's <quality> element changed; update this benchmark's SCENE_QUALITY")
-        return xml.replace(SCENE_QUALITY, quality)
-
-    kf_lab.env.scene_xml = patched
+    kf_lab.env.scene_xml = lambda *args, **kwargs: scene_xml(*args, **kwargs).replace(kf_lab.scene.QUALITY, quality)
 
 
 def step_ms(task: str, cfg: Config) -> float:
@@ -103,8 +96,8 @@ def episode_frames(task: str, cfg: Config) -> list[torch.Tensor]:
 
 
 def main(cfg: Config) -> None:
-    settings = {"MuJoCo default (16 stacks)": DEFAULT_QUALITY, "scene (4 stacks)": SCENE_QUALITY}
-    settings |= {quality: f'<quality offsamples="0" shadowsize="0" {quality}/>' for quality in cfg.candidates}
+    settings = {"MuJoCo default (16 stacks)": DEFAULT_QUALITY, "scene (4 stacks)": kf_lab.scene.QUALITY}
+    settings |= {quality: DEFAULT_QUALITY.replace("/>", f" {quality}/>") for quality in cfg.candidates}
     print(f"pixel env step (best of {cfg.repeats} x {cfg.steps}), image change at {cfg.side} px against the default")
     print("| task | setting | ms/step | speed-up | mean change front / wrist | share > 8 levels | step-to-step |")
     print("|---|---|---|---|---|---|---|")
@@ -114,12 +107,14 @@ def main(cfg: Config) -> None:
         motion = " / ".join(f"{(view[1:] - view[:-1]).abs().mean():.3f}" for view in reference)
         for name, quality in settings.items():
             with_quality(quality)
-            ms = default_ms if quality == DEFAULT_QUALITY else step_ms(task, cfg)
-            change = [(a - b).abs() for a, b in zip(reference, episode_frames(task, cfg))]
+            default = quality == DEFAULT_QUALITY  # measured above, not again
+            ms = default_ms if default else step_ms(task, cfg)
+            frames = reference if default else episode_frames(task, cfg)
+            change = [(a - b).abs() for a, b in zip(reference, frames)]
             mean = " / ".join(f"{view.mean():.3f}" for view in change)
             share = max(float((view > 8).float().mean()) for view in change)
             print(f"| {task} | {name} | {ms:.1f} | {default_ms / ms:.2f} | {mean} | {share:.5f} | {motion} |")
-    with_quality(SCENE_QUALITY)
+    with_quality(kf_lab.scene.QUALITY)
 
 
 if __name__ == "__main__":

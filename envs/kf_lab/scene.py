@@ -30,6 +30,10 @@ VISUAL = 'contype="0" conaffinity="0"'
 
 TIMESTEP = 0.004
 SUBSTEPS = 25  # 25 x 4 ms = 0.1 s: one 10 Hz control step
+# numstacks="4" (MuJoCo's default is 16): the scene's cylinders dominate software rendering; 4 stacks make the pixel
+# env step 1.2-2.0x faster and move the 64 px images by at most 0.003 grey levels on average
+# (benchmarks/render_tessellation.py).
+QUALITY = '<quality offsamples="0" shadowsize="0" numstacks="4"/>'
 
 GRIPPER_MAX_HALF_OPENING = 0.056
 PIPETTE_TIP_LENGTH = 0.05
@@ -117,14 +121,12 @@ def scene_xml(tool: str, objects: str, equalities: str = "", home=(0.0, -0.05, 0
     geometry, actuators = tool_xml(tool)
     hx, hy, hz = home
     width, height = offscreen
-    # numstacks="4" (MuJoCo's default is 16): the scene's cylinders dominate software rendering; 4 stacks render
-    # 1.2-2.2x faster and move images by 0.001-0.003 grey levels on average at the encoders' 64 px (benchmarks/render_tessellation.py).
     return f"""
 <mujoco model="kf_lab">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{TIMESTEP}" integrator="implicitfast"/>
   <visual>
-    <quality offsamples="0" shadowsize="0" numstacks="4"/>
+    {QUALITY}
     <global offwidth="{width}" offheight="{height}"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
   </visual>
