@@ -1,5 +1,5 @@
 """benchmarks/render_tessellation.py renders the scene at the setting it names: MuJoCo's default against the
-scene's own, which it must find in the scene's XML."""
+scene's own (``kf_lab.scene.QUALITY``) and the candidates."""
 
 import importlib
 from pathlib import Path
