@@ -7,6 +7,7 @@
 # has while some are missing).
 # Usage: bash scripts/protocol2_sweep.sh          (the sweep, then the tables)
 #        bash scripts/protocol2_sweep.sh report   (the tables alone, from the runs kept in results/)
+#        bash scripts/protocol2_sweep.sh land     (after stopping a slice: its finished runs into results/, the tables)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl}
@@ -25,19 +26,37 @@ slice() {  # condition task seed methods...
     --methods "$@" --output-dir "outputs/benchmark_v2_$condition" --keep-dir "results/benchmark_v2_$condition"
 }
 
-report() {  # every planned cell of both conditions, from the kept runs
-  .venv/bin/python recipes/benchmark.py "${SETTINGS[@]}" --condition budgeted --report-only --seeds 1 2 3 \
-    --tasks "${PROTOCOL_TASKS[@]}" "${SINGLE_TASKS[@]}" \
-    --methods "${MAIN_METHODS[@]}" hil_serl ours_wo_ke ours_default_wo_stage --output-dir results/benchmark_v2_budgeted
-  .venv/bin/python recipes/benchmark.py "${SETTINGS[@]}" --condition assisted --report-only --seeds 1 2 3 \
-    --tasks "${PROTOCOL_TASKS[@]}" --methods "${MAIN_METHODS[@]}" hil_serl ours_wo_ke \
-    --output-dir results/benchmark_v2_assisted
+# every planned cell of each condition
+BUDGETED_CELLS=(--tasks "${PROTOCOL_TASKS[@]}" "${SINGLE_TASKS[@]}"
+  --methods "${MAIN_METHODS[@]}" hil_serl ours_wo_ke ours_default_wo_stage)
+ASSISTED_CELLS=(--tasks "${PROTOCOL_TASKS[@]}" --methods "${MAIN_METHODS[@]}" hil_serl ours_wo_ke)
+
+table() {  # condition, then benchmark.py's folder flags: the condition's table over every planned cell
+  local condition=$1
+  local -n cells=${condition^^}_CELLS
+  shift
+  .venv/bin/python recipes/benchmark.py "${SETTINGS[@]}" --condition "$condition" --report-only --seeds 1 2 3 \
+    "${cells[@]}" "$@"
 }
 
-if [[ ${1:-} == report ]]; then
-  report
-  exit
-fi
+report() {  # both conditions' tables, from the kept runs
+  table budgeted --output-dir results/benchmark_v2_budgeted
+  table assisted --output-dir results/benchmark_v2_assisted
+}
+
+case ${1:-} in
+  report)
+    report
+    exit
+    ;;
+  land)  # a slice copies its runs into results/ at its end; a stopped one's finished runs get there this way
+    for condition in budgeted assisted; do
+      table "$condition" --output-dir "outputs/benchmark_v2_$condition" --keep-dir "results/benchmark_v2_$condition"
+    done
+    report
+    exit
+    ;;
+esac
 for seed in 1 2 3; do
   extra=()  # HIL-SERL and w/o KE at seeds 1-2, on the protocol tasks
   if ((seed <= 2)); then extra=(hil_serl ours_wo_ke); fi
