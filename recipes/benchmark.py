@@ -22,7 +22,9 @@ budget, ``--budget bc_start`` the offline start alone (no online step); ``--cond
 simulated human to a fixed budget; ``--report-only`` writes the table and figure from the selected runs that have
 finished, starting none; ``--keep-dir`` copies the table, figure and the runs' small records (no checkpoints) to a
 folder kept in the repository (``results/``), from which ``--report-only`` rebuilds the table on any machine, and
-whose runs a sweep given the same ``--keep-dir`` on another machine counts as finished.
+whose runs a sweep given the same ``--keep-dir`` on another machine counts as finished. ``--stop-file F`` drains a
+sweep: once ``F`` exists no further preparation or run starts, the running ones finish and are tabulated (a run's
+checkpoint lives in ``outputs/``, which a new machine does not have, so a finished run is all that survives it).
 """
 
 from __future__ import annotations
@@ -101,6 +103,9 @@ class Config:
     """a folder of kept results, e.g. in the repository: its runs count as finished (their records are copied into
     output_dir first), and the table, the figure and every finished run's records (RUN_RECORDS, no checkpoints) are
     copied back at the end; --report-only --output-dir there rebuilds the table on any machine"""
+    stop_file: Path | None = None
+    """once this file exists, no further preparation or run starts (each job looks as it starts): the running runs
+    finish and are tabulated, the others are left for a later invocation"""
 
     def __post_init__(self):
         check_selection(self.tasks, self.methods, self.budget)
@@ -112,6 +117,7 @@ class Config:
         # absolute: Ray workers need not start in this directory
         self.artefacts_dir, self.output_dir = self.artefacts_dir.resolve(), self.output_dir.resolve()
         self.keep_dir = self.keep_dir and self.keep_dir.resolve()
+        self.stop_file = self.stop_file and self.stop_file.resolve()
         if self.keep_dir == self.output_dir:
             raise ValueError("keep_dir must differ from output_dir (it is where the records are copied)")
 
@@ -164,21 +170,30 @@ def prepare_task(cfg: Config, task: str, seed: int) -> Path:
     )
 
 
-def execute(cfg: Config, jobs: list[tuple[str, callable, tuple]]) -> list[str]:
+def unless_stopped(stop_file: Path | None, function: callable, args: tuple) -> bool:
+    """Calls ``function(*args)`` unless ``stop_file`` exists; returns whether it was called."""
+    if stop_file is not None and stop_file.exists():
+        return False
+    function(*args)
+    return True
+
+
+def execute(cfg: Config, jobs: list[tuple[str, callable, tuple]]) -> tuple[list[str], list[str]]:
     """Runs ``(name, function, args)`` jobs here or on Ray workers; returns the names of those that failed (their
-    errors are printed; the others still run)."""
-    failed = []
+    errors are printed; the others still run) and of those not started because ``cfg.stop_file`` existed."""
+    failed, not_started = [], []
     if not jobs:  # nothing to start Ray for
-        return failed
+        return failed, not_started
     if cfg.workers == 1 and cfg.ray_address is None:
         for name, function, args in jobs:
             print(f"\n== {name}")
             try:
-                function(*args)
+                if not unless_stopped(cfg.stop_file, function, args):
+                    not_started.append(name)
             except Exception:  # noqa: BLE001 -- one broken run must not stop the sweep; it is reported at the end
                 traceback.print_exc()
                 failed.append(name)
-        return failed
+        return failed, not_started
     import ray  # the sweep extra: pip install -e ".[sweep]"
 
     environment = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
@@ -192,14 +207,15 @@ def execute(cfg: Config, jobs: list[tuple[str, callable, tuple]]) -> list[str]:
         ignore_reinit_error=True,
     )
     try:
-        remote = ray.remote(num_cpus=cfg.threads if cfg.ray_address else 1)(lambda function, args: function(*args))
-        pending = {remote.remote(function, args): name for name, function, args in jobs}
+        remote = ray.remote(num_cpus=cfg.threads if cfg.ray_address else 1)(unless_stopped)
+        pending = {remote.remote(cfg.stop_file, function, args): name for name, function, args in jobs}
         with tqdm(total=len(pending), desc="sweep jobs") as bar:
             while pending:
                 [ready], _ = ray.wait(list(pending))
                 name = pending.pop(ready)
                 try:
-                    ray.get(ready)
+                    if not ray.get(ready):
+                        not_started.append(name)
                 except Exception:  # noqa: BLE001 -- as above
                     traceback.print_exc()
                     failed.append(name)
@@ -207,7 +223,7 @@ def execute(cfg: Config, jobs: list[tuple[str, callable, tuple]]) -> list[str]:
                 bar.update()
     finally:
         ray.shutdown()
-    return failed
+    return failed, not_started
 
 
 def running_average(values: list[float], window: int = CURVE_WINDOW) -> np.ndarray:
@@ -560,7 +576,7 @@ def main(cfg: Config) -> dict:
     print(f"{len(configs) - len(unfinished)} of {len(configs)} runs already finished; running {len(todo)}")
     # one preparation per task, or per task and seed where each seed has artefacts of its own
     needed = dict.fromkeys((task, seed if cfg.artefacts_per_seed else cfg.seeds[0]) for task, _, seed in todo)
-    failed = execute(
+    failed, not_prepared = execute(
         cfg,
         [
             (f"prepare {task}" + (f" seed {seed}" if cfg.artefacts_per_seed else ""), prepare_task, (cfg, task, seed))
@@ -569,6 +585,8 @@ def main(cfg: Config) -> dict:
     )
     if failed:
         raise RuntimeError(f"preparation failed for {failed}; no run started")
+    if not_prepared:  # a drained sweep starts no run, as some would lack their artefacts
+        todo = []
     # the finished runs' recorded inputs, and the artefacts the runs about to start will read
     check_same_inputs(
         {
@@ -579,7 +597,7 @@ def main(cfg: Config) -> dict:
         per_seed=cfg.artefacts_per_seed,
     )
     commands = cfg.output_dir / "commands"  # the settings each run was started with
-    failed = execute(
+    failed, not_started = execute(
         cfg,
         [
             (
@@ -604,8 +622,11 @@ def main(cfg: Config) -> dict:
     minutes = (time.perf_counter() - started) / 60
     print(
         f"\n{table.read_text()}\n\ntable {table} (and .json), figure {figure}; this invocation took {minutes:.1f} "
-        f"min for {len(todo)} runs"
+        f"min for {len(todo) - len(not_started)} runs"
     )
+    if not_prepared or not_started:
+        left = ", ".join([*not_prepared, *not_started])
+        print(f"{cfg.stop_file} exists, so these did not start (a later invocation starts them): {left}")
     if failed:
         raise RuntimeError(f"{len(failed)} runs failed: {failed}; run the sweep again to retry them")
     return results

@@ -8,6 +8,7 @@
 # Usage: bash scripts/protocol2_sweep.sh          (the sweep, then the tables)
 #        bash scripts/protocol2_sweep.sh report   (the tables alone, from the runs kept in results/)
 #        bash scripts/protocol2_sweep.sh land     (after stopping a slice: its finished runs into results/, the tables)
+#        bash scripts/protocol2_sweep.sh drain    (the running runs finish and land, no other starts, the sweep ends)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-egl}
@@ -15,8 +16,9 @@ export MUJOCO_GL=${MUJOCO_GL:-egl}
 PROTOCOL_TASKS=(pipetting_protocol_wide_tolerances sample_run)
 SINGLE_TASKS=(petri_dish_delidding_tight_grasp centrifuge_tube_loading liquid_transfer_wide_tube tip_attachment)
 MAIN_METHODS=(ours hil_conrft ours_default hg_dagger)  # at seeds 1-3 on every task
+STOP_FILE=outputs/protocol2_sweep.stop  # a run's checkpoint is in outputs/, which a new machine does not have
 SETTINGS=(--budget paper --artefacts-per-seed --artefacts-dir outputs/pipeline_v2 --pipeline.wrist-pixels 64
-  --workers 2 --threads 1)
+  --workers 2 --threads 1 --stop-file "$STOP_FILE")
 
 slice() {  # condition task seed methods...
   local condition=$1 task=$2 seed=$3
@@ -39,6 +41,10 @@ table() {  # condition, then benchmark.py's folder flags: the condition's table 
     "${cells[@]}" "$@"
 }
 
+drained() {
+  [[ -e $STOP_FILE ]] && echo "== protocol 2.1: $STOP_FILE exists, the sweep ends ($(date -u +%FT%TZ))"
+}
+
 report() {  # both conditions' tables, from the kept runs
   table budgeted --output-dir results/benchmark_v2_budgeted
   table assisted --output-dir results/benchmark_v2_assisted
@@ -56,12 +62,19 @@ case ${1:-} in
     report
     exit
     ;;
+  drain)
+    mkdir -p outputs && touch "$STOP_FILE"
+    echo "$STOP_FILE made: the sweep starts no other run; its running ones finish and land in results/"
+    exit
+    ;;
 esac
+rm -f "$STOP_FILE"
 for seed in 1 2 3; do
   extra=()  # HIL-SERL and w/o KE at seeds 1-2, on the protocol tasks
   if ((seed <= 2)); then extra=(hil_serl ours_wo_ke); fi
   for task in "${PROTOCOL_TASKS[@]}"; do
     for condition in budgeted assisted; do
+      drained && exit
       slice "$condition" "$task" "$seed" "${MAIN_METHODS[@]}" "${extra[@]}"
       report
     done
@@ -69,6 +82,7 @@ for seed in 1 2 3; do
   for task in "${SINGLE_TASKS[@]}"; do
     probe=()  # the reward issue's probe: the default without the stage input, liquid transfer, seeds 1-2
     if [[ $task == liquid_transfer_wide_tube ]] && ((seed <= 2)); then probe=(ours_default_wo_stage); fi
+    drained && exit
     slice budgeted "$task" "$seed" "${MAIN_METHODS[@]}" "${probe[@]}"
     report
   done

@@ -41,6 +41,21 @@ def tiny_sweep(benchmark, recipe, tmp_path, **kwargs):
     )
 
 
+def write_finished_run(benchmark, config, success=0.7):
+    """The records of a run that finished its budget at final success ``success``, as train_online writes them."""
+    config.output_dir.mkdir(parents=True)
+    (config.output_dir / "settings.json").write_text(json.dumps(benchmark.factories.settings(config)))
+    (config.output_dir / "summary.json").write_text(
+        json.dumps({"frames": config.frames, "final_success_rate": success})
+    )
+    (config.output_dir / "history.json").write_text(
+        json.dumps([{"frames": 0, "eval/success_rate": 0.5}, {"frames": config.frames, "eval/success_rate": success}])
+    )
+    (config.output_dir / "episodes.json").write_text(
+        json.dumps([{"seconds": 1.0, "success": 1, "intervention_rate": 0.1, "length": 50}])
+    )
+
+
 def test_each_method_is_a_config_of_the_one_online_recipe(benchmark, tmp_path):
     cfg = benchmark.Config(workers=1, output_dir=tmp_path)
     configs = {method: benchmark.run_config(cfg, TASK, method, 3) for method in benchmark.METHODS}
@@ -243,18 +258,9 @@ def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_
     cfg = benchmark.Config(
         methods=("ours", "hil_conrft"), seeds=(0, 1), workers=2, output_dir=tmp_path, report_only=True
     )
-    config = benchmark.run_config(cfg, TASK, "ours", 1)
-    config.output_dir.mkdir(parents=True)
-    (config.output_dir / "settings.json").write_text(json.dumps(benchmark.factories.settings(config)))
-    (config.output_dir / "summary.json").write_text(json.dumps({"frames": config.frames, "final_success_rate": 0.7}))
-    (config.output_dir / "history.json").write_text(
-        json.dumps([{"frames": 0, "eval/success_rate": 0.5}, {"frames": config.frames, "eval/success_rate": 0.7}])
-    )
-    (config.output_dir / "episodes.json").write_text(
-        json.dumps([{"seconds": 1.0, "success": 1, "intervention_rate": 0.1, "length": 50}])
-    )
+    write_finished_run(benchmark, benchmark.run_config(cfg, TASK, "ours", 1))
     started = []
-    monkeypatch.setattr(benchmark, "execute", lambda cfg, jobs: started.extend(jobs) or [])
+    monkeypatch.setattr(benchmark, "execute", lambda cfg, jobs: started.extend(jobs) or ([], []))
     results = benchmark.main(cfg)
     assert not started  # neither a preparation nor a run
     assert list(results) == [(TASK, "ours", 1)]
@@ -283,6 +289,35 @@ def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_
     assert f"| {TASK} | 0.70 |" in (tmp_path / "new_machine" / "table.md").read_text()
     with pytest.raises(ValueError, match="keep_dir must differ"):
         dataclasses.replace(cfg, keep_dir=cfg.output_dir)
+
+
+def test_a_stop_file_drains_the_sweep_the_running_run_finishes_and_no_other_starts(
+    benchmark, tmp_path, monkeypatch, capsys
+):
+    stop = tmp_path / "stop"
+    cfg = benchmark.Config(
+        tasks=(TASK,), methods=("ours", "hil_conrft", "hg_dagger"), workers=1, output_dir=tmp_path, stop_file=stop
+    )
+    prepared, started = [], []
+    monkeypatch.setattr(benchmark, "prepare_task", lambda cfg, task, seed: prepared.append(task))
+    monkeypatch.setattr(benchmark.factories, "input_fingerprints", lambda config: {})
+
+    def run(name, settings, config_file):  # each run finishes; the sweep is drained while the first one runs
+        method = Path(settings["output_dir"]).parent.name
+        started.append(method)
+        write_finished_run(benchmark, benchmark.run_config(cfg, TASK, method, 0))
+        if len(started) == 1:
+            stop.touch()
+
+    monkeypatch.setattr(benchmark, "run_recipe", run)
+    results = benchmark.main(cfg)
+    assert started == ["ours"] and list(results) == [(TASK, "ours", 0)]
+    assert f"{stop} exists, so these did not start" in capsys.readouterr().out
+    assert "| 0.70 | - | - |" in (tmp_path / "table.md").read_text()
+    # while the file is there, a new invocation prepares nothing and starts nothing
+    assert list(benchmark.main(cfg)) == [(TASK, "ours", 0)] and prepared == [TASK] and started == ["ours"]
+    stop.unlink()  # and once it is gone, the next one runs what is left
+    assert len(benchmark.main(cfg)) == 3 and started == ["ours", "hil_conrft", "hg_dagger"]
 
 
 def test_runs_of_one_task_that_read_other_inputs_are_an_error_not_a_table(benchmark, tmp_path):
@@ -529,7 +564,11 @@ def test_sweep_runs_every_method_writes_table_and_figure_and_resumes_only_what_i
 @pytest.mark.slow
 def test_ray_workers_run_the_sweep(benchmark, recipe, tmp_path):
     pytest.importorskip("ray")
-    cfg = tiny_sweep(benchmark, recipe, tmp_path, methods=("ours", "hil_serl"), workers=2)
+    stop = tmp_path / "stop"
+    stop.touch()  # a drained sweep: the workers start no job, not even the preparation
+    cfg = tiny_sweep(benchmark, recipe, tmp_path, methods=("ours", "hil_serl"), workers=2, stop_file=stop)
+    assert benchmark.main(cfg) == {} and not (cfg.artefacts_dir / TASK).exists()
+    stop.unlink()
     results = benchmark.main(cfg)
     assert sorted(key[1] for key in results) == ["hil_serl", "ours"]
     assert all(
