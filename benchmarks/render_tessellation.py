@@ -17,6 +17,7 @@ Run: ``MUJOCO_GL=egl .venv/bin/python benchmarks/render_tessellation.py [--tasks
 
 from __future__ import annotations
 
+import re
 import time
 from dataclasses import dataclass
 
@@ -29,7 +30,10 @@ import torch
 import torch.nn.functional as F
 import tyro
 
-DEFAULT_QUALITY = kf_lab.scene.QUALITY.replace(' numstacks="4"', "")  # the scene's, at MuJoCo's default stacks
+SCENE_STACKS = re.search(r'numstacks="(\d+)"', kf_lab.scene.QUALITY)
+if SCENE_STACKS is None:
+    raise RuntimeError(f"kf_lab.scene.QUALITY sets no numstacks: nothing to compare ({kf_lab.scene.QUALITY})")
+DEFAULT_QUALITY = kf_lab.scene.QUALITY.replace(f" {SCENE_STACKS[0]}", "")  # the scene's, at MuJoCo's default stacks
 
 
 @dataclass
@@ -96,7 +100,10 @@ def episode_frames(task: str, cfg: Config) -> list[torch.Tensor]:
 
 
 def main(cfg: Config) -> None:
-    settings = {"MuJoCo default (16 stacks)": DEFAULT_QUALITY, "scene (4 stacks)": kf_lab.scene.QUALITY}
+    settings = {
+        "MuJoCo default (16 stacks)": DEFAULT_QUALITY,
+        f"scene ({SCENE_STACKS[1]} stacks)": kf_lab.scene.QUALITY,
+    }
     settings |= {quality: DEFAULT_QUALITY.replace("/>", f" {quality}/>") for quality in cfg.candidates}
     print(f"pixel env step (best of {cfg.repeats} x {cfg.steps}), image change at {cfg.side} px against the default")
     print("| task | setting | ms/step | speed-up | mean change front / wrist | share > 8 levels | step-to-step |")
