@@ -20,11 +20,12 @@ Run: ``kf-benchmark`` (or ``.venv/bin/python recipes/benchmark.py``) (the full 4
 2 workers); ``--tasks``, ``--methods``, ``--seeds`` select a subset; ``--budget paper`` gives the paper's interaction
 budget, ``--budget bc_start`` the offline start alone (no online step); ``--condition budgeted`` keeps every run's
 simulated human to a fixed budget; ``--report-only`` writes the table and figure from the selected runs that have
-finished, starting none; ``--keep-dir`` copies the table, figure and the runs' small records (no checkpoints) to a
-folder kept in the repository (``results/``), from which ``--report-only`` rebuilds the table on any machine, and
-whose runs a sweep given the same ``--keep-dir`` on another machine counts as finished. ``--stop-file F`` drains a
-sweep: once ``F`` exists no further preparation or run starts, the running ones finish and are tabulated (a run's
-checkpoint lives in ``outputs/``, which a new machine does not have, so a finished run is all that survives it).
+finished, starting none; ``--keep-dir`` copies the runs' small records (no checkpoints), each as the run ends, and
+the table and figure to a folder kept in the repository (``results/``), from which ``--report-only`` rebuilds the
+table on any machine, and whose runs a sweep given the same ``--keep-dir`` on another machine counts as finished.
+``--stop-file F`` drains a sweep: once ``F`` exists no further preparation or run starts, the running ones finish and
+are tabulated (a run's checkpoint lives in ``outputs/``, which a new machine does not have, so a finished run is all
+that survives it).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ import shutil
 import time
 import traceback
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -178,9 +179,12 @@ def unless_stopped(stop_file: Path | None, function: callable, args: tuple) -> b
     return True
 
 
-def execute(cfg: Config, jobs: list[tuple[str, callable, tuple]]) -> tuple[list[str], list[str]]:
-    """Runs ``(name, function, args)`` jobs here or on Ray workers; returns the names of those that failed (their
-    errors are printed; the others still run) and of those not started because ``cfg.stop_file`` existed."""
+def execute(
+    cfg: Config, jobs: list[tuple[str, callable, tuple]], on_success: Callable[[str], None] = lambda name: None
+) -> tuple[list[str], list[str]]:
+    """Runs ``(name, function, args)`` jobs here or on Ray workers, calling ``on_success(name)`` as each one ends
+    well; returns the names of those that failed (their errors are printed; the others still run) and of those not
+    started because ``cfg.stop_file`` existed."""
     failed, not_started = [], []
     if not jobs:  # nothing to start Ray for
         return failed, not_started
@@ -188,7 +192,9 @@ def execute(cfg: Config, jobs: list[tuple[str, callable, tuple]]) -> tuple[list[
         for name, function, args in jobs:
             print(f"\n== {name}")
             try:
-                if not unless_stopped(cfg.stop_file, function, args):
+                if unless_stopped(cfg.stop_file, function, args):
+                    on_success(name)
+                else:
                     not_started.append(name)
             except Exception:  # noqa: BLE001 -- one broken run must not stop the sweep; it is reported at the end
                 traceback.print_exc()
@@ -214,7 +220,9 @@ def execute(cfg: Config, jobs: list[tuple[str, callable, tuple]]) -> tuple[list[
                 [ready], _ = ray.wait(list(pending))
                 name = pending.pop(ready)
                 try:
-                    if not ray.get(ready):
+                    if ray.get(ready):
+                        on_success(name)
+                    else:
                         not_started.append(name)
                 except Exception:  # noqa: BLE001 -- as above
                     traceback.print_exc()
@@ -597,16 +605,23 @@ def main(cfg: Config) -> dict:
         per_seed=cfg.artefacts_per_seed,
     )
     commands = cfg.output_dir / "commands"  # the settings each run was started with
+    names = {"/".join(map(str, key)): key for key in todo}
+
+    def keep(name: str) -> None:  # at once, so a machine lost mid-sweep loses only the runs still going
+        if cfg.keep_dir is not None:
+            copy_records(cfg.output_dir, cfg.keep_dir, [names[name]])
+
     failed, not_started = execute(
         cfg,
         [
             (
-                "/".join(map(str, key)),
+                name,
                 run_recipe,
                 ("train_online", config_to_json(configs[key]), commands / f"{'_'.join(map(str, key))}.json"),
             )
-            for key in todo
+            for name, key in names.items()
         ],
+        on_success=keep,
     )
     # finished now: those that were (checked above, not again), and those of this invocation that ran to the end
     results = {

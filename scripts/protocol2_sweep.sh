@@ -55,7 +55,7 @@ case ${1:-} in
     report
     exit
     ;;
-  land)  # a slice copies its runs into results/ at its end; a stopped one's finished runs get there this way
+  land)  # a slice copies each run into results/ as it ends; a stopped slice's table is rebuilt this way
     for condition in budgeted assisted; do
       table "$condition" --output-dir "outputs/benchmark_v2_$condition" --keep-dir "results/benchmark_v2_$condition"
     done

@@ -260,7 +260,7 @@ def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_
     )
     write_finished_run(benchmark, benchmark.run_config(cfg, TASK, "ours", 1))
     started = []
-    monkeypatch.setattr(benchmark, "execute", lambda cfg, jobs: started.extend(jobs) or ([], []))
+    monkeypatch.setattr(benchmark, "execute", lambda cfg, jobs, **_: started.extend(jobs) or ([], []))
     results = benchmark.main(cfg)
     assert not started  # neither a preparation nor a run
     assert list(results) == [(TASK, "ours", 1)]
@@ -294,17 +294,23 @@ def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_
 def test_a_stop_file_drains_the_sweep_the_running_run_finishes_and_no_other_starts(
     benchmark, tmp_path, monkeypatch, capsys
 ):
-    stop = tmp_path / "stop"
+    stop, kept = tmp_path / "stop", tmp_path / "kept"
     cfg = benchmark.Config(
-        tasks=(TASK,), methods=("ours", "hil_conrft", "hg_dagger"), workers=1, output_dir=tmp_path, stop_file=stop
+        tasks=(TASK,),
+        methods=("ours", "hil_conrft", "hg_dagger"),
+        workers=1,
+        output_dir=tmp_path / "sweep",
+        keep_dir=kept,
+        stop_file=stop,
     )
-    prepared, started = [], []
+    prepared, started, kept_when_started = [], [], []
     monkeypatch.setattr(benchmark, "prepare_task", lambda cfg, task, seed: prepared.append(task))
     monkeypatch.setattr(benchmark.factories, "input_fingerprints", lambda config: {})
 
     def run(name, settings, config_file):  # each run finishes; the sweep is drained while the first one runs
         method = Path(settings["output_dir"]).parent.name
         started.append(method)
+        kept_when_started.append(sorted(path.parent.parent.name for path in kept.rglob("summary.json")))
         write_finished_run(benchmark, benchmark.run_config(cfg, TASK, method, 0))
         if len(started) == 1:
             stop.touch()
@@ -313,11 +319,13 @@ def test_a_stop_file_drains_the_sweep_the_running_run_finishes_and_no_other_star
     results = benchmark.main(cfg)
     assert started == ["ours"] and list(results) == [(TASK, "ours", 0)]
     assert f"{stop} exists, so these did not start" in capsys.readouterr().out
-    assert "| 0.70 | - | - |" in (tmp_path / "table.md").read_text()
+    assert "| 0.70 | - | - |" in (kept / "table.md").read_text()
     # while the file is there, a new invocation prepares nothing and starts nothing
     assert list(benchmark.main(cfg)) == [(TASK, "ours", 0)] and prepared == [TASK] and started == ["ours"]
     stop.unlink()  # and once it is gone, the next one runs what is left
     assert len(benchmark.main(cfg)) == 3 and started == ["ours", "hil_conrft", "hg_dagger"]
+    # each run is kept as it ends, not when its invocation does: a machine lost mid-sweep keeps the finished ones
+    assert kept_when_started == [[], ["ours"], ["hil_conrft", "ours"]]
 
 
 def test_runs_of_one_task_that_read_other_inputs_are_an_error_not_a_table(benchmark, tmp_path):
