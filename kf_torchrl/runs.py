@@ -1,11 +1,16 @@
-"""Run provenance: what a training run read (content fingerprints), whether a saved run may be resumed with given
-settings, and a SIGTERM that stops a run the way Ctrl-C does, so that it saves on the way out."""
+"""Run provenance: what a training run read (content fingerprints) and the machine it ran on, whether a saved run
+may be resumed with given settings, and a SIGTERM that stops a run the way Ctrl-C does, so that it saves on the way
+out."""
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
+import importlib.metadata
+import os
+import platform
 import signal
+import subprocess
 import threading
 from collections.abc import Iterable
 from pathlib import Path
@@ -76,6 +81,50 @@ def fingerprints(files: dict[str, Path]) -> dict[str, str | None]:
         {'demos': '44136fa3', 'encoder': None}
     """
     return {name: content_fingerprint(path) if path.exists() else None for name, path in sorted(files.items())}
+
+
+# What an artefact's numbers can depend on beyond the settings: the numeric libraries, and the software renderer
+# (Debian's Mesa, outside the Python environment's pins).
+MACHINE_LIBRARIES = ("torch", "numpy", "mujoco", "torchrl", "tensordict")
+VECTOR_FLAG_PREFIXES = ("sse4", "avx", "fma", "f16c", "amx")
+
+
+def machine_record() -> dict:
+    """The machine a run or an artefact is made on: the CPU's model and vector instruction sets (torch's, oneDNN's
+    and NumPy's kernels dispatch on them), the cores, the numeric libraries' versions and the renderer's (Mesa's)
+    version where the system's package manager names it. Artefacts made again on another machine need not come out
+    the same (docs/reproducibility.md); two records say what differed.
+
+    Examples:
+        >>> record = machine_record()
+        >>> sorted(record)
+        ['cores', 'cpu', 'cpu_vector_flags', 'libraries', 'mesa', 'python', 'torch_cpu_capability']
+        >>> record["libraries"]["torch"] == importlib.metadata.version("torch")
+        True
+    """
+    cpu, flags = platform.processor(), []
+    with contextlib.suppress(OSError):  # Linux names the model and the flags; elsewhere the processor alone
+        info = {}
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            info.setdefault(key.strip(), value.strip())  # the first core's
+        cpu = info.get("model name", cpu)
+        flags = sorted(flag for flag in info.get("flags", "").split() if flag.startswith(VECTOR_FLAG_PREFIXES))
+    mesa = None
+    with contextlib.suppress(OSError, subprocess.SubprocessError):
+        listed = subprocess.run(
+            ["dpkg-query", "-W", "-f=${Version}", "libegl-mesa0"], capture_output=True, text=True, timeout=10
+        )
+        mesa = listed.stdout.strip() or None
+    return {
+        "cpu": cpu,
+        "cpu_vector_flags": flags,
+        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "libraries": {name: importlib.metadata.version(name) for name in MACHINE_LIBRARIES},
+        "mesa": mesa,
+    }
 
 
 def settings_differences(saved: dict, current: dict, allowed: Iterable[str] = ()) -> dict[str, tuple]:

@@ -54,6 +54,7 @@ from kf_recipes.commands import config_to_json, recipe_cli, run_recipe
 from kf_recipes.factories import ConditionName, OnlineConfig
 from kf_recipes.sweep import BUDGETS, METHODS, PAPER_METHODS, check_selection, finished, recorded_inputs, run_dir
 from kf_torchrl._validation import positive_int
+from kf_torchrl.data import manifest_differences
 from kf_torchrl.record import markdown_table, save_results
 
 matplotlib.use("Agg")
@@ -257,12 +258,47 @@ RUN_RECORDS = ("settings.json", "summary.json", "history.json", "episodes.json")
 
 
 def copy_records(source: Path, target: Path, keys) -> None:
-    """Copies the ``RUN_RECORDS`` of the runs ``keys`` ((task, method, seed)) from one sweep directory to another."""
+    """Copies the ``RUN_RECORDS`` (and ``machine.json``, which runs recorded after the others) of the runs ``keys``
+    ((task, method, seed)) from one sweep directory to another."""
     for key in keys:
         origin, copy = run_dir(source, *key), run_dir(target, *key)
         copy.mkdir(parents=True, exist_ok=True)
         for name in RUN_RECORDS:
             shutil.copy2(origin / name, copy / name)
+        if (origin / "machine.json").exists():
+            shutil.copy2(origin / "machine.json", copy / "machine.json")
+
+
+def demos_manifest(cfg: Config, task: str, seed: int) -> Path:
+    """The manifest of the demos the runs of ``task`` and ``seed`` read."""
+    return sweep.artefacts_folder(cfg.artefacts_dir, seed, cfg.artefacts_per_seed) / task / "demos" / "manifest.json"
+
+
+def kept_manifest(cfg: Config, task: str, seed: int) -> Path:
+    """Where ``keep_dir`` keeps the demos' manifest of the artefacts the runs of ``task`` and ``seed`` read."""
+    return sweep.artefacts_folder(cfg.keep_dir / "artefacts", seed, cfg.artefacts_per_seed) / task / "manifest.json"
+
+
+def keep_manifest(cfg: Config, task: str, seed: int) -> None:
+    """Keeps the demos' manifest of a kept run's artefacts, once: the checksums of every array, by which demos made
+    again elsewhere show where they differ (``report_other_demos``)."""
+    kept = kept_manifest(cfg, task, seed)
+    if not kept.exists():
+        kept.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(demos_manifest(cfg, task, seed), kept)
+
+
+def report_other_demos(cfg: Config, prepared: Sequence[tuple[str, int]]) -> None:
+    """Prints where the demos just prepared differ from those the kept runs of the same task and seed read."""
+    for task, seed in prepared:
+        kept = kept_manifest(cfg, task, seed)
+        if not kept.exists():
+            continue
+        made = demos_manifest(cfg, task, seed)
+        differences = manifest_differences(json.loads(kept.read_text()), json.loads(made.read_text()))
+        if differences:
+            print(f"the demos of {task}, seed {seed}, differ from those of its kept runs ({kept}):")
+            print("\n".join(f"  {line}" for line in differences))
 
 
 def load_run(config: OnlineConfig) -> dict:
@@ -595,6 +631,8 @@ def main(cfg: Config) -> dict:
         raise RuntimeError(f"preparation failed for {failed}; no run started")
     if not_prepared:  # a drained sweep starts no run, as some would lack their artefacts
         todo = []
+    elif cfg.keep_dir is not None:
+        report_other_demos(cfg, list(needed))
     # the finished runs' recorded inputs, and the artefacts the runs about to start will read
     check_same_inputs(
         {
@@ -610,6 +648,7 @@ def main(cfg: Config) -> dict:
     def keep(name: str) -> None:  # at once, so a machine lost mid-sweep loses only the runs still going
         if cfg.keep_dir is not None:
             copy_records(cfg.output_dir, cfg.keep_dir, [names[name]])
+            keep_manifest(cfg, names[name][0], names[name][2])
 
     failed, not_started = execute(
         cfg,

@@ -8,7 +8,8 @@ over when the policy stalls or heads for a failure; with ``--condition budgeted`
 routes interventions to the demo buffer, and updates actor and critic on 50/50 demo/online batches. Evaluates in
 deterministic mode on held-out seeds, logs success rate, intervention rate and episode length against env steps and
 wall-clock time (CSV, plus wandb offline), checkpoints (networks, optimiser, both buffers, counters, logs) and
-resumes with ``--resume``.
+resumes with ``--resume``. ``settings.json`` records every setting and what the run read, ``machine.json`` the
+machine of each start and resume (``kf_torchrl.runs.machine_record``).
 
 Crash safety: every collector batch goes to the run's journal (``kf_torchrl.data.BatchJournal``, ``journal/``) as it
 arrives, before the learner trains on it, and the checkpoint folder is replaced atomically
@@ -48,7 +49,7 @@ from kf_torchrl.data import BatchJournal, DemoOnlineReplay
 from kf_torchrl.evaluation import evaluate
 from kf_torchrl.hil import InterventionPolicy
 from kf_torchrl.record import EpisodeLog, Loggers, markdown_table, plot_curves, save_results
-from kf_torchrl.runs import sigterm_raises
+from kf_torchrl.runs import machine_record, sigterm_raises
 
 # What the journal keeps of a batch besides the replay's keys: what the counters and the episode log read.
 LOGGED = (("next", "step_count"), ("next", "is_success"), ("next", "keyframe_success"))
@@ -172,6 +173,10 @@ def start_or_resume(cfg: OnlineConfig) -> Run:
         factories.check_resumable(cfg, json.loads(settings_path.read_text()), current=recorded)
     else:
         settings_path.write_text(json.dumps(recorded, indent=1))
+    # one record per start or resume: a run's numbers, unlike its settings, may depend on the machine
+    machines_path = cfg.output_dir / "machine.json"
+    machines = json.loads(machines_path.read_text()) if resuming and machines_path.exists() else []
+    machines_path.write_text(json.dumps([*machines, machine_record()], indent=1))
     encoder, generator, extra, demos, task_vector = factories.load_inputs(cfg)
     actor, loss = factories.make_learner(cfg, encoder, task_vector, generator.config.horizon)
     optimiser = torch.optim.Adam(loss.parameters(), lr=cfg.lr, fused=True)

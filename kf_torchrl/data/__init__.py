@@ -1,7 +1,7 @@
 """Data: demonstrations on disk, demo episodes as transitions, the demo/online replay mix, and the journal of an
 online run's collector batches."""
 
-from .demos import DemoFormatError, DemoSet, DemoWriter, load_demos, make_episode
+from .demos import DemoFormatError, DemoSet, DemoWriter, load_demos, make_episode, manifest_differences
 from .journal import BatchJournal, JournalEntry
 from .lerobot import LeRobotFormatError, export_lerobot, import_lerobot, lerobot_info
 from .replay import DemoOnlineReplay, ExtendCounts
@@ -22,6 +22,7 @@ __all__ = [
     "lerobot_info",
     "load_demos",
     "make_episode",
+    "manifest_differences",
     "monte_carlo_returns",
     "relabel_rewards",
 ]

@@ -317,3 +317,37 @@ def load_demos(path: str | Path, min_length: int | None = None, verify: str = "c
             )
         episodes.append(episode)
     return DemoSet(path, manifest, episodes)
+
+
+def manifest_differences(kept: dict, made: dict) -> list[str]:
+    """Where two demo sets' manifests (parsed ``manifest.json``) differ: each metadata entry, and the arrays that
+    differ (checksum, shape or dtype) with how many episodes they differ in; empty where both hold the same demos.
+
+    A demo set made again from the same seeds on another machine tells by this whether the physics moved (proprio,
+    action) or the rendering alone (the camera images).
+
+    Examples:
+        >>> episode = {"name": "000000", "length": 2, "keys": {'"image"': {"crc32": 1}, '"action"': {"crc32": 2}}}
+        >>> kept = {"metadata": {"task": "t", "seeds": [0]}, "episodes": [episode]}
+        >>> made = {"metadata": {"task": "t", "seeds": [0]},
+        ...         "episodes": [{**episode, "keys": {**episode["keys"], '"image"': {"crc32": 3}}}]}
+        >>> manifest_differences(kept, made)
+        ['"image": 1 of 1 episodes differ (first: 000000)']
+        >>> manifest_differences(kept, kept)
+        []
+    """
+    lines = []
+    for key in sorted(set(kept["metadata"]) | set(made["metadata"])):
+        before, after = kept["metadata"].get(key), made["metadata"].get(key)
+        if before != after:
+            lines.append(f"metadata {key}: {str(before)[:60]} -> {str(after)[:60]}")
+    if len(kept["episodes"]) != len(made["episodes"]):
+        lines.append(f"{len(kept['episodes'])} episodes -> {len(made['episodes'])}")
+    differing = {}  # array -> names of the episodes it differs in
+    for before, after in zip(kept["episodes"], made["episodes"]):
+        for key in sorted(set(before["keys"]) | set(after["keys"])):
+            if before["keys"].get(key) != after["keys"].get(key):
+                differing.setdefault(key, []).append(after["name"])
+    pairs = min(len(kept["episodes"]), len(made["episodes"]))
+    lines += [f"{key}: {len(names)} of {pairs} episodes differ (first: {names[0]})" for key, names in differing.items()]
+    return lines

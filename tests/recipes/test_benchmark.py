@@ -56,6 +56,14 @@ def write_finished_run(benchmark, config, success=0.7):
     )
 
 
+def write_manifest(path, image_crc=1):
+    """A demo set's manifest of two episodes, as ``DemoWriter`` writes it (the arrays' checksums alone)."""
+    keys = {'"image"': {"crc32": image_crc}, '"action"': {"crc32": 2}}
+    episodes = [{"name": name, "length": 3, "keys": keys} for name in ("000000", "000001")]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"metadata": {"task": TASK, "seeds": [0, 1]}, "episodes": episodes}))
+
+
 def test_each_method_is_a_config_of_the_one_online_recipe(benchmark, tmp_path):
     cfg = benchmark.Config(workers=1, output_dir=tmp_path)
     configs = {method: benchmark.run_config(cfg, TASK, method, 3) for method in benchmark.METHODS}
@@ -301,8 +309,10 @@ def test_a_stop_file_drains_the_sweep_the_running_run_finishes_and_no_other_star
         workers=1,
         output_dir=tmp_path / "sweep",
         keep_dir=kept,
+        artefacts_dir=tmp_path / "artefacts",
         stop_file=stop,
     )
+    write_manifest(benchmark.demos_manifest(cfg, TASK, 0))
     prepared, started, kept_when_started = [], [], []
     monkeypatch.setattr(benchmark, "prepare_task", lambda cfg, task, seed: prepared.append(task))
     monkeypatch.setattr(benchmark.factories, "input_fingerprints", lambda config: {})
@@ -326,6 +336,21 @@ def test_a_stop_file_drains_the_sweep_the_running_run_finishes_and_no_other_star
     assert len(benchmark.main(cfg)) == 3 and started == ["ours", "hil_conrft", "hg_dagger"]
     # each run is kept as it ends, not when its invocation does: a machine lost mid-sweep keeps the finished ones
     assert kept_when_started == [[], ["ours"], ["hil_conrft", "ours"]]
+    # with the demos' manifest of the artefacts they read
+    assert benchmark.kept_manifest(cfg, TASK, 0).read_text() == benchmark.demos_manifest(cfg, TASK, 0).read_text()
+
+
+def test_demos_made_again_are_compared_with_those_the_kept_runs_read(benchmark, tmp_path, capsys):
+    cfg = benchmark.Config(tasks=(TASK,), workers=1, keep_dir=tmp_path / "kept", artefacts_dir=tmp_path / "made")
+    write_manifest(benchmark.kept_manifest(cfg, TASK, 0))
+    write_manifest(benchmark.demos_manifest(cfg, TASK, 0))
+    benchmark.report_other_demos(cfg, [(TASK, 0)])
+    assert capsys.readouterr().out == ""  # the same demos
+    write_manifest(benchmark.demos_manifest(cfg, TASK, 0), image_crc=7)  # rendered otherwise, same physics
+    benchmark.report_other_demos(cfg, [(TASK, 0)])
+    out = capsys.readouterr().out
+    assert f"the demos of {TASK}, seed 0, differ from those of its kept runs" in out
+    assert '"image": 2 of 2 episodes differ (first: 000000)' in out and "action" not in out
 
 
 def test_runs_of_one_task_that_read_other_inputs_are_an_error_not_a_table(benchmark, tmp_path):

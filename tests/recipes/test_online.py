@@ -30,6 +30,7 @@ from kf_torchrl.modules import (
     TaskEmbedding,
 )
 from kf_torchrl.objectives import ConRFTLoss
+from kf_torchrl.runs import machine_record
 from kf_torchrl.transforms import DEFAULT_RULE, FixedTargets, KeyframeProgressReward
 
 
@@ -341,6 +342,8 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
         )
     )
     assert resumed["frames"] == 300
+    # the machine of each start and resume, beside the settings
+    assert json.loads((out / "machine.json").read_text()) == [machine_record()] * 2
     with pytest.raises(ValueError, match="other settings"):  # resuming it as another method is refused
         online.main(
             factories.OnlineConfig(
