@@ -80,6 +80,17 @@ def seeded(cfg: ArtefactsConfig, seed: int) -> dict:
     return {"seed": seed} if cfg.seed else {}
 
 
+def demo_settings(cfg: ArtefactsConfig, output: Path) -> dict:
+    """``collect_demos``' settings for the scripted demos of ``cfg``'s task and draw, written to ``output``."""
+    return {
+        "task": cfg.task,
+        "demos": cfg.demo_count,
+        "output": str(output),
+        "image_size": cfg.image_size,
+        "wrist_image_size": cfg.wrist_image_size,
+    } | seeded(cfg, 1000 * cfg.seed)
+
+
 def check_demos(cfg: ArtefactsConfig, run: Path, source: str | None) -> None:
     """Raises if the demos in ``run`` are not the ones ``cfg`` asks for (their source, draw, count, difficulty or
     scripted expert's version; warns where the demos predate the version's record): other demos must not feed the
@@ -131,16 +142,9 @@ def prepare(cfg: ArtefactsConfig) -> Path:
     demos, encoder, commands = run / "demos", run / "encoder" / "encoder.pt", run / "commands"
     source = None if cfg.demos_from_lerobot is None else str(Path(cfg.demos_from_lerobot).resolve())
     if not (demos / "manifest.json").exists():
-        settings = {
-            "task": cfg.task,
-            "demos": cfg.demo_count,
-            "output": str(demos),
-            "image_size": cfg.image_size,
-            "wrist_image_size": cfg.wrist_image_size,
-        }
+        settings = demo_settings(cfg, demos)
         if source is not None:  # only then, so a scripted run's record is what it always was
             settings["from_lerobot"] = source
-        settings |= seeded(cfg, 1000 * cfg.seed)
         run_recipe("collect_demos", settings, commands / "collect_demos.json")
     check_demos(cfg, run, source)
     if not encoder.exists():
