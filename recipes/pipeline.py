@@ -13,13 +13,13 @@ stopped; ``train_online`` resumes from its checkpoint):
 4. ``train_online``: the keyframe reward with generated targets, the consistency actor trained online with the
    scripted intervener, evaluated in deterministic mode; prints the success rate and where the figures are.
 
-Run (the README's main command): ``kf-pipeline`` or ``.venv/bin/python recipes/pipeline.py`` (petri dish de-lidding:
-10-20 minutes on a 2-core CPU, measured); ``--task``, ``--demos``, ``--encoder-steps``, ``--generator-steps``,
-``--online.frames`` size it; ``--encoder.hidden-channels 16 32 32`` trains a lighter encoder (about a quarter of the
-multiply-adds, for the reward's per-step cost; docs/reward.md). ``--prepare-only --generators keyframes uniform``
-stops after stage 3 and prints the fingerprints of what it made (``kf_torchrl.runs.content_fingerprint``: the content,
-not the paths the checkpoints record): the artefacts a benchmark sweep reads (``--artefacts-dir``), which its runs
-record and compare.
+Run (the README's main command): ``kf-pipeline`` or ``.venv/bin/python recipes/pipeline.py`` (petri dish de-lidding with
+a tight grasp and the wrist encoder; README for the time it takes); ``--task``, ``--wrist-pixels 0`` (none),
+``--demos``, ``--encoder-steps``, ``--generator-steps``, ``--online.frames`` size it; ``--encoder.hidden-channels 16 32
+32`` trains a lighter encoder (about a quarter of the multiply-adds, for the reward's per-step cost; docs/reward.md).
+``--prepare-only --generators keyframes uniform`` stops after stage 3 and prints the fingerprints of what it made
+(``kf_torchrl.runs.content_fingerprint``: the content, not the paths the checkpoints record): the artefacts a benchmark
+sweep reads (``--artefacts-dir``), which its runs record and compare.
 """
 
 from __future__ import annotations
@@ -38,6 +38,13 @@ from kf_recipes.factories import OnlineConfig
 class Config(ArtefactsConfig):
     """The whole pipeline on one task."""
 
+    # The main job's task: the one where online training lifts the offline start (from 0.38 to 0.66 over 6000 steps;
+    # docs/pipeline.md, "Which task the main job runs"), with the wrist encoder its precision needs.
+    task: str = "petri_dish_delidding_tight_grasp"
+    """lab task"""
+    wrist_pixels: int = 64
+    """train a wrist-camera PixelEncoder at this side in px (train_wrist_encoder.py), which the online stage reads;
+    0: none"""
     prepare_only: bool = False
     """stop after the generators and print the artefacts' fingerprints (what a benchmark sweep reads)"""
     online: OnlineConfig = field(default_factory=lambda: OnlineConfig(final_eval_episodes=50))
