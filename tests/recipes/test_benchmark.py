@@ -35,7 +35,13 @@ def tiny_sweep(benchmark, recipe, tmp_path, **kwargs):
     }
     return benchmark.Config(
         pipeline=pipeline.Config(
-            demos=2, image_size=48, wrist_image_size=32, encoder_steps=5, generator_steps=5, holdout_demos=1
+            demos=2,
+            image_size=48,
+            wrist_image_size=32,
+            encoder_steps=5,
+            generator_steps=5,
+            holdout_demos=1,
+            wrist_pixels=0,
         ),
         **kwargs,
     )

@@ -22,7 +22,13 @@ def test_a_run_without_the_record_gets_the_failed_episodes_its_final_evaluation_
         artefacts_dir=tmp_path / "artefacts",
         output_dir=tmp_path / "benchmark",
         pipeline=pipeline.Config(
-            demos=2, image_size=48, wrist_image_size=32, encoder_steps=5, generator_steps=5, holdout_demos=1
+            demos=2,
+            image_size=48,
+            wrist_image_size=32,
+            encoder_steps=5,
+            generator_steps=5,
+            holdout_demos=1,
+            wrist_pixels=0,
         ),
     )
     benchmark.main(sweep)

@@ -67,7 +67,14 @@ def test_the_pipeline_trains_from_an_imported_dataset(tmp_path, recipe):
     collect, pipeline = recipe("collect_demos"), recipe("pipeline")
     collect.main(collect.Config(demos=3, image_size=48, wrist_image_size=32, output=tmp_path / "scripted"))
     dataset = export_lerobot(tmp_path / "scripted", tmp_path / "lerobot")
-    sizes = dict(encoder_steps=5, generator_steps=5, holdout_demos=1, output_dir=tmp_path / "run")
+    sizes = dict(
+        task="petri_dish_delidding",  # the collected demos' task
+        wrist_pixels=0,
+        encoder_steps=5,
+        generator_steps=5,
+        holdout_demos=1,
+        output_dir=tmp_path / "run",
+    )
     run = pipeline.prepare(pipeline.Config(demos_from_lerobot=dataset, **sizes))
     demos, scripted = load_demos(run / "demos"), load_demos(tmp_path / "scripted")
     assert demos.lengths == scripted.lengths and demos.camera_sizes == (48, 32)

@@ -283,7 +283,8 @@ def test_pipeline_rejects_bad_settings(recipe, kwargs):
 
 @pytest.mark.slow
 def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, monkeypatch):
-    """Demos -> encoder -> generator -> online HIL-ConRFT -> evaluation, at toy sizes, then a resumed run."""
+    """Demos -> encoder -> generator and wrist encoder -> online HIL-ConRFT -> evaluation on the main job's task, at
+    toy sizes, then a resumed run."""
     pipeline, online = recipe("pipeline"), recipe("train_online")
     small = dict(
         frames=200,
@@ -306,12 +307,13 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
             encoder_steps=20,
             generator_steps=10,
             holdout_demos=1,
+            wrist_updates=5,
             online=factories.OnlineConfig(**small, calql_weight=1.0),
             output_dir=tmp_path / "run",
         )
     )
     assert summary["frames"] == 200 and 0.0 <= summary["final_success_rate"] <= 1.0
-    task = kf_lab.TASKS["petri_dish_delidding"]  # each failed evaluation episode: its stage and latched failures
+    task = kf_lab.TASKS[pipeline.Config.task]  # each failed evaluation episode: its stage and latched failures
     failed = summary["final_failed_episodes"]
     assert len(failed) == round((1 - summary["final_success_rate"]) * summary["final_eval_episodes"])
     assert all(
@@ -335,6 +337,8 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
         factories.OnlineConfig(
             **{**small, "frames": 300},
             calql_weight=1.0,
+            task=pipeline.Config.task,
+            wrist_encoder=True,
             run_dir=tmp_path / "run",
             output_dir=out,
             resume=True,
@@ -349,6 +353,8 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
             factories.OnlineConfig(
                 **{**small, "frames": 400},
                 calql_weight=1.0,
+                task=pipeline.Config.task,
+                wrist_encoder=True,
                 run_dir=tmp_path / "run",
                 output_dir=out,
                 resume=True,

@@ -21,7 +21,13 @@ def test_scores_a_finished_runs_episodes_at_every_threshold(recipe, tmp_path):
         artefacts_dir=tmp_path / "artefacts",
         output_dir=tmp_path / "benchmark",
         pipeline=pipeline.Config(
-            demos=2, image_size=48, wrist_image_size=32, encoder_steps=5, generator_steps=5, holdout_demos=1
+            demos=2,
+            image_size=48,
+            wrist_image_size=32,
+            encoder_steps=5,
+            generator_steps=5,
+            holdout_demos=1,
+            wrist_pixels=0,
         ),
     )
     benchmark.main(sweep)
