@@ -9,6 +9,8 @@ from kf_torchrl.encoders import VQAutoencoder, VQConfig, save_checkpoint
 from kf_torchrl.modules import GeneratorConfig, KeyframeGenerator, TaskEmbedding, save_generator
 
 TASK = "tip_attachment"  # the shortest episodes
+# the pipeline's artefacts at toy size: two demos and one held out, an encoder and generators after 5 steps each
+TOY_ARTEFACTS = dict(demos=2, image_size=48, wrist_image_size=32, encoder_steps=5, generator_steps=5, holdout_demos=1)
 
 
 @pytest.fixture
@@ -41,6 +43,12 @@ def run_dir(tmp_path_factory):
     return run
 
 
+@pytest.fixture
+def toy_sizes():
+    """``TOY_ARTEFACTS``, the pipeline's artefact sizes at toy scale, for a config of the tests' own."""
+    return dict(TOY_ARTEFACTS)
+
+
 @pytest.fixture(scope="module")
 def toy_artefacts(tmp_path_factory):
     """The pipeline's artefacts of ``TASK`` at toy size (two demos and one held out, an encoder and both generators
@@ -49,15 +57,7 @@ def toy_artefacts(tmp_path_factory):
     folder = tmp_path_factory.mktemp("artefacts")
     artefacts.prepare(
         artefacts.ArtefactsConfig(
-            task=TASK,
-            demos=2,
-            image_size=48,
-            wrist_image_size=32,
-            encoder_steps=5,
-            generator_steps=5,
-            holdout_demos=1,
-            generators=("keyframes", "uniform"),
-            output_dir=folder / TASK,
+            task=TASK, **TOY_ARTEFACTS, generators=("keyframes", "uniform"), output_dir=folder / TASK
         )
     )
     return folder

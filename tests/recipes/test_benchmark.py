@@ -22,29 +22,22 @@ def benchmark(recipe):
     return recipe("benchmark")
 
 
-def tiny_sweep(benchmark, recipe, tmp_path, **kwargs):
-    """A sweep on the smoke budget with toy-sized demos, encoder and generators."""
-    pipeline = recipe("pipeline")
-    kwargs = {
-        "tasks": (TASK,),
-        "budget": "smoke",
-        "workers": 1,
-        "artefacts_dir": tmp_path / "artefacts",
-        "output_dir": tmp_path / "benchmark",
-        **kwargs,
-    }
-    return benchmark.Config(
-        pipeline=pipeline.Config(
-            demos=2,
-            image_size=48,
-            wrist_image_size=32,
-            encoder_steps=5,
-            generator_steps=5,
-            holdout_demos=1,
-            wrist_pixels=0,
-        ),
-        **kwargs,
-    )
+@pytest.fixture
+def tiny_sweep(benchmark, recipe, tmp_path, toy_sizes):
+    """Makes a sweep on the smoke budget with toy-sized demos, encoder and generators (no wrist encoder)."""
+
+    def make(**kwargs):
+        kwargs = {
+            "tasks": (TASK,),
+            "budget": "smoke",
+            "workers": 1,
+            "artefacts_dir": tmp_path / "artefacts",
+            "output_dir": tmp_path / "benchmark",
+            **kwargs,
+        }
+        return benchmark.Config(pipeline=recipe("pipeline").Config(**toy_sizes, wrist_pixels=0), **kwargs)
+
+    return make
 
 
 def write_finished_run(benchmark, config, success=0.7):
@@ -537,9 +530,9 @@ def test_a_finished_run_made_with_other_settings_is_an_error_not_a_result(benchm
 
 @pytest.mark.slow
 def test_sweep_runs_every_method_writes_table_and_figure_and_resumes_only_what_is_unfinished(
-    benchmark, recipe, tmp_path, monkeypatch
+    benchmark, recipe, tiny_sweep, tmp_path, monkeypatch
 ):
-    cfg = tiny_sweep(benchmark, recipe, tmp_path)
+    cfg = tiny_sweep()
     calls, real_run = [], benchmark.run_recipe
 
     def interrupted_run(name, settings, config_file):  # the HG-DAgger run fails (its command exits non-zero) in
@@ -601,11 +594,11 @@ def test_sweep_runs_every_method_writes_table_and_figure_and_resumes_only_what_i
 
 
 @pytest.mark.slow
-def test_ray_workers_run_the_sweep(benchmark, recipe, tmp_path):
+def test_ray_workers_run_the_sweep(benchmark, recipe, tiny_sweep, tmp_path):
     pytest.importorskip("ray")
     stop = tmp_path / "stop"
     stop.touch()  # a drained sweep: the workers start no job, not even the preparation
-    cfg = tiny_sweep(benchmark, recipe, tmp_path, methods=("ours", "hil_serl"), workers=2, stop_file=stop)
+    cfg = tiny_sweep(methods=("ours", "hil_serl"), workers=2, stop_file=stop)
     assert benchmark.main(cfg) == {} and not (cfg.artefacts_dir / TASK).exists()
     stop.unlink()
     results = benchmark.main(cfg)

@@ -10,7 +10,9 @@ TASK = "tip_attachment"  # the shortest episodes
 
 
 @pytest.mark.slow
-def test_a_run_without_the_record_gets_the_failed_episodes_its_final_evaluation_had(recipe, tmp_path, monkeypatch):
+def test_a_run_without_the_record_gets_the_failed_episodes_its_final_evaluation_had(
+    recipe, tmp_path, toy_sizes, monkeypatch
+):
     benchmark, pipeline, evaluate_runs = recipe("benchmark"), recipe("pipeline"), recipe("evaluate_runs")
     methods = ("ours", "hil_serl")  # EMA weights, and SAC's own
     sweep = benchmark.Config(
@@ -21,15 +23,7 @@ def test_a_run_without_the_record_gets_the_failed_episodes_its_final_evaluation_
         threads=2,
         artefacts_dir=tmp_path / "artefacts",
         output_dir=tmp_path / "benchmark",
-        pipeline=pipeline.Config(
-            demos=2,
-            image_size=48,
-            wrist_image_size=32,
-            encoder_steps=5,
-            generator_steps=5,
-            holdout_demos=1,
-            wrist_pixels=0,
-        ),
+        pipeline=pipeline.Config(**toy_sizes, wrist_pixels=0),
     )
     benchmark.main(sweep)
     paths = {method: benchmark.run_config(sweep, TASK, method, 0).output_dir / "summary.json" for method in methods}

@@ -11,7 +11,7 @@ TASK = "tip_attachment"  # the shortest episodes
 
 
 @pytest.mark.slow
-def test_scores_a_finished_runs_episodes_at_every_threshold(recipe, tmp_path):
+def test_scores_a_finished_runs_episodes_at_every_threshold(recipe, tmp_path, toy_sizes):
     benchmark, pipeline, agreement = recipe("benchmark"), recipe("pipeline"), recipe("reward_agreement")
     sweep = benchmark.Config(
         tasks=(TASK,),
@@ -20,15 +20,7 @@ def test_scores_a_finished_runs_episodes_at_every_threshold(recipe, tmp_path):
         workers=1,
         artefacts_dir=tmp_path / "artefacts",
         output_dir=tmp_path / "benchmark",
-        pipeline=pipeline.Config(
-            demos=2,
-            image_size=48,
-            wrist_image_size=32,
-            encoder_steps=5,
-            generator_steps=5,
-            holdout_demos=1,
-            wrist_pixels=0,
-        ),
+        pipeline=pipeline.Config(**toy_sizes, wrist_pixels=0),
     )
     benchmark.main(sweep)
     cfg = agreement.Config(
