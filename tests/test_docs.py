@@ -1,5 +1,5 @@
 """The documentation: every public class has a runnable example (the doctests run them), the API reference builds
-from the docstrings, and the architecture page names files that exist."""
+from the docstrings, the architecture page names files that exist, and the pages' relative links reach files."""
 
 import importlib
 import inspect
@@ -77,3 +77,15 @@ def test_the_architecture_page_names_files_that_exist():
     assert paths
     for path in paths:
         assert list(ROOT.glob(path)), f"docs/architecture.md names {path}, which does not exist"
+
+
+def test_every_relative_link_of_the_pages_reaches_a_file():
+    pages = [ROOT / "README.md", ROOT / "CHANGELOG.md", *sorted((ROOT / "docs").glob("*.md"))]
+    pages += sorted((ROOT / "results").rglob("README.md"))
+    broken = []
+    for page in pages:
+        for target in re.findall(r"\]\(([^)\s]+)\)", page.read_text()):
+            path = target.split("#")[0]
+            if path and not re.match(r"[a-z]+://|mailto:", path) and not (page.parent / path).exists():
+                broken.append(f"{page.relative_to(ROOT)} -> {target}")
+    assert not broken, broken
