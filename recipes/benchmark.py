@@ -595,6 +595,31 @@ def plot_learning_curves(cfg: Config, results: dict) -> Path:
     return path
 
 
+def run_all(cfg: Config, configs: dict[tuple, OnlineConfig]) -> tuple[list[str], list[str]]:
+    """Starts the runs ``configs`` ((task, method, seed) -> settings), each in its own process, and keeps each one
+    in ``cfg.keep_dir`` as it ends; returns ``execute``'s failed and not-started names."""
+    commands = cfg.output_dir / "commands"  # the settings each run was started with
+    names = {"/".join(map(str, key)): key for key in configs}
+
+    def keep(name: str) -> None:  # at once, so a machine lost mid-sweep loses only the runs still going
+        if cfg.keep_dir is not None:
+            copy_records(cfg.output_dir, cfg.keep_dir, [names[name]])
+            keep_manifest(cfg, names[name][0], names[name][2])
+
+    return execute(
+        cfg,
+        [
+            (
+                name,
+                run_recipe,
+                ("train_online", config_to_json(configs[key]), commands / f"{'_'.join(map(str, key))}.json"),
+            )
+            for name, key in names.items()
+        ],
+        on_success=keep,
+    )
+
+
 def main(cfg: Config) -> dict:
     started = time.perf_counter()
     cfg.output_dir.mkdir(parents=True, exist_ok=True)
@@ -642,26 +667,7 @@ def main(cfg: Config) -> dict:
         },
         per_seed=cfg.artefacts_per_seed,
     )
-    commands = cfg.output_dir / "commands"  # the settings each run was started with
-    names = {"/".join(map(str, key)): key for key in todo}
-
-    def keep(name: str) -> None:  # at once, so a machine lost mid-sweep loses only the runs still going
-        if cfg.keep_dir is not None:
-            copy_records(cfg.output_dir, cfg.keep_dir, [names[name]])
-            keep_manifest(cfg, names[name][0], names[name][2])
-
-    failed, not_started = execute(
-        cfg,
-        [
-            (
-                name,
-                run_recipe,
-                ("train_online", config_to_json(configs[key]), commands / f"{'_'.join(map(str, key))}.json"),
-            )
-            for name, key in names.items()
-        ],
-        on_success=keep,
-    )
+    failed, not_started = run_all(cfg, {key: configs[key] for key in todo})
     # finished now: those that were (checked above, not again), and those of this invocation that ran to the end
     results = {
         key: load_run(config)
