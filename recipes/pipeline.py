@@ -15,8 +15,9 @@ stopped; ``train_online`` resumes from its checkpoint):
 
 Run (the README's main command): ``kf-pipeline`` or ``.venv/bin/python recipes/pipeline.py`` (petri dish de-lidding with
 a tight grasp and the wrist encoder; README for the time it takes); ``--task``, ``--wrist-pixels 0`` (none),
-``--demos``, ``--encoder-steps``, ``--generator-steps``, ``--online.frames`` size it; ``--encoder.hidden-channels 16 32
-32`` trains a lighter encoder (about a quarter of the multiply-adds, for the reward's per-step cost; docs/reward.md).
+``--demos``, ``--encoder-steps``, ``--generator-steps``, ``--online.frames`` size it;
+``--encoder.hidden-channels 16 32 32`` trains a lighter encoder (about a quarter of the multiply-adds, for the
+reward's per-step cost; docs/reward.md).
 ``--prepare-only --generators keyframes uniform`` stops after stage 3 and prints the fingerprints of what it made
 (``kf_torchrl.runs.content_fingerprint``: the content, not the paths the checkpoints record): the artefacts a benchmark
 sweep reads (``--artefacts-dir``), which its runs record and compare.
