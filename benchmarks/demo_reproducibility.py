@@ -26,7 +26,7 @@ from kf_recipes.artefacts import ArtefactsConfig, demo_settings
 from kf_recipes.commands import run_recipe
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import manifest_differences
-from kf_torchrl.runs import machine_record
+from kf_torchrl.runs import machine_record, settings_differences
 
 
 @dataclass
@@ -51,17 +51,12 @@ class Config:
 
 def machine_differences(kept: dict, here: dict) -> list[str]:
     """The entries of two ``machine_record``s that differ, as ``key: kept -> here`` lines."""
-    lines = []
-    for key in sorted(set(kept) | set(here)):
-        before, after = kept.get(key), here.get(key)
-        if isinstance(before, list) and isinstance(after, list):
-            if before != after:
-                lines.append(
-                    f"{key}: only kept {sorted(set(before) - set(after))}, only here {sorted(set(after) - set(before))}"
-                )
-        elif before != after:
-            lines.append(f"{key}: {before} -> {after}")
-    return lines
+    return [
+        f"{key}: only kept {sorted(set(before) - set(after))}, only here {sorted(set(after) - set(before))}"
+        if isinstance(before, list) and isinstance(after, list)
+        else f"{key}: {before} -> {after}"
+        for key, (before, after) in settings_differences(kept, here).items()
+    ]
 
 
 def main(cfg: Config) -> dict:

@@ -103,8 +103,9 @@ class Config:
     """start no run: write the table and figure from the selected runs already finished in output_dir"""
     keep_dir: Path | None = None
     """a folder of kept results, e.g. in the repository: its runs count as finished (their records are copied into
-    output_dir first), and the table, the figure and every finished run's records (RUN_RECORDS, no checkpoints) are
-    copied back at the end; --report-only --output-dir there rebuilds the table on any machine"""
+    output_dir first), each run's records (RUN_RECORDS, no checkpoints) are copied there as it ends, and the table,
+    the figure and every finished run's records at the end; --report-only --output-dir there rebuilds the table on
+    any machine"""
     stop_file: Path | None = None
     """once this file exists, no further preparation or run starts (each job looks as it starts): the running runs
     finish and are tabulated, the others are left for a later invocation"""
@@ -165,11 +166,17 @@ def prepare_task(cfg: Config, task: str, seed: int) -> Path:
     """Demos, encoder and the generators this sweep's methods read, for one task and the runs of ``seed`` (the
     keyframe generator always: every actor's task vector comes from it)."""
     generators = sorted({"keyframes"} | {METHODS[method][1].get("targets", "keyframes") for method in cfg.methods})
-    folder = sweep.artefacts_folder(cfg.artefacts_dir, seed, cfg.artefacts_per_seed)
     draw = seed if cfg.artefacts_per_seed else cfg.pipeline.seed
     return prepare(
-        dataclasses.replace(cfg.pipeline, task=task, output_dir=folder / task, generators=tuple(generators), seed=draw)
+        dataclasses.replace(
+            cfg.pipeline, task=task, output_dir=task_artefacts(cfg, task, seed), generators=tuple(generators), seed=draw
+        )
     )
+
+
+def task_artefacts(cfg: Config, task: str, seed: int) -> Path:
+    """The folder of the demos, encoder and generators the runs of ``task`` and ``seed`` read."""
+    return sweep.artefacts_folder(cfg.artefacts_dir, seed, cfg.artefacts_per_seed) / task
 
 
 def unless_stopped(stop_file: Path | None, function: callable, args: tuple) -> bool:
@@ -271,7 +278,7 @@ def copy_records(source: Path, target: Path, keys) -> None:
 
 def demos_manifest(cfg: Config, task: str, seed: int) -> Path:
     """The manifest of the demos the runs of ``task`` and ``seed`` read."""
-    return sweep.artefacts_folder(cfg.artefacts_dir, seed, cfg.artefacts_per_seed) / task / "demos" / "manifest.json"
+    return task_artefacts(cfg, task, seed) / "demos" / "manifest.json"
 
 
 def kept_manifest(cfg: Config, task: str, seed: int) -> Path:

@@ -31,6 +31,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from kf_torchrl.runs import settings_differences
+
 FORMAT = "kf_torchrl.demos"
 VERSION = 1
 REQUIRED_KEYS = ("action", "reward", "is_first", "is_last", "is_terminal")
@@ -336,11 +338,10 @@ def manifest_differences(kept: dict, made: dict) -> list[str]:
         >>> manifest_differences(kept, kept)
         []
     """
-    lines = []
-    for key in sorted(set(kept["metadata"]) | set(made["metadata"])):
-        before, after = kept["metadata"].get(key), made["metadata"].get(key)
-        if before != after:
-            lines.append(f"metadata {key}: {str(before)[:60]} -> {str(after)[:60]}")
+    lines = [
+        f"metadata {key}: {str(before)[:60]} -> {str(after)[:60]}"
+        for key, (before, after) in settings_differences(kept["metadata"], made["metadata"]).items()
+    ]
     if len(kept["episodes"]) != len(made["episodes"]):
         lines.append(f"{len(kept['episodes'])} episodes -> {len(made['episodes'])}")
     differing = {}  # array -> names of the episodes it differs in
