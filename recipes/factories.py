@@ -452,7 +452,8 @@ def make_pooling(cfg: OnlineConfig, encoder: LatentEncoder) -> TensorDictModule:
 
 
 def make_env(cfg: OnlineConfig, encoder: LatentEncoder, reward, sizes: tuple[int, int]) -> TransformedEnv:
-    """The lab env with ground truth for the intervener and the evaluation, latents, pooled latents, the reward."""
+    """The lab env with ground truth for the intervener and the evaluation, latents, pooled latents, the reward
+    transform (``None``: the env's own reward, 1 on success)."""
     if cfg.robot_port is None:
         env = GymEnv(kf_lab.ENV_IDS[cfg.task], image_size=sizes[0], wrist_image_size=sizes[1])
     else:  # the lab env's spaces and keys, over the robot protocol
@@ -478,7 +479,9 @@ def make_env(cfg: OnlineConfig, encoder: LatentEncoder, reward, sizes: tuple[int
     ]
     if wrist is not None:
         encodings.append(LatentEncoding(wrist, latent_dims=(wrist.module.out_dim,)))
-    return TransformedEnv(env, Compose(InitTracker(), StepCounter(), *encodings, reward))
+    return TransformedEnv(
+        env, Compose(InitTracker(), StepCounter(), *encodings, *([reward] if reward is not None else []))
+    )
 
 
 def make_evaluation_env(
@@ -487,7 +490,11 @@ def make_evaluation_env(
     """The env a run evaluates on: the training env's, with the reward's targets drawn from their own stream (seed
     + 1; they change no action, except through the stage a learner with ``stage_observation`` sees). Its episodes
     end on the env's success or time limit, never on the reward's stages: the evaluation measures the env's success.
-    The online recipes and ``evaluate_runs.py`` share it."""
+    A learner blind to the stage reads nothing of the reward, so its evaluation env has none (no targets sampled
+    at each reset, no similarity per step: the same episodes, sooner). The online recipes and ``evaluate_runs.py``
+    share it."""
+    if not cfg.stage_observation:
+        return make_env(cfg, encoder, None, sizes)
     reward = make_reward(cfg, generator, extra, seed=cfg.seed + 1, episode_rule=False)
     return make_env(cfg, encoder, reward, sizes)
 

@@ -14,7 +14,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.checkpoint import Checkpoint, GlobalRNGState
-from torchrl.envs.utils import check_env_specs
+from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 from torchrl.objectives import SoftUpdate
 
 from kf_recipes import factories
@@ -239,6 +239,35 @@ def test_the_stage_observation_reaches_the_learner_through_declared_specs():
     ):
         with pytest.raises(ValueError):
             factories.OnlineConfig(**bad)
+
+
+def test_the_evaluation_env_of_a_learner_blind_to_the_stage_has_no_reward_and_the_same_episodes():
+    """The keyframe reward changes no action of a learner that does not observe the stage: its evaluation env
+    leaves the reward out, and the deterministic episodes are those of the env with the reward."""
+    encoder = LatentEncoder(VQAutoencoder(VQConfig(image_size=16, hidden_channels=(8, 8), latent_channels=4)))
+    cfg, horizon = factories.OnlineConfig(), 3
+    targets = FixedTargets({key: torch.rand(horizon, encoder.latent_dim) for key in factories.VIEWS})
+    with_reward = factories.make_env(
+        cfg, encoder, KeyframeProgressReward.from_preset(cfg.task, targets, horizon=horizon), sizes=(16, 16)
+    )
+    evaluation = factories.make_evaluation_env(cfg, encoder, None, {}, sizes=(16, 16))
+    torch.manual_seed(0)
+    actor, _ = factories.make_learner(cfg, encoder, torch.zeros(4), horizon)
+    rollouts = []
+    try:
+        assert not any(isinstance(t, KeyframeProgressReward) for t in evaluation.transform)
+        check_env_specs(evaluation, seed=0)
+        for env in (with_reward, evaluation):
+            env.set_seed(7)
+            with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+                rollouts.append(env.rollout(6, actor, break_when_any_done=True))
+    finally:
+        with_reward.close()
+        evaluation.close()
+    assert "keyframe_stage" in rollouts[0]["next"].keys() and "keyframe_stage" not in rollouts[1]["next"].keys()
+    for key in ("action", ("next", "proprio"), ("next", "stage"), ("next", "is_success")):
+        torch.testing.assert_close(rollouts[0][key], rollouts[1][key], rtol=0, atol=0)
+    assert rollouts[0]["action"].std() > 0  # the actor acted
 
 
 def test_the_target_source_validated_reads_the_generators_evaluation(tmp_path):
