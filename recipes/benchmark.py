@@ -98,6 +98,10 @@ class Config:
     """each seed's runs read artefacts of their own, drawn from that seed (ArtefactsConfig.seed: its demos, encoder,
     generators, wrist encoder), under artefacts_dir/seed<k>/<task>, so the spread over seeds includes the artefacts';
     off: every seed reads artefacts_dir/<task>, drawn from --pipeline.seed"""
+    allow_rebuilt_draws: bool = False
+    """runs of one task (and seed) may read different builds of their draw: its artefacts made again from the same
+    seeds, settings and code on a machine that gives other bits (protocol 2.2, docs/benchmark.md); the table names
+    the cells that mix builds and counts the pairs across builds. Off: such a table is refused"""
     output_dir: Path = Path("outputs/benchmark")
     report_only: bool = False
     """start no run: write the table and figure from the selected runs already finished in output_dir"""
@@ -143,23 +147,53 @@ def run_config(cfg: Config, task: str, method: str, seed: int) -> OnlineConfig:
     )
 
 
-def check_same_inputs(inputs: dict[tuple, dict], per_seed: bool = False) -> None:
+def check_same_inputs(inputs: dict[tuple, dict], per_seed: bool = False, allow_rebuilt: bool = False) -> None:
     """Raises ``ValueError`` if two runs of one task (with ``per_seed``, of one task and seed) read different demos,
     encoders or generators (``inputs``: (task, method, seed) -> fingerprints): one table compares the methods on the
     same inputs, and artefacts made again, on another machine or with other library versions, need not be the
-    same."""
+    same. With ``allow_rebuilt`` (protocol 2.2) it only prints which runs read which build."""
     first = {}
     for key, fingerprints in sorted(inputs.items()):
         group = (key[0], key[2]) if per_seed else key[0]
         for name, digest in fingerprints.items():
             other, other_digest = first.setdefault((group, name), (key, digest))
-            if digest != other_digest:
+            if digest != other_digest and not allow_rebuilt:
                 raise ValueError(
                     f"{'/'.join(map(str, key))} read another {name} than {'/'.join(map(str, other))} "
                     f"({str(digest)[:12]} against {str(other_digest)[:12]}): runs of one task "
                     f"{'and seed ' if per_seed else ''}in one table must share their inputs; pick another "
-                    "--output-dir or --artefacts-dir"
+                    "--output-dir or --artefacts-dir, or --allow-rebuilt-draws where they are one draw built again"
                 )
+    for line in mixed_builds(inputs, per_seed):
+        print(f"runs reading different builds of one draw: {line}")
+
+
+def same_build(inputs: dict, other: dict) -> bool:
+    """Whether two runs' fingerprints agree on every input both read (``ours_wo_ke`` also reads the uniform
+    generator, HIL-SERL's runs no other)."""
+    return all(inputs[name] == other[name] for name in inputs.keys() & other.keys())
+
+
+def mixed_builds(inputs: dict[tuple, dict], per_seed: bool = False) -> list[str]:
+    """A line per task (with ``per_seed``, task and seed) whose runs read different builds (``inputs``: (task,
+    method, seed) -> fingerprints): each build by its demos' fingerprint, or the first input that differs where the
+    demos agree, and the methods that read it."""
+    groups = {}
+    for key, fingerprints in sorted(inputs.items()):
+        groups.setdefault((key[0], key[2]) if per_seed else (key[0],), {})[key] = fingerprints
+    lines = []
+    for group, runs in groups.items():
+        names = sorted({name for fingerprints in runs.values() for name in fingerprints})
+        differing = [name for name in names if len({f[name] for f in runs.values() if name in f}) > 1]
+        if not differing:
+            continue
+        name = "demos" if "demos" in differing else differing[0]
+        builds = {}
+        for (_, method, _), fingerprints in runs.items():
+            builds.setdefault(str(fingerprints.get(name))[:8], []).append(method)
+        described = "; ".join(f"{name} {digest} ({', '.join(methods)})" for digest, methods in builds.items())
+        lines.append(f"{', seed '.join(map(str, group))}: {described}")
+    return lines
 
 
 def prepare_task(cfg: Config, task: str, seed: int) -> Path:
@@ -313,6 +347,7 @@ def load_run(config: OnlineConfig) -> dict:
     evaluations = periodic_evaluations(read("history"))
     return {
         **read("summary"),
+        "inputs": read("settings").get("inputs", {}),  # none recorded by runs made before fingerprints were
         "evaluations": evaluations,
         "steps_to_goal": steps_to_goal(evaluations),
         "episodes": read("episodes"),
@@ -463,10 +498,16 @@ def paired_rows(cfg: Config, results: dict, reference: str = "ours") -> list[lis
             ahead, level, behind, difference, p_value = paired_comparison(results, method, reference)
         except ValueError:  # no (task, seed) where both finished: nothing to pair
             continue
+        across = sum(
+            not same_build(run.get("inputs", {}), results[task, method, seed].get("inputs", {}))
+            for (task, name, seed), run in results.items()
+            if name == reference and (task, method, seed) in results
+        )
         rows.append(
             [
                 METHODS[method][0],
                 ahead + level + behind,
+                across,
                 f"{ahead} / {level} / {behind}",
                 f"{difference:+.3f}",
                 f"{p_value:.3f}",
@@ -521,9 +562,20 @@ def write_table(cfg: Config, results: dict) -> Path:
             text += (
                 f"\n\n{label} against each method, paired by task and seed (the same held-out evaluation "
                 "states): final success ahead / level / behind, the mean difference, and the one-sided sign-test "
-                "p of being ahead that often by chance (ties dropped):\n\n"
-                + markdown_table(["method", "pairs", f"{label} ahead / level / behind", "mean difference", "p"], rows)
+                "p of being ahead that often by chance (ties dropped); pairs across builds: those whose two runs "
+                "read different builds of their draw (protocol 2.2):\n\n"
+                + markdown_table(
+                    ["method", "pairs", "pairs across builds", f"{label} ahead / level / behind", "mean difference"]
+                    + ["p"],
+                    rows,
+                )
             )
+    # runs that recorded no fingerprints (made before they were recorded) belong to no build
+    builds = mixed_builds({key: run.get("inputs", {}) for key, run in results.items()}, cfg.artefacts_per_seed)
+    if builds:
+        text += "\n\nCells whose runs read different builds of their draw (protocol 2.2):\n\n" + "\n".join(
+            f"- {line}" for line in builds
+        )
     payload = {
         "budget": cfg.budget,
         "budget_settings": budget,
@@ -673,6 +725,7 @@ def main(cfg: Config) -> dict:
             if key not in unfinished or key in todo
         },
         per_seed=cfg.artefacts_per_seed,
+        allow_rebuilt=cfg.allow_rebuilt_draws,
     )
     failed, not_started = run_all(cfg, {key: configs[key] for key in todo})
     # finished now: those that were (checked above, not again), and those of this invocation that ran to the end

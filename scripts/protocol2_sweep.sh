@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Protocol 2.1's sweep (docs/benchmark.md, "Protocol 2"), one slice (task, condition, seed, all its methods) after
+# Protocol 2.2's sweep (docs/benchmark.md, "Protocol 2"), one slice (task, condition, seed, all its methods) after
 # another in the pre-registered order: seed 1 on every cell, then 2, then 3; the protocol tasks before the single
 # tasks. Each slice skips its finished runs and resumes an interrupted one from its checkpoint, so the script goes on
-# where it stopped, on this machine or, with results/ and outputs/pipeline_v2, on another. After each slice the
-# tables in results/benchmark_v2_<condition> are rebuilt over every cell of the protocol (a cell names the seeds it
-# has while some are missing).
+# where it stopped, on this machine or, with results/, on another (which may build a draw with other bits: 2.2).
+# After each slice the tables in results/benchmark_v2_<condition> are rebuilt over every cell of the protocol (a cell
+# names the seeds it has while some are missing).
 # Usage: bash scripts/protocol2_sweep.sh          (the sweep, then the tables)
 #        bash scripts/protocol2_sweep.sh report   (the tables alone, from the runs kept in results/)
 #        bash scripts/protocol2_sweep.sh land     (after stopping a slice: its finished runs into results/, the tables)
@@ -18,12 +18,12 @@ SINGLE_TASKS=(petri_dish_delidding_tight_grasp centrifuge_tube_loading liquid_tr
 MAIN_METHODS=(ours hil_conrft ours_default hg_dagger)  # at seeds 1-3 on every task
 STOP_FILE=outputs/protocol2_sweep.stop  # a run's checkpoint is in outputs/, which a new machine does not have
 SETTINGS=(--budget paper --artefacts-per-seed --artefacts-dir outputs/pipeline_v2 --pipeline.wrist-pixels 64
-  --workers 2 --threads 1 --stop-file "$STOP_FILE")
+  --workers 2 --threads 1 --stop-file "$STOP_FILE" --allow-rebuilt-draws)  # 2.2: a slice goes on on any machine
 
 slice() {  # condition task seed methods...
   local condition=$1 task=$2 seed=$3
   shift 3
-  echo "== protocol 2.1: $task, $condition, seed $seed: $* ($(date -u +%FT%TZ))"
+  echo "== protocol 2.2: $task, $condition, seed $seed: $* ($(date -u +%FT%TZ))"
   .venv/bin/python recipes/benchmark.py "${SETTINGS[@]}" --condition "$condition" --tasks "$task" --seeds "$seed" \
     --methods "$@" --output-dir "outputs/benchmark_v2_$condition" --keep-dir "results/benchmark_v2_$condition"
 }
@@ -42,7 +42,7 @@ table() {  # condition, then benchmark.py's folder flags: the condition's table 
 }
 
 drained() {
-  [[ -e $STOP_FILE ]] && echo "== protocol 2.1: $STOP_FILE exists, the sweep ends ($(date -u +%FT%TZ))"
+  [[ -e $STOP_FILE ]] && echo "== protocol 2.2: $STOP_FILE exists, the sweep ends ($(date -u +%FT%TZ))"
 }
 
 report() {  # both conditions' tables, from the kept runs

@@ -240,7 +240,7 @@ def test_ours_is_paired_with_each_method_by_task_and_seed(benchmark, tmp_path):
     # three pairs: ahead (0.9 vs 0.7), level (0.1 vs 0.1), behind (0.5 vs 0.6); one untied pair of two ahead: p 3/4
     assert benchmark.paired_comparison(results, "hil_conrft") == pytest.approx((1, 1, 1, (0.2 - 0.1) / 3, 0.75))
     text = benchmark.write_table(cfg, results).read_text()
-    assert "| HIL-ConRFT (sparse) | 3 | 1 / 1 / 1 | +0.033 | 0.750 |" in text
+    assert "| HIL-ConRFT (sparse) | 3 | 0 | 1 / 1 / 1 | +0.033 | 0.750 |" in text  # no pair across builds
     assert "| HG-DAgger |" not in text.split("Ours against each method")[1]  # no run to pair with
     with pytest.raises(ValueError, match="no \\(task, seed\\)"):
         benchmark.paired_comparison(results, "hg_dagger")
@@ -253,7 +253,7 @@ def test_ours_is_paired_with_each_method_by_task_and_seed(benchmark, tmp_path):
     }
     cfg.methods = ("ours", "ours_default", "hil_conrft")
     text = benchmark.write_table(cfg, results).read_text().split("Ours (kf_torchrl default) against each method")[1]
-    assert "| Ours | 4 | 3 / 0 / 1 |" in text and "| HIL-ConRFT (sparse) | 3 | 3 / 0 / 0 |" in text
+    assert "| Ours | 4 | 0 | 3 / 0 / 1 |" in text and "| HIL-ConRFT (sparse) | 3 | 0 | 3 / 0 / 0 |" in text
     # the sign test's tail: 8 ahead and 3 behind by chance has p = (165 + 55 + 11 + 1) / 2 ** 11
     rates = {("t", "ours", seed): {"final_success_rate": float(seed < 8)} for seed in range(12)}
     rates |= {("t", "x", seed): {"final_success_rate": 0.5 if seed < 11 else 0.0} for seed in range(12)}
@@ -373,6 +373,41 @@ def test_runs_of_one_task_that_read_other_inputs_are_an_error_not_a_table(benchm
         (config.output_dir / "summary.json").write_text(json.dumps({"frames": config.frames}))
     with pytest.raises(ValueError, match="read another encoder"):
         benchmark.main(cfg)
+
+
+def test_with_allow_rebuilt_draws_a_draw_built_again_joins_the_table_and_is_named(benchmark, capsys):
+    """Protocol 2.2: runs of one task and seed that read another build of their draw make a table that names the
+    builds and counts the pairs across them; inputs only one run reads (w/o KE's uniform generator) are no build."""
+    first, again = {"demos": "d1aaaaaaaa", "encoder": "e1"}, {"demos": "d2bbbbbbbb", "encoder": "e2"}
+    inputs = {
+        (TASK, "ours", 1): first,
+        (TASK, "hil_conrft", 1): first,
+        (TASK, "ours_wo_ke", 1): {**first, "generator_uniform": "u1"},
+        (TASK, "hg_dagger", 1): again,
+        (TASK, "ours", 2): again,
+        (TASK, "hil_conrft", 2): again,
+    }
+    with pytest.raises(ValueError, match="--allow-rebuilt-draws"):
+        benchmark.check_same_inputs(inputs, per_seed=True)
+    benchmark.check_same_inputs(inputs, per_seed=True, allow_rebuilt=True)
+    line = f"{TASK}, seed 1: demos d2bbbbbb (hg_dagger); demos d1aaaaaa (hil_conrft, ours, ours_wo_ke)"
+    assert capsys.readouterr().out == f"runs reading different builds of one draw: {line}\n"
+    assert benchmark.mixed_builds(inputs, per_seed=True) == [line]  # seed 2 reads one build
+    assert benchmark.same_build(first, {**first, "generator_uniform": "u1"}) and not benchmark.same_build(first, again)
+
+    cfg = benchmark.Config(methods=("ours", "hil_conrft", "hg_dagger"), seeds=(1, 2), artefacts_per_seed=True)
+    results = {
+        key: {"final_success_rate": rate, "inputs": inputs[key]}
+        for key, rate in {
+            (TASK, "ours", 1): 0.5,
+            (TASK, "hil_conrft", 1): 0.3,
+            (TASK, "hg_dagger", 1): 0.1,
+            (TASK, "ours", 2): 0.4,
+            (TASK, "hil_conrft", 2): 0.2,
+        }.items()
+    }
+    rows = {row[0]: row for row in benchmark.paired_rows(cfg, results)}
+    assert rows["HIL-ConRFT (sparse)"][1:3] == [2, 0] and rows["HG-DAgger"][1:3] == [1, 1]
 
 
 def test_with_artefacts_per_seed_each_seed_reads_and_prepares_its_own_draw(benchmark, tmp_path, monkeypatch):
