@@ -56,6 +56,7 @@ from kf_recipes.sweep import BUDGETS, METHODS, PAPER_METHODS, check_selection, f
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import manifest_differences
 from kf_torchrl.record import markdown_table, save_results
+from kf_torchrl.runs import content_fingerprint
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -315,30 +316,36 @@ def demos_manifest(cfg: Config, task: str, seed: int) -> Path:
     return task_artefacts(cfg, task, seed) / "demos" / "manifest.json"
 
 
-def kept_manifest(cfg: Config, task: str, seed: int) -> Path:
-    """Where ``keep_dir`` keeps the demos' manifest of the artefacts the runs of ``task`` and ``seed`` read."""
-    return sweep.artefacts_folder(cfg.keep_dir / "artefacts", seed, cfg.artefacts_per_seed) / task / "manifest.json"
+def kept_manifest(cfg: Config, task: str, seed: int, build: str) -> Path:
+    """Where ``keep_dir`` keeps the demos' manifest of one build of the draw the runs of ``task`` and ``seed`` read
+    (``build``: the manifest's fingerprint, as the runs' settings record it); a draw built again with other bits
+    (protocol 2.2) keeps one per build."""
+    folder = sweep.artefacts_folder(cfg.keep_dir / "artefacts", seed, cfg.artefacts_per_seed) / task
+    return folder / f"demos_{build[:12]}.json"
 
 
 def keep_manifest(cfg: Config, task: str, seed: int) -> None:
-    """Keeps the demos' manifest of a kept run's artefacts, once: the checksums of every array, by which demos made
-    again elsewhere show where they differ (``report_other_demos``)."""
-    kept = kept_manifest(cfg, task, seed)
+    """Keeps the demos' manifest of a kept run's artefacts, once per build: the checksums of every array, by which
+    demos made again elsewhere show where they differ (``report_other_demos``)."""
+    made = demos_manifest(cfg, task, seed)
+    kept = kept_manifest(cfg, task, seed, content_fingerprint(made))
     if not kept.exists():
         kept.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(demos_manifest(cfg, task, seed), kept)
+        shutil.copy2(made, kept)
 
 
 def report_other_demos(cfg: Config, prepared: Sequence[tuple[str, int]]) -> None:
-    """Prints where the demos just prepared differ from those the kept runs of the same task and seed read."""
+    """Prints where the demos just prepared differ from each build the kept runs of the same task and seed read,
+    unless they are one of them."""
     for task, seed in prepared:
-        kept = kept_manifest(cfg, task, seed)
-        if not kept.exists():
-            continue
         made = demos_manifest(cfg, task, seed)
-        differences = manifest_differences(json.loads(kept.read_text()), json.loads(made.read_text()))
-        if differences:
-            print(f"the demos of {task}, seed {seed}, differ from those of its kept runs ({kept}):")
+        kept = kept_manifest(cfg, task, seed, content_fingerprint(made))
+        others = sorted(path for path in kept.parent.glob("demos_*.json") if path != kept)
+        if kept.exists() or not others:
+            continue
+        for other in others:
+            differences = manifest_differences(json.loads(other.read_text()), json.loads(made.read_text()))
+            print(f"the demos of {task}, seed {seed}, differ from those of its kept runs ({other}):")
             print("\n".join(f"  {line}" for line in differences))
 
 

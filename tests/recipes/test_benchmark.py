@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 import torch
 
+from kf_torchrl.runs import content_fingerprint
+
 TASK = "tip_attachment"  # the shortest episodes
 
 
@@ -336,20 +338,27 @@ def test_a_stop_file_drains_the_sweep_the_running_run_finishes_and_no_other_star
     # each run is kept as it ends, not when its invocation does: a machine lost mid-sweep keeps the finished ones
     assert kept_when_started == [[], ["ours"], ["hil_conrft", "ours"]]
     # with the demos' manifest of the artefacts they read
-    assert benchmark.kept_manifest(cfg, TASK, 0).read_text() == benchmark.demos_manifest(cfg, TASK, 0).read_text()
+    made = benchmark.demos_manifest(cfg, TASK, 0)
+    kept_manifest = benchmark.kept_manifest(cfg, TASK, 0, content_fingerprint(made))
+    assert kept_manifest.read_text() == made.read_text()
 
 
 def test_demos_made_again_are_compared_with_those_the_kept_runs_read(benchmark, tmp_path, capsys):
     cfg = benchmark.Config(tasks=(TASK,), workers=1, keep_dir=tmp_path / "kept", artefacts_dir=tmp_path / "made")
-    write_manifest(benchmark.kept_manifest(cfg, TASK, 0))
-    write_manifest(benchmark.demos_manifest(cfg, TASK, 0))
+    made = benchmark.demos_manifest(cfg, TASK, 0)
+    write_manifest(made)
+    write_manifest(benchmark.kept_manifest(cfg, TASK, 0, content_fingerprint(made)))
     benchmark.report_other_demos(cfg, [(TASK, 0)])
     assert capsys.readouterr().out == ""  # the same demos
-    write_manifest(benchmark.demos_manifest(cfg, TASK, 0), image_crc=7)  # rendered otherwise, same physics
+    write_manifest(made, image_crc=7)  # rendered otherwise, same physics
     benchmark.report_other_demos(cfg, [(TASK, 0)])
     out = capsys.readouterr().out
     assert f"the demos of {TASK}, seed 0, differ from those of its kept runs" in out
     assert '"image": 2 of 2 episodes differ (first: 000000)' in out and "action" not in out
+    # a second build of the draw kept beside the first (protocol 2.2): demos that are one of them are not reported
+    write_manifest(benchmark.kept_manifest(cfg, TASK, 0, content_fingerprint(made)), image_crc=7)
+    benchmark.report_other_demos(cfg, [(TASK, 0)])
+    assert capsys.readouterr().out == ""
 
 
 def test_runs_of_one_task_that_read_other_inputs_are_an_error_not_a_table(benchmark, tmp_path):
