@@ -148,6 +148,12 @@ def run_config(cfg: Config, task: str, method: str, seed: int) -> OnlineConfig:
     )
 
 
+def run_group(key: tuple, per_seed: bool) -> tuple:
+    """The runs a run of ``key`` (task, method, seed) must share its inputs with: its task's, with ``per_seed`` its
+    task and seed's."""
+    return (key[0], key[2]) if per_seed else (key[0],)
+
+
 def check_same_inputs(inputs: dict[tuple, dict], per_seed: bool = False, allow_rebuilt: bool = False) -> None:
     """Raises ``ValueError`` if two runs of one task (with ``per_seed``, of one task and seed) read different demos,
     encoders or generators (``inputs``: (task, method, seed) -> fingerprints): one table compares the methods on the
@@ -155,7 +161,7 @@ def check_same_inputs(inputs: dict[tuple, dict], per_seed: bool = False, allow_r
     same. With ``allow_rebuilt`` (protocol 2.2) it only prints which runs read which build."""
     first = {}
     for key, fingerprints in sorted(inputs.items()):
-        group = (key[0], key[2]) if per_seed else key[0]
+        group = run_group(key, per_seed)
         for name, digest in fingerprints.items():
             other, other_digest = first.setdefault((group, name), (key, digest))
             if digest != other_digest and not allow_rebuilt:
@@ -181,7 +187,7 @@ def mixed_builds(inputs: dict[tuple, dict], per_seed: bool = False) -> list[str]
     demos agree, and the methods that read it."""
     groups = {}
     for key, fingerprints in sorted(inputs.items()):
-        groups.setdefault((key[0], key[2]) if per_seed else (key[0],), {})[key] = fingerprints
+        groups.setdefault(run_group(key, per_seed), {})[key] = fingerprints
     lines = []
     for group, runs in groups.items():
         names = sorted({name for fingerprints in runs.values() for name in fingerprints})
