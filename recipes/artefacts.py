@@ -5,6 +5,7 @@ on disk by running the collect_demos, train_encoder, train_generator and train_w
 from __future__ import annotations
 
 import json
+import math
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +34,8 @@ class ArtefactsConfig:
     encoder_steps: int = 600
     encoder: VQConfig = field(default_factory=VQConfig)
     """the encoder's architecture and quantiser"""
+    encoder_time_contrastive_weight: float = 0.0
+    """weight of the encoder's time-contrastive term (train_encoder --time-contrastive-weight); 0: none"""
     encoder_threads: int = 2
     """torch CPU threads while the encoder trains (its weights depend on it; train_encoder --threads)"""
     generator_steps: int = 1000
@@ -59,6 +62,10 @@ class ArtefactsConfig:
         for name in ("encoder_steps", "encoder_threads", "generator_steps", "holdout_demos", "wrist_updates"):
             positive_int(name, getattr(self, name))
         positive_int("seed", self.seed, minimum=0)
+        if not (math.isfinite(self.encoder_time_contrastive_weight) and self.encoder_time_contrastive_weight >= 0):
+            raise ValueError(
+                f"encoder_time_contrastive_weight must be finite and >= 0, got {self.encoder_time_contrastive_weight}"
+            )
         if self.wrist_pixels < 0 or self.wrist_pixels % 16:
             raise ValueError(f"wrist_pixels must be 0 (none) or a multiple of 16, got {self.wrist_pixels}")
         if "keyframes" not in self.generators or not set(self.generators) <= set(GENERATOR_DIRS):
@@ -140,6 +147,7 @@ def prepare(cfg: ArtefactsConfig) -> Path:
     online recipes read (``run_dir``)."""
     run = cfg.output_dir
     demos, encoder, commands = run / "demos", run / "encoder" / "encoder.pt", run / "commands"
+    contrast = cfg.encoder_time_contrastive_weight
     source = None if cfg.demos_from_lerobot is None else str(Path(cfg.demos_from_lerobot).resolve())
     if not (demos / "manifest.json").exists():
         settings = demo_settings(cfg, demos)
@@ -158,15 +166,19 @@ def prepare(cfg: ArtefactsConfig) -> Path:
                 "steps": cfg.encoder_steps,
                 "threads": cfg.encoder_threads,
             }
-            | seeded(cfg, cfg.seed),
+            | seeded(cfg, cfg.seed)
+            # only where set, so a run without it records the command it always did
+            | ({"time_contrastive_weight": contrast} if contrast else {}),
             commands / "train_encoder.json",
         )
     trained, extra = load_checkpoint(encoder, return_extra=True)
-    if trained.config != cfg.encoder or (extra.get("steps"), extra.get("seed", 0)) != (cfg.encoder_steps, cfg.seed):
+    made = (extra.get("steps"), extra.get("seed", 0), extra.get("time_contrastive_weight", 0.0))
+    if trained.config != cfg.encoder or made != (cfg.encoder_steps, cfg.seed, contrast):
         # a skipped stage must not hand the next ones an encoder other than the one asked for
         raise ValueError(
-            f"{encoder} was trained with {trained.config}, {extra.get('steps')} steps, seed {extra.get('seed', 0)}, "
-            f"not the {cfg.encoder}, {cfg.encoder_steps} steps, seed {cfg.seed} asked for: pick another --output-dir"
+            f"{encoder} was trained with {trained.config}, {made[0]} steps, seed {made[1]}, time-contrastive weight "
+            f"{made[2]}, not the {cfg.encoder}, {cfg.encoder_steps} steps, seed {cfg.seed}, weight {contrast} asked "
+            "for: pick another --output-dir"
         )
     for kind in cfg.generators:
         generator = generator_path(run, kind)

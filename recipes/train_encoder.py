@@ -46,6 +46,9 @@ class Config:
     """Adam learning rate (cosine-decayed to a tenth)"""
     seed: int = 0
     """seed of the initialisation and the batch draws"""
+    time_contrastive_weight: float = 0.0
+    """weight of a time-contrastive term that pulls frames at one normalised time of different demos together
+    (``kf_torchrl.encoders.DemoTimes``); 0: reconstruction alone"""
     log_every: int = 50
     """steps between logged rows"""
     picture_frames: int = 8
@@ -129,6 +132,8 @@ def main(cfg: Config) -> dict:
         seed=cfg.seed,
         log_every=cfg.log_every,
         logger_callback=log,
+        episode_lengths=[[len(episode[key]) for episode in demos] for key in frames],
+        time_contrastive_weight=cfg.time_contrastive_weight,
     )
     metrics = evaluate(model, frames)
     for view in frames:
@@ -144,7 +149,9 @@ def main(cfg: Config) -> dict:
             "steps": cfg.steps,
             "seed": cfg.seed,
             "eval": metrics,
-        },
+        }
+        # only where set, so that an encoder without the term keeps the fingerprint it always had
+        | ({"time_contrastive_weight": cfg.time_contrastive_weight} if cfg.time_contrastive_weight else {}),
     )  # no timings (they are in summary.json): the same training writes the same bytes
     picture = cfg.output_dir / "reconstructions.png"
     iio.imwrite(picture, reconstruction_picture(model, frames, cfg.picture_frames))

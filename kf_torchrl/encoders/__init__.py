@@ -2,7 +2,7 @@
 
 One module per job: ``quantizers`` (``EMAVectorQuantizer``, ``FiniteScalarQuantizer``), ``autoencoder``
 (``VQConfig``, ``VQAutoencoder``), ``latent_encoder`` (``LatentEncoder``, run by torch or, through
-``onnx_runtime``, by ONNX Runtime), ``training`` (``train_vq``) and ``checkpoints`` (``save_checkpoint``,
+``onnx_runtime``, by ONNX Runtime), ``training`` (``train_vq``, ``DemoTimes``) and ``checkpoints`` (``save_checkpoint``,
 ``load_checkpoint``). Import them from here.
 """
 
@@ -10,10 +10,11 @@ from .autoencoder import VQAutoencoder, VQConfig
 from .checkpoints import load_checkpoint, save_checkpoint
 from .latent_encoder import RUNTIMES, LatentEncoder, make_latent_encoder
 from .quantizers import EMAVectorQuantizer, FiniteScalarQuantizer, usage_from_indices
-from .training import TrainHistory, prepare_frames, train_vq
+from .training import DemoTimes, TrainHistory, prepare_frames, train_vq
 
 __all__ = [
     "RUNTIMES",
+    "DemoTimes",
     "EMAVectorQuantizer",
     "FiniteScalarQuantizer",
     "LatentEncoder",

@@ -226,7 +226,8 @@ class VQAutoencoder(nn.Module):
         return ((self.decoder(grid) + 1) / 2).clamp(0, 1)
 
     def forward(self, images: torch.Tensor) -> TensorDict:
-        """Reconstruction in ``[0, 1]``, its target, code indices and the loss terms, as a TensorDict.
+        """Reconstruction in ``[0, 1]``, its target, code indices, the latents ``E(o)`` (with their gradient,
+        straight-through) and the loss terms, as a TensorDict.
 
         ``loss = loss_reconstruction + commitment_weight * loss_commitment``; the reconstruction loss is the mean
         squared error in ``[-1, 1]`` pixel units. In training mode a ``"vq"`` forward also updates the codebook.
@@ -240,6 +241,7 @@ class VQAutoencoder(nn.Module):
                 "reconstruction": ((raw.detach() + 1) / 2).clamp(0, 1),
                 "target": x,
                 "indices": indices,
+                "latent": quantized.flatten(1),
                 "loss": loss,
                 "loss_reconstruction": reconstruction_loss,
                 "loss_commitment": commitment,

@@ -1,13 +1,15 @@
-"""Training of the VQ auto-encoder on uint8 frames of both views: ``prepare_frames``, ``train_vq``, ``TrainHistory``."""
+"""Training of the VQ auto-encoder on uint8 frames of both views: ``prepare_frames``, ``train_vq``, ``TrainHistory``,
+and ``DemoTimes``, the optional time-contrastive term that aligns the demos' latents by their progress."""
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from tqdm import tqdm
 
 from .._validation import positive_int
@@ -34,6 +36,87 @@ def prepare_frames(model: VQAutoencoder, frames, chunk: int = 256) -> torch.Tens
         for start in range(0, images.shape[0], chunk):
             out.append(model.resize(images[start : start + chunk]).contiguous())
     return torch.cat(out)
+
+
+# Frames of two demos closer than this in normalised time are left out of each other's negatives: they are most
+# likely in the same stage, and pushing them apart would teach the encoder the demos' differences, not their stages.
+SAME_TIME_MARGIN = 0.05
+
+
+class DemoTimes:
+    """Where each training frame sits in its demo, for a time-contrastive term (as in time-contrastive networks,
+    Sermanet et al. 2018, across demos rather than cameras): a frame's positive is the frame of another demo, of the
+    same set (view), at the same normalised time ``t / (L - 1)``; the other positives of the batch are its negatives,
+    less those within ``SAME_TIME_MARGIN`` of its time. The loss is InfoNCE on the cosine of the flattened latents,
+    the similarity the reward thresholds, so frames at one stage of different demos are pulled together and frames
+    of different stages apart, whatever pixels the reconstruction loss is spent on (a seated pipette tip is a few
+    pixels). It sees no labels: only the demos' frame order.
+
+    No library offers this pairing over a demo set (lightly's and pytorch-metric-learning's losses take the pairs as
+    given), so it is written here.
+
+    Args:
+        episode_lengths: per set of frames (as passed to ``train_vq``, e.g. front then wrist), the lengths of its
+            demos in order; each set needs at least two demos.
+
+    Examples:
+        >>> times = DemoTimes([[3, 5], [3, 5]])  # two views of two demos: 16 frames
+        >>> times.tau[:8].tolist()
+        [0.0, 0.5, 1.0, 0.0, 0.25, 0.5, 0.75, 1.0]
+        >>> times.positives(torch.tensor([1, 9]), torch.Generator().manual_seed(0)).tolist()  # same view, other demo
+        [5, 13]
+        >>> latents = torch.randn(4, 6, requires_grad=True)
+        >>> loss = times.loss(latents, torch.tensor([1, 9, 5, 13]), temperature=0.1)
+        >>> loss.ndim, bool(loss > 0)
+        (0, True)
+    """
+
+    def __init__(self, episode_lengths: Sequence[Sequence[int]]):
+        starts, lengths, first, taus, sets = [], [], [], [], []
+        offset = 0
+        for view, episodes in enumerate(episode_lengths):
+            episodes = [int(length) for length in episodes]
+            if len(episodes) < 2 or min(episodes) < 1:
+                raise ValueError(
+                    f"a time-contrastive term needs >= 2 non-empty demos per set, set {view} has {episodes}"
+                )
+            first.append(len(starts))
+            for length in episodes:
+                starts.append(offset)
+                lengths.append(length)
+                taus.append(torch.arange(length) / max(length - 1, 1))
+                sets.append(torch.full((length,), view))
+                offset += length
+        self.start, self.length = torch.tensor(starts), torch.tensor(lengths)
+        self.first = torch.tensor(first + [len(starts)])  # episodes of set v: first[v] .. first[v + 1] - 1
+        self.tau, self.set = torch.cat(taus), torch.cat(sets)
+        self.episode = torch.repeat_interleave(torch.arange(len(starts)), self.length)
+
+    @property
+    def frames(self) -> int:
+        """Frames over all sets."""
+        return int(self.tau.numel())
+
+    def positives(self, indices: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """For each frame index, the frame at the nearest normalised time of another demo of its set, drawn
+        uniformly among them."""
+        view = self.set[indices]
+        count = self.first[view + 1] - self.first[view]
+        own = self.episode[indices] - self.first[view]
+        other = (torch.rand(indices.shape, generator=generator) * (count - 1)).long()
+        other = self.first[view] + other + (other >= own).long()  # skips the frame's own demo
+        return self.start[other] + (self.tau[indices] * (self.length[other] - 1)).round().long()
+
+    def loss(self, latents: torch.Tensor, indices: torch.Tensor, temperature: float) -> torch.Tensor:
+        """InfoNCE of ``latents [2B, D]``, anchors then their positives, whose frame indices are ``indices``."""
+        half = latents.shape[0] // 2
+        unit = F.normalize(latents.flatten(1), dim=1)
+        logits = unit[:half] @ unit[half:].T / temperature
+        anchor, positive = indices[:half], indices[half:]
+        close = (self.tau[anchor, None] - self.tau[None, positive]).abs() < SAME_TIME_MARGIN
+        close &= self.set[anchor, None] == self.set[None, positive]
+        close.fill_diagonal_(False)
+        return F.cross_entropy(logits.masked_fill(close, float("-inf")), torch.arange(half))
 
 
 @dataclass
@@ -75,6 +158,9 @@ def train_vq(
     logger_callback: Callable[[int, dict], None] | None = None,
     progress: bool = True,
     model: VQAutoencoder | None = None,
+    episode_lengths: Sequence[Sequence[int]] | None = None,
+    time_contrastive_weight: float = 0.0,
+    temperature: float = 0.1,
 ) -> tuple[VQAutoencoder, TrainHistory]:
     """Trains a ``VQAutoencoder`` on uint8 frames of both views with Adam; returns it (eval mode) and the history.
 
@@ -89,6 +175,12 @@ def train_vq(
         logger_callback: called with ``(step, metrics)`` for every logged row, e.g. to write a CSV logger.
         progress: show a tqdm progress bar.
         model: continue training this model instead of building one from ``config``.
+        episode_lengths: per set of ``frames``, the lengths of its demos in order (``DemoTimes``); needed with a
+            time-contrastive term.
+        time_contrastive_weight: weight of ``DemoTimes.loss`` added to the loss; 0 (the default) trains on the
+            reconstruction and commitment alone, drawing the same batches as without it. With a weight, each step
+            adds one positive of another demo per frame (``2 * batch_size`` frames a step).
+        temperature: of the time-contrastive InfoNCE.
 
     Examples:
         >>> frames = torch.randint(0, 256, (16, 24, 24, 3), dtype=torch.uint8)
@@ -99,11 +191,19 @@ def train_vq(
     """
     for name, value in (("steps", steps), ("batch_size", batch_size), ("log_every", log_every)):
         positive_int(name, value)
-    if not (math.isfinite(lr) and lr > 0):
-        raise ValueError(f"lr must be finite and > 0, got {lr}")
+    for name, value in (("lr", lr), ("temperature", temperature)):
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be finite and > 0, got {value}")
+    if not (math.isfinite(time_contrastive_weight) and time_contrastive_weight >= 0):
+        raise ValueError(f"time_contrastive_weight must be finite and >= 0, got {time_contrastive_weight}")
+    if time_contrastive_weight and episode_lengths is None:
+        raise ValueError("a time-contrastive term (time_contrastive_weight > 0) needs the demos' episode_lengths")
     torch.manual_seed(seed)
     model = model if model is not None else VQAutoencoder(config)
     data = prepare_frames(model, frames)
+    times = DemoTimes(episode_lengths) if time_contrastive_weight else None
+    if times is not None and times.frames != data.shape[0]:
+        raise ValueError(f"episode_lengths cover {times.frames} frames, the frames are {data.shape[0]}")
     generator = torch.Generator().manual_seed(seed)
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=steps, eta_min=lr / 10)
@@ -111,14 +211,20 @@ def train_vq(
     rows, sums, restarted, start = [], {}, 0, time.perf_counter()
     bar = tqdm(range(1, steps + 1), desc=f"train {model.config.quantizer} encoder", disable=not progress)
     for step in bar:
-        batch = data[torch.randint(data.shape[0], (batch_size,), generator=generator)].float().div_(255)
-        out = model(batch)
+        indices = torch.randint(data.shape[0], (batch_size,), generator=generator)
+        if times is not None:
+            indices = torch.cat([indices, times.positives(indices, generator)])
+        out = model(data[indices].float().div_(255))
+        terms = {key: out[key] for key in ("loss_reconstruction", "loss_commitment")}
+        if times is not None:
+            terms["loss_time_contrastive"] = times.loss(out["latent"], indices, temperature)
+            out["loss"] = out["loss"] + time_contrastive_weight * terms["loss_time_contrastive"]
         optimizer.zero_grad(set_to_none=True)
         out["loss"].backward()
         optimizer.step()
         schedule.step()
-        for key in ("loss", "loss_reconstruction", "loss_commitment"):
-            sums[key] = sums.get(key, 0.0) + out[key].item()
+        for key, value in {"loss": out["loss"], **terms}.items():
+            sums[key] = sums.get(key, 0.0) + value.item()
         restarted += getattr(model.quantizer, "last_restarted", 0)
         if step % log_every == 0 or step == steps:
             count = step - (rows[-1]["step"] if rows else 0)

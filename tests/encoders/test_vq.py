@@ -8,6 +8,7 @@ import torch
 from tensordict import TensorDict
 
 from kf_torchrl.encoders import (
+    DemoTimes,
     EMAVectorQuantizer,
     LatentEncoder,
     VQAutoencoder,
@@ -73,6 +74,81 @@ def test_training_reconstructs_much_better_than_at_initialisation(quantizer):
     assert after < 0.2 * before, (before, after)
     assert [row["step"] for row in history.rows] == [100, 200, 300]
     assert not model.training
+
+
+def phase_demos(demos: int = 4, length: int = 8, size: int = 32, seed: int = 0) -> torch.Tensor:
+    """uint8 [demos * length, size, size, 3]: a large square at a random place and colour on every frame (what
+    varies between demos), and a 4 px marker whose column gives the frame's phase in its demo (what a stage is)."""
+    images = squares(demos * length, size=size, side=12, seed=seed)
+    for i in range(demos * length):
+        column = 2 + 3 * (i % length)
+        images[i, size - 5 : size - 1, column : column + 4] = 255
+    return images
+
+
+def time_retrieval(model: VQAutoencoder, images: torch.Tensor, demos: int, length: int) -> float:
+    """Share of (frame, other demo) pairs whose most similar frame of the other demo (cosine of the latents) is at
+    its own time."""
+    with torch.no_grad():
+        unit = torch.nn.functional.normalize(model.encode(images), dim=1).view(demos, length, -1)
+    hits = [
+        (torch.einsum("td,sd->ts", unit[a], unit[b]).argmax(1) == torch.arange(length)).float().mean()
+        for a in range(demos)
+        for b in range(demos)
+        if a != b
+    ]
+    return float(torch.stack(hits).mean())
+
+
+def test_time_contrastive_term_aligns_frames_of_one_phase_across_demos():
+    demos, length = 4, 8
+    images = phase_demos(demos, length)
+    config = VQConfig(**TINY)
+    settings = dict(steps=200, batch_size=16, lr=3e-3, seed=0, log_every=100, progress=False)
+    plain, _ = train_vq(images, config, **settings)
+    aligned, history = train_vq(
+        images, config, **settings, episode_lengths=[[length] * demos], time_contrastive_weight=1.0
+    )
+    assert "loss_time_contrastive" in history.final
+    assert history.rows[-1]["loss_time_contrastive"] < history.rows[0]["loss_time_contrastive"]
+    before, after = time_retrieval(plain, images, demos, length), time_retrieval(aligned, images, demos, length)
+    assert after >= 0.95 and after > before + 0.2, (before, after)  # 1.00 against 0.70 here
+
+
+def test_without_the_term_training_ignores_episode_lengths():
+    images = phase_demos()
+    settings = dict(steps=5, batch_size=4, seed=0, log_every=5, progress=False)
+    one, _ = train_vq(images, VQConfig(**TINY), **settings)
+    other, history = train_vq(images, VQConfig(**TINY), **settings, episode_lengths=[[8] * 4])
+    assert "loss_time_contrastive" not in history.final
+    for name, value in one.state_dict().items():
+        assert torch.equal(value, other.state_dict()[name]), name
+
+
+def test_demo_times_pairs_each_frame_with_another_demo_of_its_set_at_its_time():
+    lengths = [[5, 9, 3], [7, 4]]
+    times = DemoTimes(lengths)
+    indices = torch.arange(times.frames)
+    positives = times.positives(indices, torch.Generator().manual_seed(0))
+    assert torch.equal(times.set[positives], times.set[indices])
+    assert (times.episode[positives] != times.episode[indices]).all()
+    gap = (times.tau[positives] - times.tau[indices]).abs()
+    assert (gap <= 0.5 / (times.length[times.episode[positives]] - 1) + 1e-6).all()  # the nearest frame there
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(time_contrastive_weight=1.0), "needs the demos' episode_lengths"),
+        (dict(time_contrastive_weight=1.0, episode_lengths=[[8, 8]]), "cover 16 frames, the frames are 32"),
+        (dict(time_contrastive_weight=1.0, episode_lengths=[[32]]), ">= 2 non-empty demos per set"),
+        (dict(time_contrastive_weight=-1.0), "time_contrastive_weight must be finite and >= 0"),
+        (dict(temperature=0.0), "temperature must be finite and > 0"),
+    ],
+)
+def test_bad_time_contrastive_settings_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        train_vq(phase_demos(), VQConfig(**TINY), steps=1, progress=False, **kwargs)
 
 
 def test_dead_code_restart_revives_unused_codes():
