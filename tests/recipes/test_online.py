@@ -303,7 +303,13 @@ def test_the_target_source_validated_reads_the_generators_evaluation(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "kwargs", [{"generators": ("uniform",)}, {"generators": ("keyframes", "random")}, {"encoder_threads": 0}]
+    "kwargs",
+    [
+        {"generators": ("uniform",)},
+        {"generators": ("keyframes", "random")},
+        {"encoder_threads": 0},
+        {"encoder_time_contrastive_weight": -1.0},
+    ],
 )
 def test_pipeline_rejects_bad_settings(recipe, kwargs):
     with pytest.raises(ValueError):
@@ -398,6 +404,17 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
                 wrist_image_size=32,
                 encoder_steps=20,
                 encoder=VQConfig(hidden_channels=(16, 32, 32)),
+                output_dir=tmp_path / "run",
+            )
+        )
+    with pytest.raises(ValueError, match="time-contrastive weight 0.0, not"):  # nor one trained without the term
+        pipeline.prepare(
+            pipeline.Config(
+                demos=2,
+                image_size=48,
+                wrist_image_size=32,
+                encoder_steps=20,
+                encoder_time_contrastive_weight=0.5,
                 output_dir=tmp_path / "run",
             )
         )

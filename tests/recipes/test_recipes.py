@@ -69,6 +69,21 @@ def test_train_encoder_gives_the_same_weights_again(tmp_path, recipe):
         weights.append(load_checkpoint(tmp_path / run / "encoder.pt").state_dict())
     assert weights[0].keys() == weights[1].keys()
     assert all(torch.equal(weights[0][name], weights[1][name]) for name in weights[0])
+    # with the time-contrastive term: other weights, and the checkpoint says how they were made
+    summary = train.main(
+        train.Config(
+            demos_path=demos,
+            output_dir=tmp_path / "tcn",
+            steps=5,
+            log_every=5,
+            picture_frames=2,
+            time_contrastive_weight=0.5,
+        )
+    )
+    model, extra = load_checkpoint(tmp_path / "tcn" / "encoder.pt", return_extra=True)
+    assert extra["time_contrastive_weight"] == 0.5 and "loss_time_contrastive" in summary["final_train"]
+    assert not all(torch.equal(weights[0][name], model.state_dict()[name]) for name in weights[0])
+    assert "time_contrastive_weight" not in load_checkpoint(tmp_path / "first" / "encoder.pt", return_extra=True)[1]
     with pytest.raises(ValueError, match="threads"):
         train.Config(threads=0)
 
