@@ -124,6 +124,9 @@ class Config:
     """tables, figures and the recorded rollouts go to <output-dir>/<task>"""
     threads: int = BENCHMARK_DEFAULTS["threads"]
     """torch CPU threads"""
+    thresholds: tuple[float, ...] = ()
+    """also score the paper's rule and the kf_torchrl default at each of these theta (rows "paper, theta 0.6", ...;
+    not drawn in the figure): to choose theta on development rollouts (--seed 70000), never on the held-out ones"""
 
     def __post_init__(self):
         unknown = set(self.tasks) - set(kf_lab.TASK_NAMES)
@@ -241,26 +244,32 @@ def keyframe_rewards(cfg: Config, task: str, artefacts: Artefacts) -> dict:
     centre, horizon = extra["latent_centre"], generator.config.horizon
     mean = demo_mean_sequence(artefacts.demos, artefacts.encoder, "keyframes", latent_keys=VIEWS)
 
-    def preset(source):
-        return KeyframeProgressReward.from_preset(task, source, horizon=horizon, centre=centre)
+    def preset(source, **kwargs):
+        return KeyframeProgressReward.from_preset(task, source, horizon=horizon, centre=centre, **kwargs)
 
-    def generated(kind):
+    def generated(kind, **kwargs):
         model, info = artefacts.generators[kind]
-        return lambda: preset(GeneratorTargets(model, info["instruction"], seed=cfg.seed))
+        return lambda: preset(GeneratorTargets(model, info["instruction"], seed=cfg.seed), **kwargs)
 
     frames, cells = torch.cat(artefacts.demo_latents), artefacts.encoder.autoencoder.config.grid_size**2
 
-    def default_rule():  # as train_online.py --stage-rule kf_torchrl builds it
+    def default_rule(**kwargs):  # as train_online.py --stage-rule kf_torchrl builds it
         model, info = artefacts.generators["keyframes"]
         source = GeneratorTargets(model, info["instruction"], seed=cfg.seed)
-        return KeyframeProgressReward.from_demos(source, frames, cells, centre=centre, horizon=horizon)
+        return lambda: KeyframeProgressReward.from_demos(
+            source, frames, cells, centre=centre, horizon=horizon, **kwargs
+        )
 
-    return {
+    rewards = {
         "paper": generated("keyframes"),
         "paper w/o KE": generated("uniform"),
         "paper, mean sequence": lambda: preset(FixedTargets(mean)),
-        "kf_torchrl default": default_rule,
+        "kf_torchrl default": default_rule(),
     }
+    for theta in cfg.thresholds:
+        rewards[f"paper, theta {theta:g}"] = generated("keyframes", threshold=theta)
+        rewards[f"kf_torchrl default, theta {theta:g}"] = default_rule(threshold=theta)
+    return rewards
 
 
 def benchmark_task(cfg: Config, task: str) -> dict:
@@ -310,7 +319,8 @@ def benchmark_task(cfg: Config, task: str) -> dict:
         },
     )
     title = f"{task}: progress on held-out rollouts (seed {rollouts[0]['seed']} of each kind)"
-    plot_progress(rollouts, progress, len(bonuses), len(kf_lab.TASKS[task].stages), out / "benchmark.png", title)
+    drawn = {name: series for name, series in progress.items() if ", theta " not in name}
+    plot_progress(rollouts, drawn, len(bonuses), len(kf_lab.TASKS[task].stages), out / "benchmark.png", title)
     print(f"\n{text}\n\n{out / 'benchmark.md'}, {out / 'benchmark.png'}")
     return {"rows": rows, "goals": goals}
 

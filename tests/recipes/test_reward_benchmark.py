@@ -1,6 +1,7 @@
 """The reward benchmark at toy size: rollouts of every kind recorded once, every reward scored on them, the goal
 judged; and the pieces it is made of."""
 
+import dataclasses
 import json
 
 import kf_lab
@@ -76,9 +77,13 @@ def test_the_benchmark_scores_every_reward_on_the_same_rollouts(reward_benchmark
     assert json.loads((out / "benchmark.json").read_text())["counts"] == dict.fromkeys(kinds, 1)
     assert (out / "benchmark.png").stat().st_size > 0 and "Goal:" in (out / "benchmark.md").read_text()
     recorded = (out / "rollouts.pt").stat().st_mtime_ns
-    again = reward_benchmark.main(cfg)[TASK]  # the rollouts are read back, not recorded again: the same scores
+    # the rollouts are read back, not recorded again: the same scores; and the rules at other thresholds beside them
+    again = reward_benchmark.main(dataclasses.replace(cfg, thresholds=(0.3, 0.99)))[TASK]
     assert (out / "rollouts.pt").stat().st_mtime_ns == recorded
     assert again["rows"]["paper"]["episodes"] == rows["paper"]["episodes"]
+    for rule in ("paper", "kf_torchrl default"):
+        low, high = (again["rows"][f"{rule}, theta {theta}"]["episodes"] for theta in (0.3, 0.99))
+        assert all(h["stages"] <= lo["stages"] for h, lo in zip(high, low))  # a higher theta never gets further
 
 
 def test_a_clock_pays_the_whole_bonus_to_any_long_episode():
