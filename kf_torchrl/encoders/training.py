@@ -147,6 +147,34 @@ class TrainHistory:
         return self.rows[-1]
 
 
+def _check_rates(lr: float, temperature: float, weight: float, episode_lengths) -> None:
+    for name, value in (("lr", lr), ("temperature", temperature)):
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be finite and > 0, got {value}")
+    if not (math.isfinite(weight) and weight >= 0):
+        raise ValueError(f"time_contrastive_weight must be finite and >= 0, got {weight}")
+    if weight and episode_lengths is None:
+        raise ValueError("a time-contrastive term (time_contrastive_weight > 0) needs the demos' episode_lengths")
+
+
+def _demo_times(episode_lengths, frames: int) -> DemoTimes:
+    times = DemoTimes(episode_lengths)
+    if times.frames != frames:
+        raise ValueError(f"episode_lengths cover {times.frames} frames, the frames are {frames}")
+    return times
+
+
+def _forward(model, data, indices, times: DemoTimes | None, weight: float, temperature: float):
+    """The model's output on the frames ``indices`` and the loss terms, ``"loss"`` (with the time-contrastive
+    term where ``times`` is given) first."""
+    out = model(data[indices].float().div_(255))
+    terms = {key: out[key] for key in ("loss", "loss_reconstruction", "loss_commitment")}
+    if times is not None:
+        terms["loss_time_contrastive"] = times.loss(out["latent"], indices, temperature)
+        terms["loss"] = terms["loss"] + weight * terms["loss_time_contrastive"]
+    return out, terms
+
+
 def train_vq(
     frames,
     config: VQConfig | None = None,
@@ -177,9 +205,8 @@ def train_vq(
         model: continue training this model instead of building one from ``config``.
         episode_lengths: per set of ``frames``, the lengths of its demos in order (``DemoTimes``); needed with a
             time-contrastive term.
-        time_contrastive_weight: weight of ``DemoTimes.loss`` added to the loss; 0 (the default) trains on the
-            reconstruction and commitment alone, drawing the same batches as without it. With a weight, each step
-            adds one positive of another demo per frame (``2 * batch_size`` frames a step).
+        time_contrastive_weight: weight of ``DemoTimes.loss`` in the loss (a step then adds a positive from another
+            demo per frame); 0, the default, trains and draws batches as without ``episode_lengths``.
         temperature: of the time-contrastive InfoNCE.
 
     Examples:
@@ -191,19 +218,11 @@ def train_vq(
     """
     for name, value in (("steps", steps), ("batch_size", batch_size), ("log_every", log_every)):
         positive_int(name, value)
-    for name, value in (("lr", lr), ("temperature", temperature)):
-        if not (math.isfinite(value) and value > 0):
-            raise ValueError(f"{name} must be finite and > 0, got {value}")
-    if not (math.isfinite(time_contrastive_weight) and time_contrastive_weight >= 0):
-        raise ValueError(f"time_contrastive_weight must be finite and >= 0, got {time_contrastive_weight}")
-    if time_contrastive_weight and episode_lengths is None:
-        raise ValueError("a time-contrastive term (time_contrastive_weight > 0) needs the demos' episode_lengths")
+    _check_rates(lr, temperature, time_contrastive_weight, episode_lengths)
     torch.manual_seed(seed)
     model = model if model is not None else VQAutoencoder(config)
     data = prepare_frames(model, frames)
-    times = DemoTimes(episode_lengths) if time_contrastive_weight else None
-    if times is not None and times.frames != data.shape[0]:
-        raise ValueError(f"episode_lengths cover {times.frames} frames, the frames are {data.shape[0]}")
+    times = _demo_times(episode_lengths, data.shape[0]) if time_contrastive_weight else None
     generator = torch.Generator().manual_seed(seed)
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=steps, eta_min=lr / 10)
@@ -214,28 +233,19 @@ def train_vq(
         indices = torch.randint(data.shape[0], (batch_size,), generator=generator)
         if times is not None:
             indices = torch.cat([indices, times.positives(indices, generator)])
-        out = model(data[indices].float().div_(255))
-        terms = {key: out[key] for key in ("loss_reconstruction", "loss_commitment")}
-        if times is not None:
-            terms["loss_time_contrastive"] = times.loss(out["latent"], indices, temperature)
-            out["loss"] = out["loss"] + time_contrastive_weight * terms["loss_time_contrastive"]
+        out, terms = _forward(model, data, indices, times, time_contrastive_weight, temperature)
         optimizer.zero_grad(set_to_none=True)
-        out["loss"].backward()
+        terms["loss"].backward()
         optimizer.step()
         schedule.step()
-        for key, value in {"loss": out["loss"], **terms}.items():
+        for key, value in terms.items():
             sums[key] = sums.get(key, 0.0) + value.item()
         restarted += getattr(model.quantizer, "last_restarted", 0)
         if step % log_every == 0 or step == steps:
             count = step - (rows[-1]["step"] if rows else 0)
-            row = {
-                "step": step,
-                **{key: value / count for key, value in sums.items()},
-                **usage_from_indices(out["indices"], model.config.num_codes),
-                "restarted_codes": restarted,
-                "lr": schedule.get_last_lr()[0],
-                "seconds": time.perf_counter() - start,
-            }
+            row = {"step": step, **{key: value / count for key, value in sums.items()}}
+            row |= usage_from_indices(out["indices"], model.config.num_codes) | {"restarted_codes": restarted}
+            row |= {"lr": schedule.get_last_lr()[0], "seconds": time.perf_counter() - start}
             rows.append(row)
             sums, restarted = {}, 0
             bar.set_postfix(
