@@ -445,7 +445,8 @@ def test_the_artefacts_draw_seeds_every_stage_and_a_folder_of_another_draw_is_re
     monkeypatch.setattr(artefacts, "load_checkpoint", lambda path, return_extra: (encoder, {"steps": 600}))
     folder = tmp_path / TASK
     cfg = artefacts.ArtefactsConfig(task=TASK, seed=2, output_dir=folder)
-    with pytest.raises(ValueError, match="seed 0, not the"):  # the stub's encoder records no draw: draw 0's
+    # the stub's encoder records no draw: draw 0's
+    with pytest.raises(ValueError, match="seed 0, time-contrastive weight 0.0, not the"):
         artefacts.prepare(cfg)
     assert started["collect_demos"]["seed"] == 2000 and started["train_encoder"]["seed"] == 2
     assert "seed" not in artefacts.seeded(artefacts.ArtefactsConfig(), 0)  # draw 0: the records as they were

@@ -396,28 +396,11 @@ def test_pipeline_end_to_end_and_resume_loses_no_transition(tmp_path, recipe, mo
                 reward="sparse",
             )
         )
-    with pytest.raises(ValueError, match="pick another --output-dir"):  # nor an encoder other than the one there
-        pipeline.prepare(
-            pipeline.Config(
-                demos=2,
-                image_size=48,
-                wrist_image_size=32,
-                encoder_steps=20,
-                encoder=VQConfig(hidden_channels=(16, 32, 32)),
-                output_dir=tmp_path / "run",
-            )
-        )
-    with pytest.raises(ValueError, match="time-contrastive weight 0.0, not"):  # nor one trained without the term
-        pipeline.prepare(
-            pipeline.Config(
-                demos=2,
-                image_size=48,
-                wrist_image_size=32,
-                encoder_steps=20,
-                encoder_time_contrastive_weight=0.5,
-                output_dir=tmp_path / "run",
-            )
-        )
+    made = dict(demos=2, image_size=48, wrist_image_size=32, encoder_steps=20, output_dir=tmp_path / "run")
+    for other in ({"encoder": VQConfig(hidden_channels=(16, 32, 32))}, {"encoder_time_contrastive_weight": 0.5}):
+        # nor an encoder other than the one there, or one trained without the time-contrastive term asked for
+        with pytest.raises(ValueError, match="time-contrastive weight 0.0, not .* pick another --output-dir"):
+            pipeline.prepare(pipeline.Config(**made, **other))
     replay = DemoOnlineReplay(demo_capacity=1, online_capacity=1)
     progress = json.loads((out / "progress.json").read_text())
     assert progress["frames"] == 300
