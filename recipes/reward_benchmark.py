@@ -247,17 +247,18 @@ def keyframe_rewards(cfg: Config, task: str, artefacts: Artefacts) -> dict:
     def preset(source, **kwargs):
         return KeyframeProgressReward.from_preset(task, source, horizon=horizon, centre=centre, **kwargs)
 
-    def generated(kind, **kwargs):
+    def targets(kind):  # a fresh seeded source for each transform made
         model, info = artefacts.generators[kind]
-        return lambda: preset(GeneratorTargets(model, info["instruction"], seed=cfg.seed), **kwargs)
+        return GeneratorTargets(model, info["instruction"], seed=cfg.seed)
+
+    def generated(kind, **kwargs):
+        return lambda: preset(targets(kind), **kwargs)
 
     frames, cells = torch.cat(artefacts.demo_latents), artefacts.encoder.autoencoder.config.grid_size**2
 
     def default_rule(**kwargs):  # as train_online.py --stage-rule kf_torchrl builds it
-        model, info = artefacts.generators["keyframes"]
-        source = GeneratorTargets(model, info["instruction"], seed=cfg.seed)
         return lambda: KeyframeProgressReward.from_demos(
-            source, frames, cells, centre=centre, horizon=horizon, **kwargs
+            targets("keyframes"), frames, cells, centre=centre, horizon=horizon, **kwargs
         )
 
     rewards = {
