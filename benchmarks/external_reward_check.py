@@ -17,7 +17,8 @@ Gymnasium-Robotics' Fetch pick-and-place from two cameras (``fetch_scripted.py``
    scores the lab tasks' (``kf_torchrl.reward_metrics``, at its ``BENCHMARK_DEFAULTS``), beside the demos' mean
    keyframe sequence as targets, kf_torchrl's default rule (``KeyframeProgressReward.from_demos``,
    ``DEFAULT_RULE``: the per-cell cosine over the cells that vary across the demos' frames, the generator's
-   targets), a clock and a success classifier trained on the demos' end frames.
+   targets), each of the two with one theta per stage set from the held-out demos (``demo_thresholds``), a clock
+   and a success classifier trained on the demos' end frames.
 
 Then, as a diagnostic, the best similarity each default target reaches over an episode, and the default reward at
 other thetas (``--thresholds``).
@@ -68,7 +69,7 @@ from kf_torchrl.reward_metrics import (
     keyframe_progress,
     measures,
 )
-from kf_torchrl.transforms import DEFAULT_RULE, FixedTargets, KeyframeProgressReward
+from kf_torchrl.transforms import DEFAULT_RULE, FixedTargets, KeyframeProgressReward, demo_thresholds
 
 TASK = "fetch_pick_and_place"
 
@@ -95,7 +96,7 @@ class Config:
     demos: int = PIPELINE["demos"]
     """non-expert training demos"""
     holdout_demos: int = PIPELINE["holdout_demos"]
-    """held-out demos for the generator's evaluation"""
+    """held-out demos for the generator's evaluation and the demo thresholds"""
     image_size: int = PIPELINE["image_size"]
     """front camera side in pixels"""
     wrist_image_size: int = PIPELINE["wrist_image_size"]
@@ -267,9 +268,10 @@ def record_rollouts(cfg: Config) -> tuple[list[dict], dict]:
     return rollouts, left_out
 
 
-def score(cfg: Config, demos, encoder, generator, extra, rollouts) -> tuple[dict, dict, list[TensorDict]]:
+def score(cfg: Config, demos, holdout, encoder, generator, extra, rollouts) -> tuple[dict, dict, list[TensorDict]]:
     """Each reward's measures over the rollouts (``reward_metrics.measures``, with its seconds per step), its
-    progress per rollout, and the rollouts' latents."""
+    progress per rollout, and the rollouts' latents; ``holdout``: the held-out demos' latents, which set the demo
+    thresholds' rows (``demo_thresholds``)."""
     latents, encode_seconds = encode_episodes(encoder, [rollout["frames"] for rollout in rollouts])
     horizon, centre = generator.config.horizon, extra["latent_centre"]
     mean = demo_mean_sequence(demos, encoder, "keyframes", cfg.keyframes, VIEWS)
@@ -279,14 +281,21 @@ def score(cfg: Config, demos, encoder, generator, extra, rollouts) -> tuple[dict
     def generated():
         return GeneratorTargets(generator, extra["instruction"], seed=cfg.seed)
 
-    # the documented defaults (no preset, view_weights and threshold as the transform has them), and the rule that
-    # train_online.py --stage-rule kf_torchrl builds
+    def default(**kwargs):  # the documented defaults: no preset, view_weights and threshold as the transform has them
+        return KeyframeProgressReward(generated(), horizon=horizon, centre=centre, **kwargs)
+
+    def default_rule(**kwargs):  # as train_online.py --stage-rule kf_torchrl builds it
+        return KeyframeProgressReward.from_demos(
+            generated(), torch.cat(per_demo), cells, centre=centre, horizon=horizon, **kwargs
+        )
+
     rewards = {
-        "default": KeyframeProgressReward(generated(), horizon=horizon, centre=centre),
+        "default": default(),
         "default, mean sequence": KeyframeProgressReward(FixedTargets(mean), horizon=horizon, centre=centre),
-        "kf_torchrl default": KeyframeProgressReward.from_demos(
-            generated(), torch.cat(per_demo), cells, centre=centre, horizon=horizon
-        ),
+        "kf_torchrl default": default_rule(),
+        # theta per stage from the held-out demos (the generator's evaluation demos, which it was not trained on)
+        "default, demo thresholds": default(threshold=demo_thresholds(default(), holdout)),
+        "kf_torchrl default, demo thresholds": default_rule(threshold=demo_thresholds(default_rule(), holdout)),
     }
     progress, seconds = {}, {}
     for name, reward in rewards.items():
@@ -305,6 +314,8 @@ def score(cfg: Config, demos, encoder, generator, extra, rollouts) -> tuple[dict
         name: measures(rollouts, series, bonuses, penalty) | {"seconds_per_step": seconds[name]}
         for name, series in progress.items()
     }
+    for name, reward in rewards.items():
+        rows[name]["threshold"] = reward.threshold
     return rows, progress, latents
 
 
@@ -411,7 +422,8 @@ def main(cfg: Config) -> dict:
     lap("generator")
     rollouts, left_out = record_rollouts(cfg)
     lap("held-out rollouts")
-    rows, progress, latents = score(cfg, demos, encoder, generator, extra, rollouts)
+    holdout = demo_latents(load_demos(out / "holdout_demos", min_length=cfg.keyframes.horizon + 1), encoder)
+    rows, progress, latents = score(cfg, demos, holdout, encoder, generator, extra, rollouts)
     goals = {name: goal(rows, name) for name in rows if name not in ("clock", "success classifier")}
     lap("scoring (encoding, rewards, classifier)")
     diagnosis = diagnose(cfg, generator, extra, rollouts, latents)

@@ -294,7 +294,8 @@ def goal(rows: dict, name: str, peers: tuple[str, ...] = ("clock", "success clas
 
 def benchmark_tables(rows: dict, goals: dict) -> str:
     """The reward benchmark's tables in Markdown: ``measures`` per reward (with its ``seconds_per_step``), the stage
-    bonus and false completion per failure mode, and the ``goal`` criteria per reward in ``goals``.
+    bonus and false completion per failure mode, the ``goal`` criteria per reward in ``goals``, and, where a row's
+    ``threshold`` is one theta per stage, each row's theta.
 
     Examples:
         >>> episodes = [{"kind": "success", "success": True, "stage": torch.tensor([0, 1, 2])},
@@ -343,4 +344,12 @@ def benchmark_tables(rows: dict, goals: dict) -> str:
     met = markdown_table(
         ["reward", *criteria], [[name, *("yes" if ok else "no" for ok in g.values())] for name, g in goals.items()]
     )
-    return f"{main}\n\nStage bonus (of 10) and false completion by failure mode:\n\n{modes}\n\nGoal:\n\n{met}"
+    text = f"{main}\n\nStage bonus (of 10) and false completion by failure mode:\n\n{modes}\n\nGoal:\n\n{met}"
+    thetas = {name: row["threshold"] for name, row in rows.items() if "threshold" in row}
+    if any(isinstance(theta, Sequence) for theta in thetas.values()):  # per-stage thetas are worth reading
+        listed = {name: theta if isinstance(theta, Sequence) else [theta] for name, theta in thetas.items()}
+        table = markdown_table(
+            ["reward", "theta (per stage)"], [[k, ", ".join(f"{t:.3f}" for t in v)] for k, v in listed.items()]
+        )
+        text += f"\n\nTheta:\n\n{table}"
+    return text

@@ -14,6 +14,9 @@ same frames, from the images alone (the simulator's state never enters a reward)
 - ``kf_torchrl default``: ``KeyframeProgressReward.from_demos`` (``DEFAULT_RULE``, ``train_online.py --stage-rule
   kf_torchrl``): the per-cell cosine over the cells that vary across the demos' frames, one view weighting and
   theta for every task, the keyframe generator's targets;
+- ``paper, demo thresholds`` and ``kf_torchrl default, demo thresholds``: the same two rules with one theta per
+  stage set from the task's held-out demos (``demo_thresholds``: the lowest theta under which each of them completes
+  the stage; they are the generator's evaluation demos, which it was not trained on);
 - ``clock``: a progress index that counts only time (``clock_progress`` over the demos' mean length);
 - ``success classifier``: ``SuccessClassifier`` on the frozen latents, trained on the demos' last frames against
   their other frames (as HIL-SERL and LeRobot train theirs); progress jumps to H, the whole bonus, the first time
@@ -62,7 +65,7 @@ from kf_torchrl.reward_metrics import (
     keyframe_progress,
     measures,
 )
-from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward, geometric_bonuses
+from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward, demo_thresholds, geometric_bonuses
 
 FAILURES = {
     "petri_dish_delidding": (
@@ -226,6 +229,7 @@ class Artefacts:
     generators: dict  # target kind -> (generator, extra)
     demos: object
     demo_latents: list[TensorDict]  # each demo's, for the kf_torchrl rule's cells and the success classifier
+    holdout_latents: list[TensorDict]  # each held-out demo's (the generator's evaluation demos), for demo thresholds
 
 
 def load_artefacts(cfg: Config, task: str) -> Artefacts:
@@ -235,7 +239,8 @@ def load_artefacts(cfg: Config, task: str) -> Artefacts:
         kind: load_generator(generator_path(run, kind), return_extra=True) for kind in ("keyframes", "uniform")
     }
     demos = load_demos(run / "demos", verify="size")
-    return Artefacts(encoder, generators, demos, demo_latents(demos, encoder))
+    holdout = demo_latents(load_demos(run / "holdout_demos", verify="size"), encoder)
+    return Artefacts(encoder, generators, demos, demo_latents(demos, encoder), holdout)
 
 
 def keyframe_rewards(cfg: Config, task: str, artefacts: Artefacts) -> dict:
@@ -261,11 +266,16 @@ def keyframe_rewards(cfg: Config, task: str, artefacts: Artefacts) -> dict:
             targets("keyframes"), frames, cells, centre=centre, horizon=horizon, **kwargs
         )
 
+    def calibrated(make):  # theta per stage from the held-out demos, under the rule's own similarity and targets
+        return lambda: make(threshold=demo_thresholds(make()(), artefacts.holdout_latents))()
+
     rewards = {
         "paper": generated("keyframes"),
         "paper w/o KE": generated("uniform"),
         "paper, mean sequence": lambda: preset(FixedTargets(mean)),
         "kf_torchrl default": default_rule(),
+        "paper, demo thresholds": calibrated(lambda **kwargs: generated("keyframes", **kwargs)),
+        "kf_torchrl default, demo thresholds": calibrated(default_rule),
     }
     for theta in cfg.thresholds:
         rewards[f"paper, theta {theta:g}"] = generated("keyframes", threshold=theta)
@@ -278,10 +288,10 @@ def benchmark_task(cfg: Config, task: str) -> dict:
     rollouts, left_out = record_rollouts(cfg, task, artefacts.demos.camera_sizes)
     latents, encode_seconds = encode_episodes(artefacts.encoder, [rollout["frames"] for rollout in rollouts])
     bonuses, penalty = geometric_bonuses(8), -0.05
-    progress, seconds = {}, {}
+    progress, seconds, thresholds = {}, {}, {}
     for name, make_reward in keyframe_rewards(cfg, task, artefacts).items():
         reward = make_reward()
-        bonuses, penalty = reward.bonuses, reward.step_penalty
+        bonuses, penalty, thresholds[name] = reward.bonuses, reward.step_penalty, reward.threshold
         scored = [keyframe_progress(rollout, reward) for rollout in tqdm(latents, desc=f"{task} {name}")]
         progress[name] = [stages for stages, _ in scored]
         seconds[name] = encode_seconds + float(np.mean([s for _, s in scored]))
@@ -296,6 +306,8 @@ def benchmark_task(cfg: Config, task: str) -> dict:
         name: measures(rollouts, series, bonuses, penalty) | {"seconds_per_step": seconds[name]}
         for name, series in progress.items()
     }
+    for name, threshold in thresholds.items():
+        rows[name]["threshold"] = threshold
     goals = {name: goal(rows, name) for name in rows if name not in ("clock", "success classifier")}
     env_seconds = float(np.mean([r["env_seconds_per_step"] for r in rollouts]))
     counts = {kind: sum(r["kind"] == kind for r in rollouts) for kind in dict.fromkeys(r["kind"] for r in rollouts)}

@@ -53,7 +53,8 @@ def test_the_check_runs_end_to_end_with_the_recipes_artefacts(check, tmp_path):
     )
     results = check.main(cfg)
     rows = results["rows"]
-    keyframe_rows = ["default", "default, mean sequence", "kf_torchrl default"]
+    keyframe_rows = ["default", "default, mean sequence", "kf_torchrl default", "default, demo thresholds"]
+    keyframe_rows += ["kf_torchrl default, demo thresholds"]
     assert list(rows) == [*keyframe_rows, "clock", "success classifier"]
     kinds = ["success", *(mode.name for mode in check.fetch.FAILURES)]
     for row in rows.values():
@@ -65,6 +66,8 @@ def test_the_check_runs_end_to_end_with_the_recipes_artefacts(check, tmp_path):
     out = cfg.output_dir
     assert json.loads((out / "benchmark.json").read_text())["left_out"] == {}
     assert "Goal:" in (out / "benchmark.md").read_text() and (out / "benchmark.png").stat().st_size > 0
+    assert "theta (per stage)" in (out / "benchmark.md").read_text()
+    assert len(rows["default, demo thresholds"]["threshold"]) == cfg.keyframes.horizon
 
     # The encoder and the generator are the recipes' own, run as commands on the check's demos (their task from the
     # demos' metadata) with the settings kept under commands/; the generator's evaluation is train_generator's.

@@ -180,7 +180,8 @@ class KeyframeProgressReward(Transform):
         latent_keys: the per-view latents written by an encoding transform earlier in the pipeline, e.g.
             ``("image_latent", "wrist_image_latent")`` (front first).
         view_weights: ``w_v`` per latent key; ``threshold`` applies to their weighted sum of cosines.
-        threshold: theta in (-1, 1]; the stage advances when ``S_t(M_t) >= threshold``.
+        threshold: theta in (-1, 1]; the stage advances when ``S_t(M_t) >= threshold``. Or one theta per stage
+            (H of them), e.g. set from held-out demos by ``demo_thresholds``.
         step_penalty: reward added every step (epsilon_step).
         total_bonus: sum of all stage bonuses.
         ratio: q, the ratio of consecutive stage bonuses.
@@ -232,7 +233,7 @@ class KeyframeProgressReward(Transform):
         horizon: int = 8,
         latent_keys: Sequence[NestedKey] = ("image_latent", "wrist_image_latent"),
         view_weights: Sequence[float] = (0.5, 0.5),
-        threshold: float = 0.7,
+        threshold: float | Sequence[float] = 0.7,
         step_penalty: float = -0.05,
         total_bonus: float = 10.0,
         ratio: float = 1.3,
@@ -252,8 +253,12 @@ class KeyframeProgressReward(Transform):
             raise ValueError(f"one view weight per latent key: got {len(view_weights)} weights for keys {latent_keys}")
         if any(not math.isfinite(w) or w < 0 for w in view_weights) or sum(view_weights) <= 0:
             raise ValueError(f"view weights must be finite, >= 0 and not all zero, got {tuple(view_weights)}")
-        if not (math.isfinite(threshold) and -1 < threshold <= 1):
+        per_stage = isinstance(threshold, Sequence)
+        thetas = [float(theta) for theta in threshold] if per_stage else [float(threshold)]
+        if not all(math.isfinite(theta) and -1 < theta <= 1 for theta in thetas):
             raise ValueError(f"threshold theta must be in (-1, 1], got {threshold!r}")
+        if per_stage and len(thetas) != horizon:
+            raise ValueError(f"one threshold per stage: got {len(thetas)} for horizon {horizon}")
         if not math.isfinite(step_penalty):
             raise ValueError(f"step_penalty must be finite, got {step_penalty!r}")
         if not callable(target_source):
@@ -263,7 +268,10 @@ class KeyframeProgressReward(Transform):
             out_keys=[reward_key, targets_key, stage_key, similarity_key, success_key, similarities_key],
         )
         self.target_source = target_source
-        self.horizon, self.threshold, self.step_penalty = horizon, float(threshold), float(step_penalty)
+        self.horizon, self.step_penalty = horizon, float(step_penalty)
+        self.threshold = tuple(thetas) if per_stage else thetas[0]
+        # Kept out of the state dict, as the centre is; None: one theta, compared as a float as it always was.
+        self.stage_thresholds = torch.tensor(thetas) if per_stage else None
         self.terminate_on_success, self.verified_key = terminate_on_success, verified_key
         self.reward_key, self.targets_key, self.stage_key = reward_key, targets_key, stage_key
         self.similarity_key, self.success_key, self.similarities_key = similarity_key, success_key, similarities_key
@@ -285,13 +293,15 @@ class KeyframeProgressReward(Transform):
         )
 
     def _apply(self, fn, recurse=True):
-        # The centre is a dict of tensors kept out of the state dict (checkpoints of envs stay as they were), so
-        # nn.Module would not convert it: ``.to()`` applies to it as to a buffer.
+        # The centre, the cell masks and the per-stage thresholds are tensors kept out of the state dict (checkpoints
+        # of envs stay as they were), so nn.Module would not convert them: ``.to()`` applies to them as to buffers.
         super()._apply(fn, recurse)
         if self.centre is not None:
             self.centre = {key: fn(value) for key, value in self.centre.items()}
         if self.cell_masks is not None:
             self.cell_masks = {key: fn(value) for key, value in self.cell_masks.items()}
+        if self.stage_thresholds is not None:
+            self.stage_thresholds = fn(self.stage_thresholds)
         return self
 
     @classmethod
@@ -368,7 +378,8 @@ class KeyframeProgressReward(Transform):
         online step and the counterfactual relabelling (any broadcast of ``stage``) compute the same floats."""
         index = stage.clamp(max=self.horizon - 1)
         similarity = similarities.expand(*index.shape[:-1], self.horizon).gather(-1, index)
-        advance = (similarity >= self.threshold) & (stage < self.horizon)
+        threshold = self.threshold if self.stage_thresholds is None else self.stage_thresholds[index]
+        advance = (similarity >= threshold) & (stage < self.horizon)
         new_stage = stage + advance.long()
         bonus = torch.where(advance, self.bonuses[(new_stage - 1).clamp(min=0)], torch.zeros_like(similarity))
         if verified is not None:
@@ -553,3 +564,54 @@ class KeyframeProgressReward(Transform):
         state_spec.update(self._state_spec(self.parent.full_observation_spec))
         input_spec["full_state_spec"] = state_spec
         return input_spec
+
+
+def demo_thresholds(reward: KeyframeProgressReward, episodes: Sequence[TensorDictBase]) -> tuple[float, ...]:
+    """One theta per stage, set from held-out demos so that each of them completes every stage: stage h's theta is
+    the lowest, over the demos, of the best similarity to target h from the frame after the one that completed
+    stage h - 1 (each demo's targets drawn from ``reward``'s target source at its first frame, as at a reset).
+
+    The similarity's scale moves with the scene, the encoder and the target source, so a fixed theta that suits
+    one env can stall the reward at its first target in another (docs/reward.md). Held-out demos are successes:
+    set from them, theta asks of a new episode what each of them did, with no label and no free parameter. Demos
+    the generator was trained on would set it too high, since their targets fit them. A demo that completes a
+    stage on its last frame has no frames for the next, which are then set from the others.
+
+    Args:
+        reward: the transform whose similarity (latent keys, view weights, centre, cell masks) and target source
+            are used. Its target source is called once per demo, so the reward to be scored needs a source of its
+            own (a seeded generator source would otherwise draw other targets).
+        episodes: each held-out demo's latents, ``[T + 1]``: the reward's latent keys and whatever its target
+            source reads at a reset.
+
+    Returns:
+        H thetas for ``KeyframeProgressReward(threshold=...)``.
+
+    Raises:
+        ValueError: no demo, a demo of fewer than 2 frames, or no demo with frames left for a stage.
+
+    Examples:
+        >>> reward = KeyframeProgressReward(FixedTargets({"z": torch.eye(3)[1:]}), horizon=2, latent_keys=("z",),
+        ...                                 view_weights=(1.0,))
+        >>> demo = TensorDict({"z": torch.tensor([[1.0, 0, 0], [0, 1, 0.5], [0, 0.5, 1]])}, [3])
+        >>> [round(theta, 3) for theta in demo_thresholds(reward, [demo])]
+        [0.894, 0.894]
+    """
+    if not episodes:
+        raise ValueError("demo_thresholds needs at least one held-out demo")
+    curves = []  # per demo, [T, H]: frames 1..T against its targets
+    for index, latents in enumerate(episodes):
+        if latents.batch_dims != 1 or latents.batch_size[0] < 2:
+            raise ValueError(f"demo {index} must be a [T + 1] sequence of at least 2 frames, got {latents.batch_size}")
+        targets = reward._new_episodes(latents[:1])[reward.targets_key]
+        curves.append(reward.similarities(latents[1:], targets))
+    start, thetas = [0] * len(curves), []
+    for stage in range(reward.horizon):
+        alive = [d for d, curve in enumerate(curves) if start[d] < len(curve)]
+        if not alive:
+            raise ValueError(f"no held-out demo has frames left for stage {stage + 1} of {reward.horizon}")
+        theta = min(1.0, min(float(curves[d][start[d] :, stage].max()) for d in alive))
+        thetas.append(theta)
+        for d in alive:  # each demo completes the stage at its first frame reaching theta
+            start[d] += int((curves[d][start[d] :, stage] >= theta).nonzero()[0, 0]) + 1
+    return tuple(thetas)

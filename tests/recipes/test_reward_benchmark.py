@@ -9,6 +9,8 @@ import kf_lab
 import pytest
 import torch
 
+from kf_torchrl.transforms import TASK_PRESETS
+
 TASK = "tip_attachment"  # the shortest episodes
 
 
@@ -63,6 +65,8 @@ def test_the_benchmark_scores_every_reward_on_the_same_rollouts(reward_benchmark
         "paper w/o KE",
         "paper, mean sequence",
         "kf_torchrl default",
+        "paper, demo thresholds",
+        "kf_torchrl default, demo thresholds",
         "clock",
         "success classifier",
     ]
@@ -72,7 +76,10 @@ def test_the_benchmark_scores_every_reward_on_the_same_rollouts(reward_benchmark
         assert -1 <= row["spearman"] <= 1 and 0 <= row["false_completion"] <= 1
     # a clock reaches all H stages on a failure that runs to the time limit (twice the demos' length)
     assert rows["clock"]["false_completion"] == 1.0
-    assert set(results["goals"]) == {"paper", "paper w/o KE", "paper, mean sequence", "kf_torchrl default"}
+    assert set(results["goals"]) == set(rows) - {"clock", "success classifier"}
+    # the demo thresholds' rows: one theta per stage, the others' one theta, all in the tables
+    assert len(rows["paper, demo thresholds"]["threshold"]) == 8
+    assert rows["paper"]["threshold"] == TASK_PRESETS[TASK]["threshold"]
     out = tmp_path / "b" / TASK
     assert json.loads((out / "benchmark.json").read_text())["counts"] == dict.fromkeys(kinds, 1)
     assert (out / "benchmark.png").stat().st_size > 0 and "Goal:" in (out / "benchmark.md").read_text()

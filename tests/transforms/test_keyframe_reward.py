@@ -13,7 +13,14 @@ from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDic
 from torchrl.envs import Compose, GymEnv, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward, LatentEncoding, geometric_bonuses
+from kf_torchrl.reward_metrics import keyframe_progress
+from kf_torchrl.transforms import (
+    FixedTargets,
+    KeyframeProgressReward,
+    LatentEncoding,
+    demo_thresholds,
+    geometric_bonuses,
+)
 
 H, SIDE = 4, 16
 DIM = 4 * 4 * 3
@@ -387,3 +394,59 @@ def test_cell_masks_make_a_change_in_few_cells_count_and_crm_still_matches_onlin
         KeyframeProgressReward(
             FixedTargets({"z": target}), horizon=1, latent_keys=("z",), view_weights=(1.0,), cell_masks={"w": mask}
         )
+
+
+def test_one_threshold_per_stage():
+    # [theta] * H is the scalar theta, bit for bit, online and in the counterfactual relabelling
+    env = lab_env(threshold=0.8)
+    online = env.rollout(30, break_when_any_done=False)
+    assert online["next", "keyframe_stage"].max() > 0, "the test needs some progress to be meaningful"
+    per_stage = reward(threshold=[0.8] * H)
+    assert per_stage.threshold == (0.8,) * H and not per_stage.state_dict().keys() - {"view_weights", "bonuses"}
+    relabelled = per_stage(online.clone())
+    for key in ("reward", "keyframe_stage", "keyframe_success"):
+        torch.testing.assert_close(relabelled["next", key], online["next", key], rtol=0, atol=0)
+    # the CRM row of the stored machine state is what the per-stage rule pays from it
+    transform = reward(threshold=(0.9, 0.3, 0.5, 0.7))
+    assert_counterfactual_matches_online(transform, transform(online.clone()))
+    # stage h advances where the similarity to target h reaches theta_h, whatever the other thetas are
+    similarities = torch.tensor([[0.85, 0.0, 0.0, 0.0], [0.0, 0.35, 0.0, 0.0], [0.0, 0.0, 0.45, 0.0]])
+    batch = TensorDict(
+        {"keyframe_stage": torch.arange(3).unsqueeze(-1), "next": {"keyframe_similarities": similarities}}
+    )
+    batch.batch_size = [3]
+    out = transform.relabel_machine_state(batch, stage=torch.arange(3).unsqueeze(-1))
+    assert out["next", "keyframe_stage"].flatten().tolist() == [0, 2, 2]
+    assert transform.to(torch.float64).stage_thresholds.dtype == torch.float64
+    with pytest.raises(ValueError, match="one threshold per stage"):
+        reward(threshold=(0.5, 0.5))
+    with pytest.raises(ValueError, match="theta"):
+        reward(threshold=(0.5, 0.5, 1.2, 0.5))
+
+
+def demo_episode(generator, frames=12):
+    """A demo's latents: a random walk through both views' latent spaces."""
+    steps = torch.randn(frames, 2, DIM, generator=generator).cumsum(0)
+    return TensorDict({"image_latent": steps[:, 0], "wrist_image_latent": steps[:, 1]}, [frames])
+
+
+def test_demo_thresholds_are_the_lowest_under_which_every_demo_completes_every_stage():
+    generator = torch.Generator().manual_seed(0)
+    demos = [demo_episode(generator) for _ in range(5)]
+    targets = {key: torch.stack([demos[0][key][3 * h + 2] for h in range(H)]) for key in demos[0].keys()}
+    make = functools.partial(KeyframeProgressReward, FixedTargets(targets), horizon=H)
+    thetas = demo_thresholds(make(), demos)
+    assert len(thetas) == H and all(-1 < theta <= 1 for theta in thetas)
+    calibrated = make(threshold=thetas)
+    assert all(keyframe_progress(demo, calibrated)[0][-1] == H for demo in demos)
+    # raising any one theta a little stops at least one demo short of the last stage
+    for stage in range(H):
+        raised = list(thetas)
+        raised[stage] += 1e-4
+        assert min(keyframe_progress(demo, make(threshold=raised))[0][-1] for demo in demos) < H
+    with pytest.raises(ValueError, match="at least one"):
+        demo_thresholds(make(), [])
+    with pytest.raises(ValueError, match="at least 2 frames"):
+        demo_thresholds(make(), [demos[0][:1]])
+    with pytest.raises(ValueError, match="frames left for stage"):
+        demo_thresholds(make(), [demos[0][: H - 1]])
