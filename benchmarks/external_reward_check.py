@@ -93,8 +93,9 @@ class Config:
     """The keyframe reward's whole path on Fetch pick-and-place; every default is the pipeline's, the library's or
     the reward benchmark's."""
 
-    demos: int = PIPELINE["demos"]
-    """non-expert training demos"""
+    demos: int = 20
+    """non-expert training demos (the paper's count, as the lab tasks collect; the pipeline's own default is the
+    task's, which Fetch does not have)"""
     holdout_demos: int = PIPELINE["holdout_demos"]
     """held-out demos for the generator's evaluation and the demo thresholds"""
     image_size: int = PIPELINE["image_size"]

@@ -6,6 +6,10 @@ os.environ.setdefault("WANDB_MODE", "offline")
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
+# tyro collects the hashable values of builtins when it is imported, and a doctest that prints a tuple of lists
+# leaves it in builtins._, which then fails that import (TypeError: unhashable type): import it before any doctest.
+import tyro  # noqa: E402, F401
+
 
 @pytest.fixture
 def one_thread():

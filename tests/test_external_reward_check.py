@@ -38,6 +38,12 @@ def test_the_demonstrator_succeeds_on_course_and_fails_off_course(check):
     env.close()
 
 
+def test_the_defaults_are_counts(check):
+    # the pipeline's demo count defaults to the lab task's own, which Fetch has not: the check sets the paper's 20
+    defaults = check.Config()
+    assert (defaults.demos, defaults.holdout_demos) == (20, 5)
+
+
 @pytest.mark.slow
 def test_the_check_runs_end_to_end_with_the_recipes_artefacts(check, tmp_path):
     cfg = check.Config(
