@@ -5,7 +5,6 @@ on disk by running the collect_demos, train_encoder, train_generator and train_w
 from __future__ import annotations
 
 import json
-import math
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,7 +13,7 @@ import kf_lab
 
 from kf_recipes.commands import config_to_json, run_recipe
 from kf_recipes.factories import GENERATOR_DIRS, generator_path, wrist_encoder_path
-from kf_torchrl._validation import positive_int
+from kf_torchrl._validation import finite_float, positive_int
 from kf_torchrl.encoders import VQConfig, load_checkpoint
 from kf_torchrl.modules import load_pixel_encoder
 
@@ -62,10 +61,7 @@ class ArtefactsConfig:
         for name in ("encoder_steps", "encoder_threads", "generator_steps", "holdout_demos", "wrist_updates"):
             positive_int(name, getattr(self, name))
         positive_int("seed", self.seed, minimum=0)
-        if not (math.isfinite(self.encoder_time_contrastive_weight) and self.encoder_time_contrastive_weight >= 0):
-            raise ValueError(
-                f"encoder_time_contrastive_weight must be finite and >= 0, got {self.encoder_time_contrastive_weight}"
-            )
+        finite_float("encoder_time_contrastive_weight", self.encoder_time_contrastive_weight, minimum=0)
         if self.wrist_pixels < 0 or self.wrist_pixels % 16:
             raise ValueError(f"wrist_pixels must be 0 (none) or a multiple of 16, got {self.wrist_pixels}")
         if "keyframes" not in self.generators or not set(self.generators) <= set(GENERATOR_DIRS):

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
-from .._validation import positive_int
+from .._validation import finite_float, positive_int
 from .quantizers import EMAVectorQuantizer, FiniteScalarQuantizer, usage_from_indices
 
 QUANTIZERS = ("vq", "fsq")
@@ -79,13 +79,11 @@ class VQConfig:
         positive_int("codebook_size", self.codebook_size, minimum=2)
         if not self.fsq_levels or any(level < 2 for level in self.fsq_levels):
             raise ValueError(f"fsq_levels must be a non-empty tuple of ints >= 2, got {self.fsq_levels}")
-        if not (math.isfinite(self.commitment_weight) and self.commitment_weight >= 0):
-            raise ValueError(f"commitment_weight must be finite and >= 0, got {self.commitment_weight}")
+        finite_float("commitment_weight", self.commitment_weight, minimum=0)
         if not 0 <= self.codebook_decay < 1:
             raise ValueError(f"codebook_decay must be in [0, 1), got {self.codebook_decay}")
         positive_int("restart_window", self.restart_window, minimum=0)
-        if not (math.isfinite(self.dead_code_threshold) and self.dead_code_threshold > 0):
-            raise ValueError(f"dead_code_threshold must be finite and > 0, got {self.dead_code_threshold}")
+        finite_float("dead_code_threshold", self.dead_code_threshold, minimum=0, inclusive=False)
 
     @property
     def grid_size(self) -> int:

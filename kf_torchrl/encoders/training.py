@@ -3,7 +3,6 @@ and ``DemoTimes``, the optional time-contrastive term that aligns the demos' lat
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -12,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from .._validation import positive_int
+from .._validation import finite_float, positive_int
 from .autoencoder import VQAutoencoder, VQConfig
 from .quantizers import usage_from_indices
 
@@ -149,10 +148,8 @@ class TrainHistory:
 
 def _check_rates(lr: float, temperature: float, weight: float, episode_lengths) -> None:
     for name, value in (("lr", lr), ("temperature", temperature)):
-        if not (math.isfinite(value) and value > 0):
-            raise ValueError(f"{name} must be finite and > 0, got {value}")
-    if not (math.isfinite(weight) and weight >= 0):
-        raise ValueError(f"time_contrastive_weight must be finite and >= 0, got {weight}")
+        finite_float(name, value, minimum=0, inclusive=False)
+    finite_float("time_contrastive_weight", weight, minimum=0)
     if weight and episode_lengths is None:
         raise ValueError("a time-contrastive term (time_contrastive_weight > 0) needs the demos' episode_lengths")
 

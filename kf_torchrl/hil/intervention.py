@@ -14,7 +14,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from .._validation import positive_int
+from .._validation import finite_float, positive_int
 
 
 def _check_unbatched(tensordict: TensorDictBase, name: str) -> None:
@@ -195,11 +195,9 @@ class InterventionConfig:
             positive_int(name, getattr(self, name))
         if not 0.0 <= self.intervention_probability <= 1.0:
             raise ValueError(f"intervention_probability must be in [0, 1], got {self.intervention_probability}")
-        if not (math.isfinite(self.stall_factor) and self.stall_factor > 0):
-            raise ValueError(f"stall_factor must be a positive finite number, got {self.stall_factor}")
-        tolerance = self.tool_tolerance
-        if tolerance is not None and not (math.isfinite(tolerance) and tolerance > 0):
-            raise ValueError(f"tool_tolerance must be a positive finite number or None, got {tolerance}")
+        finite_float("stall_factor", self.stall_factor, minimum=0, inclusive=False)
+        if self.tool_tolerance is not None:
+            finite_float("tool_tolerance (or None)", self.tool_tolerance, minimum=0, inclusive=False)
         low, high = self.workspace_low, self.workspace_high
         if (low is None) != (high is None):
             raise ValueError("give both workspace_low and workspace_high, or neither")

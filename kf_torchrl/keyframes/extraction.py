@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict
 
+from .._validation import finite_float
+
 SCORES = ("raw", "normalised")
 
 
@@ -78,10 +80,8 @@ class KeyframeConfig:
             raise ValueError(
                 f"horizon ({self.horizon}) must leave a slot for the final frame after {self.num_keyframes} keyframes"
             )
-        if not (math.isfinite(self.view_weight) and self.view_weight >= 0):
-            raise ValueError(f"view_weight must be finite and >= 0, got {self.view_weight}")
-        if not (math.isfinite(self.smoothing_sigma) and self.smoothing_sigma >= 0):
-            raise ValueError(f"smoothing_sigma must be finite and >= 0, got {self.smoothing_sigma}")
+        finite_float("view_weight", self.view_weight, minimum=0)
+        finite_float("smoothing_sigma", self.smoothing_sigma, minimum=0)
         if self.min_separation < 1:
             raise ValueError(f"min_separation must be >= 1, got {self.min_separation}")
         if self.fill not in ("even", "random"):

@@ -18,6 +18,8 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
+from .._validation import finite_float
+
 
 def milestone_times(stage: torch.Tensor) -> torch.Tensor:
     """Frames at which the ground-truth stage index increases, one per completed stage.
@@ -48,8 +50,7 @@ def _matches(selected, targets, tolerance: float) -> int:
 
 
 def _check_tolerance(tolerance: float) -> None:
-    if not (np.isfinite(tolerance) and tolerance >= 0):
-        raise ValueError(f"tolerance must be a finite number >= 0, got {tolerance}")
+    finite_float("tolerance", tolerance, minimum=0)
 
 
 def core_milestone_recall(selected, core_milestones, tolerance: float) -> float:

@@ -18,6 +18,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
+from .._validation import finite_float
 from .backbone import backbone_features
 
 
@@ -116,8 +117,7 @@ class ConsistencyActor(TensorDictModuleBase):
         super().__init__()
         if action_dim < 1 or not hidden or min(hidden) < 1:
             raise ValueError(f"action_dim and hidden widths must be >= 1, got {action_dim}, {hidden}")
-        if not (math.isfinite(exploration_sigma) and exploration_sigma >= 0):
-            raise ValueError(f"exploration_sigma must be finite and >= 0, got {exploration_sigma!r}")
+        finite_float("exploration_sigma", exploration_sigma, minimum=0)
         low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
         if (low >= high).any():
             raise ValueError("every action low bound must be below its high bound")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -10,7 +9,7 @@ from dataclasses import dataclass, field
 import torch
 from tqdm import tqdm
 
-from .._validation import positive_int
+from .._validation import finite_float, positive_int
 from .keyframe_generator import KeyframeGenerator
 
 
@@ -69,8 +68,7 @@ def train_generator(
         )
     for name, value in (("steps", steps), ("batch_size", batch_size), ("log_every", log_every)):
         positive_int(name, value)
-    if not (math.isfinite(lr) and lr > 0):
-        raise ValueError(f"lr must be finite and > 0, got {lr}")
+    finite_float("lr", lr, minimum=0, inclusive=False)
     torch.manual_seed(seed)
     generator.fit_normalisation(initial, targets)
     optimiser = torch.optim.AdamW(generator.parameters(), lr=lr, weight_decay=1e-4)

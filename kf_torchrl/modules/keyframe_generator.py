@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .._validation import positive_int
+from .._validation import finite_float, positive_int
 
 
 @dataclass(frozen=True)
@@ -74,8 +74,7 @@ class GeneratorConfig:
             raise ValueError(f"latent_dims must be a non-empty tuple of positive ints, got {self.latent_dims!r}")
         if self.width % self.heads:
             raise ValueError(f"width must be a multiple of heads, got width={self.width}, heads={self.heads}")
-        if not (math.isfinite(self.std_floor) and self.std_floor > 0):
-            raise ValueError(f"std_floor must be finite and > 0, got {self.std_floor}")
+        finite_float("std_floor", self.std_floor, minimum=0, inclusive=False)
 
 
 class KeyframeGenerator(nn.Module):

@@ -28,7 +28,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from .._validation import positive_int
+from .._validation import finite_float, positive_int
 
 # The paper's appendix table: per-task view weights (front, wrist) and similarity threshold; the protocol tasks,
 # which the paper does not have, take the transform's defaults, and a task's difficulty variant takes its task's.
@@ -59,10 +59,8 @@ def geometric_bonuses(horizon: int, total: float = 10.0, ratio: float = 1.3) -> 
         (10.0, 1.3)
     """
     positive_int("horizon", horizon)
-    if not (math.isfinite(total) and total > 0):
-        raise ValueError(f"the bonus budget must be finite and > 0, got {total!r}")
-    if not (math.isfinite(ratio) and ratio > 0):
-        raise ValueError(f"the geometric ratio q must be finite and > 0, got {ratio!r}")
+    finite_float("the bonus budget", total, minimum=0, inclusive=False)
+    finite_float("the geometric ratio q", ratio, minimum=0, inclusive=False)
     powers = torch.tensor([ratio**n for n in range(horizon)], dtype=torch.float64)
     if not torch.isfinite(powers.sum()):
         raise ValueError(f"q = {ratio} over H = {horizon} stages overflows")
@@ -259,8 +257,7 @@ class KeyframeProgressReward(Transform):
             raise ValueError(f"threshold theta must be in (-1, 1], got {threshold!r}")
         if per_stage and len(thetas) != horizon:
             raise ValueError(f"one threshold per stage: got {len(thetas)} for horizon {horizon}")
-        if not math.isfinite(step_penalty):
-            raise ValueError(f"step_penalty must be finite, got {step_penalty!r}")
+        finite_float("step_penalty", step_penalty)
         if not callable(target_source):
             raise TypeError(f"target_source must be callable, got {type(target_source).__name__}")
         super().__init__(

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import math
-
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
+
+from .._validation import finite_float
 
 
 class SparseSuccessReward(Transform):
@@ -38,11 +38,13 @@ class SparseSuccessReward(Transform):
         success_bonus: float = 10.0,
         reward_key: NestedKey = "reward",
     ):
-        if not (math.isfinite(step_penalty) and math.isfinite(success_bonus)):
-            raise ValueError(f"step_penalty and success_bonus must be finite, got {step_penalty}, {success_bonus}")
+        step_penalty, success_bonus = (
+            finite_float("step_penalty", step_penalty),
+            finite_float("success_bonus", success_bonus),
+        )
         super().__init__(in_keys=[success_key], out_keys=[reward_key])
         self.success_key, self.reward_key = success_key, reward_key
-        self.step_penalty, self.success_bonus = float(step_penalty), float(success_bonus)
+        self.step_penalty, self.success_bonus = step_penalty, success_bonus
 
     def _reward(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self.success_key not in next_tensordict.keys(include_nested=True):
