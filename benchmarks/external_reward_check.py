@@ -17,7 +17,8 @@ Gymnasium-Robotics' Fetch pick-and-place from two cameras (``fetch_scripted.py``
    scores the lab tasks' (``kf_torchrl.reward_metrics``, at its ``BENCHMARK_DEFAULTS``), beside the demos' mean
    keyframe sequence as targets, kf_torchrl's default rule (``KeyframeProgressReward.from_demos``,
    ``DEFAULT_RULE``: the per-cell cosine over the cells that vary across the demos' frames, the generator's
-   targets), each of the two with one theta per stage set from the held-out demos (``demo_thresholds``), a clock
+   targets), each of the two and the mean sequence with one theta per stage set from the held-out demos
+   (``demo_thresholds``), a clock
    and a success classifier trained on the demos' end frames.
 
 Then, as a diagnostic, the best similarity each default target reaches over an episode, and the default reward at
@@ -285,6 +286,9 @@ def score(cfg: Config, demos, holdout, encoder, generator, extra, rollouts) -> t
     def default(**kwargs):  # the documented defaults: no preset, view_weights and threshold as the transform has them
         return KeyframeProgressReward(generated(), horizon=horizon, centre=centre, **kwargs)
 
+    def mean_sequence(**kwargs):
+        return KeyframeProgressReward(FixedTargets(mean), horizon=horizon, centre=centre, **kwargs)
+
     def default_rule(**kwargs):  # as train_online.py --stage-rule kf_torchrl builds it
         return KeyframeProgressReward.from_demos(
             generated(), torch.cat(per_demo), cells, centre=centre, horizon=horizon, **kwargs
@@ -292,11 +296,12 @@ def score(cfg: Config, demos, holdout, encoder, generator, extra, rollouts) -> t
 
     rewards = {
         "default": default(),
-        "default, mean sequence": KeyframeProgressReward(FixedTargets(mean), horizon=horizon, centre=centre),
+        "default, mean sequence": mean_sequence(),
         "kf_torchrl default": default_rule(),
         # theta per stage from the held-out demos (the generator's evaluation demos, which it was not trained on)
         "default, demo thresholds": default(threshold=demo_thresholds(default(), holdout)),
         "kf_torchrl default, demo thresholds": default_rule(threshold=demo_thresholds(default_rule(), holdout)),
+        "default, mean sequence, demo thresholds": mean_sequence(threshold=demo_thresholds(mean_sequence(), holdout)),
     }
     progress, seconds = {}, {}
     for name, reward in rewards.items():

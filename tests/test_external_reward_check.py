@@ -60,7 +60,7 @@ def test_the_check_runs_end_to_end_with_the_recipes_artefacts(check, tmp_path):
     results = check.main(cfg)
     rows = results["rows"]
     keyframe_rows = ["default", "default, mean sequence", "kf_torchrl default", "default, demo thresholds"]
-    keyframe_rows += ["kf_torchrl default, demo thresholds"]
+    keyframe_rows += ["kf_torchrl default, demo thresholds", "default, mean sequence, demo thresholds"]
     assert list(rows) == [*keyframe_rows, "clock", "success classifier"]
     kinds = ["success", *(mode.name for mode in check.fetch.FAILURES)]
     for row in rows.values():

@@ -564,28 +564,31 @@ class KeyframeProgressReward(Transform):
 
 
 def demo_thresholds(reward: KeyframeProgressReward, episodes: Sequence[TensorDictBase]) -> tuple[float, ...]:
-    """One theta per stage, set from held-out demos so that each of them completes every stage: stage h's theta is
-    the lowest, over the demos, of the best similarity to target h from the frame after the one that completed
-    stage h - 1 (each demo's targets drawn from ``reward``'s target source at its first frame, as at a reset).
+    """One theta per stage, set from held-out demos so that each of them completes every stage.
+
+    Each demo's targets are drawn from ``reward``'s target source at its first frame, as at a reset, and matched in
+    order: the frames ``t_1 < ... < t_H`` after the first that maximise the summed similarity to targets 1..H.
+    Stage h's theta is the lowest, over the demos, of the similarity at their match to target h. The stage rule
+    advances at the first frame that reaches theta, never later than that match, so each demo completes every
+    stage.
 
     The similarity's scale moves with the scene, the encoder and the target source, so a fixed theta that suits
     one env can stall the reward at its first target in another (docs/reward.md). Held-out demos are successes:
     set from them, theta asks of a new episode what each of them did, with no label and no free parameter. Demos
-    the generator was trained on would set it too high, since their targets fit them. A demo that completes a
-    stage on its last frame has no frames for the next, which are then set from the others.
+    the generator was trained on would set it too high, since their targets fit them.
 
     Args:
         reward: the transform whose similarity (latent keys, view weights, centre, cell masks) and target source
             are used. Its target source is called once per demo, so the reward to be scored needs a source of its
             own (a seeded generator source would otherwise draw other targets).
-        episodes: each held-out demo's latents, ``[T + 1]``: the reward's latent keys and whatever its target
-            source reads at a reset.
+        episodes: each held-out demo's latents, ``[T + 1]`` with ``T >= H``: the reward's latent keys and whatever
+            its target source reads at a reset.
 
     Returns:
         H thetas for ``KeyframeProgressReward(threshold=...)``.
 
     Raises:
-        ValueError: no demo, a demo of fewer than 2 frames, or no demo with frames left for a stage.
+        ValueError: no demo, or a demo with fewer than H frames after its first.
 
     Examples:
         >>> reward = KeyframeProgressReward(FixedTargets({"z": torch.eye(3)[1:]}), horizon=2, latent_keys=("z",),
@@ -596,19 +599,36 @@ def demo_thresholds(reward: KeyframeProgressReward, episodes: Sequence[TensorDic
     """
     if not episodes:
         raise ValueError("demo_thresholds needs at least one held-out demo")
-    curves = []  # per demo, [T, H]: frames 1..T against its targets
+    matched = []  # per demo, [H]: the similarity at its match to each target
     for index, latents in enumerate(episodes):
-        if latents.batch_dims != 1 or latents.batch_size[0] < 2:
-            raise ValueError(f"demo {index} must be a [T + 1] sequence of at least 2 frames, got {latents.batch_size}")
+        if latents.batch_dims != 1 or latents.batch_size[0] < reward.horizon + 1:
+            raise ValueError(
+                f"demo {index} must be a [T + 1] sequence with T >= H = {reward.horizon} frames after its first, "
+                f"got {tuple(latents.batch_size)}"
+            )
         targets = reward._new_episodes(latents[:1])[reward.targets_key]
-        curves.append(reward.similarities(latents[1:], targets))
-    start, thetas = [0] * len(curves), []
-    for stage in range(reward.horizon):
-        alive = [d for d, curve in enumerate(curves) if start[d] < len(curve)]
-        if not alive:
-            raise ValueError(f"no held-out demo has frames left for stage {stage + 1} of {reward.horizon}")
-        theta = min(1.0, min(float(curves[d][start[d] :, stage].max()) for d in alive))
-        thetas.append(theta)
-        for d in alive:  # each demo completes the stage at its first frame reaching theta
-            start[d] += int((curves[d][start[d] :, stage] >= theta).nonzero()[0, 0]) + 1
-    return tuple(thetas)
+        curve = reward.similarities(latents[1:], targets)  # [T, H]: frames 1..T against the demo's targets
+        matched.append(curve[_in_order_match(curve), torch.arange(reward.horizon)])
+    return tuple(min(1.0, float(theta)) for theta in torch.stack(matched).min(0).values)
+
+
+def _in_order_match(similarity: torch.Tensor) -> torch.Tensor:
+    """The frames ``t_1 < ... < t_H`` that maximise ``sum_h similarity[t_h, h]`` (``[T, H]``, ``T >= H``), by
+    dynamic programming over frames and stages.
+
+    Examples:
+        >>> _in_order_match(torch.tensor([[0.9, 0.1], [0.8, 0.9], [0.1, 0.2]])).tolist()
+        [0, 1]
+    """
+    frames, horizon = similarity.shape
+    score = torch.full((frames, horizon), -math.inf, dtype=torch.float64)
+    previous = torch.zeros(frames, horizon, dtype=torch.long)  # the best t_{h-1} < t for stage h at frame t
+    score[:, 0] = similarity[:, 0].double()
+    for stage in range(1, horizon):
+        best, where = torch.cummax(score[:, stage - 1], 0)
+        score[1:, stage] = best[:-1] + similarity[1:, stage].double()
+        previous[1:, stage] = where[:-1]
+    frames_matched = [int(score[:, -1].argmax())]
+    for stage in range(horizon - 1, 0, -1):
+        frames_matched.append(int(previous[frames_matched[-1], stage]))
+    return torch.tensor(frames_matched[::-1])

@@ -1,6 +1,7 @@
 """KeyframeProgressReward in TorchRL pipelines: specs, partial resets, collectors, offline relabelling, the math."""
 
 import functools
+import itertools
 
 import kf_lab
 
@@ -430,7 +431,7 @@ def demo_episode(generator, frames=12):
     return TensorDict({"image_latent": steps[:, 0], "wrist_image_latent": steps[:, 1]}, [frames])
 
 
-def test_demo_thresholds_are_the_lowest_under_which_every_demo_completes_every_stage():
+def test_demo_thresholds_let_every_demo_complete_every_stage():
     generator = torch.Generator().manual_seed(0)
     demos = [demo_episode(generator) for _ in range(5)]
     targets = {key: torch.stack([demos[0][key][3 * h + 2] for h in range(H)]) for key in demos[0].keys()}
@@ -439,14 +440,14 @@ def test_demo_thresholds_are_the_lowest_under_which_every_demo_completes_every_s
     assert len(thetas) == H and all(-1 < theta <= 1 for theta in thetas)
     calibrated = make(threshold=thetas)
     assert all(keyframe_progress(demo, calibrated)[0][-1] == H for demo in demos)
-    # raising any one theta a little stops at least one demo short of the last stage
-    for stage in range(H):
-        raised = list(thetas)
-        raised[stage] += 1e-4
-        assert min(keyframe_progress(demo, make(threshold=raised))[0][-1] for demo in demos) < H
+    # each theta is the lowest, over the demos, of the similarity at their best in-order match (brute force here)
+    curves = [make().similarities(demo[1:], TensorDict(targets).unsqueeze(0)) for demo in demos]
+    best = [
+        max(itertools.combinations(range(len(c)), H), key=lambda t: sum(c[t[h], h] for h in range(H))) for c in curves
+    ]
+    expected = [min(float(c[t[h], h]) for c, t in zip(curves, best)) for h in range(H)]
+    assert thetas == pytest.approx(expected, abs=1e-6)
     with pytest.raises(ValueError, match="at least one"):
         demo_thresholds(make(), [])
-    with pytest.raises(ValueError, match="at least 2 frames"):
-        demo_thresholds(make(), [demos[0][:1]])
-    with pytest.raises(ValueError, match="frames left for stage"):
-        demo_thresholds(make(), [demos[0][: H - 1]])
+    with pytest.raises(ValueError, match="frames after its first"):
+        demo_thresholds(make(), [demos[0][:H]])
