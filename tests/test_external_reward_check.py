@@ -38,6 +38,12 @@ def test_the_demonstrator_succeeds_on_course_and_fails_off_course(check):
     env.close()
 
 
+def test_the_defaults_are_counts(check):
+    # the pipeline's demo count defaults to the lab task's own, which Fetch has not: the check sets the paper's 20
+    defaults = check.Config()
+    assert (defaults.demos, defaults.holdout_demos) == (20, 5)
+
+
 @pytest.mark.slow
 def test_the_check_runs_end_to_end_with_the_recipes_artefacts(check, tmp_path):
     cfg = check.Config(
@@ -53,7 +59,8 @@ def test_the_check_runs_end_to_end_with_the_recipes_artefacts(check, tmp_path):
     )
     results = check.main(cfg)
     rows = results["rows"]
-    keyframe_rows = ["default", "default, mean sequence", "kf_torchrl default"]
+    keyframe_rows = ["default", "default, mean sequence", "kf_torchrl default", "default, demo thresholds"]
+    keyframe_rows += ["kf_torchrl default, demo thresholds", "default, mean sequence, demo thresholds"]
     assert list(rows) == [*keyframe_rows, "clock", "success classifier"]
     kinds = ["success", *(mode.name for mode in check.fetch.FAILURES)]
     for row in rows.values():
@@ -65,6 +72,8 @@ def test_the_check_runs_end_to_end_with_the_recipes_artefacts(check, tmp_path):
     out = cfg.output_dir
     assert json.loads((out / "benchmark.json").read_text())["left_out"] == {}
     assert "Goal:" in (out / "benchmark.md").read_text() and (out / "benchmark.png").stat().st_size > 0
+    assert "theta (per stage)" in (out / "benchmark.md").read_text()
+    assert len(rows["default, demo thresholds"]["threshold"]) == cfg.keyframes.horizon
 
     # The encoder and the generator are the recipes' own, run as commands on the check's demos (their task from the
     # demos' metadata) with the settings kept under commands/; the generator's evaluation is train_generator's.

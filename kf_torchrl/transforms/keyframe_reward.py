@@ -28,7 +28,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from .._validation import positive_int
+from .._validation import finite_float, positive_int
 
 # The paper's appendix table: per-task view weights (front, wrist) and similarity threshold; the protocol tasks,
 # which the paper does not have, take the transform's defaults, and a task's difficulty variant takes its task's.
@@ -59,10 +59,8 @@ def geometric_bonuses(horizon: int, total: float = 10.0, ratio: float = 1.3) -> 
         (10.0, 1.3)
     """
     positive_int("horizon", horizon)
-    if not (math.isfinite(total) and total > 0):
-        raise ValueError(f"the bonus budget must be finite and > 0, got {total!r}")
-    if not (math.isfinite(ratio) and ratio > 0):
-        raise ValueError(f"the geometric ratio q must be finite and > 0, got {ratio!r}")
+    finite_float("the bonus budget", total, minimum=0, inclusive=False)
+    finite_float("the geometric ratio q", ratio, minimum=0, inclusive=False)
     powers = torch.tensor([ratio**n for n in range(horizon)], dtype=torch.float64)
     if not torch.isfinite(powers.sum()):
         raise ValueError(f"q = {ratio} over H = {horizon} stages overflows")
@@ -180,7 +178,8 @@ class KeyframeProgressReward(Transform):
         latent_keys: the per-view latents written by an encoding transform earlier in the pipeline, e.g.
             ``("image_latent", "wrist_image_latent")`` (front first).
         view_weights: ``w_v`` per latent key; ``threshold`` applies to their weighted sum of cosines.
-        threshold: theta in (-1, 1]; the stage advances when ``S_t(M_t) >= threshold``.
+        threshold: theta in (-1, 1]; the stage advances when ``S_t(M_t) >= threshold``. Or one theta per stage
+            (H of them), e.g. set from held-out demos by ``demo_thresholds``.
         step_penalty: reward added every step (epsilon_step).
         total_bonus: sum of all stage bonuses.
         ratio: q, the ratio of consecutive stage bonuses.
@@ -232,7 +231,7 @@ class KeyframeProgressReward(Transform):
         horizon: int = 8,
         latent_keys: Sequence[NestedKey] = ("image_latent", "wrist_image_latent"),
         view_weights: Sequence[float] = (0.5, 0.5),
-        threshold: float = 0.7,
+        threshold: float | Sequence[float] = 0.7,
         step_penalty: float = -0.05,
         total_bonus: float = 10.0,
         ratio: float = 1.3,
@@ -252,10 +251,13 @@ class KeyframeProgressReward(Transform):
             raise ValueError(f"one view weight per latent key: got {len(view_weights)} weights for keys {latent_keys}")
         if any(not math.isfinite(w) or w < 0 for w in view_weights) or sum(view_weights) <= 0:
             raise ValueError(f"view weights must be finite, >= 0 and not all zero, got {tuple(view_weights)}")
-        if not (math.isfinite(threshold) and -1 < threshold <= 1):
+        per_stage = isinstance(threshold, Sequence)
+        thetas = [float(theta) for theta in threshold] if per_stage else [float(threshold)]
+        if not all(math.isfinite(theta) and -1 < theta <= 1 for theta in thetas):
             raise ValueError(f"threshold theta must be in (-1, 1], got {threshold!r}")
-        if not math.isfinite(step_penalty):
-            raise ValueError(f"step_penalty must be finite, got {step_penalty!r}")
+        if per_stage and len(thetas) != horizon:
+            raise ValueError(f"one threshold per stage: got {len(thetas)} for horizon {horizon}")
+        finite_float("step_penalty", step_penalty)
         if not callable(target_source):
             raise TypeError(f"target_source must be callable, got {type(target_source).__name__}")
         super().__init__(
@@ -263,7 +265,10 @@ class KeyframeProgressReward(Transform):
             out_keys=[reward_key, targets_key, stage_key, similarity_key, success_key, similarities_key],
         )
         self.target_source = target_source
-        self.horizon, self.threshold, self.step_penalty = horizon, float(threshold), float(step_penalty)
+        self.horizon, self.step_penalty = horizon, float(step_penalty)
+        self.threshold = tuple(thetas) if per_stage else thetas[0]
+        # Kept out of the state dict, as the centre is; None: one theta, compared as a float as it always was.
+        self.stage_thresholds = torch.tensor(thetas) if per_stage else None
         self.terminate_on_success, self.verified_key = terminate_on_success, verified_key
         self.reward_key, self.targets_key, self.stage_key = reward_key, targets_key, stage_key
         self.similarity_key, self.success_key, self.similarities_key = similarity_key, success_key, similarities_key
@@ -285,13 +290,15 @@ class KeyframeProgressReward(Transform):
         )
 
     def _apply(self, fn, recurse=True):
-        # The centre is a dict of tensors kept out of the state dict (checkpoints of envs stay as they were), so
-        # nn.Module would not convert it: ``.to()`` applies to it as to a buffer.
+        # The centre, the cell masks and the per-stage thresholds are tensors kept out of the state dict (checkpoints
+        # of envs stay as they were), so nn.Module would not convert them: ``.to()`` applies to them as to buffers.
         super()._apply(fn, recurse)
         if self.centre is not None:
             self.centre = {key: fn(value) for key, value in self.centre.items()}
         if self.cell_masks is not None:
             self.cell_masks = {key: fn(value) for key, value in self.cell_masks.items()}
+        if self.stage_thresholds is not None:
+            self.stage_thresholds = fn(self.stage_thresholds)
         return self
 
     @classmethod
@@ -368,7 +375,8 @@ class KeyframeProgressReward(Transform):
         online step and the counterfactual relabelling (any broadcast of ``stage``) compute the same floats."""
         index = stage.clamp(max=self.horizon - 1)
         similarity = similarities.expand(*index.shape[:-1], self.horizon).gather(-1, index)
-        advance = (similarity >= self.threshold) & (stage < self.horizon)
+        threshold = self.threshold if self.stage_thresholds is None else self.stage_thresholds[index]
+        advance = (similarity >= threshold) & (stage < self.horizon)
         new_stage = stage + advance.long()
         bonus = torch.where(advance, self.bonuses[(new_stage - 1).clamp(min=0)], torch.zeros_like(similarity))
         if verified is not None:
@@ -553,3 +561,74 @@ class KeyframeProgressReward(Transform):
         state_spec.update(self._state_spec(self.parent.full_observation_spec))
         input_spec["full_state_spec"] = state_spec
         return input_spec
+
+
+def demo_thresholds(reward: KeyframeProgressReward, episodes: Sequence[TensorDictBase]) -> tuple[float, ...]:
+    """One theta per stage, set from held-out demos so that each of them completes every stage.
+
+    Each demo's targets are drawn from ``reward``'s target source at its first frame, as at a reset, and matched in
+    order: the frames ``t_1 < ... < t_H`` after the first that maximise the summed similarity to targets 1..H.
+    Stage h's theta is the lowest, over the demos, of the similarity at their match to target h. The stage rule
+    advances at the first frame that reaches theta, never later than that match, so each demo completes every
+    stage.
+
+    The similarity's scale moves with the scene, the encoder and the target source, so a fixed theta that suits
+    one env can stall the reward at its first target in another (docs/reward.md). Held-out demos are successes:
+    set from them, theta asks of a new episode what each of them did, with no label and no free parameter. Demos
+    the generator was trained on would set it too high, since their targets fit them.
+
+    Args:
+        reward: the transform whose similarity (latent keys, view weights, centre, cell masks) and target source
+            are used. Its target source is called once per demo, so the reward to be scored needs a source of its
+            own (a seeded generator source would otherwise draw other targets).
+        episodes: each held-out demo's latents, ``[T + 1]`` with ``T >= H``: the reward's latent keys and whatever
+            its target source reads at a reset.
+
+    Returns:
+        H thetas for ``KeyframeProgressReward(threshold=...)``.
+
+    Raises:
+        ValueError: no demo, or a demo with fewer than H frames after its first.
+
+    Examples:
+        >>> reward = KeyframeProgressReward(FixedTargets({"z": torch.eye(3)[1:]}), horizon=2, latent_keys=("z",),
+        ...                                 view_weights=(1.0,))
+        >>> demo = TensorDict({"z": torch.tensor([[1.0, 0, 0], [0, 1, 0.5], [0, 0.5, 1]])}, [3])
+        >>> [round(theta, 3) for theta in demo_thresholds(reward, [demo])]
+        [0.894, 0.894]
+    """
+    if not episodes:
+        raise ValueError("demo_thresholds needs at least one held-out demo")
+    matched = []  # per demo, [H]: the similarity at its match to each target
+    for index, latents in enumerate(episodes):
+        if latents.batch_dims != 1 or latents.batch_size[0] < reward.horizon + 1:
+            raise ValueError(
+                f"demo {index} must be a [T + 1] sequence with T >= H = {reward.horizon} frames after its first, "
+                f"got {tuple(latents.batch_size)}"
+            )
+        targets = reward._new_episodes(latents[:1])[reward.targets_key]
+        curve = reward.similarities(latents[1:], targets)  # [T, H]: frames 1..T against the demo's targets
+        matched.append(curve[_in_order_match(curve), torch.arange(reward.horizon)])
+    return tuple(min(1.0, float(theta)) for theta in torch.stack(matched).min(0).values)
+
+
+def _in_order_match(similarity: torch.Tensor) -> torch.Tensor:
+    """The frames ``t_1 < ... < t_H`` that maximise ``sum_h similarity[t_h, h]`` (``[T, H]``, ``T >= H``), by
+    dynamic programming over frames and stages.
+
+    Examples:
+        >>> _in_order_match(torch.tensor([[0.9, 0.1], [0.8, 0.9], [0.1, 0.2]])).tolist()
+        [0, 1]
+    """
+    frames, horizon = similarity.shape
+    score = torch.full((frames, horizon), -math.inf, dtype=torch.float64)
+    previous = torch.zeros(frames, horizon, dtype=torch.long)  # the best t_{h-1} < t for stage h at frame t
+    score[:, 0] = similarity[:, 0].double()
+    for stage in range(1, horizon):
+        best, where = torch.cummax(score[:, stage - 1], 0)
+        score[1:, stage] = best[:-1] + similarity[1:, stage].double()
+        previous[1:, stage] = where[:-1]
+    frames_matched = [int(score[:, -1].argmax())]
+    for stage in range(horizon - 1, 0, -1):
+        frames_matched.append(int(previous[frames_matched[-1], stage]))
+    return torch.tensor(frames_matched[::-1])
