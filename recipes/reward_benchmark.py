@@ -15,8 +15,9 @@ same frames, from the images alone (the simulator's state never enters a reward)
   kf_torchrl``): the per-cell cosine over the cells that vary across the demos' frames, one view weighting and
   theta for every task, the keyframe generator's targets;
 - ``paper, demo thresholds`` and ``kf_torchrl default, demo thresholds``: the same two rules with one theta per
-  stage set from the task's held-out demos (``demo_thresholds``: the lowest theta under which each of them completes
-  the stage; they are the generator's evaluation demos, which it was not trained on);
+  stage set from the task's held-out demos (``demo_thresholds``: each demo matched to its targets in order, stage
+  h's theta the lowest of their similarities at target h, so each completes every stage; they are the generator's
+  evaluation demos, which it was not trained on);
 - ``clock``: a progress index that counts only time (``clock_progress`` over the demos' mean length);
 - ``success classifier``: ``SuccessClassifier`` on the frozen latents, trained on the demos' last frames against
   their other frames (as HIL-SERL and LeRobot train theirs); progress jumps to H, the whole bonus, the first time

@@ -38,13 +38,10 @@ class SparseSuccessReward(Transform):
         success_bonus: float = 10.0,
         reward_key: NestedKey = "reward",
     ):
-        step_penalty, success_bonus = (
-            finite_float("step_penalty", step_penalty),
-            finite_float("success_bonus", success_bonus),
-        )
         super().__init__(in_keys=[success_key], out_keys=[reward_key])
         self.success_key, self.reward_key = success_key, reward_key
-        self.step_penalty, self.success_bonus = step_penalty, success_bonus
+        self.step_penalty = finite_float("step_penalty", step_penalty)
+        self.success_bonus = finite_float("success_bonus", success_bonus)
 
     def _reward(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self.success_key not in next_tensordict.keys(include_nested=True):

@@ -413,9 +413,8 @@ def test_one_threshold_per_stage():
     # stage h advances where the similarity to target h reaches theta_h, whatever the other thetas are
     similarities = torch.tensor([[0.85, 0.0, 0.0, 0.0], [0.0, 0.35, 0.0, 0.0], [0.0, 0.0, 0.45, 0.0]])
     batch = TensorDict(
-        {"keyframe_stage": torch.arange(3).unsqueeze(-1), "next": {"keyframe_similarities": similarities}}
+        {"keyframe_stage": torch.arange(3).unsqueeze(-1), "next": {"keyframe_similarities": similarities}}, [3]
     )
-    batch.batch_size = [3]
     out = transform.relabel_machine_state(batch, stage=torch.arange(3).unsqueeze(-1))
     assert out["next", "keyframe_stage"].flatten().tolist() == [0, 2, 2]
     assert transform.to(torch.float64).stage_thresholds.dtype == torch.float64
