@@ -21,8 +21,9 @@ Run: ``kf-benchmark`` (or ``.venv/bin/python recipes/benchmark.py``) (the full 4
 budget, ``--budget bc_start`` the offline start alone (no online step); ``--condition budgeted`` keeps every run's
 simulated human to a fixed budget; ``--report-only`` writes the table and figure from the selected runs that have
 finished, starting none; ``--keep-dir`` copies the runs' small records (no checkpoints), each as the run ends, and
-the table and figure to a folder kept in the repository (``results/``), from which ``--report-only`` rebuilds the
-table on any machine, and whose runs a sweep given the same ``--keep-dir`` on another machine counts as finished.
+the table and figure (unless runs kept there are outside the selection) to a folder kept in the repository
+(``results/``), from which ``--report-only`` rebuilds the table on any machine, and whose runs a sweep given the
+same ``--keep-dir`` on another machine counts as finished.
 ``--stop-file F`` drains a sweep: once ``F`` exists no further preparation or run starts, the running ones finish and
 are tabulated (a run's checkpoint lives in ``outputs/``, which a new machine does not have, so a finished run is all
 that survives it).
@@ -315,6 +316,14 @@ def copy_records(source: Path, target: Path, keys) -> None:
             shutil.copy2(origin / name, copy / name)
         if (origin / "machine.json").exists():
             shutil.copy2(origin / "machine.json", copy / "machine.json")
+
+
+def kept_runs(sweep_dir: Path) -> list[tuple[str, str, int]]:
+    """The (task, method, seed) of every finished run in a sweep directory (the ones with a ``summary.json``)."""
+    return [
+        (path.parent.parent.parent.name, path.parent.parent.name, int(path.parent.name.removeprefix("seed")))
+        for path in sorted((sweep_dir / "runs").glob("*/*/seed*/summary.json"))
+    ]
 
 
 def demos_manifest(cfg: Config, task: str, seed: int) -> Path:
@@ -750,8 +759,16 @@ def main(cfg: Config) -> dict:
     table, figure = write_table(cfg, results), plot_learning_curves(cfg, results)
     if cfg.keep_dir is not None:
         copy_records(cfg.output_dir, cfg.keep_dir, results)
-        for path in (table, table.with_suffix(".json"), figure):
-            shutil.copy2(path, cfg.keep_dir / path.name)
+        left_out = sorted(set(kept_runs(cfg.keep_dir)) - set(results))
+        if left_out:  # a table of a subset must not replace the kept table of the whole sweep
+            print(
+                f"the table in {cfg.keep_dir} stays as it was: {len(left_out)} runs kept there are not in this "
+                f"selection ({', '.join('/'.join(map(str, key)) for key in left_out[:3])}, ...); "
+                f"rebuild it with --report-only --output-dir {cfg.keep_dir} and a selection that covers them"
+            )
+        else:
+            for path in (table, table.with_suffix(".json"), figure):
+                shutil.copy2(path, cfg.keep_dir / path.name)
     minutes = (time.perf_counter() - started) / 60
     print(
         f"\n{table.read_text()}\n\ntable {table} (and .json), figure {figure}; this invocation took {minutes:.1f} "

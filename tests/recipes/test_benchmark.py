@@ -263,7 +263,7 @@ def test_ours_is_paired_with_each_method_by_task_and_seed(benchmark, tmp_path):
     assert (ahead, level, behind) == (8, 1, 3) and p_value == pytest.approx(232 / 2048)
 
 
-def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_path, monkeypatch):
+def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_path, monkeypatch, capsys):
     cfg = benchmark.Config(
         methods=("ours", "hil_conrft"), seeds=(0, 1), workers=2, output_dir=tmp_path, report_only=True
     )
@@ -296,6 +296,16 @@ def test_report_only_tabulates_the_finished_runs_and_starts_none(benchmark, tmp_
     )
     assert list(benchmark.main(cfg)) == [(TASK, "ours", 1)] and not started
     assert f"| {TASK} | 0.70 |" in (tmp_path / "new_machine" / "table.md").read_text()
+    # a selection that leaves out a kept run (here hil_conrft's) tabulates in output_dir, not over the kept table
+    whole = dataclasses.replace(cfg, methods=("ours", "hil_conrft"), output_dir=kept, keep_dir=None, report_only=True)
+    write_finished_run(benchmark, benchmark.run_config(whole, TASK, "hil_conrft", 1), success=0.4)
+    benchmark.main(whole)
+    whole = (kept / "table.md").read_text()
+    assert "0.40" in whole
+    capsys.readouterr()
+    benchmark.main(cfg)
+    assert (kept / "table.md").read_text() == whole
+    assert "stays as it was: 1 runs kept there are not in this selection" in capsys.readouterr().out
     with pytest.raises(ValueError, match="keep_dir must differ"):
         dataclasses.replace(cfg, keep_dir=cfg.output_dir)
 
