@@ -18,6 +18,11 @@ same frames, from the images alone (the simulator's state never enters a reward)
   stage set from the task's held-out demos (``demo_thresholds``: each demo matched to its targets in order, stage
   h's theta the lowest of their similarities at target h, so each completes every stage; they are the generator's
   evaluation demos, which it was not trained on);
+- ``paper, wrist CNN, mean sequence`` (where the artefacts have a wrist encoder: ``kf-pipeline --wrist-pixels 64``
+  or ``kf-train-wrist-encoder``): the paper's rule with the wrist view read by the wrist ``PixelEncoder`` that
+  behaviour cloning trained on the demos (the features an online run with ``--wrist-encoder`` computes for its actor
+  anyway) instead of the VQ latents; its targets are the demos' mean sequence, the frames the keyframes are found on
+  in the VQ latents, and its theta ``WRIST_CNN_THRESHOLD``, one for every task;
 - ``clock``: a progress index that counts only time (``clock_progress`` over the demos' mean length);
 - ``success classifier``: ``SuccessClassifier`` on the frozen latents, trained on the demos' last frames against
   their other frames (as HIL-SERL and LeRobot train theirs); progress jumps to H, the whole bonus, the first time
@@ -46,15 +51,16 @@ import kf_lab
 import numpy as np
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
 from tqdm import tqdm
 
 from kf_recipes.commands import recipe_cli
-from kf_recipes.factories import IMAGES, VIEWS, demo_latents, generator_path
+from kf_recipes.factories import IMAGES, VIEWS, WRIST_FEATURES, demo_latents, generator_path, wrist_encoder_path
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import load_demos
 from kf_torchrl.encoders import LatentEncoder, load_checkpoint
 from kf_torchrl.keyframes import demo_mean_sequence
-from kf_torchrl.modules import GeneratorTargets, load_generator
+from kf_torchrl.modules import GeneratorTargets, load_generator, load_pixel_encoder
 from kf_torchrl.record import markdown_table, plot_progress, save_results
 from kf_torchrl.reward_metrics import (
     BENCHMARK_DEFAULTS,
@@ -222,6 +228,11 @@ def record_rollouts(cfg: Config, task: str, sizes) -> tuple[list[dict], dict]:
     return rollouts, left_out
 
 
+# theta of the wrist-CNN rows; chosen on development rollouts (seed 70000) of tip attachment and centrifuge tube
+# loading among 0.4-0.9 (results/reward_benchmark_wrist_cnn/README.md)
+WRIST_CNN_THRESHOLD = 0.5
+
+
 @dataclass
 class Artefacts:
     """What the rewards of one task are built from."""
@@ -231,6 +242,7 @@ class Artefacts:
     demos: object
     demo_latents: list[TensorDict]  # each demo's, for the kf_torchrl rule's cells and the success classifier
     holdout_latents: list[TensorDict]  # each held-out demo's (the generator's evaluation demos), for demo thresholds
+    wrist_cnn: TensorDictModule | None  # the wrist PixelEncoder (wrist_image -> WRIST_FEATURES), where there is one
 
 
 def load_artefacts(cfg: Config, task: str) -> Artefacts:
@@ -241,7 +253,9 @@ def load_artefacts(cfg: Config, task: str) -> Artefacts:
     }
     demos = load_demos(run / "demos", verify="size")
     holdout = demo_latents(load_demos(run / "holdout_demos", verify="size"), encoder)
-    return Artefacts(encoder, generators, demos, demo_latents(demos, encoder), holdout)
+    path = wrist_encoder_path(run)
+    wrist_cnn = TensorDictModule(load_pixel_encoder(path), ["wrist_image"], [WRIST_FEATURES]) if path.exists() else None
+    return Artefacts(encoder, generators, demos, demo_latents(demos, encoder), holdout, wrist_cnn)
 
 
 def keyframe_rewards(cfg: Config, task: str, artefacts: Artefacts) -> dict:
@@ -251,7 +265,7 @@ def keyframe_rewards(cfg: Config, task: str, artefacts: Artefacts) -> dict:
     mean = demo_mean_sequence(artefacts.demos, artefacts.encoder, "keyframes", latent_keys=VIEWS)
 
     def preset(source, **kwargs):
-        return KeyframeProgressReward.from_preset(task, source, horizon=horizon, centre=centre, **kwargs)
+        return KeyframeProgressReward.from_preset(task, source, **{"horizon": horizon, "centre": centre, **kwargs})
 
     def targets(kind):  # a fresh seeded source for each transform made
         model, info = artefacts.generators[kind]
@@ -281,13 +295,39 @@ def keyframe_rewards(cfg: Config, task: str, artefacts: Artefacts) -> dict:
     for theta in cfg.thresholds:
         rewards[f"paper, theta {theta:g}"] = generated("keyframes", threshold=theta)
         rewards[f"kf_torchrl default, theta {theta:g}"] = default_rule(threshold=theta)
+    if artefacts.wrist_cnn is not None:
+        wrist_cnn = wrist_cnn_rule(artefacts, centre, preset)
+        rewards["paper, wrist CNN, mean sequence"] = wrist_cnn
+        for theta in cfg.thresholds:
+            rewards[f"paper, wrist CNN, mean sequence, theta {theta:g}"] = lambda theta=theta: wrist_cnn(
+                threshold=theta
+            )
     return rewards
+
+
+def wrist_cnn_rule(artefacts: Artefacts, centre: dict, preset):
+    """The paper's rule on the VQ front latents and the wrist CNN's features: a function making a fresh transform.
+    Its targets are the demos' mean sequence of both (the keyframes found on the VQ latents of both views); its centre
+    the generator's for the front view and the demo frames' mean feature for the wrist."""
+    keys = ("image_latent", WRIST_FEATURES)
+    encoder = TensorDictSequential(artefacts.encoder, artefacts.wrist_cnn)
+    with torch.no_grad():
+        mean = demo_mean_sequence(artefacts.demos, encoder, "keyframes", latent_keys=keys, keyframe_keys=VIEWS)
+        features = torch.cat([artefacts.wrist_cnn.module(episode["wrist_image"]) for episode in artefacts.demos])
+    centres = {"image_latent": centre["image_latent"], WRIST_FEATURES: features.mean(0)}
+    return lambda threshold=WRIST_CNN_THRESHOLD: preset(
+        FixedTargets(mean), latent_keys=keys, centre=centres, threshold=threshold
+    )
 
 
 def benchmark_task(cfg: Config, task: str) -> dict:
     artefacts = load_artefacts(cfg, task)
     rollouts, left_out = record_rollouts(cfg, task, artefacts.demos.camera_sizes)
     latents, encode_seconds = encode_episodes(artefacts.encoder, [rollout["frames"] for rollout in rollouts])
+    cnn_seconds = 0.0
+    if artefacts.wrist_cnn is not None:  # its features beside the latents, for the rows that read them
+        features, cnn_seconds = encode_episodes(artefacts.wrist_cnn, [rollout["frames"] for rollout in rollouts])
+        latents = [episode.update(more) for episode, more in zip(latents, features)]
     bonuses, penalty = geometric_bonuses(8), -0.05
     progress, seconds, thresholds = {}, {}, {}
     for name, make_reward in keyframe_rewards(cfg, task, artefacts).items():
@@ -295,7 +335,8 @@ def benchmark_task(cfg: Config, task: str) -> dict:
         bonuses, penalty, thresholds[name] = reward.bonuses, reward.step_penalty, reward.threshold
         scored = [keyframe_progress(rollout, reward) for rollout in tqdm(latents, desc=f"{task} {name}")]
         progress[name] = [stages for stages, _ in scored]
-        seconds[name] = encode_seconds + float(np.mean([s for _, s in scored]))
+        reads_cnn = WRIST_FEATURES in reward.in_keys
+        seconds[name] = encode_seconds + cnn_seconds * reads_cnn + float(np.mean([s for _, s in scored]))
     length = float(np.mean(artefacts.demos.lengths)) - 1
     progress["clock"] = [clock_progress(len(r) - 1, len(bonuses), length) for r in latents]
     seconds["clock"] = 0.0

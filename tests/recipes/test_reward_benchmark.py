@@ -3,12 +3,14 @@ judged; and the pieces it is made of."""
 
 import dataclasses
 import json
+import shutil
 
 import kf_lab
 
 import pytest
 import torch
 
+from kf_torchrl.modules import PixelEncoder, save_pixel_encoder
 from kf_torchrl.transforms import TASK_PRESETS
 
 TASK = "tip_attachment"  # the shortest episodes
@@ -84,11 +86,23 @@ def test_the_benchmark_scores_every_reward_on_the_same_rollouts(reward_benchmark
     assert json.loads((out / "benchmark.json").read_text())["counts"] == dict.fromkeys(kinds, 1)
     assert (out / "benchmark.png").stat().st_size > 0 and "Goal:" in (out / "benchmark.md").read_text()
     recorded = (out / "rollouts.pt").stat().st_mtime_ns
-    # the rollouts are read back, not recorded again: the same scores; and the rules at other thresholds beside them
-    again = reward_benchmark.main(dataclasses.replace(cfg, thresholds=(0.3, 0.99)))[TASK]
+    # the rollouts are read back, not recorded again: the same scores; and the rules at other thresholds beside them;
+    # with a wrist encoder in the artefacts, the rule that reads its features too
+    with_cnn = tmp_path / "with_cnn" / TASK
+    shutil.copytree(toy_artefacts / TASK, with_cnn)
+    (with_cnn / "wrist_encoder").mkdir()
+    save_pixel_encoder(
+        PixelEncoder(side=16, out_dim=4, bottleneck=True), with_cnn / "wrist_encoder" / "wrist_encoder.pt"
+    )
+    again = reward_benchmark.main(dataclasses.replace(cfg, artefacts_dir=with_cnn.parent, thresholds=(0.3, 0.99)))
+    again = again[TASK]
     assert (out / "rollouts.pt").stat().st_mtime_ns == recorded
     assert again["rows"]["paper"]["episodes"] == rows["paper"]["episodes"]
-    for rule in ("paper", "kf_torchrl default"):
+    cnn = again["rows"]["paper, wrist CNN, mean sequence"]
+    assert (
+        cnn["threshold"] == reward_benchmark.WRIST_CNN_THRESHOLD and "paper, wrist CNN, mean sequence" in again["goals"]
+    )
+    for rule in ("paper", "kf_torchrl default", "paper, wrist CNN, mean sequence"):
         low, high = (again["rows"][f"{rule}, theta {theta}"]["episodes"] for theta in (0.3, 0.99))
         assert all(h["stages"] <= lo["stages"] for h, lo in zip(high, low))  # a higher theta never gets further
 
