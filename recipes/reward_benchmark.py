@@ -230,7 +230,7 @@ def record_rollouts(cfg: Config, task: str, sizes) -> tuple[list[dict], dict]:
 
 # theta of the wrist-CNN rows; chosen on development rollouts (seed 70000) of tip attachment and centrifuge tube
 # loading among 0.4-0.9 (results/reward_benchmark_wrist_cnn/README.md)
-WRIST_CNN_THRESHOLD = 0.5
+WRIST_CNN_THRESHOLD = 0.4
 
 
 @dataclass
