@@ -230,16 +230,19 @@ def measures(episodes: list[dict], progress: list[torch.Tensor], bonuses, step_p
         (1.0, 1.0, 0.0, 4.0)
     """
     horizon = len(bonuses)
+    # The bonus of the stages reached, summed exactly: taken back out of a float32 return, it carries a rounding
+    # error that grows with the episode's length, and the AUC would rank two episodes paid the same bonus by it.
+    paid = torch.cat([torch.zeros(1, dtype=torch.float64), torch.as_tensor(bonuses, dtype=torch.float64).cumsum(0)])
     scored = []
     for episode, stages in zip(episodes, progress):
-        rewards = stage_rewards(stages, bonuses, step_penalty)
+        bonus = round(float(paid[int(stages[-1])]), 6)
         scored.append(
             {
                 "kind": episode["kind"],
                 "success": bool(episode["success"]),
                 "spearman": rank_correlation(stages.numpy(), torch.as_tensor(episode["stage"])[1:].numpy()),
-                "return": float(rewards.sum()),
-                "bonus": round(float(rewards.sum() - step_penalty * len(rewards)), 6),  # no -0.00 in the tables
+                "return": round(bonus + step_penalty * len(stages), 6),
+                "bonus": bonus,
                 "stages": int(stages[-1]),
                 "complete": int(stages[-1]) == horizon,
             }

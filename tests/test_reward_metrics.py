@@ -62,6 +62,21 @@ def test_the_classifier_progress_jumps_to_h_and_does_not_depend_on_the_global_rn
         assert len(progress) == len(scored) - 1 and set(progress.tolist()) <= {0, 8} and (progress.diff() >= 0).all()
 
 
+def test_episodes_paid_the_same_stages_tie_whatever_their_length():
+    """A long failure that completes every stage is paid exactly a short success's bonus: the AUC counts the tie as
+    a tie, not as a win decided by the rounding of a long float32 sum."""
+    bonuses = geometric_bonuses(8)
+    short = {"kind": "success", "success": True, "stage": torch.arange(9)}
+    long = {"kind": "skipped", "success": False, "stage": torch.zeros(401, dtype=torch.long)}
+    progress = [torch.arange(1, 9), torch.cat([torch.arange(1, 9), torch.full((392,), 8)])]
+    out = measures([short, long], progress, bonuses)
+    assert [e["bonus"] for e in out["episodes"]] == [10.0, 10.0]
+    assert out["auc_bonus"] == 0.5 and out["false_completion"] == 1.0
+    assert out["episodes"][1]["return"] == round(10.0 - 0.05 * 400, 6)
+    paid = stage_rewards(progress[1], bonuses)  # what the transform pays, summed in float32
+    assert abs(float(paid.sum()) - out["episodes"][1]["return"]) < 1e-4
+
+
 def test_the_tables_have_a_row_per_reward_and_a_goal_row_per_goal():
     episodes = [
         {"kind": "success", "success": True, "stage": torch.tensor([0, 1, 2])},
