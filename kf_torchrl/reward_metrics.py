@@ -206,6 +206,18 @@ def classifier_progress(
     return progress, seconds / len(episodes)
 
 
+def stage_bonus(stages: int, bonuses) -> float:
+    """The bonus paid for reaching ``stages`` stages, summed exactly (float64, rounded to 1e-6). Taken back out of a
+    float32 return instead, it carries a rounding error that grows with the episode's length, and an AUC would rank
+    two episodes paid the same bonus by it.
+
+    Examples:
+        >>> stage_bonus(2, torch.tensor([4.0, 6.0, 8.0])), stage_bonus(0, torch.tensor([4.0, 6.0, 8.0]))
+        (10.0, 0.0)
+    """
+    return round(float(torch.as_tensor(bonuses, dtype=torch.float64)[:stages].sum()), 6)
+
+
 def measures(episodes: list[dict], progress: list[torch.Tensor], bonuses, step_penalty: float = -0.05) -> dict:
     """The reward benchmark's measures of one reward's progress over labelled episodes, overall and per kind.
 
@@ -230,12 +242,9 @@ def measures(episodes: list[dict], progress: list[torch.Tensor], bonuses, step_p
         (1.0, 1.0, 0.0, 4.0)
     """
     horizon = len(bonuses)
-    # The bonus of the stages reached, summed exactly: taken back out of a float32 return, it carries a rounding
-    # error that grows with the episode's length, and the AUC would rank two episodes paid the same bonus by it.
-    paid = torch.cat([torch.zeros(1, dtype=torch.float64), torch.as_tensor(bonuses, dtype=torch.float64).cumsum(0)])
     scored = []
     for episode, stages in zip(episodes, progress):
-        bonus = round(float(paid[int(stages[-1])]), 6)
+        bonus = stage_bonus(int(stages[-1]), bonuses)
         scored.append(
             {
                 "kind": episode["kind"],

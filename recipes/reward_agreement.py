@@ -39,7 +39,7 @@ from kf_recipes.commands import recipe_cli
 from kf_torchrl._validation import positive_int
 from kf_torchrl.data import relabel_rewards
 from kf_torchrl.record import markdown_table, save_results
-from kf_torchrl.reward_metrics import success_auc
+from kf_torchrl.reward_metrics import stage_bonus, success_auc
 from kf_torchrl.transforms import FixedTargets, KeyframeProgressReward
 from kf_torchrl.transforms.keyframe_reward import TASK_PRESETS
 
@@ -136,7 +136,7 @@ def score(episode, task: str, theta: float, centre, verified: bool) -> dict:
     stages = int(out["next", reward.stage_key][-1])
     return {
         "return": float(rewards.sum()),
-        "bonus": float((rewards - reward.step_penalty).sum()),
+        "bonus": stage_bonus(stages, reward.bonuses),
         "stages": stages,
         "complete": stages == horizon,
     }
